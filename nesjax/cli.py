@@ -1,0 +1,178 @@
+"""The ``nesjax`` command line: one entry point, one subcommand per job.
+
+Every ``Params`` field is a flag of the same name (``--k1``, ``--alpha``, ...), and
+``--k``, ``--c``, ``--A``, ``--T`` set both edges at once. Errors in the flags or the
+values print one line and exit with code 2 (no traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+from typing import Any
+
+import numpy as np
+
+from nesjax.params import PARAM_NAMES, Params, expand_shorthands
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, exit 2
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _enable_compilation_cache() -> None:
+    """Persistent XLA cache, so a second process skips compilation."""
+    import jax
+
+    path = os.environ.get("NESJAX_CACHE_DIR", str(pathlib.Path.home() / ".cache" / "nesjax" / "jax"))
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def _add_param_flags(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("model parameters (non-dimensional, defaults: the paper's)")
+    defaults = Params()
+    for name in PARAM_NAMES:
+        g.add_argument(f"--{name}", type=float, default=None, metavar="X",
+                       help=f"default {getattr(defaults, name)}")
+    for short, what in (("k", "stiffness"), ("c", "damping"), ("A", "amplitude"), ("T", "period")):
+        g.add_argument(f"--{short}", type=float, default=None, metavar="X",
+                       help=f"support {what} at both edges ({short}1 = {short}2)")
+
+
+def _params_from(args: argparse.Namespace) -> Params:
+    changes: dict[str, Any] = {}
+    for short in ("k", "c", "A", "T"):
+        val = getattr(args, short, None)
+        if val is not None:
+            if getattr(args, short + "1") is not None or getattr(args, short + "2") is not None:
+                raise ValueError(f"give --{short} or --{short}1/--{short}2, not both")
+            changes[short] = val
+    for name in PARAM_NAMES:
+        val = getattr(args, name, None)
+        if val is not None:
+            changes[name] = val
+    return Params().replace(**expand_shorthands(changes))
+
+
+def _print_json(obj: Any) -> None:
+    print(json.dumps(obj, indent=2, default=lambda o: np.asarray(o).tolist()))
+
+
+def _cmd_modes(args) -> int:
+    from nesjax.linear import mode_shapes, natural_frequencies
+
+    params = _params_from(args)
+    omega = np.asarray(natural_frequencies(params, n_modes=args.n_modes, with_nes=args.with_nes))
+    if args.plot:
+        from nesjax.plots import plot_mode_shapes
+
+        w, x, shapes = mode_shapes(params, n_modes=args.n_modes, n_shapes=min(6, args.n_modes + 2))
+        plot_mode_shapes(w, x, shapes, args.plot)
+    if args.json:
+        _print_json({"omega": omega.tolist(), "params": params.to_floats(),
+                     "n_modes": args.n_modes, "with_nes": args.with_nes})
+    else:
+        kind = "damped, with NES" if args.with_nes else "no NES"
+        print(f"natural frequencies ({kind}, {args.n_modes} elastic modes):")
+        for j, w in enumerate(omega, 1):
+            print(f"  mode {j:2d}: {w:10.4f}")
+        if args.plot:
+            print(f"mode shapes written to {args.plot}")
+    return 0
+
+
+def _cmd_simulate(args) -> int:
+    from nesjax.simulate import simulate
+
+    params = _params_from(args)
+    opts = dict(t_end=args.t_end, n_modes=args.n_modes, scheme=args.scheme, cubic=args.cubic)
+    if args.dt is not None:
+        opts["dt"] = args.dt
+    if args.rtol is not None:
+        opts["rtol"] = args.rtol
+    want_series = bool(args.plot or args.save)
+    if want_series:
+        opts["n_samples"] = args.n_samples
+    sol = simulate(params, **opts)
+    summary = sol.summary()
+    summary["params"] = params.to_floats()
+    if args.plot:
+        from nesjax.plots import plot_response
+
+        bare = simulate(params.replace(alpha=0.0, cs=0.0), **opts)
+        plot_response(sol.samples, bare.samples, args.plot,
+                      title=f"alpha {params.to_floats()['alpha']:g}, xs {params.to_floats()['xs']:g}, "
+                            f"E_NES = {float(sol.e_nes):.3f}")
+    if args.save:
+        from nesjax.io import save_samples
+
+        save_samples(sol, params, args.save)
+    if args.json:
+        _print_json(summary)
+    else:
+        print(f"E_NES(t_end={args.t_end:g}) = {summary['e_nes']:.6f}  "
+              f"(limit in [{summary['e_nes']:.6f}, {summary['e_nes_upper']:.6f}])")
+        print(f"input work {summary['input_work']:.6g}, NES dissipation {summary['nes_dissipation']:.6g}, "
+              f"support dissipation {summary['support_dissipation']:.6g}, stored {summary['stored_energy']:.3g}")
+        print(f"energy residual {summary['energy_residual']:.3g}; steps {summary['n_steps']} "
+              f"(+{summary['n_rejected']} rejected); status: {summary['status_text']}")
+    return 0 if summary["status"] == 0 else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="nesjax", description=__doc__.split("\n")[0])
+    parser.add_argument("--version", action="version", version=_version())
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser, metavar="COMMAND")
+
+    p = sub.add_parser("modes", help="natural frequencies and mode shapes (paper Table 1, 2, Fig. 3)",
+                       description="Natural frequencies of the beam on its springs (Table 1), or with "
+                                   "the linearised NES (--with-nes, Table 2); --plot draws Fig. 3.")
+    _add_param_flags(p)
+    p.add_argument("--n-modes", type=int, default=7, help="number of elastic modes N (default 7)")
+    p.add_argument("--with-nes", action="store_true", help="damped frequencies with the linearised NES")
+    p.add_argument("--json", action="store_true", help='print {"omega": [...], "params": {...}}')
+    p.add_argument("--plot", metavar="FILE", help="draw the first six mode shapes to a PNG/PDF")
+    p.set_defaults(func=_cmd_modes)
+
+    p = sub.add_parser("simulate", help="one shock response: E_NES, energies, D(t) (Fig. 6)",
+                       description="Integrate the beam-NES system under the half-sine shocks.")
+    _add_param_flags(p)
+    p.add_argument("--t-end", type=float, default=20.0, help="final time (default 20)")
+    p.add_argument("--rtol", type=float, default=None, help="controller tolerance (default: nesjax's)")
+    p.add_argument("--dt", type=float, default=None, help="fixed step instead of adaptive")
+    p.add_argument("--n-modes", type=int, default=7, help="number of elastic modes N (default 7)")
+    p.add_argument("--scheme", choices=["yoshida4", "newmark"], default="yoshida4")
+    p.add_argument("--cubic", choices=["discrete_gradient", "textbook"], default="discrete_gradient")
+    p.add_argument("--n-samples", type=int, default=20001, help="time-series samples for --plot/--save")
+    p.add_argument("--json", action="store_true", help="print the results as JSON")
+    p.add_argument("--plot", metavar="FILE", help="draw paper Fig. 6 (response with/without NES, D(t))")
+    p.add_argument("--save", metavar="FILE", help="write the time series (.nc NetCDF or .npz)")
+    p.set_defaults(func=_cmd_simulate)
+    return parser
+
+
+def _version() -> str:
+    from nesjax import __version__
+
+    return f"nesjax {__version__}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _enable_compilation_cache()
+    try:
+        return args.func(args)
+    except (ValueError, TypeError, FileExistsError) as exc:
+        print(f"nesjax {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

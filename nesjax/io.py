@@ -1,0 +1,60 @@
+"""Writing results: time series to NetCDF (xarray + h5netcdf) or .npz, atomically."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import pathlib
+import tempfile
+
+import numpy as np
+
+from nesjax.params import Params
+
+
+def atomic_path(path: str | os.PathLike) -> tuple[pathlib.Path, pathlib.Path]:
+    """A temporary sibling of ``path`` to write first and ``os.replace`` after."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
+    os.close(fd)
+    return path, pathlib.Path(tmp)
+
+
+def samples_dataset(solution, params: Params):
+    """The sampled time series as an ``xarray.Dataset`` (dims ``t`` and ``dof``)."""
+    import xarray as xr
+
+    s = solution.samples
+    if s is None:
+        raise ValueError("the solution has no time series: simulate(..., n_samples=...)")
+    data = {}
+    for f in dataclasses.fields(s):
+        if f.name == "t":
+            continue
+        val = np.asarray(getattr(s, f.name))
+        data[f.name] = (("t", "dof") if val.ndim == 2 else ("t",), val)
+    n_dof = np.asarray(s.q).shape[1]
+    dofs = ["theta", "w_r", "w_s"] + [f"eta_{j}" for j in range(1, n_dof - 2)]
+    attrs = {f"param_{k}": v for k, v in params.to_floats().items()}
+    attrs.update({k: float(np.asarray(v)) for k, v in solution.summary().items()
+                  if k not in ("status_text",) and np.ndim(v) == 0})
+    return xr.Dataset(data, coords={"t": np.asarray(s.t), "dof": dofs}, attrs=attrs)
+
+
+def save_samples(solution, params: Params, path) -> pathlib.Path:
+    """Write the time series to ``.nc`` (NetCDF4 through h5netcdf) or ``.npz``."""
+    ds = samples_dataset(solution, params)
+    path, tmp = atomic_path(path)
+    try:
+        if path.suffix == ".npz":
+            with open(tmp, "wb") as fh:
+                np.savez(fh, t=ds["t"].values, **{k: v.values for k, v in ds.data_vars.items()})
+        elif path.suffix in (".nc", ".nc4", ".h5"):
+            ds.to_netcdf(tmp, engine="h5netcdf")
+        else:
+            raise ValueError(f"--save: unknown format {path.suffix!r} (use .nc or .npz)")
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path

@@ -1,0 +1,75 @@
+"""The beam's linear part in the eigenbasis of its first-order generator.
+
+Folding the NES damper into the rank-one NES force leaves a linear beam system that
+is the same for every NES design and every step size:
+
+    y = [q_b; v_b],   y' = A y + G (F1 b1 + F2 b2 - N bs),   G = [0; M_b^-1],
+
+with q_b the beam coordinates (theta, w_r, eta), N = alpha delta^3 + cs delta' the NES
+force and bs the beam part of b(xs). With A = V diag(mu) V^-1 and z = V^-1 y, the
+trapezoidal (Newmark average-acceleration) step is *diagonal* for every h:
+
+    z1 = R(h) z0 + D(h) (P1 F1bar + P2 F2bar - Ps Nbar),
+    R = (1 + h mu / 2) / (1 - h mu / 2),  D = h / (1 - h mu / 2).
+
+So changing dt costs nothing and a step is O(n) work. The NES mass (a free mass
+pushed by N) is kept in physical coordinates. A needs both supports stiff (k1, k2 > 0):
+a free rigid-body motion would make it defective (not diagonalisable).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from nesjax.model import N_RIGID, WS, Model
+
+
+def beam_index(n_modes: int) -> np.ndarray:
+    """q indices of the beam coordinates (all but the NES displacement)."""
+    return np.array([i for i in range(n_modes + N_RIGID) if i != WS])
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class ModalSystem:
+    """Eigen-decomposition of the beam's linear generator plus the point functionals.
+
+    mu: (2nb,) complex eigenvalues. P: (3, 2nb) modal images of G b1, G b2, G bs.
+    U: (3, 2nb) rows giving the deflection at x1, x2, xs from z (take the real part);
+    Uv: the same for velocities. V: (2nb, 2nb) eigenvectors (z -> y).
+    weight: (2nb,) energy weights, E ~ sum weight |z|^2 (exact for undamped modes).
+    """
+
+    mu: Any
+    P: Any
+    U: Any
+    Uv: Any
+    V: Any
+    weight: Any
+
+
+def modal_system(model: Model) -> ModalSystem:
+    n_modes = model.n_modes
+    idx = beam_index(n_modes)
+    nb = idx.size
+    m_b = jnp.diag(model.M)[idx]
+    k_b = model.K[jnp.ix_(idx, idx)]
+    c_b = model.C[jnp.ix_(idx, idx)]
+    A = jnp.block(
+        [[jnp.zeros((nb, nb)), jnp.eye(nb)], [-k_b / m_b[:, None], -c_b / m_b[:, None]]]
+    )
+    mu, V = jnp.linalg.eig(A)
+    Vinv = jnp.linalg.inv(V)
+    points = jnp.stack([model.b1[idx], model.b2[idx], model.bs[idx]])  # (3, nb)
+    G_points = jnp.concatenate([jnp.zeros((3, nb)), points / m_b], axis=1)  # rows of G b
+    P = G_points.astype(V.dtype) @ Vinv.T
+    U = points.astype(V.dtype) @ V[:nb]
+    Uv = points.astype(V.dtype) @ V[nb:]
+    W = jax.scipy.linalg.block_diag(k_b, jnp.diag(m_b)).astype(V.dtype)
+    weight = 0.5 * jnp.real(jnp.einsum("ij,ik,kj->j", V.conj(), W, V))
+    return ModalSystem(mu=mu, P=P, U=U, Uv=Uv, V=V, weight=weight)

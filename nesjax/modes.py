@@ -1,0 +1,72 @@
+"""Elastic modes of the free-free beam on x in [-1/2, 1/2] (non-dimensional).
+
+phi_j(s) = cosh(b s) + cos(b s) - sigma_j (sinh(b s) + sin(b s)),  s = x + 1/2,
+sigma_j = (cosh b - cos b) / (sinh b - sin b),  cos(b) cosh(b) = 1.
+
+With this form int phi_j^2 dx = 1 and int phi_j''^2 dx = b_j^4. The hyperbolic part is
+evaluated in the exponentially stable form
+
+cosh(bs) - sigma sinh(bs) = (1 + sigma)/2 e^{-bs} + g e^{b(s - 1)},
+g = (cos b - sin b - e^{-b}) / (1 - e^{-2b} - 2 e^{-b} sin b),
+
+in which no exponential exceeds one, so modes stay accurate far beyond b = 30.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax.numpy as jnp
+import numpy as np
+from scipy.optimize import brentq
+
+
+@functools.lru_cache(maxsize=None)
+def free_free_roots(n: int) -> np.ndarray:
+    """The first ``n`` positive roots b_j of cos(b) cosh(b) = 1 (b_1 = 4.7300...)."""
+    if n < 0:
+        raise ValueError(f"n must be >= 0, got {n}")
+    # cos b - sech b changes sign once on each [j pi, (j+1) pi], j >= 1.
+    f = lambda b: math.cos(b) - 1.0 / math.cosh(b)  # noqa: E731
+    roots = [
+        brentq(f, j * math.pi, (j + 1) * math.pi, xtol=1e-14, rtol=1e-15) for j in range(1, n + 1)
+    ]
+    return np.array(roots, dtype=np.float64)
+
+
+@functools.lru_cache(maxsize=None)
+def _coefficients(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    b = free_free_roots(n)
+    e = np.exp(-b)
+    den = 1.0 - e**2 - 2.0 * e * np.sin(b)  # = 2 e^{-b} (sinh b - sin b)
+    sigma = (1.0 + e**2 - 2.0 * e * np.cos(b)) / den
+    g = (np.cos(b) - np.sin(b) - e) / den
+    return b, sigma, g
+
+
+def _parts(x, n: int):
+    b, sigma, g = _coefficients(n)
+    s = jnp.asarray(x)[..., None] + 0.5
+    bs = b * s
+    decay = 0.5 * (1.0 + sigma) * jnp.exp(-bs)
+    grow = g * jnp.exp(b * (s - 1.0))
+    return b, sigma, bs, decay, grow
+
+
+def phi(x, n: int):
+    """Mode shapes phi_1..phi_n at points ``x`` (any shape); result shape ``x.shape + (n,)``."""
+    b, sigma, bs, decay, grow = _parts(x, n)
+    return jnp.cos(bs) - sigma * jnp.sin(bs) + decay + grow
+
+
+def dphi(x, n: int):
+    """First derivatives d phi_j / dx."""
+    b, sigma, bs, decay, grow = _parts(x, n)
+    return b * (-jnp.sin(bs) - sigma * jnp.cos(bs) - decay + grow)
+
+
+def ddphi(x, n: int):
+    """Second derivatives d^2 phi_j / dx^2 (curvatures)."""
+    b, sigma, bs, decay, grow = _parts(x, n)
+    return b**2 * (-jnp.cos(bs) + sigma * jnp.sin(bs) + decay + grow)

@@ -1,0 +1,213 @@
+"""Non-dimensional parameters of the beam-NES system (MODEL_NOTES, paper eq. 14).
+
+Scales: length L, time t0 = sqrt(m L^4 / EI), force EI / L^2, so that in
+non-dimensional form the beam has unit mass per length, unit rigidity and unit length.
+
+==========  =================================================  ========
+field       meaning (non-dimensional)                          default
+==========  =================================================  ========
+k1, k2      support stiffnesses   k_i L^3 / EI                 150
+c1, c2      support dampings      c_i L / sqrt(EI m)           0.02
+cs          NES damping           c_s L / sqrt(EI m)           0.1
+alpha       NES cubic stiffness   alpha L^5 / EI               570
+ms          NES mass              M_s / (m L)                  0.04
+xs          attachment point      x_s / L, in [-0.5, 0.5]      -0.5
+A1, A2      shock amplitudes      A_i L^2 / EI                 70
+T1, T2      shock periods         T_i / t0 (pulse lasts T/2)   0.07
+==========  =================================================  ========
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import numpy as np
+
+PARAM_NAMES: tuple[str, ...] = (
+    "k1", "k2", "c1", "c2", "cs", "alpha", "ms", "xs", "A1", "A2", "T1", "T2",
+)  # fmt: skip
+
+# Physical values of the paper (eq. 15), SI units.
+PAPER_PHYSICAL = {"E": 70e9, "I": 3.34e-8, "m": 2.7, "L": 1.0}
+
+_NONNEGATIVE = ("k1", "k2", "c1", "c2", "cs", "alpha")
+_POSITIVE = ("ms", "T1", "T2")
+
+
+def check_params(values: dict[str, Any]) -> None:
+    """Raise ``ValueError`` naming the first invalid parameter; tracers are skipped.
+
+    Arrays (a batch of designs) are checked element by element.
+    """
+    for name, value in values.items():
+        if isinstance(value, jax.core.Tracer) or value is None:
+            continue
+        try:
+            arr = np.asarray(value, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"parameter {name!r} must be a real number, got {value!r}") from None
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"parameter {name!r} must be finite, got {value!r}")
+        if name in _POSITIVE and np.any(arr <= 0):
+            raise ValueError(f"parameter {name!r} must be > 0, got {value!r}")
+        if name in _NONNEGATIVE and np.any(arr < 0):
+            raise ValueError(f"parameter {name!r} must be >= 0, got {value!r}")
+        if name == "xs" and np.any((arr < -0.5) | (arr > 0.5)):
+            raise ValueError(
+                f"parameter 'xs' (attachment point) must lie on the beam, in [-0.5, 0.5], got {value!r}"
+            )
+
+
+@jax.tree_util.register_pytree_node_class
+@dataclasses.dataclass(frozen=True)
+class Params:
+    """Non-dimensional parameters (see the module docstring); an immutable JAX pytree.
+
+    Every field is a leaf, so ``Params`` flows through ``jit``, ``vmap`` (a field may
+    hold a batch), ``grad`` and ``jvp``. Values are validated when built from concrete
+    numbers; inside a transformation (tracers) the check is skipped.
+    """
+
+    k1: Any = 150.0
+    k2: Any = 150.0
+    c1: Any = 0.02
+    c2: Any = 0.02
+    cs: Any = 0.1
+    alpha: Any = 570.0
+    ms: Any = 0.04
+    xs: Any = -0.5
+    A1: Any = 70.0
+    A2: Any = 70.0
+    T1: Any = 0.07
+    T2: Any = 0.07
+
+    def __post_init__(self) -> None:
+        check_params(self.as_dict())
+
+    # -- pytree protocol: unflattening bypasses __init__ (leaves may be placeholders)
+    def tree_flatten(self):
+        return tuple(getattr(self, n) for n in PARAM_NAMES), None
+
+    @classmethod
+    def tree_unflatten(cls, aux, children):
+        obj = object.__new__(cls)
+        for n, v in zip(PARAM_NAMES, children):
+            object.__setattr__(obj, n, v)
+        return obj
+
+    # -- conveniences
+    def as_dict(self) -> dict[str, Any]:
+        return {n: getattr(self, n) for n in PARAM_NAMES}
+
+    def replace(self, **changes: Any) -> Params:
+        """A copy with some fields changed; ``k``, ``c``, ``A``, ``T`` set both edges."""
+        return Params(**{**self.as_dict(), **expand_shorthands(changes)})
+
+    def to_floats(self) -> dict[str, float]:
+        """Host-side plain floats (for JSON, attributes, reports)."""
+        return {n: float(np.asarray(v)) for n, v in self.as_dict().items()}
+
+    @staticmethod
+    def time_scale(E: float, I: float, m: float, L: float) -> float:
+        """t0 = sqrt(m L^4 / (E I)) in seconds: one non-dimensional time unit."""
+        return math.sqrt(m * L**4 / (E * I))
+
+    @classmethod
+    def from_physical(
+        cls,
+        *,
+        E: float = PAPER_PHYSICAL["E"],
+        I: float = PAPER_PHYSICAL["I"],  # noqa: E741
+        m: float = PAPER_PHYSICAL["m"],
+        L: float = PAPER_PHYSICAL["L"],
+        k1: float | None = None,
+        k2: float | None = None,
+        c1: float | None = None,
+        c2: float | None = None,
+        cs: float,
+        alpha: float,
+        Ms: float,
+        xs: float,
+        A1: float | None = None,
+        A2: float | None = None,
+        T1: float | None = None,
+        T2: float | None = None,
+        k: float | None = None,
+        c: float | None = None,
+        A: float | None = None,
+        T: float | None = None,
+    ) -> Params:
+        """Build from SI quantities by the paper's eq. 14.
+
+        E [Pa], I [m^4] (second moment of area), m [kg/m], L [m]; k [N/m], c [N s/m],
+        cs [N s/m], alpha [N/m^3], Ms [kg], xs [m] from the beam's centre,
+        A [N] shock amplitude, T [s] shock period. ``k, c, A, T`` set both edges.
+        """
+        for name, val in {"E": E, "I": I, "m": m, "L": L}.items():
+            if not (math.isfinite(val) and val > 0):
+                raise ValueError(f"parameter {name!r} must be finite and > 0, got {val!r}")
+        k1, k2 = _both("k", k, k1, k2)
+        c1, c2 = _both("c", c, c1, c2)
+        A1, A2 = _both("A", A, A1, A2)
+        T1, T2 = _both("T", T, T1, T2)
+        EI = E * I
+        t0 = cls.time_scale(E, I, m, L)
+        kf = L**3 / EI
+        cf = L / math.sqrt(EI * m)
+        return cls(
+            k1=k1 * kf, k2=k2 * kf, c1=c1 * cf, c2=c2 * cf, cs=cs * cf,
+            alpha=alpha * L**5 / EI, ms=Ms / (m * L), xs=xs / L,
+            A1=A1 * L**2 / EI, A2=A2 * L**2 / EI, T1=T1 / t0, T2=T2 / t0,
+        )  # fmt: skip
+
+    def to_physical(
+        self,
+        *,
+        E: float = PAPER_PHYSICAL["E"],
+        I: float = PAPER_PHYSICAL["I"],  # noqa: E741
+        m: float = PAPER_PHYSICAL["m"],
+        L: float = PAPER_PHYSICAL["L"],
+    ) -> dict[str, float]:
+        """SI values (same names as ``from_physical``) for a beam of given E, I, m, L."""
+        p = self.to_floats()
+        EI = E * I
+        t0 = self.time_scale(E, I, m, L)
+        kf = EI / L**3
+        cf = math.sqrt(EI * m) / L
+        return {
+            "E": E, "I": I, "m": m, "L": L,
+            "k1": p["k1"] * kf, "k2": p["k2"] * kf,
+            "c1": p["c1"] * cf, "c2": p["c2"] * cf, "cs": p["cs"] * cf,
+            "alpha": p["alpha"] * EI / L**5, "Ms": p["ms"] * m * L, "xs": p["xs"] * L,
+            "A1": p["A1"] * EI / L**2, "A2": p["A2"] * EI / L**2,
+            "T1": p["T1"] * t0, "T2": p["T2"] * t0,
+        }  # fmt: skip
+
+
+def _both(name, both, first, second):
+    if both is not None:
+        if first is not None or second is not None:
+            raise ValueError(f"give either {name!r} (both edges) or {name}1/{name}2, not both")
+        return both, both
+    if first is None or second is None:
+        raise ValueError(f"parameter {name!r} (or both {name}1 and {name}2) is required")
+    return first, second
+
+
+def expand_shorthands(changes: dict[str, Any]) -> dict[str, Any]:
+    """``k, c, A, T`` -> both edges; unknown names are a ``ValueError``."""
+    out: dict[str, Any] = {}
+    for key, val in changes.items():
+        if key in ("k", "c", "A", "T"):
+            out[key + "1"] = val
+            out[key + "2"] = val
+        elif key in PARAM_NAMES:
+            out[key] = val
+        else:
+            raise ValueError(
+                f"unknown parameter {key!r}; known: {', '.join(PARAM_NAMES)} (and k, c, A, T)"
+            )
+    return out

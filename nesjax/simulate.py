@@ -1,0 +1,478 @@
+"""The driver: an adaptive (or fixed-step) loop in one jitted ``lax.while_loop``.
+
+Pieces: ``nesjax.stepper`` makes a step, ``error_ratio`` below (the controller) judges
+it and picks the next dt, ``_write_samples`` interpolates uniformly spaced output
+inside accepted steps, and ``simulate`` validates its arguments on the host, calls
+the compiled solver and wraps the result in a ``Solution`` pytree.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from nesjax.modal import ModalSystem, beam_index, modal_system
+from nesjax.model import WS, assemble
+from nesjax.params import Params, check_params
+from nesjax.stepper import CUBIC_FORMS, SCHEMES, Drive, StepState, initial_state, step, substep
+
+# Status bits (OR-ed per run; 0 means ok).
+OK = 0
+MAX_STEPS = 1
+DT_MIN = 2
+NEWTON_FAILED = 4
+NONFINITE = 8
+INACCURATE = 16  # set by sweeps when the error estimate exceeds the requested accuracy
+STATUS_NAMES = {
+    MAX_STEPS: "max_steps reached",
+    DT_MIN: "dt below dt_min",
+    NEWTON_FAILED: "Newton not converged",
+    NONFINITE: "non-finite state",
+    INACCURATE: "error estimate above requested accuracy",
+}
+
+DEFAULT_RTOL = 1e-4
+SAFETY = 0.9
+GROW_MAX = 4.0
+SHRINK_MIN = 0.2
+T_REF = 1.0  # error is controlled per unit of non-dimensional time
+
+
+def describe_status(status: int) -> str:
+    """Human-readable list of the bits set in a status word."""
+    status = int(status)
+    if status == OK:
+        return "ok"
+    return ", ".join(name for bit, name in STATUS_NAMES.items() if status & bit)
+
+
+class Static(NamedTuple):
+    """Options that set shapes or code paths (hashable; a change recompiles)."""
+
+    n_modes: int
+    scheme: str
+    cubic: str
+    adaptive: bool
+    n_samples: int  # 0: no time series
+
+
+class Options(NamedTuple):
+    """Numeric options (traced: changing them does not recompile)."""
+
+    t_end: Any
+    rtol: Any
+    dt: Any  # fixed step, or the first step when adaptive
+    dt_min: Any
+    dt_max: Any
+    max_steps: Any
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Samples:
+    """Uniformly sampled time series (interpolated inside steps)."""
+
+    t: Any
+    q: Any  # (n, n_dof) generalised coordinates [theta, w_r, w_s, eta...]
+    v: Any  # (n, n_dof) their velocities
+    w_attach: Any  # beam deflection at the attachment point xs
+    w_left: Any  # beam deflection at x = -1/2
+    w_right: Any  # beam deflection at x = +1/2
+    w_s: Any  # NES displacement
+    delta: Any  # NES stretch w(xs) - w_s
+    input_work: Any
+    nes_dissipation: Any
+    support_dissipation: Any
+    stored_energy: Any
+    nes_energy: Any  # kinetic + spring energy of the NES
+    D: Any  # nes_energy / stored_energy (paper eq. 13)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Solution:
+    """Result of ``simulate`` (a pytree: under vmap every field gains a batch axis).
+
+    e_nes: E_d(t_end) / W_in(t_end), the NES efficiency (paper eq. 12).
+    e_nes_upper: (E_d + stored) / W_in; the limit E_NES(infinity) lies in
+        [e_nes, e_nes_upper] since the stored energy is eventually dissipated by the
+        NES or the supports.
+    input_work, nes_dissipation, support_dissipation, stored_energy: final values.
+    energy_residual: W_in - stored - E_d - E_support (discrete balance).
+    error_estimate: accumulated local error estimate of E_NES (controller's own,
+        conservative; 0 in fixed-step mode).
+    status: OR of the status bits (0 = ok); n_steps accepted, n_rejected rejected.
+    samples: ``Samples`` or None.
+    """
+
+    e_nes: Any
+    e_nes_upper: Any
+    input_work: Any
+    nes_dissipation: Any
+    support_dissipation: Any
+    stored_energy: Any
+    energy_residual: Any
+    error_estimate: Any
+    status: Any
+    n_steps: Any
+    n_rejected: Any
+    t_final: Any
+    samples: Samples | None = None
+
+    @property
+    def ok(self):
+        return self.status == OK
+
+    def raise_if_failed(self) -> Solution:
+        """Raise ``RuntimeError`` on the host if any run (lane) has a failure bit."""
+        status = np.atleast_1d(np.asarray(self.status))
+        bad = np.flatnonzero(status & ~INACCURATE)
+        if bad.size:
+            first = int(bad[0])
+            raise RuntimeError(
+                f"{bad.size} of {status.size} run(s) failed; first (index {first}): "
+                f"{describe_status(status[first])}"
+            )
+        return self
+
+    def summary(self) -> dict[str, Any]:
+        """Host-side dict of the scalar results (for JSON)."""
+        out = {}
+        for f in dataclasses.fields(self):
+            if f.name == "samples":
+                continue
+            val = np.asarray(getattr(self, f.name))
+            out[f.name] = val.tolist()
+        out["status_text"] = (
+            describe_status(out["status"]) if np.ndim(out["status"]) == 0 else None
+        )
+        return out
+
+
+class _Loop(NamedTuple):
+    state: StepState
+    h: Any  # proposed next step
+    n_steps: Any
+    n_rejected: Any
+    status: Any
+    err_sum: Any
+    k_sample: Any
+    buffers: Any
+
+
+def _drive(params: Params) -> Drive:
+    return Drive(
+        alpha=params.alpha,
+        cs=params.cs,
+        ms=params.ms,
+        A=jnp.stack([params.A1, params.A2]),
+        T=jnp.stack([params.T1, params.T2]),
+        c=jnp.stack([params.c1, params.c2]),
+    )
+
+
+def _rigid_impulse_work(params: Params):
+    """Energy the two pulses would give a rigid free beam (a scale for the error)."""
+    i1 = params.A1 * params.T1 / jnp.pi
+    i2 = params.A2 * params.T2 / jnp.pi
+    return 0.5 * (i1 + i2) ** 2 + 6.0 * (0.5 * (i1 - i2)) ** 2
+
+
+def _physical(system: ModalSystem, state: StepState, n_modes: int):
+    """(q, v) with the NES dof inserted, from the modal state."""
+    y = jnp.real(system.V @ state.z)
+    nb = y.shape[0] // 2
+    q_b, v_b = y[:nb], y[nb:]
+    q = jnp.concatenate([q_b[:WS], state.ws[None], q_b[WS:]])
+    v = jnp.concatenate([v_b[:WS], state.vs[None], v_b[WS:]])
+    return q, v
+
+
+def _stored(model, q, v):
+    kinetic, elastic, nes = model.energies(q, v)
+    return kinetic + elastic + nes
+
+
+def error_ratio(system: ModalSystem, drive: Drive, high: StepState, low: StepState, h, w_ref, rtol):
+    """Local error of a step relative to what is allowed for it (accept when <= 1).
+
+    The measure is tied to E_NES, not to all displacements equally: the difference
+    between the step and an embedded lower-order step, expressed as the energy it can
+    move (E_d and W_in increments, plus 2 sqrt(E_stored) times the energy norm of the
+    state difference, plus the NES spring's share), per unit of input work. It is
+    allowed to grow with h (error per unit time), so that the sum over steps, the
+    E_NES error, stays near ``rtol`` per unit of time.
+    """
+    e_z = high.z - low.z
+    e_vs = high.vs - low.vs
+    e_delta = high.delta - low.delta
+    norm2 = system.weight @ (jnp.real(e_z) ** 2 + jnp.imag(e_z) ** 2) + 0.5 * drive.ms * e_vs**2
+    stored = jnp.maximum(high.work - high.e_d - high.e_sup, 0.0)
+    moved = (
+        jnp.abs(high.e_d - low.e_d)
+        + jnp.abs(high.work - low.work)
+        + 2.0 * jnp.sqrt(stored * norm2)
+        + jnp.abs(drive.alpha * high.delta**3 * e_delta)
+    )
+    local = moved / w_ref
+    ratio = local * T_REF / (rtol * jnp.abs(h))
+    return jnp.where(jnp.isfinite(ratio), ratio, jnp.inf), local
+
+
+def _next_break(t, breaks):
+    later = jnp.where(breaks > t, breaks, jnp.inf)
+    return jnp.min(later)
+
+
+def _write_samples(model, system, static: Static, s0: StepState, s1: StepState, k, buffers, ts):
+    """Fill every sample time in (s0.t, s1.t] by cubic Hermite interpolation."""
+    q0, v0 = _physical(system, s0, static.n_modes)
+    q1, v1 = _physical(system, s1, static.n_modes)
+    h = s1.t - s0.t
+    n = ts.shape[0]
+    p = model.params
+
+    def cond(c):
+        k, _ = c
+        return (k < n) & (ts[jnp.minimum(k, n - 1)] <= s1.t)
+
+    def body(c):
+        k, buf = c
+        tk = ts[k]
+        u = jnp.clip((tk - s0.t) / h, 0.0, 1.0)
+        h00, h10, h01, h11 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u, -2 * u**3 + 3 * u**2, u**3 - u**2
+        d00, d10, d01, d11 = (6 * u**2 - 6 * u) / h, 3 * u**2 - 4 * u + 1, (-6 * u**2 + 6 * u) / h, 3 * u**2 - 2 * u
+        q = h00 * q0 + h10 * h * v0 + h01 * q1 + h11 * h * v1
+        v = d00 * q0 + d10 * v0 + d01 * q1 + d11 * v1
+        lin = lambda a, b: (1 - u) * a + u * b  # noqa: E731
+        delta = model.s @ q
+        nes_energy = 0.5 * p.ms * v[WS] ** 2 + 0.25 * p.alpha * delta**4
+        stored = _stored(model, q, v)
+        rec = dict(
+            t=tk, q=q, v=v, w_attach=model.bs @ q, w_left=model.b1 @ q, w_right=model.b2 @ q,
+            w_s=q[WS], delta=delta, input_work=lin(s0.work, s1.work),
+            nes_dissipation=lin(s0.e_d, s1.e_d), support_dissipation=lin(s0.e_sup, s1.e_sup),
+            stored_energy=stored, nes_energy=nes_energy,
+            D=jnp.where(stored > 0, nes_energy / jnp.where(stored > 0, stored, 1.0), 0.0),
+        )  # fmt: skip
+        buf = {key: buf[key].at[k].set(rec[key]) for key in buf}
+        return k + 1, buf
+
+    return jax.lax.while_loop(cond, body, (k, buffers))
+
+
+def _empty_buffers(n: int, n_dof: int):
+    shapes = {"q": (n, n_dof), "v": (n, n_dof)}
+    names = [f.name for f in dataclasses.fields(Samples) if f.name != "t"]
+    return {name: jnp.zeros(shapes.get(name, (n,))) for name in names}
+
+
+@functools.partial(jax.jit, static_argnames=("static",))
+def _solve(params: Params, opts: Options, static: Static) -> Solution:
+    model = assemble(params, static.n_modes)
+    system = modal_system(model)
+    drive = _drive(params)
+    w_ref0 = _rigid_impulse_work(params)
+    breaks = jnp.stack([0.5 * params.T1, 0.5 * params.T2, opts.t_end])
+    breaks = jnp.where(breaks < opts.t_end, breaks, opts.t_end)
+    n = static.n_samples
+    ts = opts.t_end * jnp.arange(n) / max(n - 1, 1)
+
+    buffers = _empty_buffers(n, model.n_dof) if n else {}
+    k0 = jnp.array(0)
+    state0 = initial_state(system)
+    if n:  # the sample at t = 0 is the rest state
+        k0, buffers = _write_samples(model, system, static, state0, state0, k0, buffers, ts)
+
+    def cond(c: _Loop):
+        return (c.state.t < opts.t_end) & (c.status == OK)
+
+    def body(c: _Loop):
+        s0 = c.state
+        tb = _next_break(s0.t, breaks)
+        gap = tb - s0.t
+        h_prop = jax.lax.stop_gradient(c.h)
+        hits = h_prop >= gap
+        h = jnp.where(hits, gap, jnp.where(h_prop > 0.5 * gap, 0.5 * gap, h_prop))
+        h = jax.lax.stop_gradient(h)
+        t_new = jnp.where(hits, tb, s0.t + h)
+        mid = s0.t + 0.5 * h
+        on = (mid < 0.5 * drive.T).astype(jnp.float64)
+
+        if static.adaptive and static.scheme == "newmark":  # step doubling
+            half, ok1 = substep(system, drive, on, s0, 0.5 * h, static.cubic)
+            high, ok2 = substep(system, drive, on, half, 0.5 * h, static.cubic)
+            newton_ok = ok1 & ok2
+        else:
+            high, newton_ok = step(system, drive, on, s0, h, static.cubic, static.scheme)
+        high = dataclasses.replace(high, t=t_new)
+        finite = jnp.isfinite(high.work) & jnp.all(jnp.isfinite(high.z)) & jnp.isfinite(high.ws)
+
+        if static.adaptive:
+            # The embedded estimate: one plain trapezoidal step over the same h.
+            low, ok_low = substep(system, drive, on, s0, h, static.cubic)
+            w_ref = jnp.maximum(high.work, w_ref0)
+            ratio, local = error_ratio(system, drive, high, low, h, w_ref, opts.rtol)
+            ratio = jnp.where(newton_ok & ok_low & finite, ratio, jnp.inf)
+            accept = ratio <= 1.0
+            factor = jnp.clip(SAFETY * ratio ** (-0.5), SHRINK_MIN, GROW_MAX)
+            factor = jnp.where(accept, factor, jnp.minimum(factor, 0.5))
+            h_next = jnp.clip(h * factor, opts.dt_min, opts.dt_max)
+            # A step at the floor that still fails ends the run instead of looping.
+            stuck = (~accept) & (h <= opts.dt_min * (1 + 1e-12))
+            status = jnp.where(stuck, DT_MIN | jnp.where(finite, 0, NONFINITE)
+                               | jnp.where(newton_ok, 0, NEWTON_FAILED), OK)
+            h_next = jnp.where(accept, jnp.maximum(h_next, jnp.where(hits, h_prop, 0.0)), h_next)
+        else:
+            accept = jnp.array(True)
+            local = jnp.zeros(())
+            status = jnp.where(finite, 0, NONFINITE) | jnp.where(newton_ok, 0, NEWTON_FAILED)
+            h_next = opts.dt
+
+        new_state = jax.tree_util.tree_map(lambda a, b: jnp.where(accept, a, b), high, s0)
+        n_steps = c.n_steps + accept
+        n_rej = c.n_rejected + (~accept)
+        status = status | jnp.where((n_steps + n_rej >= opts.max_steps) & (t_new < opts.t_end), MAX_STEPS, 0)
+        k, buffers = c.k_sample, c.buffers
+        if n:
+            k, buffers = jax.lax.cond(
+                accept,
+                lambda kb: _write_samples(model, system, static, s0, high, kb[0], kb[1], ts),
+                lambda kb: kb,
+                (k, buffers),
+            )
+        return _Loop(
+            state=new_state, h=h_next, n_steps=n_steps, n_rejected=n_rej,
+            status=c.status | status, err_sum=c.err_sum + jnp.where(accept, local, 0.0),
+            k_sample=k, buffers=buffers,
+        )  # fmt: skip
+
+    init = _Loop(
+        state=state0, h=opts.dt, n_steps=jnp.array(0), n_rejected=jnp.array(0),
+        status=jnp.array(OK), err_sum=jnp.zeros(()), k_sample=k0, buffers=buffers,
+    )  # fmt: skip
+    out = jax.lax.while_loop(cond, body, init)
+    s = out.state
+    q, v = _physical(system, s, static.n_modes)
+    stored = _stored(model, q, v)
+    samples = None
+    if n:
+        samples = Samples(t=ts, **out.buffers)
+    work_safe = jnp.where(s.work != 0, s.work, jnp.nan)
+    return Solution(
+        e_nes=s.e_d / work_safe,
+        e_nes_upper=(s.e_d + stored) / work_safe,
+        input_work=s.work,
+        nes_dissipation=s.e_d,
+        support_dissipation=s.e_sup,
+        stored_energy=stored,
+        energy_residual=s.work - stored - s.e_d - s.e_sup,
+        error_estimate=out.err_sum,
+        status=out.status | jnp.where(jnp.isfinite(s.e_d / work_safe), 0, NONFINITE),
+        n_steps=out.n_steps,
+        n_rejected=out.n_rejected,
+        t_final=s.t,
+        samples=samples,
+    )
+
+
+def _positive(name, value, *, allow_none=False):
+    if value is None and allow_none:
+        return None
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a positive number, got {value!r}") from None
+    if not math.isfinite(v) or v <= 0:
+        raise ValueError(f"{name} must be finite and > 0, got {value!r}")
+    return v
+
+
+def _positive_int(name, value, minimum=1):
+    if isinstance(value, bool) or int(value) != value or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def prepare(
+    params: Params,
+    *,
+    t_end: float = 20.0,
+    n_modes: int = 7,
+    rtol: float = DEFAULT_RTOL,
+    dt: float | None = None,
+    dt0: float | None = None,
+    dt_min: float = 1e-9,
+    dt_max: float = 0.05,
+    max_steps: int | None = None,
+    n_samples: int | None = None,
+    save_every: float | None = None,
+    scheme: str = "yoshida4",
+    cubic: str = "discrete_gradient",
+) -> tuple[Options, Static]:
+    """Validate ``simulate``'s options on the host and split them into traced/static."""
+    if not isinstance(params, Params):
+        raise TypeError(f"params must be a nesjax.Params, got {type(params).__name__}")
+    check_params(params.as_dict())
+    for name in ("k1", "k2"):
+        val = getattr(params, name)
+        if not isinstance(val, jax.core.Tracer) and np.any(np.asarray(val) <= 0):
+            raise ValueError(
+                f"parameter {name!r} must be > 0 for simulation (a free rigid-body motion "
+                f"has no equilibrium to return to), got {val!r}"
+            )
+    t_end = _positive("t_end", t_end)
+    rtol = _positive("rtol", rtol)
+    dt = _positive("dt", dt, allow_none=True)
+    dt_min = _positive("dt_min", dt_min)
+    dt_max = _positive("dt_max", dt_max)
+    n_modes = _positive_int("n_modes", n_modes)
+    if scheme not in SCHEMES:
+        raise ValueError(f"scheme must be one of {SCHEMES}, got {scheme!r}")
+    if cubic not in CUBIC_FORMS:
+        raise ValueError(f"cubic must be one of {CUBIC_FORMS}, got {cubic!r}")
+    if dt_min >= dt_max:
+        raise ValueError(f"dt_min ({dt_min}) must be < dt_max ({dt_max})")
+    if n_samples is not None and save_every is not None:
+        raise ValueError("give n_samples or save_every, not both")
+    if save_every is not None:
+        save_every = _positive("save_every", save_every)
+        n_samples = int(round(t_end / save_every)) + 1
+        if not math.isclose((n_samples - 1) * save_every, t_end, rel_tol=1e-9):
+            raise ValueError(f"save_every ({save_every}) must divide t_end ({t_end})")
+    n_samples = 0 if n_samples is None else _positive_int("n_samples", n_samples, minimum=2)
+    adaptive = dt is None
+    if max_steps is None:
+        max_steps = 2_000_000 if adaptive else int(math.ceil(t_end / dt)) + 8
+    max_steps = _positive_int("max_steps", max_steps)
+    if adaptive:
+        h0 = 1e-4 if dt0 is None else _positive("dt0", dt0)
+        h0 = min(max(h0, dt_min), dt_max)
+    else:
+        h0 = dt
+    opts = Options(
+        t_end=t_end, rtol=rtol, dt=h0, dt_min=dt_min, dt_max=dt_max, max_steps=max_steps
+    )
+    return opts, Static(n_modes, scheme, cubic, adaptive, n_samples)
+
+
+def simulate(params: Params | None = None, **options) -> Solution:
+    """Integrate the beam-NES system from rest under the two half-sine shocks.
+
+    Options (all keyword): ``t_end`` (20), ``n_modes`` (7), ``rtol`` (controller
+    tolerance: E_NES error per unit time, default 1e-4), ``dt`` (fixed step; None =
+    adaptive), ``dt0, dt_min, dt_max``, ``max_steps``, ``n_samples`` or ``save_every``
+    (uniform time series, interpolated inside steps), ``scheme`` ("yoshida4", the
+    4th-order composition of Newmark steps, default, or "newmark") and ``cubic``
+    ("discrete_gradient", default, or "textbook"). Returns a ``Solution``; failures are
+    reported in ``status`` (``raise_if_failed()`` raises on the host).
+    """
+    params = Params() if params is None else params
+    opts, static = prepare(params, **options)
+    return _solve(params, opts, static)

@@ -1,0 +1,45 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from nesjax.cli import main
+
+
+def test_modes_json_prints_table1(capsys):
+    assert main(["modes", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [round(w, 2) for w in out["omega"][:6]][2:] == [42.12, 72.01, 126.16, 202.98]
+    assert out["params"]["k1"] == 150.0
+
+
+def test_modes_flags_and_plot(tmp_path, capsys):
+    png = tmp_path / "fig3.png"
+    assert main(["modes", "--k", "20", "--n-modes", "5", "--with-nes", "--xs", "0", "--json", "--plot", str(png)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["params"]["k1"] == out["params"]["k2"] == 20.0 and len(out["omega"]) == 7
+    assert png.stat().st_size > 10_000
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["modes", "--ms", "-1"], "'ms'"),
+        (["modes", "--xs", "2"], "'xs'"),
+        (["modes", "--bogus"], "unrecognized"),
+        (["modes", "--k", "3", "--k1", "4"], "--k"),
+        (["modes", "--alpha", "abc"], "invalid float"),
+    ],
+)
+def test_bad_flags_one_line_exit_2(argv, needle):
+    r = subprocess.run([sys.executable, "-m", "nesjax.cli", *argv], capture_output=True, text=True)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0] and "Traceback" not in r.stderr
+
+
+def test_help_everywhere():
+    for argv in (["--help"], ["modes", "--help"], ["simulate", "--help"]):
+        r = subprocess.run([sys.executable, "-m", "nesjax.cli", *argv], capture_output=True, text=True)
+        assert r.returncode == 0 and "usage" in r.stdout
