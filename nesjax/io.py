@@ -1,4 +1,4 @@
-"""Writing results: time series to NetCDF (xarray + h5netcdf) or .npz, atomically."""
+"""Writing results: time series to NetCDF (xarray, scipy engine) or .npz, atomically."""
 
 from __future__ import annotations
 
@@ -43,15 +43,15 @@ def samples_dataset(solution, params: Params):
 
 
 def save_samples(solution, params: Params, path) -> pathlib.Path:
-    """Write the time series to ``.nc`` (NetCDF4 through h5netcdf) or ``.npz``."""
+    """Write the time series to ``.nc`` (NetCDF3 via scipy) or ``.npz``."""
     ds = samples_dataset(solution, params)
     path, tmp = atomic_path(path)
     try:
         if path.suffix == ".npz":
             with open(tmp, "wb") as fh:
                 np.savez(fh, t=ds["t"].values, **{k: v.values for k, v in ds.data_vars.items()})
-        elif path.suffix in (".nc", ".nc4", ".h5"):
-            ds.to_netcdf(tmp, engine="h5netcdf")
+        elif path.suffix in (".nc",):
+            ds.to_netcdf(tmp, engine="scipy")  # NetCDF3 through scipy: no HDF5 needed
         else:
             raise ValueError(f"--save: unknown format {path.suffix!r} (use .nc or .npz)")
         os.replace(tmp, path)

@@ -37,7 +37,7 @@ STATUS_NAMES = {
     INACCURATE: "error estimate above requested accuracy",
 }
 
-DEFAULT_RTOL = 1e-4
+DEFAULT_RTOL = 0.02
 SAFETY = 0.9
 GROW_MAX = 4.0
 SHRINK_MIN = 0.2
@@ -214,10 +214,14 @@ def error_ratio(system: ModalSystem, drive: Drive, high: StepState, low: StepSta
     e_delta = high.delta - low.delta
     norm2 = system.weight @ (jnp.real(e_z) ** 2 + jnp.imag(e_z) ** 2) + 0.5 * drive.ms * e_vs**2
     stored = jnp.maximum(high.work - high.e_d - high.e_sup, 0.0)
+    # A state error reaches E_NES only through the NES: weight it by the NES's share
+    # of the dissipation so far (a beam whose energy goes to its supports can carry
+    # larger state errors at no cost in E_NES).
+    share = (high.e_d + 1e-3 * high.work) / (high.e_d + high.e_sup + 1e-3 * high.work + 1e-300)
     moved = (
         jnp.abs(high.e_d - low.e_d)
         + jnp.abs(high.work - low.work)
-        + 2.0 * jnp.sqrt(stored * norm2)
+        + 2.0 * share * jnp.sqrt(stored * norm2)
         + jnp.abs(drive.alpha * high.delta**3 * e_delta)
     )
     local = moved / w_ref
@@ -472,7 +476,24 @@ def simulate(params: Params | None = None, **options) -> Solution:
     4th-order composition of Newmark steps, default, or "newmark") and ``cubic``
     ("discrete_gradient", default, or "textbook"). Returns a ``Solution``; failures are
     reported in ``status`` (``raise_if_failed()`` raises on the host).
+
+    Fields of ``params`` may be arrays (a batch of designs, broadcast together): the
+    runs are vmapped and every field of the ``Solution`` gets that batch shape.
     """
     params = Params() if params is None else params
     opts, static = prepare(params, **options)
-    return _solve(params, opts, static)
+    shape = np.broadcast_shapes(*(np.shape(v) for v in params.as_dict().values()))
+    if not shape:
+        return _solve(params, opts, static)
+    # A batch of designs: broadcast every field, flatten, vmap, restore the shape.
+    flat = Params.tree_unflatten(
+        None, [jnp.broadcast_to(jnp.asarray(v, jnp.float64), shape).reshape(-1) for v in params.as_dict().values()]
+    )
+    sol = _solve_batch(flat, opts, static)
+    return jax.tree_util.tree_map(lambda a: a.reshape(shape + a.shape[1:]), sol)
+
+
+@functools.partial(jax.jit, static_argnames=("static",))
+def _solve_batch(params: Params, opts: Options, static: Static) -> Solution:
+    """``_solve`` vmapped over a flat batch of parameters (every lane has its status)."""
+    return jax.vmap(lambda p: _solve(p, opts, static))(params)

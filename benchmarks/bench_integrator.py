@@ -1,0 +1,104 @@
+"""Integrator benchmark: accuracy against scipy references, energy balance, speed
+against scipy DOP853 of equal accuracy, compile time (fresh and cached process).
+
+    python benchmarks/make_reference.py     # once (~3 min): DOP853 rtol 1e-12 references
+    python benchmarks/bench_integrator.py
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).parent))
+from accuracy import load_references  # noqa: E402
+
+import nesjax  # noqa: E402
+from nesjax.reference import reference_solution  # noqa: E402
+from nesjax.simulate import DEFAULT_RTOL  # noqa: E402
+
+TIGHT = 1e-4
+
+
+def timed(fn, repeat=5):
+    fn()
+    times = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def accuracy_table():
+    print(f"## E_NES error against DOP853 rtol 1e-12 (t_end 20, N 7)\n")
+    print(f"| point | reference | default (rtol {DEFAULT_RTOL:g}) | steps | textbook cubic | tight (rtol {TIGHT:g}) | steps | balance residual / W_in |")
+    print("|---|---|---|---|---|---|---|---|")
+    worst = np.zeros(3)
+    for name, p, ref in load_references():
+        d = nesjax.simulate(p)
+        tb = nesjax.simulate(p, cubic="textbook")
+        t = nesjax.simulate(p, rtol=TIGHT)
+        errs = np.array([abs(float(x.e_nes) - ref) for x in (d, tb, t)])
+        worst = np.maximum(worst, errs)
+        bal = abs(float(d.energy_residual)) / float(d.input_work)
+        print(f"| {name} | {ref:.8f} | {errs[0]:.1e} | {int(d.n_steps)} | {errs[1]:.1e} | {errs[2]:.1e} | {int(t.n_steps)} | {bal:.1e} |", flush=True)
+    print(f"\nworst: default {worst[0]:.2e}, textbook {worst[1]:.2e}, tight {worst[2]:.2e}\n")
+
+
+def balance_textbook():
+    p = nesjax.Params()
+    print("## Energy balance residual |W_in - stored - E_d - E_sup| / W_in, fixed-step Newmark\n")
+    print("| dt | discrete gradient | textbook |")
+    print("|---|---|---|")
+    for dt in (1e-3, 5e-4, 2.5e-4):
+        r = [abs(float(s.energy_residual)) / float(s.input_work)
+             for s in (nesjax.simulate(p, dt=dt, scheme="newmark"), nesjax.simulate(p, dt=dt, scheme="newmark", cubic="textbook"))]
+        print(f"| {dt:g} | {r[0]:.1e} | {r[1]:.1e} |")
+    print()
+
+
+def speed():
+    p = nesjax.Params()
+    ref = reference_solution(p)["e_nes"]
+    s = nesjax.simulate(p)
+    err_nj = abs(float(s.e_nes) - ref)
+    t_nj = timed(lambda: float(nesjax.simulate(p).e_nes))
+    print("## Speed, paper point (after compile; median of 5)\n")
+    print(f"nesjax default: {t_nj * 1e3:.1f} ms, {int(s.n_steps)} steps, |error| {err_nj:.1e}")
+    chosen = None
+    for rtol in (1e-2, 1e-3, 1e-4, 1e-5, 1e-6):
+        r = reference_solution(p, rtol=rtol, atol=rtol * 1e-3)
+        err = abs(r["e_nes"] - ref)
+        print(f"scipy DOP853 rtol {rtol:g}: {r['seconds'] * 1e3:.0f} ms, {r['nfev']} evaluations, |error| {err:.1e}")
+        if chosen is None and err <= max(err_nj, 1e-3) and err <= 1e-3:
+            chosen = (rtol, r["seconds"], err)
+    if chosen:
+        print(f"\nequal accuracy (<= 1e-3): DOP853 rtol {chosen[0]:g} takes {chosen[1] * 1e3:.0f} ms -> nesjax is {chosen[1] / t_nj:.1f}x faster\n")
+
+
+def compile_times():
+    code = ("import time; t=time.perf_counter(); import nesjax; t1=time.perf_counter(); "
+            "s=nesjax.simulate(); float(s.e_nes); print(f'{t1-t:.2f} {time.perf_counter()-t1:.2f}')")
+    with tempfile.TemporaryDirectory() as cache:
+        env = {**os.environ, "NESJAX_CACHE_DIR": cache}
+        pre = "from nesjax.cli import _enable_compilation_cache; _enable_compilation_cache(); "
+        out = [subprocess.run([sys.executable, "-c", pre + code], env=env, capture_output=True, text=True).stdout.split()
+               for _ in range(2)]
+    print("## Compile\n")
+    print(f"first process: import {out[0][0]} s, first simulate (compile + run) {out[0][1]} s")
+    print(f"second process, persistent cache: import {out[1][0]} s, first simulate {out[1][1]} s\n")
+
+
+if __name__ == "__main__":
+    compile_times()
+    speed()
+    balance_textbook()
+    accuracy_table()
