@@ -43,3 +43,18 @@ def test_help_everywhere():
     for argv in (["--help"], ["modes", "--help"], ["simulate", "--help"]):
         r = subprocess.run([sys.executable, "-m", "nesjax.cli", *argv], capture_output=True, text=True)
         assert r.returncode == 0 and "usage" in r.stdout
+
+
+def test_simulate_json_plot_save(tmp_path, capsys):
+    png, nc = tmp_path / "fig6.png", tmp_path / "run.nc"
+    argv = ["simulate", "--t-end", "2", "--json", "--plot", str(png), "--save", str(nc), "--n-samples", "401"]
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["status"] == 0 and 0 < out["e_nes"] <= out["e_nes_upper"] <= 1
+    assert {"input_work", "nes_dissipation", "support_dissipation", "stored_energy", "n_steps", "n_rejected"} <= set(out)
+    assert png.stat().st_size > 20_000 and nc.stat().st_size > 1000
+
+
+def test_simulate_bad_option_exit_2(capsys):
+    assert main(["simulate", "--t-end", "-1"]) == 2
+    assert "t_end" in capsys.readouterr().err
