@@ -125,6 +125,73 @@ def _cmd_simulate(args) -> int:
     return 0 if summary["status"] == 0 else 1
 
 
+def _parse_masks(text: str | None):
+    if text is None:
+        return None
+    if text == "auto":
+        return "auto"
+    masks = []
+    for item in text.split(","):
+        try:
+            amp, omega = item.split(":")
+            masks.append((float(amp), float(omega)))
+        except ValueError:
+            raise ValueError(f"--masks: expected X_M:V_M[,X_M:V_M...] or 'auto', got {item!r}") from None
+    return masks
+
+
+def _cmd_analyze(args) -> int:
+    from nesjax import analysis
+    from nesjax.linear import natural_frequencies
+    from nesjax.simulate import simulate
+
+    params = _params_from(args)
+    if args.n_samples < 256:
+        raise ValueError("--n-samples must be >= 256 for a time-frequency analysis")
+    sol = simulate(params, t_end=args.t_end, n_samples=args.n_samples)
+    sol.raise_if_failed()
+    masks = _parse_masks(args.masks)
+    beam_masks = analysis.TABLE3_BEAM if masks is None else (None if masks == "auto" else masks)
+    nes_masks = analysis.TABLE3_NES if args.masks is None else (None if masks == "auto" else masks)
+    omega_lin = np.asarray(natural_frequencies(params))
+    report = analysis.analyze_response(sol.samples, omega_lin, signal=args.signal,
+                                       masks_beam=beam_masks, masks_nes=nes_masks)
+    if args.plot_dir:
+        from nesjax import plots
+
+        out = pathlib.Path(args.plot_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        plots.plot_fig7(report, out / "fig7_wavelet.png")
+        plots.plot_fig8(report, np.asarray(sol.samples.t), out / "fig8_imfs.png")
+        plots.plot_fig9(report, sol.samples, out / "fig9_instantaneous_frequency.png")
+    summary = {
+        "signal": args.signal,
+        "dominant_frequencies": report["dominant_frequencies"].tolist(),
+        "linear_frequencies": omega_lin.tolist(),
+        "orthogonality_index": report["orthogonality_index"],
+        "reconstruction_error": report["reconstruction_error"],
+        "imf_mean_frequencies": {"beam": report["hilbert_beam"].mean_frequency.tolist(),
+                                 "nes": report["hilbert_nes"].mean_frequency.tolist()},
+        "mask_omegas": {"beam": report["emd_beam"].mask_omegas.tolist(),
+                        "nes": report["emd_nes"].mask_omegas.tolist()},
+        "e_nes": float(sol.e_nes),
+        "params": params.to_floats(),
+    }
+    if args.json:
+        _print_json(summary)
+    else:
+        print(f"dominant frequencies of the {args.signal} signal: "
+              + ", ".join(f"{w:.2f}" for w in summary["dominant_frequencies"]))
+        print(f"IMF mean frequencies, beam edge: " + ", ".join(f"{w:.1f}" for w in summary["imf_mean_frequencies"]["beam"]))
+        print(f"IMF mean frequencies, NES: " + ", ".join(f"{w:.1f}" for w in summary["imf_mean_frequencies"]["nes"]))
+        print(f"orthogonality index: beam {summary['orthogonality_index']['beam']:.3f}, "
+              f"NES {summary['orthogonality_index']['nes']:.3f}; reconstruction error "
+              f"{summary['reconstruction_error']:.1e}")
+        if args.plot_dir:
+            print(f"figures 7-9 written to {args.plot_dir}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="nesjax", description=__doc__.split("\n")[0])
     parser.add_argument("--version", action="version", version=_version())
@@ -154,6 +221,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="FILE", help="draw paper Fig. 6 (response with/without NES, D(t))")
     p.add_argument("--save", metavar="FILE", help="write the time series (.nc NetCDF or .npz)")
     p.set_defaults(func=_cmd_simulate)
+
+    p = sub.add_parser("analyze", help="wavelet, masked EMD and Hilbert analysis (Fig. 7-9)",
+                       description="Time-frequency analysis of a shock response: band-split Morlet "
+                                   "WT, masked EMD (paper Table 3 masks by default) and instantaneous "
+                                   "frequencies. Defaults: the paper's Fig. 6 case.")
+    _add_param_flags(p)
+    p.add_argument("--t-end", type=float, default=20.0, help="final time (default 20)")
+    p.add_argument("--n-samples", type=int, default=20001, help="uniform samples (default 20001)")
+    p.add_argument("--signal", choices=["relative", "edge", "nes"], default="relative",
+                   help="signal for the WT of Fig. 7 (default: w(xs) - w_s)")
+    p.add_argument("--masks", default=None, metavar="X:V,...",
+                   help="masking signals x_m:v_m per IMF for both EMDs, or 'auto' (default: Table 3)")
+    p.add_argument("--plot-dir", metavar="DIR", help="write Fig. 7, 8, 9 as PNG files here")
+    p.add_argument("--json", action="store_true", help="print the results as JSON")
+    p.set_defaults(func=_cmd_analyze)
     return parser
 
 

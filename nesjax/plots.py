@@ -57,3 +57,87 @@ def plot_response(samples, samples_bare, path, *, title: str | None = None) -> N
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
+
+
+def _wt_panel(ax, wt, omega_linear=None, *, ymax=None, cmap="viridis"):
+    amp = np.asarray(wt.amplitude)
+    ax.pcolormesh(wt.t[::4], wt.omega, amp[:, ::4], shading="auto", cmap=cmap)
+    ax.plot(wt.t, wt.coi, color="w", lw=0.8, ls="--")
+    if omega_linear is not None:
+        for w in np.asarray(omega_linear):
+            if w <= (ymax or wt.omega.max()):
+                ax.axhline(w, color="r", lw=0.6)
+    ax.set_ylim(wt.omega.min(), ymax or wt.omega.max())
+    ax.set_yscale("log")
+    ax.set_ylabel("$\\bar\\omega$ (rad per unit time)")
+
+
+def plot_fig7(report, path) -> None:
+    """Paper Fig. 7: WT of w(xs) - w_s with the linear frequencies (red lines)."""
+    wt = report["wt"]
+    fig, ax = plt.subplots(figsize=(9, 4.8))
+    amp = np.asarray(wt.amplitude)
+    m = ax.pcolormesh(wt.t[::4], wt.omega, amp[:, ::4], shading="auto", cmap="viridis")
+    ax.plot(wt.t, wt.coi, color="w", lw=0.8, ls="--", label="cone of influence")
+    if report.get("omega_linear") is not None:
+        for w in report["omega_linear"]:
+            if w <= wt.omega.max():
+                ax.axhline(w, color="r", lw=0.7)
+    ax.set_yscale("log")
+    ax.set_ylim(wt.omega.min(), wt.omega.max())
+    ax.set_xlabel("$\\bar t$")
+    ax.set_ylabel("$\\bar\\omega$ (rad per unit time)")
+    ax.set_title("WT of $\\bar w(x_s) - \\bar w_s$ (red: linear frequencies, Table 1)")
+    fig.colorbar(m, ax=ax, label="amplitude (sinusoid amplitude on the ridge)")
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def plot_fig8(report, t, path, *, n_beam: int = 5, n_nes: int = 3) -> None:
+    """Paper Fig. 8: the dominant IMFs of (a) the beam edge and (b) the NES."""
+    beam, nes = report["emd_beam"].imfs, report["emd_nes"].imfs
+    hb, hn = report["hilbert_beam"], report["hilbert_nes"]
+    nb, nn = min(n_beam, beam.shape[1]), min(n_nes, nes.shape[1])
+    rows = max(nb, nn)
+    fig, axes = plt.subplots(rows, 2, figsize=(10, 1.6 * rows + 0.8), sharex=True, squeeze=False)
+    for j in range(rows):
+        for col, (imfs, h, n, who) in enumerate(((beam, hb, nb, "beam"), (nes, hn, nn, "NES"))):
+            ax = axes[j, col]
+            if j >= n:
+                ax.axis("off")
+                continue
+            ax.plot(t, imfs[:, j], lw=0.7)
+            ax.set_ylabel(f"IMF {j + 1}", fontsize=8)
+            ax.set_title(f"{who} IMF {j + 1}: mean $\\bar\\omega$ {h.mean_frequency[j]:.1f}", fontsize=8)
+    axes[-1, 0].set_xlabel("$\\bar t$")
+    axes[-1, 1].set_xlabel("$\\bar t$")
+    fig.suptitle(f"(a) beam edge, IO {report['emd_beam'].orthogonality_index:.3f}   "
+                 f"(b) NES, IO {report['emd_nes'].orthogonality_index:.3f}", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def plot_fig9(report, samples, path) -> None:
+    """Paper Fig. 9: instantaneous frequencies of the IMFs over the WT of the beam
+    edge (left) and the NES (right)."""
+    from nesjax.analysis import cwt, response_signal
+
+    dt = report["dt"]
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.8), sharey=True)
+    for ax, which, h, title in ((axes[0], "edge", report["hilbert_beam"], "beam edge"),
+                                (axes[1], "nes", report["hilbert_nes"], "NES")):
+        wt = cwt(response_signal(samples, which), dt, n_per_band=40)
+        _wt_panel(ax, wt, report.get("omega_linear"), cmap="Greys")
+        t = np.asarray(samples.t)
+        for j in range(h.frequency.shape[1]):
+            ax.plot(t, h.frequency[:, j], lw=0.7, label=f"IMF {j + 1}")
+        ax.set_ylim(wt.omega.min(), wt.omega.max())
+        ax.set_title(f"{title}: IMF instantaneous frequencies over the WT")
+        ax.set_xlabel("$\\bar t$")
+        ax.legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -239,6 +239,7 @@ def _write_samples(model, system, static: Static, s0: StepState, s1: StepState, 
     q0, v0 = _physical(system, s0, static.n_modes)
     q1, v1 = _physical(system, s1, static.n_modes)
     h = s1.t - s0.t
+    h = jnp.where(h > 0, h, 1.0)  # the t = 0 sample is written with s0 = s1
     n = ts.shape[0]
     p = model.params
 

@@ -58,3 +58,18 @@ def test_simulate_json_plot_save(tmp_path, capsys):
 def test_simulate_bad_option_exit_2(capsys):
     assert main(["simulate", "--t-end", "-1"]) == 2
     assert "t_end" in capsys.readouterr().err
+
+
+def test_analyze_json_and_figures(tmp_path, capsys):
+    argv = ["analyze", "--t-end", "5", "--n-samples", "5001", "--json", "--plot-dir", str(tmp_path)]
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["reconstruction_error"] <= 1e-10
+    assert set(out["orthogonality_index"]) == {"beam", "nes"} and len(out["imf_mean_frequencies"]["nes"]) == 3
+    for name in ("fig7_wavelet.png", "fig8_imfs.png", "fig9_instantaneous_frequency.png"):
+        assert (tmp_path / name).stat().st_size > 20_000
+
+
+def test_analyze_bad_masks(capsys):
+    assert main(["analyze", "--t-end", "1", "--n-samples", "1001", "--masks", "0.1-60"]) == 2
+    assert "--masks" in capsys.readouterr().err

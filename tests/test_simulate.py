@@ -110,6 +110,9 @@ def test_samples_are_consistent():
     s = sol.samples
     t = np.asarray(s.t)
     assert t.shape == (2001,) and t[0] == 0.0 and t[-1] == 20.0
+    for name in ("q", "v", "delta", "w_left", "w_s", "stored_energy", "D"):
+        assert np.all(np.isfinite(np.asarray(getattr(s, name)))), name
+    assert np.all(np.asarray(s.q)[0] == 0.0)  # starts from rest
     D = np.asarray(s.D)
     assert np.all((D >= 0) & (D <= 1 + 1e-12))
     # the last sample is the final state: same energies as the solution

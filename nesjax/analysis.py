@@ -1,0 +1,356 @@
+"""Time-frequency analysis of responses: band-split Morlet wavelets (PyWavelets), masked
+EMD and Hilbert-Huang spectra (the ``emd`` package). Plain NumPy, no JAX.
+
+Frequencies are angular and non-dimensional (the units of Table 1), times are
+non-dimensional, signals are uniformly sampled with step ``dt``. Arrays of IMFs are
+shaped ``[samples, imfs]`` as in ``emd``. ``emd`` (GPL-2.0-or-later) is imported, never
+copied.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import numpy as np
+import pywt
+from scipy.signal import find_peaks
+
+MORLET_BANDWIDTH = 1.5  # B of PyWavelets' "cmorB-C": envelope exp(-t^2 / B)
+
+
+def _check_signal(signal, dt) -> tuple[np.ndarray, float]:
+    x = np.asarray(signal, dtype=float)
+    if x.ndim != 1 or x.size < 16:
+        raise ValueError(f"signal must be 1-D with at least 16 samples, got shape {x.shape}")
+    if not np.all(np.isfinite(x)):
+        raise ValueError("signal contains NaN or infinite values")
+    dt = float(dt)
+    if not (np.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be finite and > 0, got {dt!r}")
+    return x, dt
+
+
+# -- spectrum and bands ----------------------------------------------------------------
+
+
+def amplitude_spectrum(signal, dt) -> tuple[np.ndarray, np.ndarray]:
+    """One-sided FFT amplitude spectrum: (omega, |X|), scaled so a sinusoid of amplitude
+    A that fills the record shows a peak of about A."""
+    x, dt = _check_signal(signal, dt)
+    X = np.fft.rfft(x - x.mean())
+    omega = 2 * np.pi * np.fft.rfftfreq(x.size, dt)
+    return omega, 2.0 * np.abs(X) / x.size
+
+
+def dominant_frequencies(signal, dt, *, max_peaks: int = 8, prominence: float = 0.05) -> np.ndarray:
+    """Angular frequencies of the dominant spectral peaks (ascending), those with a
+    prominence of at least ``prominence`` times the largest peak."""
+    omega, amp = amplitude_spectrum(signal, dt)
+    peaks, props = find_peaks(amp, prominence=prominence * amp.max())
+    order = np.argsort(props["prominences"])[::-1][:max_peaks]
+    return np.sort(omega[peaks[order]])
+
+
+def split_bands(signal, dt, *, max_peaks: int = 8, prominence: float = 0.05) -> list[tuple[float, float]]:
+    """Bands around the dominant peaks, with edges at the geometric midpoints between
+    neighbouring peaks (the paper's reason: one Morlet centre frequency cannot resolve
+    components as far apart as 8.7 and 200)."""
+    peaks = dominant_frequencies(signal, dt, max_peaks=max_peaks, prominence=prominence)
+    nyq = np.pi / float(dt)
+    if peaks.size == 0:
+        raise ValueError("no spectral peak found: is the signal constant?")
+    mids = np.sqrt(peaks[1:] * peaks[:-1])
+    lo = np.concatenate([[peaks[0] / 2.0], mids])
+    hi = np.concatenate([mids, [min(peaks[-1] * 2.0, 0.8 * nyq)]])
+    return [(float(a), float(b)) for a, b in zip(lo, hi)]
+
+
+# -- wavelet transform -----------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class WaveletTransform:
+    """Stitched band-wise CWT: ``amplitude[i, k]`` at ``omega[i]``, time ``t[k]``.
+
+    Normalisation: ``amplitude`` = 2 |W| / sqrt(scale), so that a sinusoid of amplitude
+    A shows A on its ridge (PyWavelets' W is L2-normalised). ``coi[k]`` is the lowest
+    frequency outside the cone of influence at time t[k] (below it, edge effects); a
+    band's wavelet e-folding half-width at frequency omega is sqrt(B) C 2 pi / omega.
+    ``bands`` and ``centre`` give each band's edges and Morlet centre frequency C.
+    """
+
+    t: np.ndarray
+    omega: np.ndarray
+    amplitude: np.ndarray
+    coi: np.ndarray
+    bands: list[tuple[float, float]]
+    centre: list[float]
+
+    def ridge(self, band: int | None = None) -> np.ndarray:
+        """Frequency of the largest amplitude at each time (in one band, or all),
+        refined by a parabola through the three grid points around the maximum."""
+        sel = np.arange(self.omega.size)
+        if band is not None:
+            lo, hi = self.bands[band]
+            sel = np.flatnonzero((self.omega >= lo) & (self.omega <= hi))
+        amp = self.amplitude[sel]
+        logw = np.log(self.omega[sel])
+        i = np.clip(np.argmax(amp, axis=0), 1, sel.size - 2)
+        k = np.arange(amp.shape[1])
+        y0, y1, y2 = amp[i - 1, k], amp[i, k], amp[i + 1, k]
+        den = y0 - 2 * y1 + y2
+        shift = np.where(den != 0, 0.5 * (y0 - y2) / np.where(den != 0, den, 1), 0.0)
+        step = logw[i + 1] - logw[i]
+        return np.exp(logw[i] + np.clip(shift, -1, 1) * step)
+
+
+def _centre_for(lo: float, hi: float) -> float:
+    # Relative frequency resolution of cmorB-C is 1 / (2 pi C sqrt(B/2)); ask for a
+    # eighth of the band's relative width, within sensible limits.
+    width = (hi - lo) / np.sqrt(hi * lo)
+    return float(np.clip(8.0 / (2 * np.pi * np.sqrt(MORLET_BANDWIDTH / 2) * width), 2.0, 12.0))
+
+
+def cwt(
+    signal,
+    dt,
+    omegas=None,
+    bands: Sequence[tuple[float, float]] | None = None,
+    *,
+    n_per_band: int = 120,
+    mirror: bool = True,
+    centre: Sequence[float] | None = None,
+) -> WaveletTransform:
+    """Band-split complex-Morlet wavelet transform through ``pywt.cwt(method="fft")``.
+
+    ``bands``: list of (omega_lo, omega_hi); default ``split_bands(signal, dt)``. Each
+    band gets its own centre frequency (``centre`` or automatic). ``omegas``: the
+    frequency grid (default ``n_per_band`` geometric points per band). Scales follow
+    from frequencies analytically, scale = C / (f dt) with f = omega / 2 pi (not from
+    PyWavelets' ``central_frequency``, which is estimated on a coarse grid).
+    ``mirror`` extends the signal by its mirror images before transforming (less edge
+    effect) and trims back. Returns a ``WaveletTransform``.
+    """
+    x, dt = _check_signal(signal, dt)
+    bands = list(split_bands(x, dt) if bands is None else bands)
+    nyq = np.pi / dt
+    for lo, hi in bands:
+        if not (0 < lo < hi <= nyq):
+            raise ValueError(f"band ({lo}, {hi}) must satisfy 0 < lo < hi <= Nyquist ({nyq:.4g})")
+    centres = [(_centre_for(lo, hi) if centre is None else float(c)) for (lo, hi), c in
+               zip(bands, centre if centre is not None else [None] * len(bands))]
+    n = x.size
+    xe = np.concatenate([x[::-1], x, x[::-1]]) if mirror else x
+    off = n if mirror else 0
+    rows, freqs, coi_widths = [], [], []
+    for b, ((lo, hi), C) in enumerate(zip(bands, centres)):
+        if omegas is None:
+            w = np.geomspace(lo, hi, n_per_band)
+        else:
+            w = np.asarray(omegas, float)
+            w = w[(w >= lo) & ((w < hi) if b < len(bands) - 1 else (w <= hi))]
+            if w.size == 0:
+                continue
+        scales = C * 2 * np.pi / (w * dt)
+        coef, _ = pywt.cwt(xe, scales, f"cmor{MORLET_BANDWIDTH}-{C}", sampling_period=dt, method="fft")
+        rows.append(2.0 * np.abs(coef[:, off: off + n]) / np.sqrt(scales)[:, None])
+        freqs.append(w)
+        coi_widths.append(np.sqrt(MORLET_BANDWIDTH) * C * 2 * np.pi / w)
+    omega = np.concatenate(freqs)
+    amplitude = np.concatenate(rows)
+    order = np.argsort(omega)
+    omega, amplitude = omega[order], amplitude[order]
+    width = np.concatenate(coi_widths)[order]
+    t = dt * np.arange(n)
+    edge = np.minimum(t, t[-1] - t)  # distance to the nearest end
+    # lowest frequency whose wavelet half-width fits within the distance to an edge
+    inside = width[:, None] <= edge[None, :]
+    coi = np.where(inside.any(axis=0), omega[np.argmax(inside, axis=0)], np.inf)
+    return WaveletTransform(t=t, omega=omega, amplitude=amplitude, coi=coi, bands=bands, centre=centres)
+
+
+# -- masked EMD ------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class EMDResult:
+    """IMFs ``[samples, imfs]``, the residual, the mask frequencies (angular) and
+    amplitudes used, and the checks: ``reconstruction_error`` = max |x - sum(imfs) -
+    residual| / max |x|, ``orthogonality_index`` (Huang et al. 1998, scalar IO) and
+    ``orthogonality_matrix`` (pairwise IO_jk)."""
+
+    imfs: np.ndarray
+    residual: np.ndarray
+    mask_omegas: np.ndarray
+    mask_amps: np.ndarray
+    reconstruction_error: float
+    orthogonality_index: float
+    orthogonality_matrix: np.ndarray
+
+
+def orthogonality(imfs, residual=None) -> tuple[float, np.ndarray]:
+    """Scalar IO = sum_t sum_{j != k} C_j C_k / sum_t x^2 (x = sum of the components),
+    and the pairwise matrix IO_jk = sum C_j C_k / (sum C_j^2 + sum C_k^2)."""
+    C = np.asarray(imfs, float)
+    if residual is not None:
+        C = np.column_stack([C, residual])
+    x = C.sum(axis=1)
+    gram = C.T @ C
+    off = gram.sum() - np.trace(gram)
+    io = float(abs(off) / (x @ x))
+    d = np.diag(gram)
+    pair = np.abs(gram) / (d[:, None] + d[None, :])
+    np.fill_diagonal(pair, 0.0)
+    return io, pair
+
+
+def masked_emd(
+    signal,
+    dt,
+    masks: Sequence[tuple[float, float]] | None = None,
+    *,
+    mirror: bool = True,
+    mask_amp_mode: str = "abs",
+    max_imfs: int = 6,
+    nphases: int = 4,
+    imf_opts: dict | None = None,
+) -> EMDResult:
+    """Masked sift with a different masking signal x_m sin(v_m t) for each IMF.
+
+    ``masks``: ``[(x_m, v_m), ...]`` as in the paper's Table 3 (v_m angular,
+    non-dimensional; converted to cycles per sample, v_m dt / 2 pi, for
+    ``emd.sift.mask_sift``). ``mask_amp_mode="abs"`` (default) takes x_m in the signal's
+    own units; the paper's values (0.075 to 0.42 for responses of peak ~0.1 to 0.4) only
+    make sense that way, so that is what we assume. Without ``masks`` the masks come
+    from ``emd.sift.iterated_mask_sift`` (automatic). ``mirror`` appends the mirror
+    images of the signal on both sides before sifting and trims afterwards (emd itself
+    pads only the extrema). ``nphases`` masks of spread phases are averaged per IMF
+    and ``imf_opts`` (e.g. ``{"stop_method": "fixed", "max_iters": 5}``) is passed to
+    emd's sifting.
+    """
+    import emd
+
+    x, dt = _check_signal(signal, dt)
+    n = x.size
+    xe = np.concatenate([x[::-1], x, x[::-1]]) if mirror else x
+    off = n if mirror else 0
+    if masks is not None:
+        masks = [(float(a), float(v)) for a, v in masks]
+        for a, v in masks:
+            if not (np.isfinite(a) and a >= 0 and np.isfinite(v) and 0 < v < np.pi / dt):
+                raise ValueError(f"mask ({a}, {v}) needs x_m >= 0 and 0 < v_m < Nyquist {np.pi / dt:.4g}")
+        amps = np.array([a for a, _ in masks])
+        freqs = np.array([v * dt / (2 * np.pi) for _, v in masks])
+        imf = emd.sift.mask_sift(xe, mask_amp=amps, mask_amp_mode=mask_amp_mode, mask_freqs=freqs,
+                                 max_imfs=len(masks), nphases=nphases, imf_opts=imf_opts)
+    else:
+        imf, freqs = emd.sift.iterated_mask_sift(xe, max_imfs=max_imfs, ret_mask_freq=True, seed=0,
+                                                 imf_opts=imf_opts)
+        amps = np.full(len(freqs), np.nan)
+    imf = np.asarray(imf)[off: off + n]
+    residual = x - imf.sum(axis=1)
+    recon = float(np.max(np.abs(x - imf.sum(axis=1) - residual)) / max(np.max(np.abs(x)), 1e-300))
+    io, pair = orthogonality(imf, residual)
+    return EMDResult(imfs=imf, residual=residual, mask_omegas=2 * np.pi * np.asarray(freqs) / dt,
+                     mask_amps=np.asarray(amps), reconstruction_error=recon,
+                     orthogonality_index=io, orthogonality_matrix=pair)
+
+
+# -- Hilbert spectra -------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class HilbertResult:
+    """Instantaneous amplitude and angular frequency of each IMF ``[samples, imfs]``;
+    ``frequency`` is NaN where the amplitude is below ``threshold`` times the IMF's
+    largest amplitude (the paper zeroes those parts in Fig. 9)."""
+
+    amplitude: np.ndarray
+    frequency: np.ndarray
+    mean_frequency: np.ndarray  # amplitude^2-weighted mean over the unmasked samples
+
+
+def hilbert(imfs, dt, *, threshold: float = 0.05, trim: int = 0) -> HilbertResult:
+    """Instantaneous amplitude/frequency through ``emd.spectra.frequency_transform``
+    (Hilbert method), frequencies converted to angular units. ``trim`` samples at each
+    end are masked (Hilbert end effects)."""
+    import emd
+
+    imfs = np.atleast_2d(np.asarray(imfs, float).T).T
+    _, f_hz, amp = emd.spectra.frequency_transform(imfs, 1.0 / dt, "hilbert")
+    omega = 2 * np.pi * f_hz
+    keep = amp >= threshold * amp.max(axis=0, keepdims=True)
+    if trim:
+        keep[:trim] = False
+        keep[-trim:] = False
+    freq = np.where(keep, omega, np.nan)
+    w = np.where(keep, amp**2, 0.0)
+    mean = (w * np.nan_to_num(omega)).sum(axis=0) / np.maximum(w.sum(axis=0), 1e-300)
+    return HilbertResult(amplitude=amp, frequency=freq, mean_frequency=mean)
+
+
+def hilbert_huang(imfs, dt, *, omega_edges=None, n_bins: int = 200, threshold: float = 0.05):
+    """Hilbert-Huang spectrum (time x frequency, summed over IMFs) through
+    ``emd.spectra.hilberthuang``: returns (omega bin centres, t, power[omega, t])."""
+    import emd
+
+    imfs = np.atleast_2d(np.asarray(imfs, float).T).T
+    _, f_hz, amp = emd.spectra.frequency_transform(imfs, 1.0 / dt, "hilbert")
+    amp = np.where(amp >= threshold * amp.max(axis=0, keepdims=True), amp, 0.0)
+    if omega_edges is None:
+        top = np.nanpercentile(2 * np.pi * f_hz, 99.5)
+        omega_edges = np.linspace(0, top, n_bins + 1)
+    edges_hz = np.asarray(omega_edges) / (2 * np.pi)
+    _, spec = emd.spectra.hilberthuang(f_hz, amp, edges=edges_hz, sum_time=False, sample_rate=1.0 / dt)
+    centres = 0.5 * (omega_edges[1:] + omega_edges[:-1])
+    return centres, dt * np.arange(imfs.shape[0]), np.asarray(spec)
+
+
+# -- the paper's analysis of one response ---------------------------------------------
+
+# Table 3 of the paper: masking signals (x_m, v_m) for the IMFs of (a) the beam at its
+# edge and (b) the NES.
+TABLE3_BEAM = [(0.075, 150.0), (0.175, 70.0), (0.125, 50.0), (0.1, 40.0), (0.125, 25.0)]
+TABLE3_NES = [(0.42, 60.0), (0.12, 35.0), (0.3, 22.0)]
+
+SIGNALS = {"relative": "delta", "edge": "w_left", "nes": "w_s"}
+
+
+def response_signal(samples, which: str = "relative") -> np.ndarray:
+    """``relative``: w(xs) - w_s (the NES stretch, paper Fig. 7), ``edge``: the beam at
+    x = -1/2, ``nes``: the NES displacement."""
+    if which not in SIGNALS:
+        raise ValueError(f"signal must be one of {sorted(SIGNALS)}, got {which!r}")
+    return np.asarray(getattr(samples, SIGNALS[which]))
+
+
+def analyze_response(samples, omega_linear=None, *, signal: str = "relative",
+                     masks_beam=TABLE3_BEAM, masks_nes=TABLE3_NES, n_per_band: int = 60) -> dict:
+    """The paper's Fig. 7-9 analysis of a sampled response (``Solution.samples``):
+    band-split WT of ``signal``, masked EMD of the beam edge and of the NES with the
+    Table 3 masks (``None``: automatic), their instantaneous frequencies and WTs.
+    Returns a dict of results plus the scalar checks (dominant frequencies, IO,
+    reconstruction errors). The WTs of the edge and NES signals (Fig. 9) are left to
+    ``nesjax.plots.plot_fig9``, which computes them."""
+    t = np.asarray(samples.t)
+    dt = float(t[1] - t[0])
+    x = response_signal(samples, signal)
+    wt = cwt(x, dt, n_per_band=n_per_band)
+    edge, nes = response_signal(samples, "edge"), response_signal(samples, "nes")
+    emd_beam = masked_emd(edge, dt, masks=masks_beam)
+    emd_nes = masked_emd(nes, dt, masks=masks_nes)
+    trim = int(0.05 / dt)
+    return {
+        "dt": dt,
+        "signal": signal,
+        "wt": wt,
+        "emd_beam": emd_beam,
+        "emd_nes": emd_nes,
+        "hilbert_beam": hilbert(emd_beam.imfs, dt, trim=trim),
+        "hilbert_nes": hilbert(emd_nes.imfs, dt, trim=trim),
+        "omega_linear": None if omega_linear is None else np.asarray(omega_linear),
+        "dominant_frequencies": dominant_frequencies(x, dt),
+        "orthogonality_index": {"beam": emd_beam.orthogonality_index, "nes": emd_nes.orthogonality_index},
+        "reconstruction_error": max(emd_beam.reconstruction_error, emd_nes.reconstruction_error),
+    }
