@@ -38,7 +38,7 @@ def timed(fn, repeat=5):
 
 
 def accuracy_table():
-    print(f"## E_NES error against DOP853 rtol 1e-12 (t_end 20, N 7)\n")
+    print("## E_NES error against DOP853 rtol 1e-12 (t_end 20, N 7)\n")
     print(f"| point | reference | default (rtol {DEFAULT_RTOL:g}) | steps | textbook cubic | tight (rtol {TIGHT:g}) | steps | balance residual / W_in |")
     print("|---|---|---|---|---|---|---|---|")
     worst = np.zeros(3)

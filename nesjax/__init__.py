@@ -8,11 +8,11 @@ import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
 
-from nesjax.params import Params, PARAM_NAMES  # noqa: E402
+from nesjax.linear import mode_shapes, natural_frequencies  # noqa: E402
 from nesjax.model import Model, assemble  # noqa: E402
-from nesjax.modes import free_free_roots, phi, dphi, ddphi  # noqa: E402
-from nesjax.linear import natural_frequencies, mode_shapes  # noqa: E402
-from nesjax.simulate import Solution, Samples, simulate, describe_status  # noqa: E402
+from nesjax.modes import ddphi, dphi, free_free_roots, phi  # noqa: E402
+from nesjax.params import PARAM_NAMES, Params  # noqa: E402
+from nesjax.simulate import Samples, Solution, describe_status, simulate  # noqa: E402
 
 __all__ = [
     "Params",

@@ -182,8 +182,8 @@ def _cmd_analyze(args) -> int:
     else:
         print(f"dominant frequencies of the {args.signal} signal: "
               + ", ".join(f"{w:.2f}" for w in summary["dominant_frequencies"]))
-        print(f"IMF mean frequencies, beam edge: " + ", ".join(f"{w:.1f}" for w in summary["imf_mean_frequencies"]["beam"]))
-        print(f"IMF mean frequencies, NES: " + ", ".join(f"{w:.1f}" for w in summary["imf_mean_frequencies"]["nes"]))
+        print("IMF mean frequencies, beam edge: " + ", ".join(f"{w:.1f}" for w in summary["imf_mean_frequencies"]["beam"]))
+        print("IMF mean frequencies, NES: " + ", ".join(f"{w:.1f}" for w in summary["imf_mean_frequencies"]["nes"]))
         print(f"orthogonality index: beam {summary['orthogonality_index']['beam']:.3f}, "
               f"NES {summary['orthogonality_index']['nes']:.3f}; reconstruction error "
               f"{summary['reconstruction_error']:.1e}")

@@ -8,6 +8,7 @@ import numpy as np
 from nesjax.model import N_RIGID, WS, assemble, point_vector
 from nesjax.params import Params
 
+
 # Beam degrees of freedom: every q index but the NES displacement.
 def _beam_index(n_modes: int) -> np.ndarray:
     return np.array([i for i in range(n_modes + N_RIGID) if i != WS])

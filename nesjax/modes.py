@@ -22,7 +22,7 @@ import numpy as np
 from scipy.optimize import brentq
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def free_free_roots(n: int) -> np.ndarray:
     """The first ``n`` positive roots b_j of cos(b) cosh(b) = 1 (b_1 = 4.7300...)."""
     if n < 0:
@@ -35,7 +35,7 @@ def free_free_roots(n: int) -> np.ndarray:
     return np.array(roots, dtype=np.float64)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _coefficients(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     b = free_free_roots(n)
     e = np.exp(-b)

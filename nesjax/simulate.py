@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nesjax.modal import ModalSystem, beam_index, modal_system
+from nesjax.modal import ModalSystem, modal_system
 from nesjax.model import WS, assemble
 from nesjax.params import Params, check_params
 from nesjax.stepper import CUBIC_FORMS, SCHEMES, Drive, StepState, initial_state, step, substep

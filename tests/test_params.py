@@ -89,5 +89,7 @@ def test_pytree_jit_vmap_grad():
 
 
 def test_frozen():
-    with pytest.raises(Exception):
+    import dataclasses
+
+    with pytest.raises(dataclasses.FrozenInstanceError):
         Params().alpha = 3.0  # type: ignore[misc]
