@@ -10,7 +10,7 @@ from nesjax.params import Params
 
 
 # Beam degrees of freedom: every q index but the NES displacement.
-def _beam_index(n_modes: int) -> np.ndarray:
+def beam_index(n_modes: int) -> np.ndarray:
     return np.array([i for i in range(n_modes + N_RIGID) if i != WS])
 
 
@@ -22,7 +22,7 @@ def _check_n_modes(n_modes) -> int:
 
 def _bare_eigh(params: Params, n_modes: int):
     model = assemble(params, n_modes)
-    idx = _beam_index(n_modes)
+    idx = beam_index(n_modes)
     m = jnp.diag(model.M)[idx]
     k = model.K[jnp.ix_(idx, idx)]
     scale = 1.0 / jnp.sqrt(m)
@@ -74,7 +74,7 @@ def mode_shapes(params: Params | None = None, n_modes: int = 7, x=None, n_shapes
     if jnp.any((x < -0.5) | (x > 0.5)):
         raise ValueError("mode_shapes: x must lie on the beam, in [-0.5, 0.5]")
     lam, vecs = _bare_eigh(params, n_modes)
-    idx = _beam_index(n_modes)
+    idx = beam_index(n_modes)
     rows = point_vector(x, n_modes)[:, idx]  # (len(x), n_beam)
     w = (rows @ vecs[:, :n_shapes]).T
     peak = jnp.take_along_axis(w, jnp.argmax(jnp.abs(w), axis=1)[:, None], axis=1)

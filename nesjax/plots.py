@@ -61,8 +61,8 @@ def plot_response(samples, samples_bare, path, *, title: str | None = None) -> N
 
 def _wt_panel(ax, wt, omega_linear=None, *, ymax=None, cmap="viridis"):
     amp = np.asarray(wt.amplitude)
-    ax.pcolormesh(wt.t[::4], wt.omega, amp[:, ::4], shading="auto", cmap=cmap)
-    ax.plot(wt.t, wt.coi, color="w", lw=0.8, ls="--")
+    mesh = ax.pcolormesh(wt.t[::4], wt.omega, amp[:, ::4], shading="auto", cmap=cmap)
+    ax.plot(wt.t, wt.coi, color="w", lw=0.8, ls="--", label="cone of influence")
     if omega_linear is not None:
         for w in np.asarray(omega_linear):
             if w <= (ymax or wt.omega.max()):
@@ -70,23 +70,15 @@ def _wt_panel(ax, wt, omega_linear=None, *, ymax=None, cmap="viridis"):
     ax.set_ylim(wt.omega.min(), ymax or wt.omega.max())
     ax.set_yscale("log")
     ax.set_ylabel("$\\bar\\omega$ (rad per unit time)")
+    return mesh
 
 
 def plot_fig7(report, path) -> None:
     """Paper Fig. 7: WT of w(xs) - w_s with the linear frequencies (red lines)."""
     wt = report["wt"]
     fig, ax = plt.subplots(figsize=(9, 4.8))
-    amp = np.asarray(wt.amplitude)
-    m = ax.pcolormesh(wt.t[::4], wt.omega, amp[:, ::4], shading="auto", cmap="viridis")
-    ax.plot(wt.t, wt.coi, color="w", lw=0.8, ls="--", label="cone of influence")
-    if report.get("omega_linear") is not None:
-        for w in report["omega_linear"]:
-            if w <= wt.omega.max():
-                ax.axhline(w, color="r", lw=0.7)
-    ax.set_yscale("log")
-    ax.set_ylim(wt.omega.min(), wt.omega.max())
+    m = _wt_panel(ax, wt, report.get("omega_linear"))
     ax.set_xlabel("$\\bar t$")
-    ax.set_ylabel("$\\bar\\omega$ (rad per unit time)")
     ax.set_title("WT of $\\bar w(x_s) - \\bar w_s$ (red: linear frequencies, Table 1)")
     fig.colorbar(m, ax=ax, label="amplitude (sinusoid amplitude on the ridge)")
     ax.legend(loc="upper right", fontsize=8)

@@ -184,7 +184,7 @@ def _rigid_impulse_work(params: Params):
     return 0.5 * (i1 + i2) ** 2 + 6.0 * (0.5 * (i1 - i2)) ** 2
 
 
-def _physical(system: ModalSystem, state: StepState, n_modes: int):
+def _physical(system: ModalSystem, state: StepState):
     """(q, v) with the NES dof inserted, from the modal state."""
     y = jnp.real(system.V @ state.z)
     nb = y.shape[0] // 2
@@ -236,8 +236,8 @@ def _next_break(t, breaks):
 
 def _write_samples(model, system, static: Static, s0: StepState, s1: StepState, k, buffers, ts):
     """Fill every sample time in (s0.t, s1.t] by cubic Hermite interpolation."""
-    q0, v0 = _physical(system, s0, static.n_modes)
-    q1, v1 = _physical(system, s1, static.n_modes)
+    q0, v0 = _physical(system, s0)
+    q1, v1 = _physical(system, s1)
     h = s1.t - s0.t
     h = jnp.where(h > 0, h, 1.0)  # the t = 0 sample is written with s0 = s1
     n = ts.shape[0]
@@ -364,7 +364,7 @@ def _solve(params: Params, opts: Options, static: Static) -> Solution:
     )  # fmt: skip
     out = jax.lax.while_loop(cond, body, init)
     s = out.state
-    q, v = _physical(system, s, static.n_modes)
+    q, v = _physical(system, s)
     stored = _stored(model, q, v)
     samples = None
     if n:
