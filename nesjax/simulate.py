@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nesjax.modal import ModalSystem, modal_system
+from nesjax.modal import ModalSystem, modal_system, underdamped
 from nesjax.model import WS, assemble
 from nesjax.params import Params, check_params
 from nesjax.stepper import CUBIC_FORMS, SCHEMES, Drive, StepState, initial_state, step, substep
@@ -60,6 +60,7 @@ class Static(NamedTuple):
     cubic: str
     adaptive: bool
     n_samples: int  # 0: no time series
+    pairs: bool = False  # one eigenvalue per conjugate pair (all beam modes underdamped)
 
 
 class Options(NamedTuple):
@@ -184,9 +185,13 @@ def _rigid_impulse_work(params: Params):
     return 0.5 * (i1 + i2) ** 2 + 6.0 * (0.5 * (i1 - i2)) ** 2
 
 
+def _lanes_last(tree):
+    return jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, 0, -1), tree)
+
+
 def _physical(system: ModalSystem, state: StepState):
-    """(q, v) with the NES dof inserted, from the modal state."""
-    y = jnp.real(system.V @ state.z)
+    """(q, v), shape (n_dof, lanes), with the NES dof inserted, from the modal state."""
+    y = jnp.sum(jnp.real(system.V * state.z[None]), axis=1)
     nb = y.shape[0] // 2
     q_b, v_b = y[:nb], y[nb:]
     q = jnp.concatenate([q_b[:WS], state.ws[None], q_b[WS:]])
@@ -212,7 +217,8 @@ def error_ratio(system: ModalSystem, drive: Drive, high: StepState, low: StepSta
     e_z = high.z - low.z
     e_vs = high.vs - low.vs
     e_delta = high.delta - low.delta
-    norm2 = system.weight @ (jnp.real(e_z) ** 2 + jnp.imag(e_z) ** 2) + 0.5 * drive.ms * e_vs**2
+    norm2 = jnp.sum(system.weight * (jnp.real(e_z) ** 2 + jnp.imag(e_z) ** 2), axis=0)
+    norm2 = norm2 + 0.5 * drive.ms * e_vs**2
     stored = jnp.maximum(high.work - high.e_d - high.e_sup, 0.0)
     # A state error reaches E_NES only through the NES: weight it by the NES's share
     # of the dissipation so far (a beam whose energy goes to its supports can carry
@@ -231,84 +237,119 @@ def error_ratio(system: ModalSystem, drive: Drive, high: StepState, low: StepSta
 
 def _next_break(t, breaks):
     later = jnp.where(breaks > t, breaks, jnp.inf)
-    return jnp.min(later)
+    return jnp.min(later, axis=0)
 
 
-def _write_samples(model, system, static: Static, s0: StepState, s1: StepState, k, buffers, ts):
-    """Fill every sample time in (s0.t, s1.t] by cubic Hermite interpolation."""
+def _record(model, q, v, tk, u, e0, e1):
+    """One lane's sample at time tk: q, v interpolated, the running energies
+    e = (work, e_d, e_sup) linear inside the step."""
+    p = model.params
+    lin = lambda i: (1 - u) * e0[i] + u * e1[i]  # noqa: E731
+    delta = model.s @ q
+    nes_energy = 0.5 * p.ms * v[WS] ** 2 + 0.25 * p.alpha * delta**4
+    stored = _stored(model, q, v)
+    return dict(
+        t=tk, q=q, v=v, w_attach=model.bs @ q, w_left=model.b1 @ q, w_right=model.b2 @ q,
+        w_s=q[WS], delta=delta, input_work=lin(0), nes_dissipation=lin(1), support_dissipation=lin(2),
+        stored_energy=stored, nes_energy=nes_energy,
+        D=jnp.where(stored > 0, nes_energy / jnp.where(stored > 0, stored, 1.0), 0.0),
+    )  # fmt: skip
+
+
+def _write_samples(models, system, s0: StepState, s1: StepState, accept, k, buffers, ts):
+    """Fill every sample time in (s0.t, s1.t] of the accepting lanes by cubic Hermite
+    interpolation. Buffers are (n_samples, lanes, ...); ``k`` (lanes,) the next index."""
     q0, v0 = _physical(system, s0)
     q1, v1 = _physical(system, s1)
     h = s1.t - s0.t
     h = jnp.where(h > 0, h, 1.0)  # the t = 0 sample is written with s0 = s1
     n = ts.shape[0]
-    p = model.params
+    lanes = jnp.arange(k.shape[0])
+    e0, e1 = (s0.work, s0.e_d, s0.e_sup), (s1.work, s1.e_d, s1.e_sup)
 
-    def cond(c):
-        k, _ = c
-        return (k < n) & (ts[jnp.minimum(k, n - 1)] <= s1.t)
+    def pending(k):
+        return accept & (k < n) & (ts[jnp.minimum(k, n - 1)] <= s1.t)
 
     def body(c):
         k, buf = c
-        tk = ts[k]
+        write = pending(k)
+        tk = ts[jnp.minimum(k, n - 1)]
         u = jnp.clip((tk - s0.t) / h, 0.0, 1.0)
         h00, h10, h01, h11 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u, -2 * u**3 + 3 * u**2, u**3 - u**2
         d00, d10, d01, d11 = (6 * u**2 - 6 * u) / h, 3 * u**2 - 4 * u + 1, (-6 * u**2 + 6 * u) / h, 3 * u**2 - 2 * u
         q = h00 * q0 + h10 * h * v0 + h01 * q1 + h11 * h * v1
         v = d00 * q0 + d10 * v0 + d01 * q1 + d11 * v1
-        lin = lambda a, b: (1 - u) * a + u * b  # noqa: E731
-        delta = model.s @ q
-        nes_energy = 0.5 * p.ms * v[WS] ** 2 + 0.25 * p.alpha * delta**4
-        stored = _stored(model, q, v)
-        rec = dict(
-            t=tk, q=q, v=v, w_attach=model.bs @ q, w_left=model.b1 @ q, w_right=model.b2 @ q,
-            w_s=q[WS], delta=delta, input_work=lin(s0.work, s1.work),
-            nes_dissipation=lin(s0.e_d, s1.e_d), support_dissipation=lin(s0.e_sup, s1.e_sup),
-            stored_energy=stored, nes_energy=nes_energy,
-            D=jnp.where(stored > 0, nes_energy / jnp.where(stored > 0, stored, 1.0), 0.0),
-        )  # fmt: skip
-        buf = {key: buf[key].at[k].set(rec[key]) for key in buf}
-        return k + 1, buf
+        rec = jax.vmap(_record, in_axes=(0, 1, 1, 0, 0, 0, 0))(models, q, v, tk, u, e0, e1)
+        idx = jnp.where(write, k, n)  # out of range: dropped
+        buf = {key: buf[key].at[idx, lanes].set(rec[key], mode="drop") for key in buf}
+        return k + write, buf
 
-    return jax.lax.while_loop(cond, body, (k, buffers))
+    return jax.lax.while_loop(lambda c: jnp.any(pending(c[0])), body, (k, buffers))
 
 
-def _empty_buffers(n: int, n_dof: int):
-    shapes = {"q": (n, n_dof), "v": (n, n_dof)}
+def _empty_buffers(n: int, n_lanes: int, n_dof: int):
+    shapes = {"q": (n, n_lanes, n_dof), "v": (n, n_lanes, n_dof)}
     names = [f.name for f in dataclasses.fields(Samples) if f.name != "t"]
-    return {name: jnp.zeros(shapes.get(name, (n,))) for name in names}
+    return {name: jnp.zeros(shapes.get(name, (n, n_lanes))) for name in names}
+
+
+def _lane_models(params: Params, static: Static):
+    """Per-lane Model (lanes first) and ModalSystem (lanes last)."""
+
+    def one(p):
+        model = assemble(p, static.n_modes)
+        return model, modal_system(model, static.pairs)
+
+    models, systems = jax.vmap(one)(params)
+    return models, _lanes_last(systems)
 
 
 @functools.partial(jax.jit, static_argnames=("static",))
-def _solve(params: Params, opts: Options, static: Static) -> Solution:
-    model = assemble(params, static.n_modes)
-    system = modal_system(model)
-    drive = _drive(params)
-    w_ref0 = _rigid_impulse_work(params)
-    breaks = jnp.stack([0.5 * params.T1, 0.5 * params.T2, opts.t_end])
-    breaks = jnp.where(breaks < opts.t_end, breaks, opts.t_end)
-    n = static.n_samples
-    ts = opts.t_end * jnp.arange(n) / max(n - 1, 1)
+def _solve_lanes(params: Params, opts: Options, static: Static) -> Solution:
+    """Integrate a flat batch of runs (every ``params`` field of shape (lanes,)).
 
-    buffers = _empty_buffers(n, model.n_dof) if n else {}
-    k0 = jnp.array(0)
+    One ``while_loop`` advances all lanes together with lanes as the last (vectorised)
+    axis; each lane has its own t, dt, status and step counts, and stops updating when
+    it is done. The loop ends when every lane is done.
+    """
+    models, system = _lane_models(params, static)
+    drive = _drive(params)
+    n_lanes = params.alpha.shape[0]
+    w_ref0 = _rigid_impulse_work(params)
+    t_end = jnp.asarray(opts.t_end, jnp.float64)
+    # Two loops: while a pulse acts (to the end of the later pulse), then free
+    # vibration, whose step builds no load terms at all. Pulse ends are breaks: no
+    # step straddles a kink of the load.
+    t_pulse = jnp.minimum(0.5 * jnp.maximum(params.T1, params.T2), t_end)
+    breaks = jnp.stack([0.5 * params.T1, 0.5 * params.T2, t_pulse])
+    breaks = jnp.where(breaks < t_end, breaks, t_end)
+    n = static.n_samples
+    ts = t_end * jnp.arange(n) / max(n - 1, 1)
+
+    n_dof = static.n_modes + 3
+    buffers = _empty_buffers(n, n_lanes, n_dof) if n else {}
+    k0 = jnp.zeros(n_lanes, jnp.int32)
     state0 = initial_state(system)
     if n:  # the sample at t = 0 is the rest state
-        k0, buffers = _write_samples(model, system, static, state0, state0, k0, buffers, ts)
+        k0, buffers = _write_samples(models, system, state0, state0, k0 == 0, k0, buffers, ts)
+    lane_ones = jnp.ones(n_lanes)
 
-    def cond(c: _Loop):
-        return (c.state.t < opts.t_end) & (c.status == OK)
+    def live(c: _Loop, t_stop):
+        return (c.state.t < t_stop) & (c.status == OK)
 
-    def body(c: _Loop):
+    def body(c: _Loop, forced: bool):
+        t_stop = t_pulse if forced else t_end
         s0 = c.state
-        tb = _next_break(s0.t, breaks)
+        running = live(c, t_stop)
+        tb = _next_break(s0.t, breaks) if forced else t_end
         gap = tb - s0.t
         h_prop = jax.lax.stop_gradient(c.h)
         hits = h_prop >= gap
         h = jnp.where(hits, gap, jnp.where(h_prop > 0.5 * gap, 0.5 * gap, h_prop))
+        h = jnp.where(running, h, opts.dt_max)  # finished lanes: a harmless step, discarded
         h = jax.lax.stop_gradient(h)
         t_new = jnp.where(hits, tb, s0.t + h)
-        mid = s0.t + 0.5 * h
-        on = (mid < 0.5 * drive.T).astype(jnp.float64)
+        on = (s0.t + 0.5 * h < 0.5 * drive.T).astype(jnp.float64) if forced else None
 
         if static.adaptive and static.scheme == "newmark":  # step doubling
             half, ok1 = substep(system, drive, on, s0, 0.5 * h, static.cubic)
@@ -317,7 +358,7 @@ def _solve(params: Params, opts: Options, static: Static) -> Solution:
         else:
             high, newton_ok = step(system, drive, on, s0, h, static.cubic, static.scheme)
         high = dataclasses.replace(high, t=t_new)
-        finite = jnp.isfinite(high.work) & jnp.all(jnp.isfinite(high.z)) & jnp.isfinite(high.ws)
+        finite = jnp.isfinite(high.work) & jnp.all(jnp.isfinite(high.z), axis=0) & jnp.isfinite(high.ws)
 
         if static.adaptive:
             # The embedded estimate: one plain trapezoidal step over the same h.
@@ -326,7 +367,7 @@ def _solve(params: Params, opts: Options, static: Static) -> Solution:
             ratio, local = error_ratio(system, drive, high, low, h, w_ref, opts.rtol)
             ratio = jnp.where(newton_ok & ok_low & finite, ratio, jnp.inf)
             accept = ratio <= 1.0
-            factor = jnp.clip(SAFETY * ratio ** (-0.5), SHRINK_MIN, GROW_MAX)
+            factor = jnp.clip(SAFETY * jax.lax.rsqrt(ratio), SHRINK_MIN, GROW_MAX)
             factor = jnp.where(accept, factor, jnp.minimum(factor, 0.5))
             h_next = jnp.clip(h * factor, opts.dt_min, opts.dt_max)
             # A step at the floor that still fails ends the run instead of looping.
@@ -335,40 +376,41 @@ def _solve(params: Params, opts: Options, static: Static) -> Solution:
                                | jnp.where(newton_ok, 0, NEWTON_FAILED), OK)
             h_next = jnp.where(accept, jnp.maximum(h_next, jnp.where(hits, h_prop, 0.0)), h_next)
         else:
-            accept = jnp.array(True)
-            local = jnp.zeros(())
+            accept = jnp.ones(n_lanes, bool)
+            local = jnp.zeros(n_lanes)
             status = jnp.where(finite, 0, NONFINITE) | jnp.where(newton_ok, 0, NEWTON_FAILED)
-            h_next = opts.dt
+            h_next = opts.dt * lane_ones
+        accept = accept & running
+        status = jnp.where(running, status, OK)
 
         new_state = jax.tree_util.tree_map(lambda a, b: jnp.where(accept, a, b), high, s0)
         n_steps = c.n_steps + accept
-        n_rej = c.n_rejected + (~accept)
-        status = status | jnp.where((n_steps + n_rej >= opts.max_steps) & (t_new < opts.t_end), MAX_STEPS, 0)
+        n_rej = c.n_rejected + (running & ~accept)
+        over = (n_steps + n_rej >= opts.max_steps) & (t_new < t_end) & running
+        status = status | jnp.where(over, MAX_STEPS, 0)
         k, buffers = c.k_sample, c.buffers
         if n:
-            k, buffers = jax.lax.cond(
-                accept,
-                lambda kb: _write_samples(model, system, static, s0, high, kb[0], kb[1], ts),
-                lambda kb: kb,
-                (k, buffers),
-            )
+            k, buffers = _write_samples(models, system, s0, high, accept, k, buffers, ts)
         return _Loop(
-            state=new_state, h=h_next, n_steps=n_steps, n_rejected=n_rej,
+            state=new_state, h=jnp.where(running, h_next, c.h), n_steps=n_steps, n_rejected=n_rej,
             status=c.status | status, err_sum=c.err_sum + jnp.where(accept, local, 0.0),
             k_sample=k, buffers=buffers,
         )  # fmt: skip
 
+    zeros_i = jnp.zeros(n_lanes, jnp.int32)
     init = _Loop(
-        state=state0, h=opts.dt, n_steps=jnp.array(0), n_rejected=jnp.array(0),
-        status=jnp.array(OK), err_sum=jnp.zeros(()), k_sample=k0, buffers=buffers,
+        state=state0, h=opts.dt * lane_ones, n_steps=zeros_i, n_rejected=zeros_i,
+        status=zeros_i, err_sum=jnp.zeros(n_lanes), k_sample=k0, buffers=buffers,
     )  # fmt: skip
-    out = jax.lax.while_loop(cond, body, init)
+    out = jax.lax.while_loop(lambda c: jnp.any(live(c, t_pulse)), lambda c: body(c, True), init)
+    out = jax.lax.while_loop(lambda c: jnp.any(live(c, t_end)), lambda c: body(c, False), out)
     s = out.state
     q, v = _physical(system, s)
-    stored = _stored(model, q, v)
+    stored = jax.vmap(_stored, in_axes=(0, 1, 1))(models, q, v)
     samples = None
     if n:
-        samples = Samples(t=ts, **out.buffers)
+        fields = {key: jnp.moveaxis(val, 0, 1) for key, val in out.buffers.items()}
+        samples = Samples(t=jnp.broadcast_to(ts, (n_lanes, n)), **fields)
     work_safe = jnp.where(s.work != 0, s.work, jnp.nan)
     return Solution(
         e_nes=s.e_d / work_safe,
@@ -385,6 +427,13 @@ def _solve(params: Params, opts: Options, static: Static) -> Solution:
         t_final=s.t,
         samples=samples,
     )
+
+
+def _solve(params: Params, opts: Options, static: Static) -> Solution:
+    """One run (scalar ``params`` fields): ``_solve_lanes`` with a single lane."""
+    flat = jax.tree_util.tree_map(lambda a: jnp.reshape(jnp.asarray(a, jnp.float64), (1,)), params)
+    sol = _solve_lanes(flat, opts, static)
+    return jax.tree_util.tree_map(lambda a: a[0], sol)
 
 
 def _positive(name, value, *, allow_none=False):
@@ -464,7 +513,10 @@ def prepare(
     opts = Options(
         t_end=t_end, rtol=rtol, dt=h0, dt_min=dt_min, dt_max=dt_max, max_steps=max_steps
     )
-    return opts, Static(n_modes, scheme, cubic, adaptive, n_samples)
+    supports = [getattr(params, name) for name in ("k1", "k2", "c1", "c2")]
+    concrete = not any(isinstance(v, jax.core.Tracer) for v in supports)
+    pairs = concrete and underdamped(*supports, n_modes)
+    return opts, Static(n_modes, scheme, cubic, adaptive, n_samples, pairs)
 
 
 def simulate(params: Params | None = None, **options) -> Solution:
@@ -490,11 +542,5 @@ def simulate(params: Params | None = None, **options) -> Solution:
     flat = Params.tree_unflatten(
         None, [jnp.broadcast_to(jnp.asarray(v, jnp.float64), shape).reshape(-1) for v in params.as_dict().values()]
     )
-    sol = _solve_batch(flat, opts, static)
+    sol = _solve_lanes(flat, opts, static)
     return jax.tree_util.tree_map(lambda a: a.reshape(shape + a.shape[1:]), sol)
-
-
-@functools.partial(jax.jit, static_argnames=("static",))
-def _solve_batch(params: Params, opts: Options, static: Static) -> Solution:
-    """``_solve`` vmapped over a flat batch of parameters (every lane has its status)."""
-    return jax.vmap(lambda p: _solve(p, opts, static))(params)

@@ -28,6 +28,7 @@ substeps g1 h, g0 h, g1 h with g1 = 1/(2 - 2^(1/3)), g0 = 1 - 2 g1 is 4th order
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, NamedTuple
 
 import jax
@@ -76,11 +77,30 @@ class Drive(NamedTuple):
 
 
 def initial_state(system: ModalSystem) -> StepState:
-    zero = jnp.zeros(())
+    """Rest at t = 0, with the lane axes of ``system.mu`` (modes first, lanes last)."""
+    zero = jnp.zeros(system.mu.shape[1:])
     return StepState(
-        t=zero, z=jnp.zeros_like(system.mu), ws=zero, vs=zero, chi=jnp.zeros(3),
+        t=zero, z=jnp.zeros_like(system.mu), ws=zero, vs=zero, chi=jnp.zeros((3, *zero.shape)),
         work=zero, e_d=zero, e_sup=zero,
     )  # fmt: skip
+
+
+_SIN_COEFFS = tuple((-1.0) ** k / math.factorial(2 * k + 1) for k in range(12))
+
+
+def fast_sin(x):
+    """sin(x) to ~1 ulp from a Taylor polynomial after reduction to [-pi/2, pi/2].
+
+    A dozen fused multiply-adds; XLA's CPU sine is several times dearer, and it is
+    evaluated once per mode and lane (XLA fuses it into the per-mode kernels).
+    """
+    r = x - 2.0 * math.pi * jnp.round(x / (2.0 * math.pi))  # [-pi, pi]
+    r = jnp.where(r > 0.5 * math.pi, math.pi - r, jnp.where(r < -0.5 * math.pi, -math.pi - r, r))
+    r2 = r * r
+    acc = jnp.full_like(r, _SIN_COEFFS[-1])
+    for c in _SIN_COEFFS[-2::-1]:
+        acc = acc * r2 + c
+    return r * acc
 
 
 def _cubic(d0, d1, cubic: str):
@@ -92,19 +112,29 @@ def _cubic(d0, d1, cubic: str):
 def substep(system: ModalSystem, drive: Drive, on, state: StepState, h, cubic: str):
     """One trapezoidal step of size h (may be negative inside a composition).
 
-    ``on`` (2,) selects the smooth piece of each half-sine load used for the whole
-    step (1 during the pulse, 0 after), so that a composition's substeps, which reach
-    outside [t, t + h], see a smooth load. Returns (new state, Newton converged).
+    Layout: modes first, lanes (independent runs) last; every per-run quantity (h,
+    the drive, the state's scalars) has the lane shape, so one call advances a whole
+    batch with vectorised elementwise kernels.
+
+    ``on`` (2, lanes) selects the smooth piece of each half-sine load used for the
+    whole step (1 during the pulse, 0 after), so that a composition's substeps, which
+    reach outside [t, t + h], see a smooth load; ``on=None`` is the free phase after
+    both pulses (no load terms are built at all: per-lane load values would be fused
+    into, and recomputed by, every per-mode kernel). Returns (new state, converged).
     """
-    t0, t1 = state.t, state.t + h
-    amp = drive.A * on
-    f0 = amp * jnp.sin(2.0 * jnp.pi * t0 / drive.T)
-    f1 = amp * jnp.sin(2.0 * jnp.pi * t1 / drive.T)
-    fbar = 0.5 * (f0 + f1)
+    t1 = state.t + h
     den = 1.0 - 0.5 * h * system.mu
     R = (1.0 + 0.5 * h * system.mu) / den
     D = h / den
-    z_lin = R * state.z + D * (fbar[0] * system.P[0] + fbar[1] * system.P[1])
+    if on is None:  # free phase: no load, nothing to evaluate
+        fbar = None
+        z_lin = R * state.z
+    else:
+        amp = drive.A * on
+        f0 = amp * fast_sin(2.0 * jnp.pi * state.t / drive.T)
+        f1 = amp * fast_sin(2.0 * jnp.pi * t1 / drive.T)
+        fbar = 0.5 * (f0 + f1)
+        z_lin = R * state.z + D * (fbar[0] * system.P[0] + fbar[1] * system.P[1])
     dz_n = -D * system.P[2]  # change of z per unit NES force
     # Elementwise products + sums fuse; tiny dot ops would each be a separate kernel.
     chi_lin = jnp.sum(jnp.real(system.U * z_lin), axis=1)
@@ -127,6 +157,7 @@ def substep(system: ModalSystem, drive: Drive, on, state: StepState, h, cubic: s
         step = g / dg
         d1 = d1 - step
     _, _, n_bar = residual(d1)
+    n_bar = jax.lax.optimization_barrier(n_bar)  # as fbar: computed once per lane
     scale = jnp.abs(d1) + jnp.abs(d0) + jnp.abs(a) + 1e-300
     converged = jnp.abs(step) <= 1e-10 * scale
 
@@ -138,9 +169,9 @@ def substep(system: ModalSystem, drive: Drive, on, state: StepState, h, cubic: s
     d_delta = (chi1[2] - ws1) - d0
     new = StepState(
         t=t1, z=z1, ws=ws1, vs=vs1, chi=chi1,
-        work=state.work + fbar @ dchi[:2],
+        work=state.work if fbar is None else state.work + jnp.sum(fbar * dchi[:2], axis=0),
         e_d=state.e_d + drive.cs * d_delta**2 / h,
-        e_sup=state.e_sup + drive.c @ dchi[:2] ** 2 / h,
+        e_sup=state.e_sup + jnp.sum(drive.c * dchi[:2] ** 2, axis=0) / h,
     )  # fmt: skip
     return new, converged
 

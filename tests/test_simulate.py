@@ -123,8 +123,11 @@ def test_samples_are_consistent():
     q = np.asarray(s.q)
     np.testing.assert_allclose(np.asarray(s.delta), q @ np.asarray(m.s), atol=1e-14)
     np.testing.assert_allclose(np.asarray(s.w_attach), np.asarray(s.w_left), atol=1e-14)  # NES at x = -1/2
-    # sampling does not change the run
-    assert float(sol.e_nes) == float(simulate(p).e_nes)
+    # sampling does not change the run (same steps; the two programs fuse differently,
+    # so agreement is to rounding, not bitwise)
+    plain = simulate(p)
+    assert int(sol.n_steps) == int(plain.n_steps)
+    assert float(sol.e_nes) == pytest.approx(float(plain.e_nes), rel=1e-12)
 
 
 def test_max_steps_reported_not_hanging():
