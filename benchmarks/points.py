@@ -26,3 +26,18 @@ def check_points() -> list[tuple[str, nesjax.Params]]:
     pts.append(("ms 0.08, cs 0.2", base.replace(ms=0.08, cs=0.2)))
     pts.append(("ms 0.02, cs 0.05, alpha 1000", base.replace(ms=0.02, cs=0.05, alpha=1000)))
     return pts
+
+
+def map_points(n_design: int = 32, n_fig5: int = 16, seed: int = 2026) -> list[tuple[str, nesjax.Params]]:
+    """Random points over the two map planes (Fig. 4: alpha x xs; Fig. 5: alpha x k),
+    for checking the per-point error estimates of ``efficiency_map``."""
+    rng = np.random.default_rng(seed)
+    base = nesjax.Params()
+    pts = []
+    for _ in range(n_design):
+        alpha, xs = float(np.exp(rng.uniform(np.log(50), np.log(2000)))), float(rng.uniform(-0.5, 0.5))
+        pts.append((f"map alpha {alpha:.1f}, xs {xs:.3f}", base.replace(alpha=alpha, xs=xs)))
+    for _ in range(n_fig5):
+        alpha, k = float(np.exp(rng.uniform(np.log(50), np.log(2000)))), float(np.exp(rng.uniform(np.log(20), np.log(300))))
+        pts.append((f"map fig5 alpha {alpha:.1f}, k {k:.1f}", fig5_rule(base.replace(alpha=alpha), k)))
+    return pts

@@ -20,7 +20,16 @@ import numpy as np
 from nesjax.modal import ModalSystem, modal_system, underdamped
 from nesjax.model import WS, assemble
 from nesjax.params import Params, check_params
-from nesjax.stepper import CUBIC_FORMS, SCHEMES, Drive, StepState, initial_state, step, substep
+from nesjax.stepper import (
+    CUBIC_FORMS,
+    SCHEMES,
+    Drive,
+    StepState,
+    initial_state,
+    materialize,
+    step,
+    substep,
+)
 
 # Status bits (OR-ed per run; 0 means ok).
 OK = 0
@@ -313,7 +322,8 @@ def _solve_lanes(params: Params, opts: Options, static: Static) -> Solution:
     it is done. The loop ends when every lane is done.
     """
     models, system = _lane_models(params, static)
-    drive = _drive(params)
+    one = jnp.asarray(opts.dt_min, jnp.float64) / opts.dt_min
+    drive = _drive(params)._replace(one=one)
     n_lanes = params.alpha.shape[0]
     w_ref0 = _rigid_impulse_work(params)
     t_end = jnp.asarray(opts.t_end, jnp.float64)
@@ -347,7 +357,7 @@ def _solve_lanes(params: Params, opts: Options, static: Static) -> Solution:
         hits = h_prop >= gap
         h = jnp.where(hits, gap, jnp.where(h_prop > 0.5 * gap, 0.5 * gap, h_prop))
         h = jnp.where(running, h, opts.dt_max)  # finished lanes: a harmless step, discarded
-        h = jax.lax.stop_gradient(h)
+        h = materialize(jax.lax.stop_gradient(h), one)
         t_new = jnp.where(hits, tb, s0.t + h)
         on = (s0.t + 0.5 * h < 0.5 * drive.T).astype(jnp.float64) if forced else None
 
@@ -363,24 +373,28 @@ def _solve_lanes(params: Params, opts: Options, static: Static) -> Solution:
         if static.adaptive:
             # The embedded estimate: one plain trapezoidal step over the same h.
             low, ok_low = substep(system, drive, on, s0, h, static.cubic)
+            newton_ok = newton_ok & ok_low
+        # What went wrong in this step (0: nothing), computed once per lane.
+        faults = jnp.where(finite, 0, NONFINITE) | jnp.where(newton_ok, 0, NEWTON_FAILED)
+        faults = materialize(faults.astype(jnp.float64), one).astype(jnp.int32)
+        if static.adaptive:
             w_ref = jnp.maximum(high.work, w_ref0)
             ratio, local = error_ratio(system, drive, high, low, h, w_ref, opts.rtol)
-            ratio = jnp.where(newton_ok & ok_low & finite, ratio, jnp.inf)
+            ratio = jnp.where(faults == 0, ratio, jnp.inf)
             accept = ratio <= 1.0
             factor = jnp.clip(SAFETY * jax.lax.rsqrt(ratio), SHRINK_MIN, GROW_MAX)
             factor = jnp.where(accept, factor, jnp.minimum(factor, 0.5))
             h_next = jnp.clip(h * factor, opts.dt_min, opts.dt_max)
             # A step at the floor that still fails ends the run instead of looping.
             stuck = (~accept) & (h <= opts.dt_min * (1 + 1e-12))
-            status = jnp.where(stuck, DT_MIN | jnp.where(finite, 0, NONFINITE)
-                               | jnp.where(newton_ok, 0, NEWTON_FAILED), OK)
+            status = jnp.where(stuck, DT_MIN | faults, OK)
             h_next = jnp.where(accept, jnp.maximum(h_next, jnp.where(hits, h_prop, 0.0)), h_next)
         else:
             accept = jnp.ones(n_lanes, bool)
             local = jnp.zeros(n_lanes)
-            status = jnp.where(finite, 0, NONFINITE) | jnp.where(newton_ok, 0, NEWTON_FAILED)
+            status = faults
             h_next = opts.dt * lane_ones
-        accept = accept & running
+        accept = materialize(jnp.where(accept & running, 1.0, 0.0), one) > 0.5
         status = jnp.where(running, status, OK)
 
         new_state = jax.tree_util.tree_map(lambda a, b: jnp.where(accept, a, b), high, s0)

@@ -74,6 +74,17 @@ class Drive(NamedTuple):
     A: Any  # (2,) shock amplitudes
     T: Any  # (2,) shock periods
     c: Any  # (2,) support dampings
+    one: Any = 1.0  # a run-time 1.0 for ``materialize`` (a constant would be folded away)
+
+
+def materialize(x, one):
+    """x, computed once per lane and stored, not recomputed by every consumer.
+
+    XLA fuses cheap per-lane arithmetic into each kernel that uses it, recomputing
+    it once per mode (and per consumer); a division by a run-time 1.0 counts as
+    expensive, so XLA keeps it, and what feeds it, in a kernel of its own.
+    """
+    return x / one
 
 
 def initial_state(system: ModalSystem) -> StepState:
@@ -133,7 +144,7 @@ def substep(system: ModalSystem, drive: Drive, on, state: StepState, h, cubic: s
         amp = drive.A * on
         f0 = amp * fast_sin(2.0 * jnp.pi * state.t / drive.T)
         f1 = amp * fast_sin(2.0 * jnp.pi * t1 / drive.T)
-        fbar = 0.5 * (f0 + f1)
+        fbar = materialize(0.5 * (f0 + f1), drive.one)
         z_lin = R * state.z + D * (fbar[0] * system.P[0] + fbar[1] * system.P[1])
     dz_n = -D * system.P[2]  # change of z per unit NES force
     # Elementwise products + sums fuse; tiny dot ops would each be a separate kernel.
@@ -157,7 +168,7 @@ def substep(system: ModalSystem, drive: Drive, on, state: StepState, h, cubic: s
         step = g / dg
         d1 = d1 - step
     _, _, n_bar = residual(d1)
-    n_bar = jax.lax.optimization_barrier(n_bar)  # as fbar: computed once per lane
+    n_bar = materialize(n_bar, drive.one)
     scale = jnp.abs(d1) + jnp.abs(d0) + jnp.abs(a) + 1e-300
     converged = jnp.abs(step) <= 1e-10 * scale
 
