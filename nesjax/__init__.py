@@ -4,11 +4,22 @@ Everything in nesjax is float64: importing the package switches JAX's x64 mode o
 so users never have to remember ``jax.config.update("jax_enable_x64", True)``.
 """
 
-import jax as _jax
+import os as _os
+
+# XLA:CPU's multi-threaded Eigen pool can wedge when several CPU devices run long
+# while_loops at once (seen here as a hang with jax_num_cpu_devices=2); nesjax's
+# kernels are small and elementwise, so single-threaded Eigen costs nothing (it was
+# measured slightly faster). Read when the backend starts; set NESJAX_KEEP_XLA_FLAGS=1
+# to leave XLA_FLAGS alone.
+if not _os.environ.get("NESJAX_KEEP_XLA_FLAGS") and "xla_cpu_multi_thread_eigen" not in _os.environ.get("XLA_FLAGS", ""):
+    _os.environ["XLA_FLAGS"] = (_os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
+
+import jax as _jax  # noqa: E402
 
 _jax.config.update("jax_enable_x64", True)
 
 from nesjax.linear import mode_shapes, natural_frequencies  # noqa: E402
+from nesjax.maps import efficiency_map, fig5_rule, save_map, save_mat  # noqa: E402
 from nesjax.model import Model, assemble  # noqa: E402
 from nesjax.modes import ddphi, dphi, free_free_roots, phi  # noqa: E402
 from nesjax.params import PARAM_NAMES, Params  # noqa: E402
@@ -29,6 +40,10 @@ __all__ = [
     "Samples",
     "simulate",
     "describe_status",
+    "efficiency_map",
+    "fig5_rule",
+    "save_map",
+    "save_mat",
 ]
 
 __version__ = "0.1.0"

@@ -192,6 +192,84 @@ def _cmd_analyze(args) -> int:
     return 0
 
 
+def parse_axis(text: str) -> tuple[str, np.ndarray]:
+    """``name=lo:hi:n[:log]`` (linspace or geomspace) or ``name=v1,v2,...``."""
+    if "=" not in text:
+        raise ValueError(f"--axis: expected NAME=LO:HI:N[:log] or NAME=V1,V2,..., got {text!r}")
+    name, spec = text.split("=", 1)
+    try:
+        if ":" in spec:
+            parts = spec.split(":")
+            if len(parts) not in (3, 4) or (len(parts) == 4 and parts[3] not in ("log", "lin")):
+                raise ValueError
+            lo, hi, n = float(parts[0]), float(parts[1]), int(parts[2])
+            if n < 1:
+                raise ValueError
+            if len(parts) == 4 and parts[3] == "log":
+                if lo <= 0 or hi <= 0:
+                    raise ValueError(f"--axis {name}: a log axis needs positive bounds")
+                return name, np.geomspace(lo, hi, n)
+            return name, np.linspace(lo, hi, n)
+        return name, np.array([float(v) for v in spec.split(",")])
+    except ValueError as exc:
+        if str(exc).startswith("--axis"):
+            raise
+        raise ValueError(f"--axis: expected NAME=LO:HI:N[:log] or NAME=V1,V2,..., got {text!r}") from None
+
+
+def _cmd_map(args) -> int:
+    from nesjax.maps import efficiency_map, points_per_second, save_map, save_mat
+
+    if not args.axis:
+        raise ValueError("give at least one --axis NAME=LO:HI:N[:log]")
+    axes = dict(parse_axis(a) for a in args.axis)
+    if len(axes) != len(args.axis):
+        raise ValueError("the same --axis name was given twice")
+    params = _params_from(args)
+    opts = dict(t_end=args.t_end, n_modes=args.n_modes)
+    if args.rtol is not None:
+        opts["rtol"] = args.rtol
+    for path, kinds in ((args.out, (".nc", ".zarr")), (args.mat, (".mat",)), (args.plot, (".png", ".pdf", ".svg"))):
+        if path and pathlib.Path(path).suffix not in kinds:
+            raise ValueError(f"{path!r}: expected a {' or '.join(kinds)} file")
+    n_points = int(np.prod([v.size for v in axes.values()]))
+    workers = args.workers
+    if workers is None:  # one process per core when there is enough work to share
+        workers = max(1, min(os.cpu_count() or 1, n_points // max(args.chunk_size, 1)))
+    ds = efficiency_map(params, axes, rule=args.rule, chunk_size=args.chunk_size, store=args.store,
+                        progress=not args.quiet, accuracy=args.accuracy, workers=workers, **opts)
+    if args.out:
+        save_map(ds, args.out)
+    if args.mat:
+        save_mat(ds, args.mat)
+    if args.plot:
+        from nesjax.plots import plot_map
+
+        title = "Fig. 5: E_NES over alpha and support stiffness" if args.rule == "fig5" else None
+        plot_map(ds, args.plot, title=title)
+    e = ds["e_nes"].values
+    summary = {
+        "n_points": int(e.size), "n_flagged": int(ds.attrs["n_flagged"]),
+        "e_nes_min": float(np.nanmin(e)), "e_nes_max": float(np.nanmax(e)),
+        "best": {name: float(ds[name].values[np.unravel_index(np.nanargmax(e), e.shape)[i]])
+                 for i, name in enumerate(ds["e_nes"].dims)},
+        "max_error_estimate": float(np.nanmax(ds["error_estimate"].values)),
+        "points_per_second": points_per_second(ds), "n_devices": int(ds.attrs["n_devices"]),
+        "lane_efficiency": float(ds.attrs["lane_efficiency"]), "out": args.out, "mat": args.mat, "plot": args.plot,
+    }  # fmt: skip
+    if args.json:
+        _print_json(summary)
+    elif not args.quiet:
+        print(f"{summary['n_points']} points, E_NES in [{summary['e_nes_min']:.4f}, {summary['e_nes_max']:.4f}], "
+              f"best at " + ", ".join(f"{k} = {v:.4g}" for k, v in summary["best"].items()))
+        print(f"{summary['n_flagged']} flagged (error estimate > {args.accuracy:g} or failed); "
+              f"{summary['points_per_second']:.1f} points/s on {summary['n_devices']} device(s)")
+        for what in ("out", "mat", "plot"):
+            if summary[what]:
+                print(f"wrote {summary[what]}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="nesjax", description=__doc__.split("\n")[0])
     parser.add_argument("--version", action="version", version=_version())
@@ -236,6 +314,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot-dir", metavar="DIR", help="write Fig. 7, 8, 9 as PNG files here")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.set_defaults(func=_cmd_analyze)
+
+    p = sub.add_parser("map", help="E_NES over a parameter grid (Fig. 4, 5), vectorised and resumable",
+                       description="Efficiency map: E_NES on the grid of the --axis values (any "
+                                   "parameter name, or k, c, A, T), every point with an error "
+                                   "estimate; flagged points are marked in the plot. Example (Fig. 4): "
+                                   "nesjax map --axis alpha=50:2000:64:log --axis xs=-0.5:0.5:41 "
+                                   "--plot fig4.png")
+    _add_param_flags(p)
+    p.add_argument("--axis", action="append", metavar="NAME=LO:HI:N[:log]",
+                   help="a grid axis (repeat for a 2-D map); or NAME=V1,V2,...")
+    p.add_argument("--rule", choices=["fig5"], default=None,
+                   help="fig5: k1 = k2 = k, A = 0.5 k, T = 0.1 2 pi / omega_1(k) per point")
+    p.add_argument("--t-end", type=float, default=20.0, help="final time (default 20)")
+    p.add_argument("--rtol", type=float, default=None, help="controller tolerance (default: nesjax's)")
+    p.add_argument("--n-modes", type=int, default=7, help="number of elastic modes N (default 7)")
+    p.add_argument("--accuracy", type=float, default=1e-3,
+                   help="flag points whose E_NES error estimate exceeds this (default 1e-3)")
+    p.add_argument("--chunk-size", type=int, default=256, help="points per compiled call (default 256)")
+    p.add_argument("--store", metavar="DIR", help="keep finished chunks here; rerun to resume")
+    p.add_argument("--workers", type=int, default=None,
+                   help="local worker processes sharing the chunks (default: one per core "
+                        "when there are at least that many chunks)")
+    p.add_argument("--out", metavar="FILE", help="write the map (.nc NetCDF or .zarr)")
+    p.add_argument("--plot", metavar="FILE", help="contour plot (paper Fig. 4/5 style)")
+    p.add_argument("--mat", metavar="FILE", help="MATLAB export (.mat)")
+    p.add_argument("--json", action="store_true", help="print a summary as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_map)
     return parser
 
 

@@ -133,3 +133,74 @@ def plot_fig9(report, samples, path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+AXIS_LABELS = {
+    "alpha": r"$\bar\alpha$ (cubic stiffness)", "xs": r"$x_s$ (attachment point)",
+    "k": r"$\bar k$ (support stiffness)", "k1": r"$\bar k_1$", "k2": r"$\bar k_2$",
+    "ms": r"$\bar m_s$ (NES mass)", "cs": r"$\bar c_s$ (NES damping)",
+    "A": r"$\bar A$ (shock amplitude)", "A1": r"$\bar A_1$", "A2": r"$\bar A_2$",
+    "T": r"$\bar T$ (shock period)", "c": r"$\bar c$ (support damping)",
+}  # fmt: skip
+
+
+def _is_geometric(v) -> bool:
+    v = np.asarray(v, float)
+    return v.size > 2 and np.all(v > 0) and np.allclose(np.diff(np.log(v)), np.log(v[1] / v[0]), rtol=1e-6)
+
+
+def plot_map(ds, path, *, title: str | None = None, paths=None) -> None:
+    """Contour map of E_NES in the style of the paper's Fig. 4/5 (2-D maps) or a line
+    with error bars (1-D). Points flagged in ``status`` are marked: x for an error
+    estimate above the requested accuracy, red o for a failed run. ``paths``: optional
+    list of (x, y) arrays drawn on top (optimisation paths)."""
+    dims = list(ds["e_nes"].dims)
+    e = np.asarray(ds["e_nes"].values, float)
+    status = np.asarray(ds["status"].values)
+    inexact = (status & 16) != 0
+    failed = (status & ~16) != 0
+    if len(dims) == 1:
+        x = np.asarray(ds[dims[0]].values)
+        fig, ax = plt.subplots(figsize=(6.4, 4.0))
+        err = np.asarray(ds["error_estimate"].values) if "error_estimate" in ds else None
+        ax.errorbar(x, e, yerr=err, fmt="-o", ms=3, lw=1.4, capsize=2, label=r"$E_{NES}$ (bars: error estimate)")
+        ax.plot(x[inexact], e[inexact], "kx", ms=7, label="error estimate > accuracy")
+        ax.plot(x[failed], e[failed], "ro", mfc="none", ms=8, label="failed run")
+        ax.set_xlabel(AXIS_LABELS.get(dims[0], dims[0]))
+        ax.set_ylabel(r"$E_{NES}$")
+        if _is_geometric(x):
+            ax.set_xscale("log")
+        ax.legend(fontsize=8)
+    elif len(dims) == 2:
+        x = np.asarray(ds[dims[0]].values)
+        y = np.asarray(ds[dims[1]].values)
+        X, Y = np.meshgrid(x, y, indexing="ij")
+        fig, ax = plt.subplots(figsize=(6.8, 5.0))
+        levels = np.linspace(np.floor(np.nanmin(e) * 20) / 20, np.ceil(np.nanmax(e) * 20) / 20, 21)
+        cs = ax.contourf(X, Y, e, levels=levels, cmap="jet")
+        ax.contour(X, Y, e, levels=levels[::2], colors="k", linewidths=0.4)
+        cb = fig.colorbar(cs, ax=ax)
+        cb.set_label(r"$E_{NES}$ at $t_{end}$")
+        if inexact.any():
+            ax.plot(X[inexact], Y[inexact], "kx", ms=4, mew=0.8, label="error estimate > accuracy")
+        if failed.any():
+            ax.plot(X[failed], Y[failed], "o", mfc="none", mec="w", ms=6, label="failed run")
+        for k, (px, py) in enumerate(paths or []):
+            ax.plot(px, py, "-", color="w", lw=1.2)
+            ax.plot(px[-1:], py[-1:], "*", color="w", mec="k", ms=11, label="optimum" if k == 0 else None)
+            ax.plot(px[:1], py[:1], "o", color="w", mec="k", ms=4, label="start" if k == 0 else None)
+        ax.set_xlabel(AXIS_LABELS.get(dims[0], dims[0]))
+        ax.set_ylabel(AXIS_LABELS.get(dims[1], dims[1]))
+        if _is_geometric(x):
+            ax.set_xscale("log")
+        if _is_geometric(y):
+            ax.set_yscale("log")
+        if inexact.any() or failed.any() or paths:
+            ax.legend(loc="upper left", fontsize=8, framealpha=0.8)
+    else:
+        raise ValueError(f"plot_map draws 1-D and 2-D maps; this one has dimensions {dims}")
+    n_flag = int(np.count_nonzero(status))
+    ax.set_title(title or f"NES efficiency ({e.size} points, {n_flag} flagged)", fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)

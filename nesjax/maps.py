@@ -1,0 +1,522 @@
+"""Efficiency maps: E_NES over a grid of parameters, batched, sharded, resumable.
+
+``efficiency_map(params, {"alpha": ..., "xs": ...})`` flattens the grid, runs it in
+fixed-size chunks through the lanes-last solver (one compiled program for every
+chunk), each chunk split over all local devices with ``shard_map`` (every device runs
+its own ``while_loop`` on its lanes: no per-step synchronisation), and returns an
+``xarray.Dataset`` with one dimension per axis.
+
+Per-point error estimate: every point is run twice, at the requested ``rtol`` and at
+``COARSE_FACTOR`` times it. The estimate is |E_NES(rtol) - E_NES(coarse)|: with the
+controller's error roughly proportional to rtol, this exceeds the fine run's own error
+by a wide margin where the error is regular, and it flags the hypersensitive points
+where it is not. Points whose estimate exceeds ``accuracy`` get the INACCURATE bit.
+
+Lanes of a vmapped or batched ``while_loop`` all run until the slowest one finishes.
+The coarse pass tells us each point's cost (its step count), so the fine pass runs the
+points sorted by it: chunks hold points of similar cost. ``lane_efficiency`` in the
+attributes is useful lane-steps / lane-steps paid.
+
+With ``store=DIR`` every finished chunk is written atomically (``os.replace``) as a
+small ``.npz`` next to a manifest that fingerprints every point's parameters and the
+options; a rerun skips finished chunks, and a store made for another map is refused.
+Under ``jax.distributed`` (several processes), process p takes chunks p, p + P, ...,
+and all of them meet at the store (a shared directory) before assembling the result.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import pathlib
+import time
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from nesjax.params import PARAM_NAMES, Params, check_params, expand_shorthands
+from nesjax.simulate import INACCURATE, Options, Static, prepare
+from nesjax.simulate import _solve_lanes as solve_lanes
+
+COARSE_FACTOR = 4.0
+DEFAULT_ACCURACY = 1e-3
+DEFAULT_CHUNK = 256
+AXIS_ALIASES = ("k", "c", "A", "T")
+RESULT_FIELDS = ("e_nes", "e_nes_upper", "status", "n_steps", "n_rejected", "input_work",
+                 "stored_energy", "energy_residual")  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- rules
+
+
+def fig5_rule(params: Params) -> Params:
+    """The paper's Fig. 5 scaling, per point: k1 = k2 = k, A1 = A2 = 0.5 k and
+    T1 = T2 = 0.1 * 2 pi / omega_1(k), with k taken from k1."""
+    from nesjax.linear import natural_frequencies
+
+    k1 = np.asarray(params.k1, float)
+    if not np.array_equal(np.broadcast_to(k1, np.shape(params.k2)), np.asarray(params.k2, float)):
+        raise ValueError("rule 'fig5' needs k1 == k2 (use the axis 'k')")
+    ks, inverse = np.unique(np.ravel(k1), return_inverse=True)
+    base = Params.tree_unflatten(None, [np.ravel(np.asarray(v, float))[0] for v in params.as_dict().values()])
+    w1 = np.array([float(natural_frequencies(base.replace(k=float(k)))[0]) for k in ks])
+    period = (0.1 * 2 * np.pi / w1)[inverse].reshape(k1.shape)
+    return params.replace(k=k1, A=0.5 * k1, T=period)
+
+
+RULES: dict[str, Callable[[Params], Params]] = {"fig5": fig5_rule}
+
+
+# ------------------------------------------------------------------------------ grid
+
+
+def _check_axes(axes: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    if not isinstance(axes, Mapping) or not axes:
+        raise ValueError("axes must be a non-empty mapping {parameter name: 1-D values}")
+    known = set(PARAM_NAMES) | set(AXIS_ALIASES)
+    out = {}
+    for name, values in axes.items():
+        if name not in known:
+            raise ValueError(f"unknown axis {name!r}: use a Params field ({', '.join(PARAM_NAMES)}) or k, c, A, T")
+        arr = np.asarray(values, dtype=float)
+        if arr.ndim != 1:
+            raise ValueError(f"axis {name!r} must be 1-D, got shape {arr.shape}")
+        if arr.size == 0:
+            raise ValueError(f"axis {name!r} is empty")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"axis {name!r} has non-finite values")
+        if np.unique(arr).size != arr.size:
+            raise ValueError(f"axis {name!r} has repeated values")
+        out[name] = arr
+    covered = [expand_shorthands({n: 0.0}) for n in out]
+    fields = [f for c in covered for f in c]
+    if len(fields) != len(set(fields)):
+        raise ValueError(f"axes {list(out)} set the same parameter twice")
+    return out
+
+
+def grid_points(params: Params, axes: Mapping[str, Any], rule=None) -> tuple[dict[str, np.ndarray], Params]:
+    """The flat grid: (checked axes, Params with every field of shape (n_points,)).
+
+    Points are in C order of the axes (the last axis varies fastest)."""
+    axes = _check_axes(axes)
+    mesh = np.meshgrid(*axes.values(), indexing="ij")
+    flat = params.replace(**{name: m.ravel() for name, m in zip(axes, mesh)})
+    if rule is not None:
+        fn = RULES.get(rule) if isinstance(rule, str) else rule
+        if fn is None:
+            raise ValueError(f"unknown rule {rule!r}; known: {', '.join(RULES)}")
+        flat = fn(flat)
+        if not isinstance(flat, Params):
+            raise TypeError("a rule must return a nesjax.Params")
+    n = mesh[0].size
+    fields = [np.broadcast_to(np.asarray(v, float), (n,)).copy() for v in flat.as_dict().values()]
+    flat = Params.tree_unflatten(None, fields)
+    check_params(flat.as_dict())
+    return axes, flat
+
+
+# ----------------------------------------------------------------------------- store
+
+
+def _fingerprint(points: Params, record: dict) -> str:
+    h = hashlib.sha256(json.dumps(record, sort_keys=True).encode())
+    for v in points.as_dict().values():
+        h.update(np.ascontiguousarray(v, dtype=np.float64).tobytes())
+    return h.hexdigest()
+
+
+class _Store:
+    """A directory of finished chunks (``<pass>-<index>.npz``) and a manifest."""
+
+    def __init__(self, path, key: str, record: dict):
+        self.path = pathlib.Path(path)
+        self.path.mkdir(parents=True, exist_ok=True)
+        manifest = self.path / "manifest.json"
+        mine = {"format": "nesjax-map-store/1", "key": key, "record": record}
+        if manifest.exists():
+            theirs = json.loads(manifest.read_text())
+            if theirs.get("key") != key:
+                diff = sorted(k for k in set(record) | set(theirs.get("record", {}))
+                              if record.get(k) != theirs.get("record", {}).get(k))  # fmt: skip
+                what = ", ".join(diff) if diff else "the per-point parameters"
+                raise ValueError(
+                    f"store {str(self.path)!r} holds a map made with other settings (differs in: "
+                    f"{what}); use a new store path or delete this one"
+                )
+        elif jax.process_index() == 0:
+            _atomic_write_bytes(manifest, json.dumps(mine, indent=1, sort_keys=True).encode())
+
+    def chunk_path(self, name: str, i: int) -> pathlib.Path:
+        return self.path / f"{name}-{i:05d}.npz"
+
+    def load(self, name: str, i: int):
+        p = self.chunk_path(name, i)
+        if not p.exists():
+            return None
+        with np.load(p) as z:
+            return {k: z[k] for k in z.files}
+
+    def save(self, name: str, i: int, data: dict) -> None:
+        import io
+
+        buf = io.BytesIO()
+        np.savez(buf, **data)
+        _atomic_write_bytes(self.chunk_path(name, i), buf.getvalue())
+
+
+def _atomic_write_bytes(path: pathlib.Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+# ---------------------------------------------------------------------------- runner
+
+
+_RUNNERS: dict[tuple, Callable] = {}
+
+
+def _runner(static: Static) -> tuple[Callable, Any, int]:
+    """(compiled chunk function, input sharding, number of local devices)."""
+    from jax.sharding import Mesh, NamedSharding
+    from jax.sharding import PartitionSpec as P
+
+    devices = jax.local_devices()
+    key = (static, tuple(d.id for d in devices))
+    if key not in _RUNNERS:
+        mesh = Mesh(np.array(devices), ("lanes",))
+        fn = jax.shard_map(
+            lambda p, o: solve_lanes(p, o, static),
+            mesh=mesh, in_specs=(P("lanes"), P()), out_specs=P("lanes"), check_vma=False,
+        )  # fmt: skip
+        _RUNNERS[key] = (jax.jit(fn), NamedSharding(mesh, P("lanes")), len(devices))
+    return _RUNNERS[key]
+
+
+def _run_chunk(points: Params, idx: np.ndarray, opts: Options, static: Static, chunk: int) -> dict:
+    fn, sharding, _ = _runner(static)
+    pad = np.concatenate([idx, np.full(chunk - idx.size, idx[-1])])  # repeat the last point
+    fields = [jax.device_put(jnp.asarray(v[pad]), sharding) for v in points.as_dict().values()]
+    sol = fn(Params.tree_unflatten(None, fields), opts)
+    out = {name: np.asarray(getattr(sol, name))[: idx.size] for name in RESULT_FIELDS}
+    out["index"] = idx
+    return out
+
+
+def _wait_for(store: _Store, name: str, n_chunks: int, timeout: float) -> None:
+    """Multi-process: wait until every process has written its chunks of a pass."""
+    deadline = time.monotonic() + timeout
+    while not all(store.chunk_path(name, i).exists() for i in range(n_chunks)):
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"waited {timeout:.0f} s for the other processes' chunks in {store.path}")
+        time.sleep(0.2)
+
+
+def _sweep(name, points, order, opts, static, chunk, store, progress, timeout, share) -> tuple[dict, float]:
+    """Run the points ``order`` (indices into ``points``) in chunks; returns the results
+    in point order and the wall time spent computing."""
+    n = order.size
+    n_chunks = math.ceil(n / chunk)
+    results = {f: None for f in (*RESULT_FIELDS, "index")}
+    pieces = [None] * n_chunks
+    me, n_proc = share
+    todo = []
+    for i in range(n_chunks):
+        loaded = store.load(name, i) if store is not None else None
+        if loaded is not None:
+            pieces[i] = loaded
+        elif i % n_proc == me:
+            todo.append(i)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        done = sum(p["index"].size for p in pieces if p is not None)
+        bar = tqdm(total=n, initial=done, desc=f"{name} pass", unit="pt", smoothing=0.3)
+    seconds = 0.0
+    try:
+        for i in todo:
+            idx = order[i * chunk : (i + 1) * chunk]
+            t0 = time.perf_counter()
+            pieces[i] = _run_chunk(points, idx, opts, static, chunk)
+            seconds += time.perf_counter() - t0
+            if store is not None:
+                store.save(name, i, pieces[i])
+            if bar is not None:
+                bar.update(idx.size)
+    finally:
+        if bar is not None:
+            bar.close()
+    if n_proc > 1:
+        _wait_for(store, name, n_chunks, timeout)
+        pieces = [p if p is not None else store.load(name, i) for i, p in enumerate(pieces)]
+    total = order.size
+    for f in results:
+        sample = pieces[0][f]
+        results[f] = np.empty(total, dtype=sample.dtype)
+    for p in pieces:
+        for f in results:
+            results[f][p["index"]] = p[f] if f != "index" else p["index"]
+    return results, seconds
+
+
+def _lane_efficiency(steps_in_order: np.ndarray, chunk: int, n_dev: int) -> float:
+    """Useful lane-steps / lane-steps paid when every device's lanes run to the slowest."""
+    paid = 0.0
+    per_dev = math.ceil(chunk / n_dev)
+    for i in range(0, steps_in_order.size, chunk):
+        block = steps_in_order[i : i + chunk]
+        padded = np.concatenate([block, np.full(chunk - block.size, block[-1])])
+        for d in range(0, chunk, per_dev):
+            paid += padded[d : d + per_dev].max() * per_dev
+    return float(steps_in_order.sum() / paid)
+
+
+# ------------------------------------------------------------------------------- API
+
+
+def efficiency_map(
+    params: Params | None = None,
+    axes: Mapping[str, Any] | None = None,
+    *,
+    t_end: float = 20.0,
+    rule: str | Callable[[Params], Params] | None = None,
+    chunk_size: int = DEFAULT_CHUNK,
+    store: str | os.PathLike | None = None,
+    progress: bool = True,
+    accuracy: float = DEFAULT_ACCURACY,
+    estimate: bool = True,
+    sort: bool = True,
+    workers: int = 1,
+    share: tuple[int, int] | None = None,
+    timeout: float = 3600.0,
+    **simulate_options,
+):
+    """E_NES over a grid of parameters, as an ``xarray.Dataset``.
+
+    params: the base design (defaults: the paper's), or, with ``axes=None``, a list
+    of designs (1-D fields, one value per point; the result has a ``point``
+    dimension); axes: {name: 1-D values} with
+    names any ``Params`` field or the shorthands k, c, A, T (both supports / pulses);
+    rule: ``"fig5"`` or a function Params -> Params deriving other parameters per
+    point (it gets and returns flat arrays); chunk_size: lanes per compiled call
+    (memory is bounded by it, not by the grid size); store: a directory where every
+    finished chunk is kept (resume by calling again with the same arguments);
+    accuracy: points whose error estimate exceeds it are flagged INACCURATE in
+    ``status``; estimate: run the coarse pass that gives the per-point error
+    estimate (and the cost used to sort points into chunks); other keywords go to
+    ``simulate`` (rtol, n_modes, dt, scheme, ...).
+
+    Returns a Dataset with one dimension per axis and the variables ``e_nes``,
+    ``e_nes_upper``, ``status``, ``n_steps``, ``n_rejected``, ``error_estimate``
+    (NaN when ``estimate=False``), ``input_work``, ``stored_energy``,
+    ``energy_residual``, the per-point values of parameters a rule changed, and the
+    base parameters and run settings as attributes.
+    """
+    import xarray as xr
+
+    import nesjax
+
+    wall0 = time.perf_counter()
+    params = Params() if params is None else params
+    if not isinstance(params, Params):
+        raise TypeError(f"params must be a nesjax.Params, got {type(params).__name__}")
+    ndims = [np.ndim(v) for v in params.as_dict().values()]
+    if axes is None and not any(ndims):
+        raise ValueError("axes is required, e.g. {'alpha': np.geomspace(50, 2000, 64)}")
+    if axes is not None and any(ndims):
+        raise ValueError("params must be a single design (scalar fields); put the varying ones in axes")
+    if axes is None and max(ndims) > 1:
+        raise ValueError("a list of designs needs 1-D params fields (one value per point)")
+    if isinstance(chunk_size, bool) or int(chunk_size) != chunk_size or chunk_size < 1:
+        raise ValueError(f"chunk_size must be an integer >= 1, got {chunk_size!r}")
+    if not (isinstance(accuracy, int | float) and math.isfinite(accuracy) and accuracy > 0):
+        raise ValueError(f"accuracy must be finite and > 0, got {accuracy!r}")
+    if isinstance(workers, bool) or int(workers) != workers or workers < 1:
+        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+    if share is None:
+        share = (jax.process_index(), jax.process_count())
+    me, n_share = (int(share[0]), int(share[1]))
+    if not 0 <= me < n_share:
+        raise ValueError(f"share must be (i, n) with 0 <= i < n, got {share!r}")
+    if n_share > 1 and store is None:
+        raise ValueError("several processes (workers, jax.distributed) need a shared store= directory")
+    if axes is None:  # a list of designs: params fields are (n,) arrays, broadcast
+        n = np.broadcast_shapes(*(np.shape(v) for v in params.as_dict().values()))[0]
+        points = Params.tree_unflatten(None, [np.broadcast_to(np.asarray(v, float), (n,)).copy()
+                                              for v in params.as_dict().values()])  # fmt: skip
+        points = (RULES.get(rule) if isinstance(rule, str) else rule)(points) if rule else points
+        check_params(points.as_dict())
+        axes = {"point": np.arange(n, dtype=float)}
+        params = Params.tree_unflatten(None, [float(np.ravel(v)[0]) for v in points.as_dict().values()])
+    else:
+        axes, points = grid_points(params, axes, rule)
+    opts, static = prepare(points, t_end=t_end, **simulate_options)
+    chunk = int(chunk_size)
+    n_dev = len(jax.local_devices())
+    chunk = n_dev * math.ceil(chunk / n_dev)  # every device gets the same number of lanes
+    n = points.alpha.shape[0]
+    chunk = min(chunk, n_dev * math.ceil(n / n_dev))
+    record = {
+        "axes": {k: v.tolist() for k, v in axes.items()}, "rule": getattr(rule, "__name__", rule),
+        "base": params.to_floats(), "options": {k: float(v) for k, v in opts._asdict().items()},
+        "static": list(static), "chunk": chunk, "estimate": bool(estimate), "sort": bool(sort),
+        "coarse_factor": COARSE_FACTOR,
+    }  # fmt: skip
+    tmp_store = None
+    if workers > 1 and n_share == 1:
+        if store is None:
+            import tempfile
+
+            tmp_store = tempfile.TemporaryDirectory(prefix="nesjax-map-")
+            store = tmp_store.name
+        share, n_share = (0, workers), workers
+        me = 0
+    st = _Store(store, _fingerprint(points, record), record) if store is not None else None
+    procs = []
+    if workers > 1 and me == 0 and share == (0, workers):
+        procs = _start_workers(
+            dict(params=params, axes=axes, t_end=t_end, rule=rule, chunk_size=chunk_size, store=store,
+                 progress=False, accuracy=accuracy, estimate=estimate, sort=sort, timeout=timeout,
+                 **simulate_options),
+            workers,
+        )  # fmt: skip
+
+    natural = np.arange(n)
+    timings = {}
+    coarse = None
+    if estimate:
+        c_opts = opts._replace(rtol=opts.rtol * COARSE_FACTOR) if static.adaptive else opts._replace(dt=2 * opts.dt)
+        if not static.adaptive:
+            c_opts = c_opts._replace(max_steps=int(math.ceil(opts.t_end / c_opts.dt)) + 8)
+        coarse, timings["coarse_seconds"] = _sweep(
+            "coarse", points, natural, c_opts, static, chunk, st, progress, timeout, (me, n_share)
+        )
+    order = natural
+    if coarse is not None and sort:
+        order = np.argsort(coarse["n_steps"], kind="stable")
+    fine, timings["fine_seconds"] = _sweep(
+        "fine", points, order, opts, static, chunk, st, progress, timeout, (me, n_share)
+    )
+    for p in procs:
+        p.join()
+        if p.exitcode != 0:
+            raise RuntimeError(f"map worker process exited with code {p.exitcode}")
+    if tmp_store is not None:
+        tmp_store.cleanup()
+
+    shape = tuple(v.size for v in axes.values())
+    dims = tuple(axes)
+    err = np.abs(fine["e_nes"] - coarse["e_nes"]) if coarse is not None else np.full(n, np.nan)
+    status = fine["status"] | np.where(err > accuracy, INACCURATE, 0).astype(fine["status"].dtype)
+    data = {name: (dims, fine[name].reshape(shape)) for name in RESULT_FIELDS}
+    data["status"] = (dims, status.reshape(shape))
+    data["error_estimate"] = (dims, err.reshape(shape))
+    if coarse is not None:
+        data["e_nes_coarse"] = (dims, coarse["e_nes"].reshape(shape))
+    base_flat = params.to_floats()
+    for name, v in points.as_dict().items():
+        if name not in expand_axes(axes) - {"point"} and not np.all(v == base_flat[name]):
+            data[name] = (dims, v.reshape(shape))
+    attrs = {f"param_{k}": v for k, v in base_flat.items()}
+    attrs.update(
+        nesjax_version=nesjax.__version__, t_end=float(opts.t_end), rtol=float(opts.rtol),
+        n_modes=static.n_modes, scheme=static.scheme, cubic=static.cubic,
+        fixed_dt=float(opts.dt) if not static.adaptive else 0.0, rule=str(record["rule"] or ""),
+        accuracy=float(accuracy), coarse_factor=COARSE_FACTOR if estimate else 0.0,
+        chunk_size=chunk, n_devices=n_dev, n_processes=n_share,
+        n_points=n, n_flagged=int(np.count_nonzero(status)),
+        lane_efficiency=_lane_efficiency(fine["n_steps"][order], chunk, n_dev),
+        lane_efficiency_unsorted=_lane_efficiency(fine["n_steps"], chunk, n_dev),
+        **{k: float(v) for k, v in timings.items()}, wall_seconds=time.perf_counter() - wall0,
+    )  # fmt: skip
+    coords = {name: (name, v) for name, v in axes.items()}
+    ds = xr.Dataset(data, coords=coords, attrs=attrs)
+    ds["e_nes"].attrs.update(long_name="NES efficiency E_d / W_in at t_end")
+    ds["error_estimate"].attrs.update(long_name=f"|E_NES(rtol) - E_NES({COARSE_FACTOR:g} rtol)|")
+    ds["status"].attrs.update(long_name="status bits (0 ok; 16: error estimate above accuracy)")
+    return ds
+
+
+def _worker_main(kwargs: dict, share: tuple[int, int], cache_dir: str | None) -> None:
+    if cache_dir:  # reuse the parent's compiled programs
+        jax.config.update("jax_compilation_cache_dir", cache_dir)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    efficiency_map(**kwargs, share=share)
+
+
+def _start_workers(kwargs: dict, workers: int) -> list:
+    """Worker processes 1 .. workers-1 (this process is worker 0)."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")  # a fresh interpreter: no forked XLA state
+    cache = jax.config.jax_compilation_cache_dir
+    procs = [ctx.Process(target=_worker_main, args=(kwargs, (i, workers), cache), daemon=True)
+             for i in range(1, workers)]  # fmt: skip
+    for p in procs:
+        p.start()
+    return procs
+
+
+def expand_axes(axes: Mapping[str, Any]) -> set[str]:
+    """The Params fields the axes set (shorthands expanded)."""
+    return {f for name in axes if name != "point" for f in expand_shorthands({name: 0.0})} | {"point"}
+
+
+def points_per_second(ds) -> float:
+    """Throughput of a map: points / wall-clock seconds of the whole call (both passes,
+    compilation and worker start-up included)."""
+    seconds = ds.attrs.get("wall_seconds", 0.0)
+    return ds.attrs["n_points"] / seconds if seconds > 0 else float("nan")
+
+
+# --------------------------------------------------------------------------- writing
+
+
+def save_map(ds, path) -> pathlib.Path:
+    """Write a map atomically: ``.nc`` (NetCDF3 through scipy) or ``.zarr`` (a directory)."""
+    import shutil
+
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    if path.suffix == ".nc":
+        ds.to_netcdf(tmp, engine="scipy", format="NETCDF3_64BIT")
+        os.replace(tmp, path)
+    elif path.suffix == ".zarr":
+        shutil.rmtree(tmp, ignore_errors=True)
+        ds.to_zarr(tmp, mode="w", zarr_format=2)  # v2: readable by every zarr reader
+        if path.exists():
+            shutil.rmtree(path)
+        os.replace(tmp, path)
+    else:
+        raise ValueError(f"map output must end in .nc or .zarr, got {str(path)!r}")
+    return path
+
+
+def save_mat(ds, path) -> pathlib.Path:
+    """MATLAB export: every variable and axis as an array (axes in dimension order)."""
+    import scipy.io
+
+    path = pathlib.Path(path)
+    if path.suffix != ".mat":
+        raise ValueError(f"--mat needs a .mat file name, got {str(path)!r}")
+    out = {name: np.asarray(ds[name].values, dtype=float) for name in ds.data_vars}
+    for name in ds.dims:
+        out[f"axis_{name}"] = np.asarray(ds[name].values, dtype=float)
+    out["axis_names"] = np.array(list(ds.dims), dtype=object)
+    out["attrs"] = {k: v for k, v in ds.attrs.items()}
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.mat")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    scipy.io.savemat(tmp, out, do_compression=True)
+    os.replace(tmp, path)
+    return path

@@ -1,0 +1,202 @@
+"""Efficiency maps: lanes equal single runs, devices and processes agree, stores resume
+and refuse mismatches, error estimates are honest against the scipy reference."""
+
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+import xarray as xr
+
+import nesjax
+from nesjax import Params, efficiency_map, simulate
+from nesjax.maps import fig5_rule, save_map, save_mat
+from nesjax.simulate import INACCURATE
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+SMALL = {"alpha": np.array([200.0, 900.0, 1800.0]), "xs": np.array([-0.5, -0.2, 0.1, 0.4])}
+T_END = 2.0
+
+
+def _run_python(code: str, timeout: float = 300, **env):
+    full_env = {**os.environ, **env}
+    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True,
+                          timeout=timeout, env=full_env, cwd=ROOT)  # fmt: skip
+
+
+def test_map_lane_equals_single_simulate():
+    ds = efficiency_map(axes=SMALL, t_end=T_END, chunk_size=5, progress=False)
+    assert ds["e_nes"].dims == ("alpha", "xs") and ds["e_nes"].shape == (3, 4)
+    for a, x in [(200.0, -0.5), (900.0, 0.1), (1800.0, 0.4)]:
+        single = simulate(Params(alpha=a, xs=x), t_end=T_END)
+        lane = ds.sel(alpha=a, xs=x)
+        assert float(lane.e_nes) == pytest.approx(float(single.e_nes), rel=1e-12, abs=1e-15)
+        assert int(lane.n_steps) == int(single.n_steps)
+    assert {"e_nes", "e_nes_upper", "status", "n_steps", "error_estimate"} <= set(ds.data_vars)
+    assert ds.attrs["param_alpha"] == 570.0 and ds.attrs["t_end"] == T_END
+    assert np.all(ds.e_nes_upper >= ds.e_nes)
+
+
+def test_chunk_size_does_not_change_the_map():
+    a = efficiency_map(axes=SMALL, t_end=T_END, chunk_size=3, progress=False)
+    b = efficiency_map(axes=SMALL, t_end=T_END, chunk_size=64, progress=False)
+    np.testing.assert_allclose(a.e_nes, b.e_nes, rtol=1e-12)
+    np.testing.assert_array_equal(a.n_steps, b.n_steps)
+
+
+def test_one_and_two_cpu_devices_give_identical_maps(tmp_path):
+    one = efficiency_map(axes=SMALL, t_end=T_END, chunk_size=8, progress=False)
+    out = tmp_path / "two.nc"
+    r = _run_python(f"""
+        import jax
+        jax.config.update("jax_num_cpu_devices", 2)
+        import numpy as np, nesjax
+        assert len(jax.local_devices()) == 2
+        ds = nesjax.efficiency_map(axes={{"alpha": np.array([200.0, 900.0, 1800.0]),
+                                        "xs": np.array([-0.5, -0.2, 0.1, 0.4])}},
+                                  t_end={T_END}, chunk_size=8, progress=False)
+        assert ds.attrs["n_devices"] == 2
+        nesjax.save_map(ds, {str(out)!r})
+    """)
+    assert r.returncode == 0, r.stderr[-2000:]
+    two = xr.open_dataset(out, engine="scipy")
+    np.testing.assert_allclose(two.e_nes, one.e_nes, rtol=1e-12)
+    np.testing.assert_array_equal(two.n_steps, one.n_steps)
+    np.testing.assert_array_equal(two.status, one.status)
+
+
+def test_two_worker_processes_give_the_same_map(tmp_path):
+    one = efficiency_map(axes=SMALL, t_end=T_END, chunk_size=4, progress=False)
+    two = efficiency_map(axes=SMALL, t_end=T_END, chunk_size=4, progress=False, workers=2, store=tmp_path / "s")
+    xr.testing.assert_allclose(one, two, rtol=1e-12)
+    assert two.attrs["n_processes"] == 2
+
+
+def test_resume_after_sigkill_gives_identical_dataset(tmp_path):
+    store = tmp_path / "store"
+    axes = {"alpha": np.geomspace(100, 2000, 4), "xs": np.array([-0.5, 0.0, 0.3])}
+    code = f"""
+        import numpy as np, nesjax
+        nesjax.efficiency_map(axes={{"alpha": np.geomspace(100, 2000, 4), "xs": np.array([-0.5, 0.0, 0.3])}},
+                              t_end=6.0, chunk_size=2, store={str(store)!r}, progress=False)
+    """
+    proc = subprocess.Popen([sys.executable, "-c", textwrap.dedent(code)], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline and len(list(store.glob("fine-*.npz"))) < 2:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    finished = sorted(p.name for p in store.glob("*.npz"))
+    assert any(n.startswith("fine-") for n in finished)
+    assert len([n for n in finished if n.startswith("fine-")]) < 6, "the sweep was not interrupted"
+    resumed = efficiency_map(axes=axes, t_end=6.0, chunk_size=2, store=store, progress=False)
+    fresh = efficiency_map(axes=axes, t_end=6.0, chunk_size=2, progress=False)
+    xr.testing.assert_identical(resumed.drop_attrs(), fresh.drop_attrs())
+    # a rerun of a finished store computes nothing
+    again = efficiency_map(axes=axes, t_end=6.0, chunk_size=2, store=store, progress=False)
+    assert again.attrs["fine_seconds"] == 0.0 and again.attrs["coarse_seconds"] == 0.0
+    xr.testing.assert_identical(again.drop_attrs(), fresh.drop_attrs())
+
+
+def test_store_with_other_parameters_is_refused(tmp_path):
+    store = tmp_path / "store"
+    efficiency_map(axes={"alpha": [300.0, 600.0]}, t_end=1.0, store=store, progress=False)
+    with pytest.raises(ValueError, match="other settings.*base"):
+        efficiency_map(Params(ms=0.05), axes={"alpha": [300.0, 600.0]}, t_end=1.0, store=store, progress=False)
+    with pytest.raises(ValueError, match="other settings.*axes"):
+        efficiency_map(axes={"alpha": [300.0, 700.0]}, t_end=1.0, store=store, progress=False)
+    with pytest.raises(ValueError, match="other settings.*options"):
+        efficiency_map(axes={"alpha": [300.0, 600.0]}, t_end=2.0, store=store, progress=False)
+
+
+@pytest.mark.parametrize(
+    "kwargs, needle",
+    [
+        ({"axes": {"beta": [1.0]}}, "unknown axis 'beta'"),
+        ({"axes": {"alpha": []}}, "axis 'alpha' is empty"),
+        ({"axes": {}}, "non-empty"),
+        ({"axes": {"alpha": [[1.0, 2.0]]}}, "1-D"),
+        ({"axes": {"alpha": [1.0, float("nan")]}}, "non-finite"),
+        ({"axes": {"alpha": [1.0, 1.0]}}, "repeated"),
+        ({"axes": {"k": [100.0], "k1": [50.0]}}, "twice"),
+        ({"axes": {"ms": [-0.1, 0.1]}}, "ms"),
+        ({"axes": {"xs": [0.2, 0.7]}}, "xs"),
+        ({"axes": {"alpha": [100.0]}, "chunk_size": 0}, "chunk_size"),
+        ({"axes": {"alpha": [100.0]}, "accuracy": 0.0}, "accuracy"),
+        ({"axes": {"alpha": [100.0]}, "rtol": -1.0}, "rtol"),
+        ({"axes": {"alpha": [100.0]}, "rule": "fig6"}, "unknown rule"),
+        ({"axes": {"alpha": [100.0]}, "workers": 0}, "workers"),
+        ({"axes": None}, "axes is required"),
+    ],
+)
+def test_bad_map_arguments_are_clear_errors(kwargs, needle):
+    with pytest.raises(ValueError, match=needle):
+        efficiency_map(**kwargs, progress=False)
+
+
+def test_fig5_rule_sets_amplitude_period_and_both_supports():
+    p = fig5_rule(Params(alpha=np.array([300.0, 300.0]), k1=np.array([40.0, 200.0]), k2=np.array([40.0, 200.0])))
+    k = np.array([40.0, 200.0])
+    np.testing.assert_allclose(p.A1, 0.5 * k)
+    np.testing.assert_allclose(p.A2, 0.5 * k)
+    w1 = [float(nesjax.natural_frequencies(Params().replace(k=kk))[0]) for kk in k]
+    np.testing.assert_allclose(p.T1, 0.1 * 2 * np.pi / np.array(w1), rtol=1e-12)
+    np.testing.assert_allclose(p.k2, k)
+    ds = efficiency_map(axes={"alpha": [300.0], "k": [40.0, 200.0]}, rule="fig5", t_end=1.0, progress=False)
+    np.testing.assert_allclose(ds["A1"].values.ravel(), 0.5 * k)
+    np.testing.assert_allclose(ds["T2"].values.ravel(), p.T2, rtol=1e-12)
+
+
+def _reference_points():
+    pts, ref = [], []
+    for name in ("reference_points.json", "reference_map_points.json"):
+        for entry in json.loads((ROOT / "benchmarks" / name).read_text()).values():
+            pts.append(entry["params"])
+            ref.append(entry["e_nes"])
+    params = Params(**{k: np.array([p[k] for p in pts]) for k in pts[0]})
+    return params, np.array(ref)
+
+
+def test_error_estimate_is_honest_against_scipy_reference():
+    """True error <= 2x estimate at >= 95 % of the points with a DOP853 (rtol 1e-12)
+    reference (64 points over both map planes); default settings reach 1e-3."""
+    params, ref = _reference_points()
+    assert ref.size >= 60
+    ds = efficiency_map(params, progress=False, chunk_size=64)
+    err = np.abs(ds.e_nes.values - ref)
+    est = ds.error_estimate.values
+    assert np.max(err) <= 1e-3
+    assert np.mean(err <= 2 * est) >= 0.95
+    flagged = (ds.status.values & INACCURATE) != 0
+    np.testing.assert_array_equal(flagged, est > 1e-3)
+
+
+def test_list_of_designs_and_writers(tmp_path):
+    ds = efficiency_map(Params(alpha=np.array([300.0, 900.0]), xs=-0.3), t_end=1.0, progress=False)
+    assert ds.e_nes.dims == ("point",)
+    for name in ("m.nc", "m.zarr"):
+        save_map(ds, tmp_path / name)
+        back = xr.open_dataset(tmp_path / name, engine="scipy" if name.endswith(".nc") else "zarr")
+        np.testing.assert_array_equal(back.e_nes.values, ds.e_nes.values)
+    import scipy.io
+
+    save_mat(ds, tmp_path / "m.mat")
+    mat = scipy.io.loadmat(tmp_path / "m.mat")
+    np.testing.assert_allclose(mat["e_nes"].ravel(), ds.e_nes.values)
+    with pytest.raises(ValueError, match=".nc or .zarr"):
+        save_map(ds, tmp_path / "m.csv")
+
+
+def test_plot_map_2d(tmp_path):
+    from nesjax.plots import plot_map
+
+    ds = efficiency_map(axes=SMALL, t_end=T_END, progress=False)
+    plot_map(ds, tmp_path / "map.png")
+    assert (tmp_path / "map.png").stat().st_size > 10_000
