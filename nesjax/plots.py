@@ -176,13 +176,15 @@ def plot_map(ds, path, *, title: str | None = None, paths=None) -> None:
         y = np.asarray(ds[dims[1]].values)
         X, Y = np.meshgrid(x, y, indexing="ij")
         fig, ax = plt.subplots(figsize=(6.8, 5.0))
-        levels = np.linspace(np.floor(np.nanmin(e) * 20) / 20, np.ceil(np.nanmax(e) * 20) / 20, 21)
+        lo, hi = np.floor(np.nanmin(e) * 20) / 20, np.ceil(np.nanmax(e) * 20) / 20
+        levels = np.arange(lo, hi + 0.026, 0.025)
         cs = ax.contourf(X, Y, e, levels=levels, cmap="jet")
         ax.contour(X, Y, e, levels=levels[::2], colors="k", linewidths=0.4)
-        cb = fig.colorbar(cs, ax=ax)
+        cb = fig.colorbar(cs, ax=ax, ticks=np.arange(np.ceil(lo * 10) / 10, hi + 1e-9, 0.1))
         cb.set_label(r"$E_{NES}$ at $t_{end}$")
         if inexact.any():
-            ax.plot(X[inexact], Y[inexact], "kx", ms=4, mew=0.8, label="error estimate > accuracy")
+            ax.plot(X[inexact], Y[inexact], "x", color="0.15", alpha=0.6, ms=2.5, mew=0.6,
+                    label="error estimate > accuracy")
         if failed.any():
             ax.plot(X[failed], Y[failed], "o", mfc="none", mec="w", ms=6, label="failed run")
         for k, (px, py) in enumerate(paths or []):

@@ -40,7 +40,7 @@ def test_bad_flags_one_line_exit_2(argv, needle):
 
 
 def test_help_everywhere():
-    for argv in (["--help"], ["modes", "--help"], ["simulate", "--help"]):
+    for argv in (["--help"], ["modes", "--help"], ["simulate", "--help"], ["map", "--help"]):
         r = subprocess.run([sys.executable, "-m", "nesjax.cli", *argv], capture_output=True, text=True)
         assert r.returncode == 0 and "usage" in r.stdout
 
@@ -73,3 +73,42 @@ def test_analyze_json_and_figures(tmp_path, capsys):
 def test_analyze_bad_masks(capsys):
     assert main(["analyze", "--t-end", "1", "--n-samples", "1001", "--masks", "0.1-60"]) == 2
     assert "--masks" in capsys.readouterr().err
+
+
+def test_map_json_plot_out_mat(tmp_path, capsys):
+    png, nc, mat = tmp_path / "fig4.png", tmp_path / "map.nc", tmp_path / "map.mat"
+    argv = ["map", "--axis", "alpha=100:1000:3:log", "--axis", "xs=-0.5,0.0,0.4", "--t-end", "1", "--json",
+            "--quiet", "--plot", str(png), "--out", str(nc), "--mat", str(mat), "--workers", "1"]
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["n_points"] == 9 and 0 < out["e_nes_min"] <= out["e_nes_max"] <= 1
+    assert set(out["best"]) == {"alpha", "xs"}
+    assert png.stat().st_size > 10_000 and nc.stat().st_size > 500 and mat.stat().st_size > 200
+
+
+def test_map_fig5_rule_cli(tmp_path, capsys):
+    argv = ["map", "--axis", "alpha=300,900", "--axis", "k=40,200", "--rule", "fig5", "--t-end", "1",
+            "--json", "--quiet", "--out", str(tmp_path / "fig5.zarr")]
+    assert main(argv) == 0
+    assert json.loads(capsys.readouterr().out)["n_points"] == 4
+    assert (tmp_path / "fig5.zarr").is_dir()
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["map"], "--axis"),
+        (["map", "--axis", "alpha"], "--axis"),
+        (["map", "--axis", "alpha=1:2"], "--axis"),
+        (["map", "--axis", "alpha=0:2:3:log"], "log axis"),
+        (["map", "--axis", "beta=1:2:3"], "unknown axis 'beta'"),
+        (["map", "--axis", "alpha=1:2:0"], "--axis"),
+        (["map", "--axis", "alpha=100,200", "--out", "x.csv"], ".nc or .zarr"),
+        (["map", "--axis", "alpha=100,200", "--rule", "fig9"], "invalid choice"),
+    ],
+)
+def test_map_bad_flags_one_line_exit_2(argv, needle):
+    r = subprocess.run([sys.executable, "-m", "nesjax.cli", *argv], capture_output=True, text=True)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0] and "Traceback" not in r.stderr
