@@ -135,7 +135,7 @@ def main() -> None:
     efficiency_map(axes=axes, progress=False, chunk_size=chunk)  # compile (and fill the persistent cache)
     rows = []
     for workers in (1, 2):
-        d, sec = timed(lambda: efficiency_map(axes=axes, progress=False, chunk_size=chunk, workers=workers))
+        d, sec = timed(lambda w=workers: efficiency_map(axes=axes, progress=False, chunk_size=chunk, workers=w))
         rows.append((f"nesjax efficiency_map, {workers} process(es), with error estimate", n / sec,
                      float(np.mean(d.n_steps)), d.attrs["lane_efficiency"], d.attrs["lane_efficiency_unsorted"]))
     d, sec = timed(lambda: efficiency_map(axes=axes, progress=False, chunk_size=chunk, estimate=False))
@@ -157,7 +157,8 @@ def main() -> None:
     k = 4 if QUICK else 8
     t0 = time.perf_counter()
     for i in range(k):
-        reference_solution(jax.tree_util.tree_map(lambda a: float(a[i * (n // k)]), pts), t_end=20.0, rtol=1e-2, atol=1e-8)
+        reference_solution(jax.tree_util.tree_map(lambda a, i=i: float(a[i * (n // k)]), pts), t_end=20.0,
+                           rtol=1e-2, atol=1e-8)
     sec = time.perf_counter() - t0
     rows.append(("Python loop of scipy DOP853 (rtol 1e-2), one process", k / sec, float("nan"), 1.0, 1.0))
     say(f"grid {n_alpha} x {n_xs} over alpha 50-2000 (log) x xs -0.5..0.5 for nesjax; subsets for the baselines")
