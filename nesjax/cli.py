@@ -45,6 +45,13 @@ def _add_param_flags(p: argparse.ArgumentParser) -> None:
                        help=f"support {what} at both edges ({short}1 = {short}2)")
 
 
+def _add_run_flags(p: argparse.ArgumentParser) -> None:
+    """Integration flags shared by ``simulate`` and ``map``."""
+    p.add_argument("--t-end", type=float, default=20.0, help="final time (default 20)")
+    p.add_argument("--rtol", type=float, default=None, help="controller tolerance (default: nesjax's)")
+    p.add_argument("--n-modes", type=int, default=7, help="number of elastic modes N (default 7)")
+
+
 def _params_from(args: argparse.Namespace) -> Params:
     changes: dict[str, Any] = {}
     for short in ("k", "c", "A", "T"):
@@ -288,10 +295,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("simulate", help="one shock response: E_NES, energies, D(t) (Fig. 6)",
                        description="Integrate the beam-NES system under the half-sine shocks.")
     _add_param_flags(p)
-    p.add_argument("--t-end", type=float, default=20.0, help="final time (default 20)")
-    p.add_argument("--rtol", type=float, default=None, help="controller tolerance (default: nesjax's)")
+    _add_run_flags(p)
     p.add_argument("--dt", type=float, default=None, help="fixed step instead of adaptive")
-    p.add_argument("--n-modes", type=int, default=7, help="number of elastic modes N (default 7)")
     p.add_argument("--scheme", choices=["yoshida4", "newmark"], default="yoshida4")
     p.add_argument("--cubic", choices=["discrete_gradient", "textbook"], default="discrete_gradient")
     p.add_argument("--n-samples", type=int, default=20001, help="time-series samples for --plot/--save")
@@ -326,9 +331,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a grid axis (repeat for a 2-D map); or NAME=V1,V2,...")
     p.add_argument("--rule", choices=["fig5"], default=None,
                    help="fig5: k1 = k2 = k, A = 0.5 k, T = 0.1 2 pi / omega_1(k) per point")
-    p.add_argument("--t-end", type=float, default=20.0, help="final time (default 20)")
-    p.add_argument("--rtol", type=float, default=None, help="controller tolerance (default: nesjax's)")
-    p.add_argument("--n-modes", type=int, default=7, help="number of elastic modes N (default 7)")
+    _add_run_flags(p)
     p.add_argument("--accuracy", type=float, default=1e-3,
                    help="flag points whose E_NES error estimate exceeds this (default 1e-3)")
     p.add_argument("--chunk-size", type=int, default=256, help="points per compiled call (default 256)")

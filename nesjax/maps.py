@@ -107,6 +107,13 @@ def grid_points(params: Params, axes: Mapping[str, Any], rule=None) -> tuple[dic
     axes = _check_axes(axes)
     mesh = np.meshgrid(*axes.values(), indexing="ij")
     flat = params.replace(**{name: m.ravel() for name, m in zip(axes, mesh)})
+    return axes, _flat_points(flat, mesh[0].size, rule)
+
+
+def _flat_points(params: Params, n: int, rule=None) -> Params:
+    """Every field broadcast to (n,), the rule applied, the values checked."""
+    flat = Params.tree_unflatten(None, [np.broadcast_to(np.asarray(v, float), (n,)).copy()
+                                        for v in params.as_dict().values()])  # fmt: skip
     if rule is not None:
         fn = RULES.get(rule) if isinstance(rule, str) else rule
         if fn is None:
@@ -114,11 +121,10 @@ def grid_points(params: Params, axes: Mapping[str, Any], rule=None) -> tuple[dic
         flat = fn(flat)
         if not isinstance(flat, Params):
             raise TypeError("a rule must return a nesjax.Params")
-    n = mesh[0].size
-    fields = [np.broadcast_to(np.asarray(v, float), (n,)).copy() for v in flat.as_dict().values()]
-    flat = Params.tree_unflatten(None, fields)
+        flat = Params.tree_unflatten(None, [np.broadcast_to(np.asarray(v, float), (n,)).copy()
+                                            for v in flat.as_dict().values()])  # fmt: skip
     check_params(flat.as_dict())
-    return axes, flat
+    return flat
 
 
 # ----------------------------------------------------------------------------- store
@@ -185,8 +191,8 @@ def _atomic_write_bytes(path: pathlib.Path, data: bytes) -> None:
 _RUNNERS: dict[tuple, Callable] = {}
 
 
-def _runner(static: Static) -> tuple[Callable, Any, int]:
-    """(compiled chunk function, input sharding, number of local devices)."""
+def _runner(static: Static) -> tuple[Callable, Any]:
+    """(compiled chunk function, input sharding over the local devices)."""
     from jax.sharding import Mesh, NamedSharding
     from jax.sharding import PartitionSpec as P
 
@@ -198,12 +204,12 @@ def _runner(static: Static) -> tuple[Callable, Any, int]:
             lambda p, o: solve_lanes(p, o, static),
             mesh=mesh, in_specs=(P("lanes"), P()), out_specs=P("lanes"), check_vma=False,
         )  # fmt: skip
-        _RUNNERS[key] = (jax.jit(fn), NamedSharding(mesh, P("lanes")), len(devices))
+        _RUNNERS[key] = (jax.jit(fn), NamedSharding(mesh, P("lanes")))
     return _RUNNERS[key]
 
 
 def _run_chunk(points: Params, idx: np.ndarray, opts: Options, static: Static, chunk: int) -> dict:
-    fn, sharding, _ = _runner(static)
+    fn, sharding = _runner(static)
     pad = np.concatenate([idx, np.full(chunk - idx.size, idx[-1])])  # repeat the last point
     fields = [jax.device_put(jnp.asarray(v[pad]), sharding) for v in points.as_dict().values()]
     sol = fn(Params.tree_unflatten(None, fields), opts)
@@ -226,7 +232,6 @@ def _sweep(name, points, order, opts, static, chunk, store, progress, timeout, s
     in point order and the wall time spent computing."""
     n = order.size
     n_chunks = math.ceil(n / chunk)
-    results = {f: None for f in (*RESULT_FIELDS, "index")}
     pieces = [None] * n_chunks
     me, n_proc = share
     todo = []
@@ -259,13 +264,11 @@ def _sweep(name, points, order, opts, static, chunk, store, progress, timeout, s
     if n_proc > 1:
         _wait_for(store, name, n_chunks, timeout)
         pieces = [p if p is not None else store.load(name, i) for i, p in enumerate(pieces)]
-    total = order.size
-    for f in results:
-        sample = pieces[0][f]
-        results[f] = np.empty(total, dtype=sample.dtype)
-    for p in pieces:
-        for f in results:
-            results[f][p["index"]] = p[f] if f != "index" else p["index"]
+    index = np.concatenate([p["index"] for p in pieces])
+    results = {}
+    for f in RESULT_FIELDS:  # back from run order to point order
+        results[f] = np.empty(n, dtype=pieces[0][f].dtype)
+        results[f][index] = np.concatenate([p[f] for p in pieces])
     return results, seconds
 
 
@@ -352,10 +355,7 @@ def efficiency_map(
         raise ValueError("several processes (workers, jax.distributed) need a shared store= directory")
     if axes is None:  # a list of designs: params fields are (n,) arrays, broadcast
         n = np.broadcast_shapes(*(np.shape(v) for v in params.as_dict().values()))[0]
-        points = Params.tree_unflatten(None, [np.broadcast_to(np.asarray(v, float), (n,)).copy()
-                                              for v in params.as_dict().values()])  # fmt: skip
-        points = (RULES.get(rule) if isinstance(rule, str) else rule)(points) if rule else points
-        check_params(points.as_dict())
+        points = _flat_points(params, n, rule)
         axes = {"point": np.arange(n, dtype=float)}
         params = Params.tree_unflatten(None, [float(np.ravel(v)[0]) for v in points.as_dict().values()])
     else:
@@ -425,7 +425,7 @@ def efficiency_map(
         data["e_nes_coarse"] = (dims, coarse["e_nes"].reshape(shape))
     base_flat = params.to_floats()
     for name, v in points.as_dict().items():
-        if name not in expand_axes(axes) - {"point"} and not np.all(v == base_flat[name]):
+        if name not in expand_axes(axes) and not np.all(v == base_flat[name]):
             data[name] = (dims, v.reshape(shape))
     attrs = {f"param_{k}": v for k, v in base_flat.items()}
     attrs.update(
@@ -468,8 +468,8 @@ def _start_workers(kwargs: dict, workers: int) -> list:
 
 
 def expand_axes(axes: Mapping[str, Any]) -> set[str]:
-    """The Params fields the axes set (shorthands expanded)."""
-    return {f for name in axes if name != "point" for f in expand_shorthands({name: 0.0})} | {"point"}
+    """The Params fields the axes set (shorthands expanded; a ``point`` axis sets none)."""
+    return {f for name in axes if name != "point" for f in expand_shorthands({name: 0.0})}
 
 
 def points_per_second(ds) -> float:

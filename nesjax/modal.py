@@ -26,8 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nesjax.model import N_RIGID, WS, Model
-from nesjax.modes import free_free_roots, phi
+from nesjax.model import N_RIGID, WS, Model, assemble
+from nesjax.params import Params
 
 
 def beam_index(n_modes: int) -> np.ndarray:
@@ -54,6 +54,18 @@ class ModalSystem:
     weight: Any
 
 
+def beam_generator(model: Model):
+    """A of y' = A y for the beam coordinates y = [q_b; v_b] (NES dof removed), and
+    the beam index, masses and stiffness it was built from."""
+    idx = beam_index(model.n_modes)
+    nb = idx.size
+    m_b = jnp.diag(model.M)[idx]
+    k_b = model.K[jnp.ix_(idx, idx)]
+    c_b = model.C[jnp.ix_(idx, idx)]
+    A = jnp.block([[jnp.zeros((nb, nb)), jnp.eye(nb)], [-k_b / m_b[:, None], -c_b / m_b[:, None]]])
+    return A, idx, m_b, k_b
+
+
 def modal_system(model: Model, pairs: bool = False) -> ModalSystem:
     """Diagonalise the beam generator of one parameter set.
 
@@ -62,13 +74,8 @@ def modal_system(model: Model, pairs: bool = False) -> ModalSystem:
     conjugate component is the conjugate, so half the work gives the same real
     response. It needs every beam mode underdamped (``underdamped`` checks).
     """
-    n_modes = model.n_modes
-    idx = beam_index(n_modes)
+    A, idx, m_b, k_b = beam_generator(model)
     nb = idx.size
-    m_b = jnp.diag(model.M)[idx]
-    k_b = model.K[jnp.ix_(idx, idx)]
-    c_b = model.C[jnp.ix_(idx, idx)]
-    A = jnp.block([[jnp.zeros((nb, nb)), jnp.eye(nb)], [-k_b / m_b[:, None], -c_b / m_b[:, None]]])
     mu, V = jnp.linalg.eig(A)
     Vinv = jnp.linalg.inv(V)
     if pairs:
@@ -86,27 +93,15 @@ def modal_system(model: Model, pairs: bool = False) -> ModalSystem:
     return ModalSystem(mu=mu, P=P, U=U, Uv=Uv, V=V, weight=weight)
 
 
-def beam_generator_np(k1: float, k2: float, c1: float, c2: float, n_modes: int) -> np.ndarray:
-    """Eigenvalues of the beam generator for one support setting (NumPy, host side)."""
-    x = np.array([-0.5, 0.5])
-    rows = np.concatenate([np.stack([-x, np.ones(2)], axis=1), np.asarray(phi(x, n_modes))], axis=1)
-    m_b = np.concatenate([[1.0 / 12.0, 1.0], np.ones(n_modes)])
-    k_b = np.diag(np.concatenate([[0.0, 0.0], free_free_roots(n_modes) ** 4]))
-    k_b = k_b + k1 * np.outer(rows[0], rows[0]) + k2 * np.outer(rows[1], rows[1])
-    c_b = c1 * np.outer(rows[0], rows[0]) + c2 * np.outer(rows[1], rows[1])
-    nb = m_b.size
-    A = np.block([[np.zeros((nb, nb)), np.eye(nb)], [-k_b / m_b[:, None], -c_b / m_b[:, None]]])
-    return np.linalg.eigvals(A)
-
-
 def underdamped(k1, k2, c1, c2, n_modes: int) -> bool:
     """True when every beam mode is an underdamped oscillation for all the supports
     given (arrays broadcast); then ``modal_system(..., pairs=True)`` is exact."""
     cols = [
         np.ravel(a) for a in np.broadcast_arrays(*(np.asarray(v, float) for v in (k1, k2, c1, c2)))
     ]
-    for row in np.unique(np.stack(cols, axis=1), axis=0):
-        mu = beam_generator_np(*row, n_modes)
+    for k1_, k2_, c1_, c2_ in np.unique(np.stack(cols, axis=1), axis=0):
+        model = assemble(Params(k1=k1_, k2=k2_, c1=c1_, c2=c2_), n_modes)
+        mu = np.linalg.eigvals(np.asarray(beam_generator(model)[0]))
         if np.any(np.abs(mu.imag) <= 1e-9 * np.abs(mu)):
             return False
     return True

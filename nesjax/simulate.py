@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nesjax.modal import ModalSystem, modal_system, underdamped
-from nesjax.model import WS, assemble
+from nesjax.model import N_RIGID, WS, assemble
 from nesjax.params import Params, check_params
 from nesjax.stepper import (
     CUBIC_FORMS,
@@ -336,7 +336,7 @@ def _solve_lanes(params: Params, opts: Options, static: Static) -> Solution:
     n = static.n_samples
     ts = t_end * jnp.arange(n) / max(n - 1, 1)
 
-    n_dof = static.n_modes + 3
+    n_dof = static.n_modes + N_RIGID
     buffers = _empty_buffers(n, n_lanes, n_dof) if n else {}
     k0 = jnp.zeros(n_lanes, jnp.int32)
     state0 = initial_state(system)
