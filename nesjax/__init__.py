@@ -18,6 +18,7 @@ import jax as _jax  # noqa: E402
 
 _jax.config.update("jax_enable_x64", True)
 
+from nesjax.design import e_nes_and_grad, optimize, solve_and_grad  # noqa: E402
 from nesjax.linear import mode_shapes, natural_frequencies  # noqa: E402
 from nesjax.maps import efficiency_map, fig5_rule, save_map, save_mat  # noqa: E402
 from nesjax.model import Model, assemble  # noqa: E402
@@ -44,6 +45,9 @@ __all__ = [
     "fig5_rule",
     "save_map",
     "save_mat",
+    "e_nes_and_grad",
+    "solve_and_grad",
+    "optimize",
 ]
 
 __version__ = "0.1.0"

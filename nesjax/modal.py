@@ -76,7 +76,9 @@ def modal_system(model: Model, pairs: bool = False) -> ModalSystem:
     """
     A, idx, m_b, k_b = beam_generator(model)
     nb = idx.size
-    mu, V = jnp.linalg.eig(A)
+    # The eigenvalues are simple (distinct frequencies, stiff supports), so the
+    # eigenvector derivatives are valid; the gauge of V cancels against inv(V).
+    mu, V = jax.lax.linalg.eig(A, compute_left_eigenvectors=False, enable_eigvec_derivs=True)
     Vinv = jnp.linalg.inv(V)
     if pairs:
         keep = jnp.argsort(-jnp.imag(mu))[:nb]

@@ -155,13 +155,24 @@ def plot_map(ds, path, *, title: str | None = None, paths=None) -> None:
     estimate above the requested accuracy, red o for a failed run. ``paths``: optional
     list of (x, y) arrays drawn on top (optimisation paths)."""
     dims = list(ds["e_nes"].dims)
+    fig, ax = plt.subplots(figsize=(6.4, 4.0) if len(dims) == 1 else (6.8, 5.0))
+    draw_map(fig, ax, ds, paths=paths)
+    n_flag = int(np.count_nonzero(np.asarray(ds["status"].values)))
+    ax.set_title(title or f"NES efficiency ({ds['e_nes'].size} points, {n_flag} flagged)", fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def draw_map(fig, ax, ds, *, paths=None) -> None:
+    """Draw a 1-D or 2-D E_NES map into ``ax`` (see ``plot_map``)."""
+    dims = list(ds["e_nes"].dims)
     e = np.asarray(ds["e_nes"].values, float)
     status = np.asarray(ds["status"].values)
     inexact = (status & 16) != 0
     failed = (status & ~16) != 0
     if len(dims) == 1:
         x = np.asarray(ds[dims[0]].values)
-        fig, ax = plt.subplots(figsize=(6.4, 4.0))
         err = np.asarray(ds["error_estimate"].values) if "error_estimate" in ds else None
         ax.errorbar(x, e, yerr=err, fmt="-o", ms=3, lw=1.4, capsize=2, label=r"$E_{NES}$ (bars: error estimate)")
         ax.plot(x[inexact], e[inexact], "kx", ms=7, label="error estimate > accuracy")
@@ -175,7 +186,6 @@ def plot_map(ds, path, *, title: str | None = None, paths=None) -> None:
         x = np.asarray(ds[dims[0]].values)
         y = np.asarray(ds[dims[1]].values)
         X, Y = np.meshgrid(x, y, indexing="ij")
-        fig, ax = plt.subplots(figsize=(6.8, 5.0))
         lo, hi = np.floor(np.nanmin(e) * 20) / 20, np.ceil(np.nanmax(e) * 20) / 20
         levels = np.arange(lo, hi + 0.026, 0.025)
         cs = ax.contourf(X, Y, e, levels=levels, cmap="jet")
@@ -201,8 +211,36 @@ def plot_map(ds, path, *, title: str | None = None, paths=None) -> None:
             ax.legend(loc="upper left", fontsize=8, framealpha=0.8)
     else:
         raise ValueError(f"plot_map draws 1-D and 2-D maps; this one has dimensions {dims}")
-    n_flag = int(np.count_nonzero(status))
-    ax.set_title(title or f"NES efficiency ({e.size} points, {n_flag} flagged)", fontsize=11)
+
+
+
+def plot_optimization(result, path, *, map_ds=None, title: str | None = None) -> None:
+    """Optimisation paths over an (alpha, xs) E_NES map (when ``map_ds`` is given and
+    both are design variables) beside the objective of every start per iteration."""
+    h = result.history
+    with_map = map_ds is not None and {"alpha", "xs"} <= set(result.design)
+    fig, axes = plt.subplots(1, 2 if with_map else 1, figsize=(12.5, 5.0) if with_map else (6.4, 4.4))
+    axes = np.atleast_1d(axes)
+    if with_map:
+        dims = list(map_ds["e_nes"].dims)
+        px, py = (np.asarray(h[d].values).T for d in dims)  # (start, iteration)
+        draw_map(fig, axes[0], map_ds, paths=list(zip(px, py)))
+        best = result.params.to_floats()
+        axes[0].plot([best[dims[0]]], [best[dims[1]]], "P", color="magenta", mec="k", ms=12, label="best")
+        axes[0].legend(loc="upper left", fontsize=8, framealpha=0.8)
+        axes[0].set_title("optimisation paths over the E_NES map", fontsize=11)
+    ax = axes[-1]
+    obj = np.asarray(h["objective"].values)
+    it = np.asarray(h["iteration"].values)
+    for s in range(obj.shape[1]):
+        ax.plot(it, obj[:, s], "-", lw=1.1, alpha=0.8, label=f"start {s}")
+    ax.plot(it, np.maximum.accumulate(np.nanmax(obj, axis=1)), "k--", lw=2, label="best so far")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel(r"$E_{NES}$" if h.attrs.get("objective") == "e_nes" else r"robust objective (mean $E_{NES}$ over amplitudes)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    ax.set_title(title or f"{obj.shape[1]} starts, {result.n_simulations} simulations, best {result.objective:.4f}",
+                 fontsize=11)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)

@@ -378,8 +378,12 @@ def _solve_lanes(params: Params, opts: Options, static: Static) -> Solution:
         faults = jnp.where(finite, 0, NONFINITE) | jnp.where(newton_ok, 0, NEWTON_FAILED)
         faults = materialize(faults.astype(jnp.float64), one).astype(jnp.int32)
         if static.adaptive:
-            w_ref = jnp.maximum(high.work, w_ref0)
-            ratio, local = error_ratio(system, drive, high, low, h, w_ref, opts.rtol)
+            # The controller only picks dt, which is held constant under jvp: no
+            # tangent flows through it (nor through the embedded step, which then
+            # costs nothing in forward-mode derivatives).
+            sg = jax.lax.stop_gradient
+            w_ref = jnp.maximum(sg(high.work), sg(w_ref0))
+            ratio, local = error_ratio(sg(system), sg(drive), sg(high), sg(low), h, w_ref, opts.rtol)
             ratio = jnp.where(faults == 0, ratio, jnp.inf)
             accept = ratio <= 1.0
             factor = jnp.clip(SAFETY * jax.lax.rsqrt(ratio), SHRINK_MIN, GROW_MAX)
@@ -537,7 +541,7 @@ def simulate(params: Params | None = None, **options) -> Solution:
     """Integrate the beam-NES system from rest under the two half-sine shocks.
 
     Options (all keyword): ``t_end`` (20), ``n_modes`` (7), ``rtol`` (controller
-    tolerance: E_NES error per unit time, default 1e-4), ``dt`` (fixed step; None =
+    tolerance: E_NES error per unit time, default 0.02), ``dt`` (fixed step; None =
     adaptive), ``dt0, dt_min, dt_max``, ``max_steps``, ``n_samples`` or ``save_every``
     (uniform time series, interpolated inside steps), ``scheme`` ("yoshida4", the
     4th-order composition of Newmark steps, default, or "newmark") and ``cubic``
@@ -549,12 +553,19 @@ def simulate(params: Params | None = None, **options) -> Solution:
     """
     params = Params() if params is None else params
     opts, static = prepare(params, **options)
-    shape = np.broadcast_shapes(*(np.shape(v) for v in params.as_dict().values()))
-    if not shape:
-        return _solve(params, opts, static)
-    # A batch of designs: broadcast every field, flatten, vmap, restore the shape.
-    flat = Params.tree_unflatten(
-        None, [jnp.broadcast_to(jnp.asarray(v, jnp.float64), shape).reshape(-1) for v in params.as_dict().values()]
-    )
+    flat, shape = flatten_lanes(params)
     sol = _solve_lanes(flat, opts, static)
-    return jax.tree_util.tree_map(lambda a: a.reshape(shape + a.shape[1:]), sol)
+    return unflatten_lanes(sol, shape)
+
+
+def flatten_lanes(params: Params) -> tuple[Params, tuple[int, ...]]:
+    """Broadcast every field to the batch shape and flatten it to lanes (a scalar
+    design is one lane); returns (flat params, batch shape)."""
+    shape = np.broadcast_shapes(*(np.shape(v) for v in params.as_dict().values()))
+    leaves = [jnp.broadcast_to(jnp.asarray(v, jnp.float64), shape).reshape(-1) for v in params.as_dict().values()]
+    return Params.tree_unflatten(None, leaves), shape
+
+
+def unflatten_lanes(tree, shape: tuple[int, ...]):
+    """Undo ``flatten_lanes`` on every leaf of a result (lanes first)."""
+    return jax.tree_util.tree_map(lambda a: a.reshape(shape + a.shape[1:]), tree)

@@ -162,11 +162,17 @@ def substep(system: ModalSystem, drive: Drive, on, state: StepState, h, cubic: s
 
     # Start from the step linearised about delta0, then Newton (unrolled, fixed count).
     d1 = d0 + (a - d0 - c * drive.alpha * d0**3) / (1.0 + c * (1.5 * drive.alpha * d0**2 + drive.cs / h))
+    # Derivatives (jvp) need only the last iteration: with the earlier iterates held
+    # constant, its tangent is the implicit-function derivative -G_p / G' (exact once
+    # converged), at a third of the cost of differentiating every iteration.
+    d1 = jax.lax.stop_gradient(d1)
     step = jnp.zeros(())
-    for _ in range(N_NEWTON):
+    for i in range(N_NEWTON):
         g, dg, _ = residual(d1)
         step = g / dg
         d1 = d1 - step
+        if i < N_NEWTON - 2:
+            d1 = jax.lax.stop_gradient(d1)
     _, _, n_bar = residual(d1)
     n_bar = materialize(n_bar, drive.one)
     scale = jnp.abs(d1) + jnp.abs(d0) + jnp.abs(a) + 1e-300

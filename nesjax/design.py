@@ -1,0 +1,469 @@
+"""Gradients of E_NES with respect to the NES design, and a bounded optax optimiser.
+
+Gradients are forward mode: ``jax.jvp`` through the integrator's ``while_loop``, one
+tangent per design parameter, all pushed through the same loop as the run itself
+(``jax.vmap`` over tangents; the primal is computed once). The step-size controller
+is outside the derivative (dt is a ``stop_gradient``), so the result is the exact
+derivative of the discrete scheme along its own step sequence. With tight settings
+that is the derivative of E_NES; at default settings it is that of the integrator's
+E_NES, which differs from the exact one by about the integration error.
+
+Where E_NES is not smooth in the design (near the NES activation threshold, and in
+the rough regions of the paper's Fig. 5) a gradient is local information only: the
+multi-start optimiser is the answer to that, not a better derivative.
+
+Design variables are mapped to the unit box (``alpha`` through its logarithm), and
+bounds are kept by a projection appended to the optax chain, so any optax optimiser
+can be used unchanged.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from nesjax.params import PARAM_NAMES, Params
+from nesjax.simulate import (
+    INACCURATE,
+    Options,
+    Solution,
+    Static,
+    _solve_lanes,
+    flatten_lanes,
+    prepare,
+    unflatten_lanes,
+)
+
+DESIGN = ("ms", "alpha", "cs", "xs")
+DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
+    "ms": (0.01, 0.1),  # a realistic mass budget: 1 to 10 % of the beam's mass
+    "alpha": (10.0, 1e4),
+    "cs": (0.01, 1.0),
+    "xs": (-0.5, 0.5),
+}
+LOG_SCALED = frozenset({"alpha"})  # optimised in log space (spans decades)
+OBJECTIVES = ("e_nes", "robust")
+GRADIENT_NAMES = PARAM_NAMES
+
+
+def _check_wrt(wrt: Sequence[str], allowed: Sequence[str] = GRADIENT_NAMES) -> tuple[str, ...]:
+    if isinstance(wrt, str):
+        wrt = (wrt,)
+    wrt = tuple(wrt)
+    if not wrt:
+        raise ValueError("wrt must name at least one parameter")
+    for name in wrt:
+        if name not in allowed:
+            raise ValueError(f"wrt: cannot differentiate with respect to {name!r}; choose from {', '.join(allowed)}")
+    if len(set(wrt)) != len(wrt):
+        raise ValueError(f"wrt names a parameter twice: {wrt}")
+    return wrt
+
+
+def _with_fields(params: Params, values: Mapping[str, Any]) -> Params:
+    """``params`` with some leaves replaced, without validation (they may be tracers)."""
+    d = {**params.as_dict(), **values}
+    return Params.tree_unflatten(None, [d[n] for n in PARAM_NAMES])
+
+
+@functools.partial(jax.jit, static_argnames=("wrt", "static"))
+def _solve_with_tangents(flat: Params, wrt: tuple[str, ...], opts: Options, static: Static):
+    """Solution of every lane and dE_NES/dp for p in ``wrt`` (lanes are independent,
+    so one all-ones tangent per parameter gives every lane's derivative)."""
+    x = {n: getattr(flat, n) for n in wrt}
+    n_lanes = flat.alpha.shape[0]
+
+    def run(x):
+        sol = _solve_lanes(_with_fields(flat, x), opts, static)
+        return sol.e_nes, sol
+
+    def push(tangent):
+        _, de, sol = jax.jvp(run, (x,), (tangent,), has_aux=True)
+        return de, sol
+
+    eye = jnp.eye(len(wrt))
+    tangents = {n: jnp.broadcast_to(eye[i][:, None], (len(wrt), n_lanes)) for i, n in enumerate(wrt)}
+    de, sol = jax.vmap(push, out_axes=(0, None))(tangents)
+    return sol, {n: de[i] for i, n in enumerate(wrt)}
+
+
+def solve_and_grad(
+    params: Params | None = None,
+    wrt: Sequence[str] = DESIGN,
+    *,
+    t_end: float = 20.0,
+    **simulate_options,
+) -> tuple[Solution, dict[str, Any]]:
+    """The full ``Solution`` (status included) and {name: dE_NES/dname}.
+
+    Like ``simulate``, fields of ``params`` may be arrays (a batch of designs): every
+    output then has the batch shape. Works under ``jax.vmap`` and ``jax.jit`` too.
+    """
+    params = Params() if params is None else params
+    wrt = _check_wrt(wrt)
+    if simulate_options.get("n_samples") or simulate_options.get("save_every"):
+        raise ValueError("solve_and_grad computes no time series: drop n_samples/save_every")
+    opts, static = prepare(params, t_end=t_end, **simulate_options)
+    flat, shape = flatten_lanes(params)
+    sol, grads = _solve_with_tangents(flat, wrt, opts, static)
+    return unflatten_lanes(sol, shape), unflatten_lanes(grads, shape)
+
+
+def e_nes_and_grad(
+    params: Params | None = None,
+    wrt: Sequence[str] = DESIGN,
+    *,
+    t_end: float = 20.0,
+    check: bool = True,
+    **simulate_options,
+) -> tuple[Any, dict[str, Any]]:
+    """E_NES(t_end) and its gradient {name: dE_NES/dname} with respect to ``wrt``.
+
+    ``wrt`` (default ``("ms", "alpha", "cs", "xs")``): NES mass, cubic stiffness,
+    damping and attachment point; the loads (``A1, A2, T1, T2``) may be added. Forward
+    mode through the integrator (see the module docstring): the cost is that of about
+    one run plus one cheaper tangent run per parameter. Options are ``simulate``'s.
+
+    A run that failed (status other than ok) raises ``RuntimeError`` when the inputs
+    are concrete and ``check`` is true; otherwise its values are NaN-free but
+    meaningless, so use ``solve_and_grad`` to read the status of every lane.
+    """
+    sol, grads = solve_and_grad(params, wrt, t_end=t_end, **simulate_options)
+    if check and not isinstance(sol.status, jax.core.Tracer):
+        sol.raise_if_failed()
+    return sol.e_nes, grads
+
+
+# -- the box: design values <-> unit cube ------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Box:
+    """Bounds of the design variables and the map to the unit cube (log for alpha)."""
+
+    names: tuple[str, ...]
+    lower: tuple[float, ...]
+    upper: tuple[float, ...]
+
+    @property
+    def log(self) -> np.ndarray:
+        return np.array([n in LOG_SCALED for n in self.names])
+
+    def _ends(self):
+        lo, hi = np.array(self.lower), np.array(self.upper)
+        log = self.log
+        return np.where(log, np.log(np.where(log, lo, 1.0)), lo), np.where(log, np.log(np.where(log, hi, 1.0)), hi)
+
+    def from_unit(self, u) -> np.ndarray:
+        """(..., k) unit-cube coordinates -> design values."""
+        a, b = self._ends()
+        y = a + np.asarray(u) * (b - a)
+        # clip: exp/log and the affine map round off just outside the bounds at the ends
+        return np.clip(np.where(self.log, np.exp(y), y), self.lower, self.upper)
+
+    def to_unit(self, x) -> np.ndarray:
+        a, b = self._ends()
+        x = np.asarray(x, float)
+        y = np.where(self.log, np.log(np.where(self.log, x, 1.0)), x)
+        return (y - a) / (b - a)
+
+    def chain_factor(self, x) -> np.ndarray:
+        """dx/du at design values x, to turn dE/dx into dE/du."""
+        a, b = self._ends()
+        return np.where(self.log, np.asarray(x) * (b - a), b - a)
+
+    def contains(self, x, rtol: float = 1e-12) -> bool:
+        x = np.asarray(x)
+        span = np.array(self.upper) - np.array(self.lower)
+        return bool(np.all(x >= np.array(self.lower) - rtol * span) & np.all(x <= np.array(self.upper) + rtol * span))
+
+
+def make_box(design: Sequence[str] = DESIGN, bounds: Mapping[str, Sequence[float]] | None = None) -> Box:
+    """Validated ``Box``: names to optimise and their (min, max); unset ones default."""
+    design = _check_wrt(design, allowed=tuple(DEFAULT_BOUNDS))
+    bounds = {} if bounds is None else dict(bounds)
+    for name in bounds:
+        if name not in DEFAULT_BOUNDS:
+            raise ValueError(f"bounds: unknown design parameter {name!r}; known: {', '.join(DEFAULT_BOUNDS)}")
+        if name not in design:
+            raise ValueError(f"bounds given for {name!r}, which is not in design {design}")
+    lower, upper = [], []
+    for name in design:
+        pair = bounds.get(name, DEFAULT_BOUNDS[name])
+        try:
+            lo, hi = (float(v) for v in pair)
+        except (TypeError, ValueError):
+            raise ValueError(f"bounds[{name!r}] must be a (min, max) pair of numbers, got {pair!r}") from None
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            raise ValueError(f"bounds[{name!r}] must be finite, got {pair!r}")
+        if lo >= hi:
+            raise ValueError(f"bounds[{name!r}]: min ({lo}) must be < max ({hi})")
+        if name == "xs" and (lo < -0.5 or hi > 0.5):
+            raise ValueError(f"bounds['xs'] must lie on the beam, in [-0.5, 0.5], got {pair!r}")
+        if name != "xs" and lo <= 0:
+            raise ValueError(f"bounds[{name!r}]: min must be > 0, got {lo}")
+        lower.append(lo)
+        upper.append(hi)
+    return Box(design, tuple(lower), tuple(upper))
+
+
+def project_unit_box() -> optax.GradientTransformation:
+    """Turn updates into ones that keep the parameters in [0, 1] (a projection, as a
+    chain element, so every optax optimiser keeps the bounds without special cases)."""
+
+    def update(updates, state, params):
+        new = optax.projections.projection_box(optax.apply_updates(params, updates), 0.0, 1.0)
+        return jax.tree_util.tree_map(jnp.subtract, new, params), state
+
+    return optax.GradientTransformation(lambda params: optax.EmptyState(), update)
+
+
+def default_optimizer(steps: int) -> optax.GradientTransformation:
+    """Clip the gradient (it can spike where E_NES is rough), then Adam with a cosine
+    learning-rate decay over ``steps`` (in unit-box units: 0.1 of the box per step at
+    first, down to 0.005)."""
+    lr = optax.cosine_decay_schedule(init_value=0.1, decay_steps=max(steps, 1), alpha=0.05)
+    return optax.chain(optax.clip_by_global_norm(1.0), optax.adam(lr))
+
+
+# -- the optimiser -----------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimizeResult:
+    """What ``optimize`` found.
+
+    params: the best design evaluated (all starts, all iterations) as ``Params``.
+    e_nes: its E_NES at the nominal shock; objective: its objective value (the
+    robust objective when ``objective="robust"``, else equal to e_nes).
+    history: ``xarray.Dataset`` over (iteration, start[, amplitude]): the design
+    variables, e_nes, objective, the gradient of the objective in the unit box, status.
+    n_simulations: runs made (each with its gradient); wall_seconds.
+    """
+
+    params: Params
+    e_nes: float
+    objective: float
+    history: Any
+    best_start: int
+    best_iteration: int
+    n_simulations: int
+    wall_seconds: float
+    design: tuple[str, ...]
+    box: Box
+
+    def summary(self) -> dict[str, Any]:
+        """Host-side dict (for JSON): the optimum, its design, counts, bounds."""
+        best = self.params.to_floats()
+        return {
+            "design": {n: best[n] for n in self.design},
+            "params": best,
+            "e_nes": self.e_nes,
+            "objective": self.objective,
+            "best_start": self.best_start,
+            "best_iteration": self.best_iteration,
+            "n_simulations": self.n_simulations,
+            "wall_seconds": self.wall_seconds,
+            "bounds": {n: [lo, hi] for n, lo, hi in zip(self.box.names, self.box.lower, self.box.upper)},
+        }
+
+
+def start_points(box: Box, n: int, seed: int = 0) -> np.ndarray:
+    """``n`` quasi-random designs (scrambled Sobol', reproducible by ``seed``) in the
+    box, shape (n, k): the default starts, to extend with designs of your own."""
+    return box.from_unit(_starts(box, int(n), seed))
+
+
+def _starts(box: Box, starts, seed: int) -> np.ndarray:
+    """Unit-cube start points: a scrambled Sobol' set (int), or given designs."""
+    if isinstance(starts, (int, np.integer)) and not isinstance(starts, bool):
+        if starts < 1:
+            raise ValueError(f"starts must be >= 1, got {starts}")
+        from scipy.stats import qmc
+
+        u = qmc.Sobol(len(box.names), scramble=True, seed=seed).random(int(starts))
+        return np.clip(u, 0.0, 1.0)
+    x = np.atleast_2d(np.asarray(starts, float))
+    if x.ndim != 2 or x.shape[1] != len(box.names):
+        raise ValueError(f"starts: expected an int or an array of shape (n, {len(box.names)}) for {box.names}")
+    if not box.contains(x):
+        raise ValueError(f"starts: every start must lie inside the bounds {dict(zip(box.names, zip(box.lower, box.upper)))}")
+    return box.to_unit(x)
+
+
+def _amplitudes(params: Params, objective: str, amplitudes) -> np.ndarray | None:
+    if objective not in OBJECTIVES:
+        raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
+    if objective == "e_nes":
+        if amplitudes is not None:
+            raise ValueError('amplitudes are used only with objective="robust"')
+        return None
+    a_nom = max(float(params.A1), float(params.A2))
+    amps = np.linspace(0.5 * a_nom, 1.5 * a_nom, 5) if amplitudes is None else np.atleast_1d(np.asarray(amplitudes, float))
+    if amps.ndim != 1 or amps.size < 1 or not np.all(np.isfinite(amps)) or np.any(amps <= 0):
+        raise ValueError(f"amplitudes must be positive finite shock amplitudes, got {amplitudes!r}")
+    return amps
+
+
+def robust_value(e, softmin: float | None):
+    """Mean of E_NES over the amplitudes (last axis), or with ``softmin`` = tau the
+    soft minimum -tau log mean exp(-E / tau), which tends to the worst case as tau -> 0.
+    Returns (value, weights of each amplitude in its gradient)."""
+    e = np.asarray(e)
+    if softmin is None:
+        return e.mean(-1), np.full(e.shape, 1.0 / e.shape[-1])
+    z = -e / softmin
+    zmax = z.max(-1, keepdims=True)
+    w = np.exp(z - zmax)
+    value = -softmin * (np.log(w.mean(-1)) + zmax[..., 0])
+    return value, w / w.sum(-1, keepdims=True)
+
+
+def optimize(
+    params: Params | None = None,
+    design: Sequence[str] = DESIGN,
+    bounds: Mapping[str, Sequence[float]] | None = None,
+    *,
+    objective: str = "e_nes",
+    amplitudes=None,
+    softmin: float | None = None,
+    optimizer: optax.GradientTransformation | None = None,
+    steps: int = 24,
+    starts=8,
+    seed: int = 0,
+    t_end: float = 20.0,
+    progress: bool = True,
+    **simulate_options,
+) -> OptimizeResult:
+    """Maximise E_NES (or a robust version) over the NES design, from several starts.
+
+    params: the structure and the shock; its design fields are only the default for
+        the names not optimised. design: names to optimise (subset of ms, alpha, cs,
+        xs). bounds: {name: (min, max)}; defaults ms [0.01, 0.1], alpha [10, 1e4]
+        (optimised in log space), cs [0.01, 1], xs [-0.5, 0.5].
+    objective: "e_nes" (E_NES at t_end for the given shock) or "robust": the mean of
+        E_NES over shock ``amplitudes`` (both edges' amplitudes scaled together, their
+        ratio kept; default 5 values from 0.5 to 1.5 times the nominal one), or its
+        soft minimum with ``softmin`` = tau (all amplitudes run as lanes of one call).
+    optimizer: an optax ``GradientTransformation`` acting in the unit box (default:
+        ``default_optimizer(steps)``); a projection onto the box is appended.
+    steps: gradient evaluations per start (one more evaluates the last iterate).
+    starts: number of quasi-random (Sobol', ``seed``) starts, or an array (n, k) of
+        start designs. All starts run as lanes of one vectorised solve per iteration.
+    Returns an ``OptimizeResult``; failed lanes (status not ok) are reported in
+    ``history.status``, take no step and can never be the optimum.
+    """
+    import xarray as xr
+    from tqdm.auto import tqdm
+
+    params = Params() if params is None else params
+    box = make_box(design, bounds)
+    steps = int(steps)
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    amps = _amplitudes(params, objective, amplitudes)
+    if softmin is not None and (amps is None or not (math.isfinite(softmin) and softmin > 0)):
+        raise ValueError("softmin must be a positive number, and is used only with objective='robust'")
+    u = _starts(box, starts, seed)
+    n_starts, k = u.shape
+    opt = optax.chain(default_optimizer(steps) if optimizer is None else optimizer, project_unit_box())
+    # Validate everything (and build the static options) before any compile.
+    prepare(params, t_end=t_end, **simulate_options)
+
+    n_amp = 1 if amps is None else amps.size
+    a_ratio = (np.array([float(params.A1), float(params.A2)]) / max(float(params.A1), float(params.A2)))
+
+    def lanes_for(x: np.ndarray) -> Params:
+        values = {n: np.repeat(x[:, i], n_amp) for i, n in enumerate(box.names)}
+        if amps is not None:
+            a = np.tile(amps, n_starts)
+            values |= {"A1": a * a_ratio[0], "A2": a * a_ratio[1]}
+        return params.replace(**{n: np.asarray(v) for n, v in values.items()})
+
+    state = jax.vmap(opt.init)(jnp.asarray(u))
+    update = jax.jit(jax.vmap(opt.update))
+
+    rec = {key: [] for key in ("u", "x", "e", "obj", "grad", "status")}
+    t0 = time.perf_counter()
+    bar = tqdm(total=steps + 1, desc="optimize", unit="it", disable=not progress)
+    best = -np.inf
+    for it in range(steps + 1):
+        x = box.from_unit(u)
+        sol, grads = solve_and_grad(lanes_for(x), box.names, t_end=t_end, **simulate_options)
+        e = np.asarray(sol.e_nes).reshape(n_starts, n_amp)
+        status = np.asarray(sol.status).reshape(n_starts, n_amp) & ~INACCURATE
+        de_dx = np.stack([np.asarray(grads[n]).reshape(n_starts, n_amp) for n in box.names], -1)
+        if amps is None:
+            obj, weights = e[:, 0], np.ones((n_starts, 1))
+        else:
+            obj, weights = robust_value(e, softmin)
+        g_u = np.einsum("sa,sak->sk", weights, de_dx) * box.chain_factor(x)
+        failed = np.any(status != 0, axis=1) | ~np.isfinite(obj) | ~np.all(np.isfinite(g_u), axis=1)
+        g_u = np.where(failed[:, None], 0.0, g_u)
+        for key, val in zip(rec, (u, x, e, obj, g_u, np.bitwise_or.reduce(status, axis=1))):
+            rec[key].append(np.array(val))
+        best = max(best, float(np.where(failed, -np.inf, obj).max()))
+        bar.set_postfix(best=f"{best:.4f}")
+        bar.update()
+        if it == steps:
+            break
+        # optax minimises: descend on -objective.
+        upd, state = update(jnp.asarray(-g_u), state, jnp.asarray(u))
+        u = np.clip(np.asarray(optax.apply_updates(jnp.asarray(u), upd)), 0.0, 1.0)  # clip: round-off only
+    bar.close()
+    wall = time.perf_counter() - t0
+
+    H = {key: np.stack(val) for key, val in rec.items()}  # (iteration, start, ...)
+    score = np.where((H["status"] == 0) & np.isfinite(H["obj"]), H["obj"], -np.inf)
+    if not np.isfinite(score).any():
+        raise RuntimeError("optimize: every evaluation failed; see history.status for why")
+    best_it, best_start = np.unravel_index(np.argmax(score), score.shape)
+    x_best = H["x"][best_it, best_start]
+    best_params = params.replace(**{n: float(v) for n, v in zip(box.names, x_best)})
+    e_nominal = H["e"][best_it, best_start]
+    if amps is not None:
+        # The nominal shock's E_NES of the best robust design (one extra run).
+        from nesjax.simulate import simulate
+
+        e_best = float(simulate(best_params, t_end=t_end, **simulate_options).raise_if_failed().e_nes)
+    else:
+        e_best = float(e_nominal[0])
+
+    coords = {"iteration": np.arange(steps + 1), "start": np.arange(n_starts), "name": list(box.names)}
+    data = {
+        "e_nes": (("iteration", "start"), H["e"][..., 0]) if amps is None else (("iteration", "start", "amplitude"), H["e"]),
+        "objective": (("iteration", "start"), H["obj"]),
+        "status": (("iteration", "start"), H["status"]),
+        "grad_unit": (("iteration", "start", "name"), H["grad"]),
+        "unit": (("iteration", "start", "name"), H["u"]),
+    }
+    data |= {n: (("iteration", "start"), H["x"][..., i]) for i, n in enumerate(box.names)}
+    if amps is not None:
+        coords["amplitude"] = amps
+    history = xr.Dataset(
+        data, coords=coords,
+        attrs={"objective": objective, "softmin": -1.0 if softmin is None else softmin, "seed": seed,
+               **{f"lower_{n}": lo for n, lo in zip(box.names, box.lower)},
+               **{f"upper_{n}": hi for n, hi in zip(box.names, box.upper)}},
+    )  # fmt: skip
+    return OptimizeResult(
+        params=best_params,
+        e_nes=e_best,
+        objective=float(H["obj"][best_it, best_start]),
+        history=history,
+        best_start=int(best_start),
+        best_iteration=int(best_it),
+        n_simulations=int((steps + 1) * n_starts * n_amp),
+        wall_seconds=wall,
+        design=box.names,
+        box=box,
+    )
