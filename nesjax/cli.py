@@ -360,6 +360,17 @@ def _cmd_optimize(args) -> int:
     return 0
 
 
+def _cmd_reproduce(args) -> int:
+    from nesjax.reproduce import run
+
+    only = None if args.only is None else [n.strip() for n in args.only.split(",") if n.strip()]
+    done = run(args.out, quick=not args.full, only=only, workers=args.workers, progress=not args.quiet)
+    if not args.quiet:
+        print(f"{len(done)} artefacts in {sum(a.seconds for a in done):.0f} s; report: "
+              f"{pathlib.Path(args.out) / 'report.md'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="nesjax", description=__doc__.split("\n")[0])
     parser.add_argument("--version", action="version", version=_version())
@@ -451,6 +462,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the optimum and the history as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_optimize)
+
+    p = sub.add_parser("reproduce", help="regenerate the paper's tables and figures, and our designs, with a report",
+                       description="Run every artefact (Tables 1-2, Fig. 3-9, optimised designs) into --out "
+                                   "and write report.md comparing the paper's numbers with ours.")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--quick", action="store_true", help="reduced map resolution (default; a few minutes)")
+    mode.add_argument("--full", action="store_true", help="the paper's resolution (64 x 41 maps)")
+    p.add_argument("--out", default="nesjax-reproduce", help="output folder (default nesjax-reproduce)")
+    p.add_argument("--only", metavar="NAMES", help="comma-separated subset: table1,table2,fig3,...,fig9,design")
+    p.add_argument("--workers", type=int, default=None, help="worker processes for the maps (default: up to 2)")
+    p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.set_defaults(func=_cmd_reproduce)
     return parser
 
 
