@@ -117,8 +117,8 @@ def main() -> None:
     ratios = {}
     for n in (1, 16):
         p = Params() if n == 1 else Params().replace(alpha=np.geomspace(100, 2000, n))
-        tf = best_time(lambda: jax.block_until_ready(simulate(p).e_nes))
-        tg = best_time(lambda: jax.block_until_ready(solve_and_grad(p)[1]["ms"]))
+        tf = best_time(lambda p=p: jax.block_until_ready(simulate(p).e_nes))
+        tg = best_time(lambda p=p: jax.block_until_ready(solve_and_grad(p)[1]["ms"]))
         ratios[n] = tg / tf
         say(f"| {n} | {tf * 1e3:.0f} ms | {tg * 1e3:.0f} ms | {tg / tf:.2f}x |")
     say()
@@ -188,7 +188,7 @@ def main() -> None:
     say("| design | alpha | xs | E_NES at A = 70 | mean over [20, 120] | worst over [20, 120] | at A = 20 | at A = 120 |")
     say("|---|---|---|---|---|---|---|---|")
     for name, p, ee in (("nominal optimum", best, e_nom), ("robust optimum", rb, e_rob)):
-        at = lambda a: float(np.interp(a, check, ee))  # noqa: E731
+        at = lambda a, ee=ee: float(np.interp(a, check, ee))  # noqa: E731
         say(f"| {name} | {p['alpha']:.1f} | {p['xs']:.3f} | {at(70):.4f} | {ee[inside].mean():.4f} | "
             f"{ee[inside].min():.4f} | {at(20):.4f} | {at(120):.4f} |")  # fmt: skip
     say()

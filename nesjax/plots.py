@@ -199,7 +199,7 @@ def draw_map(fig, ax, ds, *, paths=None) -> None:
             ax.plot(X[failed], Y[failed], "o", mfc="none", mec="w", ms=6, label="failed run")
         for k, (px, py) in enumerate(paths or []):
             ax.plot(px, py, "-", color="w", lw=1.2)
-            ax.plot(px[-1:], py[-1:], "*", color="w", mec="k", ms=11, label="optimum" if k == 0 else None)
+            ax.plot(px[-1:], py[-1:], "*", color="w", mec="k", ms=11, label="last iterate" if k == 0 else None)
             ax.plot(px[:1], py[:1], "o", color="w", mec="k", ms=4, label="start" if k == 0 else None)
         ax.set_xlabel(AXIS_LABELS.get(dims[0], dims[0]))
         ax.set_ylabel(AXIS_LABELS.get(dims[1], dims[1]))

@@ -70,6 +70,10 @@ def _write_json(path: pathlib.Path, obj: Any) -> None:
     tmp.replace(path)
 
 
+def _verdict(ok: bool) -> str:
+    return "reproduced" if ok else "NOT reproduced"
+
+
 def _agree(paper: float, ours: float, decimals: int = 2) -> str:
     d = round(ours, decimals) - paper
     return "agrees (2 decimals)" if abs(d) < 0.5 * 10**-decimals else f"differs by {d:+.2f}"
@@ -98,17 +102,22 @@ def table2(ctx: Context) -> Artefact:
     from nesjax.linear import natural_frequencies
 
     rows, data = [], []
+    w1 = np.asarray(natural_frequencies(Params(), n_modes=7))
     for xs, paper in PAPER_TABLE2.items():
         w = np.asarray(natural_frequencies(Params().replace(xs=xs), n_modes=7, with_nes=True))[:5]
         data += [[xs, j + 1, paper[j], w[j]] for j in range(5)]
         for j in range(5):
-            rows.append((f"xs = {xs:g}, mode {j + 1}", f"{paper[j]:.2f}", f"{w[j]:.2f}", _agree(paper[j], w[j])))
+            comment = _agree(paper[j], w[j])
+            if "differs" in comment:  # where: in the shift the NES causes from Table 1
+                comment += f"; shift from Table 1: paper {paper[j] - PAPER_TABLE1[j]:+.2f}, ours {w[j] - w1[j]:+.3f}"
+            rows.append((f"xs = {xs:g}, mode {j + 1}", f"{paper[j]:.2f}", f"{w[j]:.2f}", comment))
     _write_csv(ctx.out / "table2.csv", ["xs", "mode", "paper", "nesjax"], data)
     shift = {xs: float(PAPER_TABLE1[0] - np.asarray(natural_frequencies(Params().replace(xs=xs), with_nes=True))[0])
              for xs in PAPER_TABLE2}  # fmt: skip
-    notes = [f"First-mode shift from Table 1 by the NES: " + ", ".join(f"xs {k:g}: {v:.3f}" for k, v in shift.items())
+    notes = ["First-mode shift from Table 1 by the NES: " + ", ".join(f"xs {k:g}: {v:.3f}" for k, v in shift.items())
              + " (paper: largest at the midpoint)."]  # fmt: skip
-    rows.append(("largest first-mode shift at", "x_s = 0", f"x_s = {max(shift, key=shift.get):g}", ""))
+    at = max(shift, key=shift.get)
+    rows.append(("largest first-mode shift at", "x_s = 0", f"x_s = {at:g}", _verdict(at == 0.0)))
     return Artefact("table2", "Table 2: damped natural frequencies with the NES (cs 0.1, ms 0.04)", ["table2.csv"],
                     rows, notes)  # fmt: skip
 
@@ -125,9 +134,9 @@ def fig3(ctx: Context) -> Artefact:
     # "the first and third modes have similar shapes except that the first includes the
     # translational rigid-body motion": compare them with their means removed.
     m1, m3 = shapes[0] - shapes[0].mean(), shapes[2] - shapes[2].mean()
-    corr = abs(float(m1 @ m3 / np.linalg.norm(m1) / np.linalg.norm(m3)))
+    corr = abs(float(m1 @ m3 / np.linalg.norm(m1) / np.linalg.norm(m3)))  # its absolute value
     mean_ratio = abs(shapes[0].mean()) / np.max(np.abs(shapes[0]))
-    rows = [("modes 1 and 3 alike but for translation", "similar shapes", f"|correlation| {corr:.3f} after removing "
+    rows = [("modes 1 and 3 alike but for translation", "similar shapes", f"correlation {corr:.3f} (absolute value) after removing "
              f"the mean; mode 1 mean / max {mean_ratio:.2f}", "")]  # fmt: skip
     return Artefact("fig3", "Fig. 3: first six linear mode shapes", ["fig3_modes.png", "fig3_modes.csv"], rows)
 
@@ -160,13 +169,15 @@ def fig4(ctx: Context) -> Artefact:
     between = (np.abs(xs) >= 0.2) & (np.abs(xs) <= 0.3)
     hi_alpha = alpha >= 500
     ia, ix = np.unravel_index(np.nanargmax(e), e.shape)
-    spread = lambda sel: float(np.ptp(e[:, sel].mean(axis=1)))  # noqa: E731
+    spread = lambda sel: float(np.ptp(e[:, sel].reshape(e.shape[0], -1).mean(axis=1)))  # noqa: E731
     rows = [
-        ("E_NES at the midpoint, alpha >= 500", "> 0.60", f"{e[hi_alpha, mid].min():.3f} to {e[hi_alpha, mid].max():.3f}", ""),
-        ("efficiency high near midpoint and edges", "yes", f"mean {e[:, edges].mean():.3f} at |x_s| >= 0.45, "
-         f"{e[:, mid].mean():.3f} at x_s = 0, {e[:, between].mean():.3f} at 0.2 <= |x_s| <= 0.3", ""),
+        ("E_NES at the midpoint, alpha >= 500", "> 0.60", f"{e[hi_alpha, mid].min():.3f} to {e[hi_alpha, mid].max():.3f}",
+         _verdict(e[hi_alpha, mid].min() > 0.6)),
+        ("efficiency high near midpoint and edges", "yes", f"mean {e[:, edges].mean():.3f} at abs(x_s) >= 0.45, "
+         f"{e[:, mid].mean():.3f} at x_s = 0, {e[:, between].mean():.3f} at 0.2 <= abs(x_s) <= 0.3",
+         _verdict(min(e[:, edges].mean(), e[:, mid].mean()) > e[:, between].mean())),
         ("sensitivity to alpha lower at the edges", "yes", f"range over alpha {spread(edges):.3f} at the edges, "
-         f"{spread(mid):.3f} at the midpoint", ""),
+         f"{spread(mid):.3f} at the midpoint", _verdict(spread(edges) < spread(mid))),
         ("best point", "(not given)", f"E_NES {e[ia, ix]:.3f} at alpha {alpha[ia]:.0f}, x_s {xs[ix]:.2f}", ""),
     ]  # fmt: skip
     notes = [f"{e.size} points, rtol {ds.attrs['rtol']:g}, {int(ds.attrs['n_flagged'])} flagged (error estimate "
@@ -191,9 +202,9 @@ def fig5(ctx: Context) -> Artefact:
     rough = float(np.mean(np.abs(np.diff(e, axis=0))))
     rows = [
         ("lower efficiency at low support stiffness", "yes", f"mean {low_k.mean():.3f} (lowest third of k) vs "
-         f"{high_k.mean():.3f} (highest third)", ""),
+         f"{high_k.mean():.3f} (highest third)", _verdict(low_k.mean() < high_k.mean())),
         ("more pronounced at low alpha", "yes", f"gap {gap_low_a:.3f} at low alpha vs {gap_high_a:.3f} at high alpha",
-         "" if gap_low_a > gap_high_a else "not reproduced at this resolution"),
+         _verdict(gap_low_a > max(gap_high_a, 0.0))),
         ("non-smooth variation", "yes", f"mean |Delta E_NES| between neighbouring alpha {rough:.3f}", ""),
     ]  # fmt: skip
     notes = [f"{e.size} points, rtol {ds.attrs['rtol']:g}, {int(ds.attrs['n_flagged'])} flagged, "
@@ -232,13 +243,13 @@ def fig6(ctx: Context) -> Artefact:
     rms = lambda v: float(np.sqrt(np.mean(v**2)))  # noqa: E731
     rows = [
         ("early, almost irreversible transfer to the NES", "large D(t) before t = 2", f"max D {100 * D[first].max():.0f} % "
-         f"for t < 1.5", ""),
+         f"for t < 1.5", _verdict(D[first].max() > 0.5)),
         ("NES energy dissipated or returned near t = 2", "D(t) -> 0", f"min D {100 * D[around2].min():.1f} % for "
-         "1.5 < t < 2.5", ""),
+         "1.5 < t < 2.5", _verdict(D[around2].min() < 0.05)),
         ("second regime, lower share in the NES", "lower than the first", f"max D {100 * D[second].max():.0f} % for "
-         "t > 2.5", ""),
+         "t > 2.5", _verdict(D[second].max() < D[first].max())),
         ("response mitigated by the NES", "yes (Fig. 6a)", f"rms w(x_s), t > 5: {rms(w[late]):.4f} with NES, "
-         f"{rms(wb[late]):.4f} without", ""),
+         f"{rms(wb[late]):.4f} without", _verdict(rms(w[late]) < rms(wb[late]))),
         ("E_NES(t = 20)", "(not given)", f"{float(sol.e_nes):.4f} (limit in [{float(sol.e_nes):.4f}, "
          f"{float(sol.e_nes_upper):.4f}])", ""),
     ]  # fmt: skip
@@ -415,7 +426,8 @@ def _report(ctx: Context, done: list[Artefact], total_seconds: float) -> str:
         out += ["", f"## {a.title}", "", f"Run time {a.seconds:.1f} s.", ""]
         out += [f"![{a.name}]({f})" for f in a.files if f.endswith(".png")]
         out += ["", "| quantity | paper | nesjax | comment |", "|---|---|---|---|"]
-        out += [f"| {q} | {p} | {o} | {c} |" for q, p, o, c in a.rows]
+        cell = lambda v: str(v).replace("|", "\\|")  # noqa: E731
+        out += ["| " + " | ".join(cell(v) for v in row) + " |" for row in a.rows]
         out += [""] + a.notes if a.notes else []
     return "\n".join(out) + "\n"
 
