@@ -319,7 +319,7 @@ def _cmd_optimize(args) -> int:
     amps = None if args.robust is None else _parse_robust(args.robust)
     res = optimize(params, design, bounds, objective="e_nes" if amps is None else "robust", amplitudes=amps,
                    softmin=args.softmin, steps=args.steps, starts=args.starts, seed=args.seed,
-                   progress=not args.quiet, **opts)
+                   progress=not args.quiet, checkpoint=args.checkpoint, **opts)
     if args.out:
         from nesjax.maps import save_map
 
@@ -456,6 +456,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --robust: a soft minimum over the amplitudes instead of the mean")
     _add_run_flags(p)
     p.add_argument("--out", metavar="FILE", help="write the history (.nc)")
+    p.add_argument("--checkpoint", metavar="FILE", help="save after every iteration (.npz); rerun to resume")
     p.add_argument("--plot", metavar="FILE", help="paths over the (alpha, xs) map and E_NES per iteration")
     p.add_argument("--map-grid", default="24:17", metavar="NA:NX",
                    help="resolution of the background map of --plot (default 24:17)")

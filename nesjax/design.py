@@ -21,7 +21,11 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
+import json
 import math
+import os
+import pathlib
 import time
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -328,6 +332,38 @@ def robust_value(e, softmin: float | None):
     return value, w / w.sum(-1, keepdims=True)
 
 
+def _checkpoint_key(params, box, objective, amps, softmin, steps, u0, t_end, simulate_options) -> str:
+    """Fingerprint of everything that decides the iterates (the optimizer excepted)."""
+    record = {
+        "params": params.to_floats(), "names": box.names, "lower": box.lower, "upper": box.upper,
+        "objective": objective, "amplitudes": None if amps is None else np.asarray(amps).tolist(),
+        "softmin": softmin, "steps": steps, "starts": np.asarray(u0).tolist(), "t_end": t_end,
+        "options": {k: repr(v) for k, v in sorted(simulate_options.items())},
+    }  # fmt: skip
+    return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()
+
+
+def _save_checkpoint(path: pathlib.Path, key: str, u, state, rec, elapsed: float) -> None:
+    leaves = jax.tree_util.tree_leaves(state)
+    arrays = {f"state_{i}": np.asarray(v) for i, v in enumerate(leaves)}
+    arrays |= {f"rec_{k}": np.stack(v) for k, v in rec.items()}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.npz")
+    np.savez(tmp, key=np.array(key), u=np.asarray(u), elapsed=np.array(elapsed), **arrays)
+    os.replace(tmp, path)
+
+
+def _load_checkpoint(path: pathlib.Path, key: str, state_like):
+    with np.load(path) as f:
+        if str(f["key"]) != key:
+            raise ValueError(f"checkpoint {str(path)!r} was made with other settings (params, design, bounds, "
+                             "objective, starts, steps or options); remove it or choose another file")  # fmt: skip
+        treedef = jax.tree_util.tree_structure(state_like)
+        state = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(f[f"state_{i}"]) for i in range(treedef.num_leaves)])
+        rec = {k[4:]: list(f[k]) for k in f.files if k.startswith("rec_")}
+        return np.asarray(f["u"]), state, rec, float(f["elapsed"])
+
+
 def optimize(
     params: Params | None = None,
     design: Sequence[str] = DESIGN,
@@ -342,6 +378,7 @@ def optimize(
     seed: int = 0,
     t_end: float = 20.0,
     progress: bool = True,
+    checkpoint: str | os.PathLike | None = None,
     **simulate_options,
 ) -> OptimizeResult:
     """Maximise E_NES (or a robust version) over the NES design, from several starts.
@@ -359,6 +396,8 @@ def optimize(
     steps: gradient evaluations per start (one more evaluates the last iterate).
     starts: number of quasi-random (Sobol', ``seed``) starts, or an array (n, k) of
         start designs. All starts run as lanes of one vectorised solve per iteration.
+    checkpoint: a file (.npz) written atomically after every iteration; rerunning with
+        the same arguments resumes from it (and refuses one made with other settings).
     Returns an ``OptimizeResult``; failed lanes (status not ok) are reported in
     ``history.status``, take no step and can never be the optimum.
     """
@@ -393,10 +432,17 @@ def optimize(
     update = jax.jit(jax.vmap(opt.update))
 
     rec = {key: [] for key in ("u", "x", "e", "obj", "grad", "status")}
+    elapsed = 0.0
+    if checkpoint is not None:
+        checkpoint = pathlib.Path(checkpoint)
+        ckpt_key = _checkpoint_key(params, box, objective, amps, softmin, steps, u, t_end, simulate_options)
+        if checkpoint.exists():
+            u, state, rec, elapsed = _load_checkpoint(checkpoint, ckpt_key, state)
     t0 = time.perf_counter()
-    bar = tqdm(total=steps + 1, desc="optimize", unit="it", disable=not progress)
-    best = -np.inf
-    for it in range(steps + 1):
+    done = len(rec["u"])
+    bar = tqdm(total=steps + 1, initial=done, desc="optimize", unit="it", disable=not progress)
+    best = max([-np.inf] + [float(np.max(np.where(s == 0, o, -np.inf))) for o, s in zip(rec["obj"], rec["status"])])
+    for it in range(done, steps + 1):
         x = box.from_unit(u)
         sol, grads = solve_and_grad(lanes_for(x), box.names, t_end=t_end, **simulate_options)
         e = np.asarray(sol.e_nes).reshape(n_starts, n_amp)
@@ -414,13 +460,14 @@ def optimize(
         best = max(best, float(np.where(failed, -np.inf, obj).max()))
         bar.set_postfix(best=f"{best:.4f}")
         bar.update()
-        if it == steps:
-            break
-        # optax minimises: descend on -objective.
-        upd, state = update(jnp.asarray(-g_u), state, jnp.asarray(u))
-        u = np.clip(np.asarray(optax.apply_updates(jnp.asarray(u), upd)), 0.0, 1.0)  # clip: round-off only
+        if it < steps:
+            # optax minimises: descend on -objective.
+            upd, state = update(jnp.asarray(-g_u), state, jnp.asarray(u))
+            u = np.clip(np.asarray(optax.apply_updates(jnp.asarray(u), upd)), 0.0, 1.0)  # clip: round-off only
+        if checkpoint is not None:
+            _save_checkpoint(checkpoint, ckpt_key, u, state, rec, elapsed + time.perf_counter() - t0)
     bar.close()
-    wall = time.perf_counter() - t0
+    wall = elapsed + time.perf_counter() - t0
 
     H = {key: np.stack(val) for key, val in rec.items()}  # (iteration, start, ...)
     score = np.where((H["status"] == 0) & np.isfinite(H["obj"]), H["obj"], -np.inf)

@@ -178,3 +178,32 @@ def test_cli_optimize_bad_flags(capsys):
     assert "NAME=LO:HI" in capsys.readouterr().err
     assert main(["optimize", "--robust", "1:2", "--quiet"]) == 2
     assert "A_MIN:A_MAX:N" in capsys.readouterr().err
+
+
+def test_interrupted_optimisation_resumes_from_its_checkpoint(tmp_path, monkeypatch):
+    import nesjax.design as design
+
+    kw = dict(design=("alpha", "xs"), starts=2, steps=3, t_end=2.0, progress=False)
+    ref = optimize(Params(), **kw)
+    ckpt = tmp_path / "opt.npz"
+    real, calls = design.solve_and_grad, []
+
+    def dies_on_third(*a, **k):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(design, "solve_and_grad", dies_on_third)
+    with pytest.raises(KeyboardInterrupt):
+        optimize(Params(), checkpoint=ckpt, **kw)
+    monkeypatch.setattr(design, "solve_and_grad", real)
+    calls.clear()
+    counted = lambda *a, **k: (calls.append(1), real(*a, **k))[1]  # noqa: E731
+    monkeypatch.setattr(design, "solve_and_grad", counted)
+    res = optimize(Params(), checkpoint=ckpt, **kw)
+    assert len(calls) == 2  # iterations 2 and 3 only: 0 and 1 came from the checkpoint
+    for name in ("alpha", "xs", "objective", "grad_unit"):
+        np.testing.assert_array_equal(res.history[name].values, ref.history[name].values)
+    with pytest.raises(ValueError, match="other settings"):
+        optimize(Params(), checkpoint=ckpt, **{**kw, "steps": 4})
