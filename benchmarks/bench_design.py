@@ -27,7 +27,13 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 import nesjax  # noqa: E402
 from nesjax import Params, simulate  # noqa: E402
-from nesjax.design import DESIGN, make_box, optimize, solve_and_grad, start_points  # noqa: E402
+from nesjax.design import (  # noqa: E402
+    DESIGN,
+    make_box,
+    optimize,
+    solve_and_grad,
+    start_points,
+)
 from nesjax.maps import efficiency_map  # noqa: E402
 from nesjax.plots import plot_optimization  # noqa: E402
 from nesjax.reference import reference_solution  # noqa: E402
@@ -112,15 +118,17 @@ def main() -> None:
     # 2. cost
     say("## 2. Cost of the 4-parameter gradient (after compilation, best of 5)")
     say()
-    say("| designs | forward run | E_NES + 4 derivatives | ratio |")
-    say("|---|---|---|---|")
+    say("| designs per call | forward run | forward mode (default) | ratio | reverse mode | ratio |")
+    say("|---|---|---|---|---|---|")
     ratios = {}
-    for n in (1, 16):
+    for n in (1, 4, 8, 16, 48):
         p = Params() if n == 1 else Params().replace(alpha=np.geomspace(100, 2000, n))
         tf = best_time(lambda p=p: jax.block_until_ready(simulate(p).e_nes))
-        tg = best_time(lambda p=p: jax.block_until_ready(solve_and_grad(p)[1]["ms"]))
-        ratios[n] = tg / tf
-        say(f"| {n} | {tf * 1e3:.0f} ms | {tg * 1e3:.0f} ms | {tg / tf:.2f}x |")
+        t = {m: best_time(lambda p=p, m=m: jax.block_until_ready(solve_and_grad(p, mode=m)[1]["ms"]), n=3)
+             for m in ("forward", "reverse")}  # fmt: skip
+        ratios[n] = t["forward"] / tf
+        say(f"| {n} | {tf * 1e3:.0f} ms | {t['forward'] * 1e3:.0f} ms | {t['forward'] / tf:.2f}x | "
+            f"{t['reverse'] * 1e3:.0f} ms | {t['reverse'] / tf:.2f}x |")  # fmt: skip
     say()
 
     # 3. grid vs optimiser
@@ -146,8 +154,8 @@ def main() -> None:
     say()
     say(f"Difference {res.e_nes - e[ia, ix]:+.4f} (required: within 0.01); simulations "
         f"{res.n_simulations / e.size:.3f} of the grid's (required <= 0.1). Counted in forward-run "
-        f"equivalents (x{ratios[16]:.1f}, the batched gradient cost above) it is "
-        f"{res.n_simulations * ratios[16] / e.size:.2f} of the grid.")  # fmt: skip
+        f"equivalents (x{ratios[8]:.1f}, the gradient cost of 8 designs per call above) it is "
+        f"{res.n_simulations * ratios[8] / e.size:.2f} of the grid.")  # fmt: skip
     plot_optimization(res, ROOT / "docs/figures/optimize_paths.png", map_ds=grid)
     say()
 

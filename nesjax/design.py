@@ -1,10 +1,12 @@
 """Gradients of E_NES with respect to the NES design, and a bounded optax optimiser.
 
-Gradients are forward mode: ``jax.jvp`` through the integrator's ``while_loop``, one
-tangent per design parameter, all pushed through the same loop as the run itself
-(``jax.vmap`` over tangents; the primal is computed once). The step-size controller
-is outside the derivative (dt is a ``stop_gradient``), so the result is the exact
-derivative of the discrete scheme along its own step sequence. With tight settings
+Gradients come in two modes with the same result. Forward: ``jax.jvp`` through the
+integrator's ``while_loop``, one tangent per design parameter, all pushed through the
+same loop as the run itself (``jax.vmap`` over tangents; the primal is computed once).
+Reverse: the run records every accepted step (a tape), and a second loop walks it
+backwards with the vjp of the step. The step-size controller is outside the
+derivative (dt is a ``stop_gradient``), so the result is the exact derivative of the
+discrete scheme along its own step sequence. With tight settings
 that is the derivative of E_NES; at default settings it is that of the integrator's
 E_NES, which differs from the exact one by about the integration error.
 
@@ -41,11 +43,16 @@ from nesjax.simulate import (
     Options,
     Solution,
     Static,
+    _drive,
+    _lane_models,
+    _run,
     _solve_lanes,
     flatten_lanes,
     prepare,
     unflatten_lanes,
+    unpack_state,
 )
+from nesjax.stepper import step, substep
 
 DESIGN = ("ms", "alpha", "cs", "xs")
 DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
@@ -56,6 +63,7 @@ DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
 }
 LOG_SCALED = frozenset({"alpha"})  # optimised in log space (spans decades)
 OBJECTIVES = ("e_nes", "robust")
+GRAD_MODES = ("forward", "reverse")
 GRADIENT_NAMES = PARAM_NAMES
 
 
@@ -100,14 +108,117 @@ def _solve_with_tangents(flat: Params, wrt: tuple[str, ...], opts: Options, stat
     return sol, {n: de[i] for i, n in enumerate(wrt)}
 
 
+def _inputs(params: Params, static: Static, one):
+    """What the step needs of the parameters: the modal system and the drive."""
+    _, system = _lane_models(params, static)
+    return system, _drive(params)._replace(one=one)
+
+
+@functools.partial(jax.jit, static_argnames=("wrt", "static", "n_tape"))
+def _solve_reverse(flat: Params, wrt: tuple[str, ...], opts: Options, static: Static, n_tape: int):
+    """Reverse mode: the run records the start state and dt of every accepted step (the
+    tape); a second loop walks it backwards with the step's vjp, accumulating the
+    cotangents of the modal system and the drive, which the vjp of their assembly
+    maps to the parameters. Same derivative as forward mode (dt held constant)."""
+    sol, (tape, final) = _run(flat, opts, static, n_tape)
+    one = jnp.asarray(opts.dt_min, jnp.float64) / opts.dt_min
+    (system, drive), vjp_inputs = jax.vjp(lambda p: _inputs(p, static, one), flat)
+    n_lanes = flat.alpha.shape[0]
+    lanes = jnp.arange(n_lanes)
+    nz = system.mu.shape[0]
+    n = sol.n_steps
+    work = jnp.where(final.work != 0, final.work, jnp.nan)
+    zero = jax.tree_util.tree_map(jnp.zeros_like, final)
+    lam0 = dataclasses.replace(zero, e_d=1.0 / work, work=-final.e_d / work**2)  # dE_NES / d(final state)
+
+    def advance(st, sy, dr, on, h):
+        if static.adaptive and static.scheme == "newmark":  # step doubling, as in the run
+            half, _ = substep(sy, dr, on, st, 0.5 * h, static.cubic)
+            return substep(sy, dr, on, half, 0.5 * h, static.cubic)[0]
+        return step(sy, dr, on, st, h, static.cubic, static.scheme)[0]
+
+    # Only the system's fields that depend on the parameters asked for get cotangents:
+    # the eigenvalues depend on the supports alone (their cotangent is the costly part).
+    supports = {"k1", "k2", "c1", "c2"} & set(wrt)
+    keys = [f.name for f in dataclasses.fields(system)] if supports else ["P", "U", "Uv"]
+    sub0 = {key: getattr(system, key) for key in keys}
+    t_pulse = jnp.minimum(0.5 * jnp.maximum(flat.T1, flat.T2), opts.t_end)
+
+    def walk(c, forced: bool):
+        """Step every lane whose next tape entry belongs to this phase one step back."""
+        j, lam, g_sub, g_drv = c
+        st, h = unpack_state(tape[jnp.maximum(j, 0), :, lanes].T, nz)
+        active = (j >= 0) if forced else (j >= 0) & (st.t >= t_pulse)
+        on = (st.t + 0.5 * h < 0.5 * drive.T).astype(jnp.float64) if forced else None
+
+        def f(st_, sub, dr):
+            return advance(st_, dataclasses.replace(system, **sub), dr, on, h)
+
+        _, vjp = jax.vjp(f, st, sub0, drive)
+        l_st, l_sub, l_drv = vjp(lam)
+        keep = lambda a, b: jnp.where(active, a, b)  # noqa: E731
+        lam = jax.tree_util.tree_map(keep, l_st, lam)
+        g_sub = jax.tree_util.tree_map(lambda g, d: g + jnp.where(active, d, 0), g_sub, l_sub)
+        l_drv, g_one = l_drv._replace(one=0 * lanes), g_drv.one  # a run-time constant, not a parameter
+        g_drv = jax.tree_util.tree_map(lambda g, d: g + jnp.where(active, d, 0), g_drv._replace(one=0 * lanes), l_drv)
+        return j - active, lam, g_sub, g_drv._replace(one=g_one)
+
+    def pending(c, forced: bool):
+        j = c[0]
+        if forced:
+            return jnp.any(j >= 0)
+        t = tape[jnp.maximum(j, 0), 2 * nz + 8, lanes]
+        return jnp.any((j >= 0) & (t >= t_pulse))
+
+    init = (n - 1, lam0, jax.tree_util.tree_map(jnp.zeros_like, sub0), jax.tree_util.tree_map(jnp.zeros_like, drive))
+    # Free vibration first (the last steps), without load terms, then the pulse phase.
+    c = jax.lax.while_loop(lambda c: pending(c, False), lambda c: walk(c, False), init)
+    _, _, g_sub, g_drv = jax.lax.while_loop(lambda c: pending(c, True), lambda c: walk(c, True), c)
+    g_sys = jax.tree_util.tree_map(jnp.zeros_like, system)
+    g_sys = dataclasses.replace(g_sys, **g_sub)
+    (g_params,) = vjp_inputs((g_sys, g_drv))
+    return sol, {name: getattr(g_params, name) for name in wrt}, jnp.max(n)
+
+
+_TAPE_BYTES_MAX = 1.5 * 2**30
+_tape_sizes: dict = {}  # last tape length that sufficed, per (static, t_end, rtol, dt)
+
+
+def _reverse(flat: Params, wrt, opts: Options, static: Static):
+    """Reverse-mode gradients with a tape long enough for every lane (grown and rerun
+    if a lane needed more steps); None when the tape would not fit in memory."""
+    n_lanes = int(flat.alpha.shape[0])
+    key = (static, float(opts.t_end), float(opts.rtol), float(opts.dt))
+    guess = opts.max_steps if not static.adaptive else 1600 * float(opts.t_end) * (0.02 / float(opts.rtol)) ** 0.25
+    n_tape = _tape_sizes.get(key, 1 << max(10, math.ceil(math.log2(max(guess, 1)))))
+    n_fields = 2 * (static.n_modes + 2 if static.pairs else 2 * (static.n_modes + 2)) + 10
+    while True:
+        if n_tape * n_fields * n_lanes * 8 > _TAPE_BYTES_MAX:
+            return None
+        sol, grads, n_max = _solve_reverse(flat, wrt, opts, static, n_tape)
+        n_max = int(n_max)
+        if n_max <= n_tape:
+            _tape_sizes[key] = n_tape
+            return sol, grads
+        n_tape = 1 << math.ceil(math.log2(n_max))
+
+
 def solve_and_grad(
     params: Params | None = None,
     wrt: Sequence[str] = DESIGN,
     *,
     t_end: float = 20.0,
+    mode: str = "forward",
     **simulate_options,
 ) -> tuple[Solution, dict[str, Any]]:
     """The full ``Solution`` (status included) and {name: dE_NES/dname}.
+
+    ``mode``: "forward" (default: jvp through the loop) or "reverse" (a tape of the
+    accepted steps walked backwards with the step's vjp; forward mode is used instead
+    under jit/vmap or when the tape would exceed 1.5 GiB). Both give the same
+    derivative of the discrete scheme (tested to 1e-9). Reverse mode was measured
+    faster from about 8 designs per call, but one 54-design batch with 35 000-step
+    runs did not finish in 5 minutes (cause not found), so it is opt-in.
 
     Like ``simulate``, fields of ``params`` may be arrays (a batch of designs): every
     output then has the batch shape. Works under ``jax.vmap`` and ``jax.jit`` too.
@@ -116,9 +227,15 @@ def solve_and_grad(
     wrt = _check_wrt(wrt)
     if simulate_options.get("n_samples") or simulate_options.get("save_every"):
         raise ValueError("solve_and_grad computes no time series: drop n_samples/save_every")
+    if mode not in GRAD_MODES:
+        raise ValueError(f"mode must be one of {GRAD_MODES}, got {mode!r}")
     opts, static = prepare(params, t_end=t_end, **simulate_options)
     flat, shape = flatten_lanes(params)
-    sol, grads = _solve_with_tangents(flat, wrt, opts, static)
+    traced = any(isinstance(v, jax.core.Tracer) for v in flat.as_dict().values())
+    out = None if (mode == "forward" or traced) else _reverse(flat, wrt, opts, static)
+    if out is None:  # forward mode: under jit/vmap, or when the tape would not fit
+        out = _solve_with_tangents(flat, wrt, opts, static)
+    sol, grads = out
     return unflatten_lanes(sol, shape), unflatten_lanes(grads, shape)
 
 
@@ -133,9 +250,9 @@ def e_nes_and_grad(
     """E_NES(t_end) and its gradient {name: dE_NES/dname} with respect to ``wrt``.
 
     ``wrt`` (default ``("ms", "alpha", "cs", "xs")``): NES mass, cubic stiffness,
-    damping and attachment point; the loads (``A1, A2, T1, T2``) may be added. Forward
-    mode through the integrator (see the module docstring): the cost is that of about
-    one run plus one cheaper tangent run per parameter. Options are ``simulate``'s.
+    damping and attachment point; any other parameter may be added. ``mode`` (an
+    option, default "forward"): see ``solve_and_grad``. The other options are
+    ``simulate``'s.
 
     A run that failed (status other than ok) raises ``RuntimeError`` when the inputs
     are concrete and ``check`` is true; otherwise its values are NaN-free but

@@ -174,6 +174,7 @@ class _Loop(NamedTuple):
     err_sum: Any
     k_sample: Any
     buffers: Any
+    tape: Any = None  # (n_tape, n_fields, lanes): start state and h of every accepted step
 
 
 def _drive(params: Params) -> Drive:
@@ -321,6 +322,26 @@ def _solve_lanes(params: Params, opts: Options, static: Static) -> Solution:
     axis; each lane has its own t, dt, status and step counts, and stops updating when
     it is done. The loop ends when every lane is done.
     """
+    return _run(params, opts, static, 0)[0]
+
+
+def pack_state(state: StepState, h):
+    """One real (n_fields, lanes) array of a state and its step (for the tape)."""
+    return jnp.concatenate([jnp.real(state.z), jnp.imag(state.z), state.ws[None], state.vs[None], state.chi,
+                            state.work[None], state.e_d[None], state.e_sup[None], state.t[None], h[None]])  # fmt: skip
+
+
+def unpack_state(rows, nz: int) -> tuple[StepState, Any]:
+    """Inverse of ``pack_state``: (StepState, h)."""
+    z = rows[:nz] + 1j * rows[nz : 2 * nz]
+    r = rows[2 * nz :]
+    state = StepState(t=r[8], z=z, ws=r[0], vs=r[1], chi=r[2:5], work=r[5], e_d=r[6], e_sup=r[7])
+    return state, r[9]
+
+
+def _run(params: Params, opts: Options, static: Static, n_tape: int):
+    """The loop of ``_solve_lanes``; with ``n_tape`` > 0 it also records the start state
+    and step of every accepted step (the tape of the reverse-mode gradient)."""
     models, system = _lane_models(params, static)
     one = jnp.asarray(opts.dt_min, jnp.float64) / opts.dt_min
     drive = _drive(params)._replace(one=one)
@@ -409,16 +430,21 @@ def _solve_lanes(params: Params, opts: Options, static: Static) -> Solution:
         k, buffers = c.k_sample, c.buffers
         if n:
             k, buffers = _write_samples(models, system, s0, high, accept, k, buffers, ts)
+        tape = c.tape
+        if n_tape:
+            idx = jnp.where(accept, c.n_steps, n_tape)  # rejected or done lanes: dropped
+            tape = tape.at[idx, :, jnp.arange(n_lanes)].set(pack_state(s0, h).T, mode="drop")
         return _Loop(
             state=new_state, h=jnp.where(running, h_next, c.h), n_steps=n_steps, n_rejected=n_rej,
             status=c.status | status, err_sum=c.err_sum + jnp.where(accept, local, 0.0),
-            k_sample=k, buffers=buffers,
+            k_sample=k, buffers=buffers, tape=tape,
         )  # fmt: skip
 
     zeros_i = jnp.zeros(n_lanes, jnp.int32)
     init = _Loop(
         state=state0, h=opts.dt * lane_ones, n_steps=zeros_i, n_rejected=zeros_i,
         status=zeros_i, err_sum=jnp.zeros(n_lanes), k_sample=k0, buffers=buffers,
+        tape=jnp.zeros((n_tape, pack_state(state0, lane_ones).shape[0], n_lanes)) if n_tape else None,
     )  # fmt: skip
     out = jax.lax.while_loop(lambda c: jnp.any(live(c, t_pulse)), lambda c: body(c, True), init)
     out = jax.lax.while_loop(lambda c: jnp.any(live(c, t_end)), lambda c: body(c, False), out)
@@ -430,7 +456,7 @@ def _solve_lanes(params: Params, opts: Options, static: Static) -> Solution:
         fields = {key: jnp.moveaxis(val, 0, 1) for key, val in out.buffers.items()}
         samples = Samples(t=jnp.broadcast_to(ts, (n_lanes, n)), **fields)
     work_safe = jnp.where(s.work != 0, s.work, jnp.nan)
-    return Solution(
+    sol = Solution(
         e_nes=s.e_d / work_safe,
         e_nes_upper=(s.e_d + stored) / work_safe,
         input_work=s.work,
@@ -445,6 +471,7 @@ def _solve_lanes(params: Params, opts: Options, static: Static) -> Solution:
         t_final=s.t,
         samples=samples,
     )
+    return sol, (out.tape, s)
 
 
 def _solve(params: Params, opts: Options, static: Static) -> Solution:

@@ -207,3 +207,39 @@ def test_interrupted_optimisation_resumes_from_its_checkpoint(tmp_path, monkeypa
         np.testing.assert_array_equal(res.history[name].values, ref.history[name].values)
     with pytest.raises(ValueError, match="other settings"):
         optimize(Params(), checkpoint=ckpt, **{**kw, "steps": 4})
+
+
+@pytest.mark.parametrize("options", [dict(dt=1e-3, t_end=5.0), dict(t_end=5.0)], ids=["fixed", "adaptive"])
+def test_reverse_mode_equals_forward_mode(options):
+    batch = _batch(SMOOTH[:3])
+    wrt = ("ms", "alpha", "cs", "xs", "k1", "A2")
+    sol_f, g_f = solve_and_grad(batch, wrt, mode="forward", **options)
+    sol_r, g_r = solve_and_grad(batch, wrt, mode="reverse", **options)
+    np.testing.assert_allclose(np.asarray(sol_r.e_nes), np.asarray(sol_f.e_nes), rtol=1e-12)
+    for name in wrt:
+        np.testing.assert_allclose(np.asarray(g_r[name]), np.asarray(g_f[name]), rtol=1e-9, atol=1e-14)
+
+
+def test_reverse_mode_grows_a_short_tape(monkeypatch):
+    import nesjax.design as design
+
+    p = Params().replace(alpha=100.0)
+    _, g_f = solve_and_grad(p, mode="forward", dt=1e-3, t_end=3.0)
+    monkeypatch.setattr(design, "_tape_sizes", {})
+    sizes = []
+    real = design._solve_reverse
+
+    def spy(flat, wrt, opts, static, n_tape):
+        sizes.append(n_tape)
+        return real(flat, wrt, opts, static, n_tape)
+
+    monkeypatch.setattr(design, "_solve_reverse", spy)
+    monkeypatch.setattr(design, "_TAPE_BYTES_MAX", 2**40)
+    opts, static = design.prepare(p, dt=1e-3, t_end=3.0)
+    design._tape_sizes[(static, 3.0, float(opts.rtol), 1e-3)] = 1024  # too short for 3000 steps
+    _, g_r = solve_and_grad(p, mode="reverse", dt=1e-3, t_end=3.0)
+    assert sizes == [1024, 4096]
+    for name in DESIGN:
+        np.testing.assert_allclose(float(g_r[name]), float(g_f[name]), rtol=1e-9)
+    with pytest.raises(ValueError, match="mode"):
+        solve_and_grad(p, mode="sideways")
