@@ -23,7 +23,6 @@ import matplotlib
 import numpy as np
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
 
 import nesjax  # noqa: E402
 from nesjax import Params, simulate  # noqa: E402
@@ -35,7 +34,7 @@ from nesjax.design import (  # noqa: E402
     start_points,
 )
 from nesjax.maps import efficiency_map  # noqa: E402
-from nesjax.plots import plot_optimization  # noqa: E402
+from nesjax.plots import plot_off_design, plot_optimization  # noqa: E402
 from nesjax.reference import reference_solution  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -205,19 +204,7 @@ def main() -> None:
         f"mean and {e_rob[inside].min() - e_nom[inside].min():+.4f} on the worst case over the range "
         f"(27 amplitudes checked, 6 used by the objective). {rr.n_simulations} simulations, "
         f"{rr.wall_seconds:.0f} s.")  # fmt: skip
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
-    ax.plot(check, e_nom, "-o", ms=3, label=f"nominal optimum (alpha {best['alpha']:.0f}, xs {best['xs']:.2f})")
-    ax.plot(check, e_rob, "-s", ms=3, label=f"robust optimum (alpha {rb['alpha']:.0f}, xs {rb['xs']:.2f})")
-    ax.axvspan(amps[0], amps[-1], color="0.9", label="robust objective's range")
-    ax.axvline(70.0, color="k", lw=0.8, ls="--", label="nominal shock A = 70")
-    ax.set_xlabel("shock amplitude A (non-dimensional)")
-    ax.set_ylabel(r"$E_{NES}(t_{end} = 20)$")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    ax.set_title("Nominal and robust NES designs off-design", fontsize=11)
-    fig.tight_layout()
-    fig.savefig(ROOT / "docs/figures/robust_design.png", dpi=130)
-    plt.close(fig)
+    plot_off_design(check, e_nom, e_rob, best, rb, amps, ROOT / "docs/figures/robust_design.png")
     (ROOT / "benchmarks/results_design.md").write_text("\n".join(lines) + "\n")
 
 

@@ -244,3 +244,22 @@ def plot_optimization(result, path, *, map_ds=None, title: str | None = None) ->
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
+
+
+def plot_off_design(amplitudes, e_nominal, e_robust, nominal: dict, robust: dict, objective_range, path,
+                    *, a_nominal: float = 70.0) -> None:  # fmt: skip
+    """E_NES of the nominal and the robust optimum over shock amplitudes (designs given
+    as dicts with ``alpha`` and ``xs``), with the robust objective's range shaded."""
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    for e, d, style, name in ((e_nominal, nominal, "-o", "nominal"), (e_robust, robust, "-s", "robust")):
+        ax.plot(amplitudes, e, style, ms=3, label=f"{name} optimum (alpha {d['alpha']:.0f}, x_s {d['xs']:.2f})")
+    ax.axvspan(objective_range[0], objective_range[-1], color="0.9", label="robust objective's range")
+    ax.axvline(a_nominal, color="k", lw=0.8, ls="--", label=f"nominal shock A = {a_nominal:g}")
+    ax.set_xlabel("shock amplitude A (non-dimensional)")
+    ax.set_ylabel(r"$E_{NES}(t_{end} = 20)$")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("Nominal and robust NES designs off-design", fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)

@@ -331,11 +331,10 @@ def fig9(ctx: Context) -> Artefact:
 
 
 def design(ctx: Context) -> Artefact:
-    import matplotlib.pyplot as plt
 
     from nesjax.design import make_box, optimize, start_points
     from nesjax.maps import efficiency_map, save_map
-    from nesjax.plots import plot_optimization
+    from nesjax.plots import plot_off_design, plot_optimization
     from nesjax.reference import reference_solution
     from nesjax.simulate import simulate
 
@@ -362,20 +361,8 @@ def design(ctx: Context) -> Artefact:
     check = np.linspace(10.0, 140.0, 27)
     e_nom = np.asarray(simulate(nom.params.replace(A=check)).e_nes)
     e_rob = np.asarray(simulate(rob.params.replace(A=check)).e_nes)
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
     rb = rob.params.to_floats()
-    ax.plot(check, e_nom, "-o", ms=3, label=f"nominal optimum (alpha {best['alpha']:.0f}, x_s {best['xs']:.2f})")
-    ax.plot(check, e_rob, "-s", ms=3, label=f"robust optimum (alpha {rb['alpha']:.0f}, x_s {rb['xs']:.2f})")
-    ax.axvspan(amps[0], amps[-1], color="0.9", label="robust objective's range")
-    ax.axvline(70.0, color="k", lw=0.8, ls="--", label="nominal shock A = 70")
-    ax.set_xlabel("shock amplitude A (non-dimensional)")
-    ax.set_ylabel(r"$E_{NES}(t_{end} = 20)$")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    ax.set_title("Nominal and robust designs off-design", fontsize=11)
-    fig.tight_layout()
-    fig.savefig(ctx.out / "design_robust.png", dpi=130)
-    plt.close(fig)
+    plot_off_design(check, e_nom, e_rob, best, rb, amps, ctx.out / "design_robust.png")
     ref_full = reference_solution(full.params, rtol=1e-10, atol=1e-12)
     ref_paper = reference_solution(Params(), rtol=1e-10, atol=1e-12)
     fb = full.params.to_floats()
