@@ -52,7 +52,7 @@ from nesjax.simulate import (
     unflatten_lanes,
     unpack_state,
 )
-from nesjax.stepper import step, substep
+from nesjax.stepper import split, step, substep
 
 DESIGN = ("ms", "alpha", "cs", "xs")
 DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
@@ -129,7 +129,7 @@ def _solve_reverse(flat: Params, wrt: tuple[str, ...], opts: Options, static: St
     n = sol.n_steps
     work = jnp.where(final.work != 0, final.work, jnp.nan)
     zero = jax.tree_util.tree_map(jnp.zeros_like, final)
-    lam0 = dataclasses.replace(zero, e_d=1.0 / work, work=-final.e_d / work**2)  # dE_NES / d(final state)
+    lam0 = zero.with_rows(e_d=1.0 / work, work=-final.e_d / work**2)  # dE_NES / d(final state)
 
     def advance(st, sy, dr, on, h):
         if static.adaptive and static.scheme == "newmark":  # step doubling, as in the run
@@ -152,7 +152,7 @@ def _solve_reverse(flat: Params, wrt: tuple[str, ...], opts: Options, static: St
         on = (st.t + 0.5 * h < 0.5 * drive.T).astype(jnp.float64) if forced else None
 
         def f(st_, sub, dr):
-            return advance(st_, dataclasses.replace(system, **sub), dr, on, h)
+            return advance(st_, split(dataclasses.replace(system, **sub)), dr, on, h)
 
         _, vjp = jax.vjp(f, st, sub0, drive)
         l_st, l_sub, l_drv = vjp(lam)

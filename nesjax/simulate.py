@@ -24,11 +24,16 @@ from nesjax.stepper import (
     CUBIC_FORMS,
     SCHEMES,
     Drive,
+    SplitSystem,
     StepState,
     initial_state,
     materialize,
+    msum,
+    split,
     step,
+    step_and_embedded,
     substep,
+    with_pair_axis,
 )
 
 # Status bits (OR-ed per run; 0 means ok).
@@ -214,7 +219,7 @@ def _stored(model, q, v):
     return kinetic + elastic + nes
 
 
-def error_ratio(system: ModalSystem, drive: Drive, high: StepState, low: StepState, h, w_ref, rtol):
+def error_ratio(system: SplitSystem, drive: Drive, high: StepState, low: StepState, h, w_ref, rtol):
     """Local error of a step relative to what is allowed for it (accept when <= 1).
 
     The measure is tied to E_NES, not to all displacements equally: the difference
@@ -224,10 +229,10 @@ def error_ratio(system: ModalSystem, drive: Drive, high: StepState, low: StepSta
     allowed to grow with h (error per unit time), so that the sum over steps, the
     E_NES error, stays near ``rtol`` per unit of time.
     """
-    e_z = high.z - low.z
     e_vs = high.vs - low.vs
     e_delta = high.delta - low.delta
-    norm2 = jnp.sum(system.weight * (jnp.real(e_z) ** 2 + jnp.imag(e_z) ** 2), axis=0)
+    nz2 = 2 * high.nz
+    norm2 = msum(system.weight * (high.y[:nz2] - low.y[:nz2]) ** 2)
     norm2 = norm2 + 0.5 * drive.ms * e_vs**2
     stored = jnp.maximum(high.work - high.e_d - high.e_sup, 0.0)
     # A state error reaches E_NES only through the NES: weight it by the NES's share
@@ -327,24 +332,22 @@ def _solve_lanes(params: Params, opts: Options, static: Static) -> Solution:
 
 def pack_state(state: StepState, h):
     """One real (n_fields, lanes) array of a state and its step (for the tape)."""
-    return jnp.concatenate([jnp.real(state.z), jnp.imag(state.z), state.ws[None], state.vs[None], state.chi,
-                            state.work[None], state.e_d[None], state.e_sup[None], state.t[None], h[None]])  # fmt: skip
+    return jnp.concatenate([state.y, h[None]])
 
 
 def unpack_state(rows, nz: int) -> tuple[StepState, Any]:
     """Inverse of ``pack_state``: (StepState, h)."""
-    z = rows[:nz] + 1j * rows[nz : 2 * nz]
-    r = rows[2 * nz :]
-    state = StepState(t=r[8], z=z, ws=r[0], vs=r[1], chi=r[2:5], work=r[5], e_d=r[6], e_sup=r[7])
-    return state, r[9]
+    return StepState(y=rows[:-1], nz=nz), rows[-1]
 
 
 def _run(params: Params, opts: Options, static: Static, n_tape: int):
     """The loop of ``_solve_lanes``; with ``n_tape`` > 0 it also records the start state
     and step of every accepted step (the tape of the reverse-mode gradient)."""
     models, system = _lane_models(params, static)
+    split_sys = split(system)  # once, outside the loop
     one = jnp.asarray(opts.dt_min, jnp.float64) / opts.dt_min
     drive = _drive(params)._replace(one=one)
+    sys2, drive2 = with_pair_axis((split_sys, drive))
     n_lanes = params.alpha.shape[0]
     w_ref0 = _rigid_impulse_work(params)
     t_end = jnp.asarray(opts.t_end, jnp.float64)
@@ -383,18 +386,17 @@ def _run(params: Params, opts: Options, static: Static, n_tape: int):
         on = (s0.t + 0.5 * h < 0.5 * drive.T).astype(jnp.float64) if forced else None
 
         if static.adaptive and static.scheme == "newmark":  # step doubling
-            half, ok1 = substep(system, drive, on, s0, 0.5 * h, static.cubic)
-            high, ok2 = substep(system, drive, on, half, 0.5 * h, static.cubic)
-            newton_ok = ok1 & ok2
-        else:
-            high, newton_ok = step(system, drive, on, s0, h, static.cubic, static.scheme)
-        high = dataclasses.replace(high, t=t_new)
-        finite = jnp.isfinite(high.work) & jnp.all(jnp.isfinite(high.z), axis=0) & jnp.isfinite(high.ws)
-
-        if static.adaptive:
+            half, ok1 = substep(split_sys, drive, on, s0, 0.5 * h, static.cubic)
+            high, ok2 = substep(split_sys, drive, on, half, 0.5 * h, static.cubic)
             # The embedded estimate: one plain trapezoidal step over the same h.
-            low, ok_low = substep(system, drive, on, s0, h, static.cubic)
-            newton_ok = newton_ok & ok_low
+            low, ok_low = substep(split_sys, drive, on, s0, h, static.cubic)
+            newton_ok = ok1 & ok2 & ok_low
+        elif static.adaptive:
+            high, low, newton_ok = step_and_embedded(split_sys, drive, sys2, drive2, on, s0, h, static.cubic)
+        else:
+            high, newton_ok = step(split_sys, drive, on, s0, h, static.cubic, static.scheme)
+        high = high.with_rows(t=t_new)
+        finite = jnp.all(jnp.isfinite(high.y), axis=0)
         # What went wrong in this step (0: nothing), computed once per lane.
         faults = jnp.where(finite, 0, NONFINITE) | jnp.where(newton_ok, 0, NEWTON_FAILED)
         faults = materialize(faults.astype(jnp.float64), one).astype(jnp.int32)
@@ -404,7 +406,7 @@ def _run(params: Params, opts: Options, static: Static, n_tape: int):
             # costs nothing in forward-mode derivatives).
             sg = jax.lax.stop_gradient
             w_ref = jnp.maximum(sg(high.work), sg(w_ref0))
-            ratio, local = error_ratio(sg(system), sg(drive), sg(high), sg(low), h, w_ref, opts.rtol)
+            ratio, local = error_ratio(sg(split_sys), sg(drive), sg(high), sg(low), h, w_ref, opts.rtol)
             ratio = jnp.where(faults == 0, ratio, jnp.inf)
             accept = ratio <= 1.0
             factor = jnp.clip(SAFETY * jax.lax.rsqrt(ratio), SHRINK_MIN, GROW_MAX)

@@ -28,7 +28,9 @@ substeps g1 h, g0 h, g1 h with g1 = 1/(2 - 2^(1/3)), g0 = 1 - 2 g1 is 4th order
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
+import operator
 from typing import Any, NamedTuple
 
 import jax
@@ -48,21 +50,99 @@ N_NEWTON = 3
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class StepState:
-    """Evolving values: time, modal beam state z, NES displacement/velocity, the beam
-    deflections chi at (x1, x2, xs) and the running energies."""
+    """Evolving values, packed in one real array ``y`` of shape (2 nz + 9, lanes):
 
-    t: Any
-    z: Any
-    ws: Any
-    vs: Any
-    chi: Any
-    work: Any  # W_in: input work
-    e_d: Any  # NES damper dissipation
-    e_sup: Any  # support damper dissipation
+    rows [Re z (nz), Im z (nz), ws, vs, chi (3), work, e_d, e_sup, t]: the modal beam
+    state z, the NES displacement/velocity, the beam deflections chi at (x1, x2, xs),
+    the running energies (W_in input work, NES damper and support dissipation) and t.
+
+    One array, not a pytree of eight: a step then writes its whole new state in one
+    fused kernel, and accepting or rejecting it is one select. On XLA:CPU a single
+    run is bound by the number of kernels per step, not by arithmetic. The
+    properties give the named views.
+    """
+
+    y: Any
+    nz: int = dataclasses.field(metadata=dict(static=True))
+
+    @classmethod
+    def make(cls, *, t, z, ws, vs, chi, work, e_d, e_sup) -> StepState:
+        rows = [jnp.real(z), jnp.imag(z), ws[None], vs[None], chi, work[None], e_d[None], e_sup[None], t[None]]
+        return cls(y=jnp.concatenate([jnp.asarray(r, jnp.float64) for r in rows]), nz=z.shape[0])
+
+    def row(self, name: str):
+        return self.y[_row(self.nz, name)]
+
+    zr = property(lambda self: self.y[: self.nz])
+    zi = property(lambda self: self.y[self.nz : 2 * self.nz])
+    z = property(lambda self: self.zr + 1j * self.zi)
+    ws = property(lambda self: self.row("ws"))
+    vs = property(lambda self: self.row("vs"))
+    chi = property(lambda self: self.y[2 * self.nz + 2 : 2 * self.nz + 5])
+    work = property(lambda self: self.row("work"))
+    e_d = property(lambda self: self.row("e_d"))
+    e_sup = property(lambda self: self.row("e_sup"))
+    t = property(lambda self: self.row("t"))
 
     @property
     def delta(self):
         return self.chi[2] - self.ws
+
+    def with_rows(self, **rows) -> StepState:
+        y = self.y
+        for name, value in rows.items():
+            y = y.at[_row(self.nz, name)].set(value)
+        return StepState(y=y, nz=self.nz)
+
+
+_ROWS = {"ws": 0, "vs": 1, "work": 5, "e_d": 6, "e_sup": 7, "t": 8}
+
+
+def _row(nz: int, name: str) -> int:
+    return 2 * nz + _ROWS[name]
+
+
+class SplitSystem(NamedTuple):
+    """The complex ``ModalSystem`` fields a step needs, in the real block form of the
+    packed state (rows [Re; Im], 2 nz of them), made once per run outside the loop.
+
+    For a complex w = a + ib acting on z: w z = a [zr; zi] + b [-zi; zr] (``swap``).
+    """
+
+    mr: Any  # (2nz, lanes) Re mu, twice
+    mi: Any  # (2nz, lanes) Im mu, twice
+    Pb: Any  # (3, 2nz, lanes) [Re P; Im P]
+    Pbs: Any  # (3, 2nz, lanes) swap of Pb: [-Im P; Re P]
+    Ub: Any  # (3, 2nz, lanes) [Re U, -Im U]: chi = sum(Ub * z)
+    weight: Any  # (2nz, lanes) energy weights, twice
+
+
+def split(system: ModalSystem) -> SplitSystem:
+    re, im = jnp.real, jnp.imag
+    twice = lambda a: jnp.concatenate([a, a], axis=0)  # noqa: E731
+    rows = lambda a: jnp.concatenate([re(a), im(a)], axis=1)  # noqa: E731
+    return SplitSystem(
+        mr=twice(re(system.mu)), mi=twice(im(system.mu)), Pb=rows(system.P),
+        Pbs=jnp.concatenate([-im(system.P), re(system.P)], axis=1),
+        Ub=jnp.concatenate([re(system.U), -im(system.U)], axis=1), weight=twice(system.weight),
+    )  # fmt: skip
+
+
+def swap(z):
+    """[-Im; Re] of a block [Re; Im] (i z)."""
+    n = z.shape[0] // 2
+    return jnp.concatenate([-z[n:], z[:n]], axis=0)
+
+
+def msum(x):
+    """Sum over the leading (mode) axis as a chain of adds: elementwise, so XLA fuses
+    it into its producers and consumers (a reduce would be a kernel of its own)."""
+    return functools.reduce(operator.add, [x[k] for k in range(x.shape[0])])
+
+
+def _re_dot(Ub, z):
+    """Re(U z) for the block rows Ub (rows, 2nz, lanes) and z (2nz, lanes)."""
+    return functools.reduce(operator.add, [Ub[:, k] * z[k] for k in range(z.shape[0])])
 
 
 class Drive(NamedTuple):
@@ -87,13 +167,10 @@ def materialize(x, one):
     return x / one
 
 
-def initial_state(system: ModalSystem) -> StepState:
-    """Rest at t = 0, with the lane axes of ``system.mu`` (modes first, lanes last)."""
-    zero = jnp.zeros(system.mu.shape[1:])
-    return StepState(
-        t=zero, z=jnp.zeros_like(system.mu), ws=zero, vs=zero, chi=jnp.zeros((3, *zero.shape)),
-        work=zero, e_d=zero, e_sup=zero,
-    )  # fmt: skip
+def initial_state(system: ModalSystem | SplitSystem) -> StepState:
+    """Rest at t = 0, with the lane axes of the eigenvalues (modes first, lanes last)."""
+    mu = system.mu if isinstance(system, ModalSystem) else system.mr
+    return StepState(y=jnp.zeros((2 * mu.shape[0] + 9, *mu.shape[1:])), nz=mu.shape[0])
 
 
 _SIN_COEFFS = tuple((-1.0) ** k / math.factorial(2 * k + 1) for k in range(12))
@@ -120,12 +197,14 @@ def _cubic(d0, d1, cubic: str):
     return 0.5 * (d0**3 + d1**3), 1.5 * d1**2
 
 
-def substep(system: ModalSystem, drive: Drive, on, state: StepState, h, cubic: str):
+def substep(system: SplitSystem, drive: Drive, on, state: StepState, h, cubic: str):
     """One trapezoidal step of size h (may be negative inside a composition).
 
     Layout: modes first, lanes (independent runs) last; every per-run quantity (h,
     the drive, the state's scalars) has the lane shape, so one call advances a whole
-    batch with vectorised elementwise kernels.
+    batch with vectorised elementwise kernels. The complex modal arithmetic is
+    written out in real and imaginary parts, and mode sums as chains of adds, so
+    that the whole step fuses into a few elementwise kernels.
 
     ``on`` (2, lanes) selects the smooth piece of each half-sine load used for the
     whole step (1 during the pulse, 0 after), so that a composition's substeps, which
@@ -133,26 +212,32 @@ def substep(system: ModalSystem, drive: Drive, on, state: StepState, h, cubic: s
     both pulses (no load terms are built at all: per-lane load values would be fused
     into, and recomputed by, every per-mode kernel). Returns (new state, converged).
     """
-    t1 = state.t + h
-    den = 1.0 - 0.5 * h * system.mu
-    R = (1.0 + 0.5 * h * system.mu) / den
-    D = h / den
+    s = system
+    t0 = state.t
+    t1 = t0 + h
+    # R = (1 + h mu / 2) / (1 - h mu / 2), D = h / (1 - h mu / 2), per mode.
+    ar, ai = 1.0 - 0.5 * h * s.mr, -0.5 * h * s.mi
+    inv = 1.0 / (ar * ar + ai * ai)
+    Rr, Ri = 2.0 * ar * inv - 1.0, -2.0 * ai * inv  # R = 2 / (1 - h mu / 2) - 1
+    Dr, Di = h * ar * inv, -h * ai * inv
+    z = state.y[: 2 * state.nz]
+    z_lin = Rr * z + Ri * swap(z)
     if on is None:  # free phase: no load, nothing to evaluate
         fbar = None
-        z_lin = R * state.z
     else:
         amp = drive.A * on
-        f0 = amp * fast_sin(2.0 * jnp.pi * state.t / drive.T)
+        f0 = amp * fast_sin(2.0 * jnp.pi * t0 / drive.T)
         f1 = amp * fast_sin(2.0 * jnp.pi * t1 / drive.T)
         fbar = materialize(0.5 * (f0 + f1), drive.one)
-        z_lin = R * state.z + D * (fbar[0] * system.P[0] + fbar[1] * system.P[1])
-    dz_n = -D * system.P[2]  # change of z per unit NES force
-    # Elementwise products + sums fuse; tiny dot ops would each be a separate kernel.
-    chi_lin = jnp.sum(jnp.real(system.U * z_lin), axis=1)
-    chi_n = jnp.sum(jnp.real(system.U * dz_n), axis=1)
+        g, gs = fbar[0] * s.Pb[0] + fbar[1] * s.Pb[1], fbar[0] * s.Pbs[0] + fbar[1] * s.Pbs[1]
+        z_lin = z_lin + Dr * g + Di * gs
+    dz_n = -(Dr * s.Pb[2] + Di * s.Pbs[2])  # change of z per unit NES force: -D Ps
+    chi_lin = _re_dot(s.Ub, z_lin)
+    chi_n = _re_dot(s.Ub, dz_n)
     # NES mass: ms (vs1 - vs0) / h = Nbar,  ws1 = ws0 + h (vs0 + vs1) / 2
-    d0 = state.delta
-    a = chi_lin[2] - state.ws - h * state.vs
+    ws, vs, chi = state.ws, state.vs, state.chi
+    d0 = chi[2] - ws
+    a = chi_lin[2] - ws - h * vs
     c = -chi_n[2] + 0.5 * h**2 / drive.ms
 
     def residual(d1):
@@ -178,22 +263,22 @@ def substep(system: ModalSystem, drive: Drive, on, state: StepState, h, cubic: s
     scale = jnp.abs(d1) + jnp.abs(d0) + jnp.abs(a) + 1e-300
     converged = jnp.abs(step) <= 1e-10 * scale
 
-    z1 = z_lin + n_bar * dz_n
     chi1 = chi_lin + n_bar * chi_n
-    vs1 = state.vs + h * n_bar / drive.ms
-    ws1 = state.ws + 0.5 * h * (state.vs + vs1)
-    dchi = chi1 - state.chi
+    vs1 = vs + h * n_bar / drive.ms
+    ws1 = ws + 0.5 * h * (vs + vs1)
+    dchi = chi1 - chi
     d_delta = (chi1[2] - ws1) - d0
-    new = StepState(
-        t=t1, z=z1, ws=ws1, vs=vs1, chi=chi1,
-        work=state.work if fbar is None else state.work + jnp.sum(fbar * dchi[:2], axis=0),
-        e_d=state.e_d + drive.cs * d_delta**2 / h,
-        e_sup=state.e_sup + jnp.sum(drive.c * dchi[:2] ** 2, axis=0) / h,
-    )  # fmt: skip
-    return new, converged
+    work = state.work if fbar is None else state.work + jnp.sum(fbar * dchi[:2], axis=0)
+    rows = [
+        z_lin + n_bar * dz_n, ws1[None], vs1[None], chi1, work[None],
+        (state.e_d + drive.cs * d_delta**2 / h)[None],
+        (state.e_sup + (drive.c[0] * dchi[0] ** 2 + drive.c[1] * dchi[1] ** 2) / h)[None],
+        t1[None],
+    ]  # fmt: skip
+    return StepState(y=jnp.concatenate(rows), nz=state.nz), converged
 
 
-def step(system: ModalSystem, drive: Drive, on, state: StepState, h, cubic: str, scheme: str):
+def step(system: SplitSystem, drive: Drive, on, state: StepState, h, cubic: str, scheme: str):
     """One step of the chosen scheme; returns (state, all Newton solves converged)."""
     if scheme == "newmark":
         return substep(system, drive, on, state, h, cubic)
@@ -202,3 +287,28 @@ def step(system: ModalSystem, drive: Drive, on, state: StepState, h, cubic: str,
         state, conv = substep(system, drive, on, state, g * h, cubic)
         ok = ok & conv
     return state, ok
+
+
+def with_pair_axis(tree):
+    """Every leaf with a size-1 axis before its last (lane) axis: broadcasts against
+    states of shape (rows, 2, lanes) in ``step_and_embedded``."""
+    return jax.tree_util.tree_map(lambda a: jnp.expand_dims(a, -2) if jnp.ndim(a) else a, tree)
+
+
+def step_and_embedded(system, drive, system2, drive2, on, state: StepState, h, cubic: str):
+    """The 4th-order composition and the embedded plain trapezoidal step over the same
+    h, for the error estimate: (high, low, all Newton solves converged).
+
+    The composition's first substep (g1 h) and the embedded step (h) both start from
+    ``state``, so they run as one substep on a stacked pair axis: one set of kernels
+    instead of two (``system2``, ``drive2``: ``with_pair_axis`` of the others, made
+    once per run).
+    """
+    y2 = jnp.broadcast_to(state.y[:, None], (state.y.shape[0], 2, *state.y.shape[1:]))
+    h2 = jnp.stack([YOSHIDA_G1 * h, h])
+    on2 = None if on is None else on[:, None]
+    both, ok2 = substep(system2, drive2, on2, StepState(y=y2, nz=state.nz), h2, cubic)
+    first, low = StepState(y=both.y[:, 0], nz=state.nz), StepState(y=both.y[:, 1], nz=state.nz)
+    mid, ok_mid = substep(system, drive, on, first, YOSHIDA_G0 * h, cubic)
+    high, ok_last = substep(system, drive, on, mid, YOSHIDA_G1 * h, cubic)
+    return high, low, ok2[0] & ok2[1] & ok_mid & ok_last

@@ -19,7 +19,9 @@ def test_undamped_energy_conserved_to_roundoff():
         s = simulate(p, t_end=5.0, rtol=0.05)
         assert int(s.status) == OK
         assert float(s.nes_dissipation) == 0.0 and float(s.support_dissipation) == 0.0
-        assert abs(float(s.stored_energy) - float(s.input_work)) <= 1e-12 * float(s.input_work)
+        # exact per step: what is left is round-off, a few ulps per step at most
+        bound = 4 * np.finfo(float).eps * int(s.n_steps) * float(s.input_work)
+        assert abs(float(s.stored_energy) - float(s.input_work)) <= bound
         # and the energy does not drift while the beam rings freely
         e = np.asarray(simulate(p, t_end=5.0, dt=1e-3, n_samples=11).samples.stored_energy)[2:]
         assert np.ptp(e) <= 1e-5 * e.mean()  # samples are interpolated inside steps
