@@ -67,16 +67,6 @@ def fd(batch: Params, name: str, rel: float, **kw) -> np.ndarray:
     return (e(x + h) - e(x - h)) / (2 * h)
 
 
-def best_time(f, n=5) -> float:
-    f()
-    out = []
-    for _ in range(n):
-        t = time.perf_counter()
-        f()
-        out.append(time.perf_counter() - t)
-    return min(out)
-
-
 def main() -> None:
     say("# Design benchmark: gradients and optimisation")
     say()
@@ -115,16 +105,28 @@ def main() -> None:
     say()
 
     # 2. cost
-    say("## 2. Cost of the 4-parameter gradient (after compilation, best of 5)")
+    say("## 2. Cost of the 4-parameter gradient (after compilation; runs interleaved, best of 7)")
     say()
     say("| designs per call | forward run | forward mode (default) | ratio | reverse mode | ratio |")
     say("|---|---|---|---|---|---|")
     ratios = {}
     for n in (1, 4, 8, 16, 48):
         p = Params() if n == 1 else Params().replace(alpha=np.geomspace(100, 2000, n))
-        tf = best_time(lambda p=p: jax.block_until_ready(simulate(p).e_nes))
-        t = {m: best_time(lambda p=p, m=m: jax.block_until_ready(solve_and_grad(p, mode=m)[1]["ms"]), n=3)
-             for m in ("forward", "reverse")}  # fmt: skip
+        calls = {
+            "run": lambda p=p: jax.block_until_ready(simulate(p).e_nes),
+            "forward": lambda p=p: jax.block_until_ready(solve_and_grad(p, mode="forward")[1]["ms"]),
+            "reverse": lambda p=p: jax.block_until_ready(solve_and_grad(p, mode="reverse")[1]["ms"]),
+        }
+        t = {k: [] for k in calls}
+        for f in calls.values():
+            f()
+        for _ in range(7):  # interleaved, so that slow phases of this shared machine hit all three
+            for k, f in calls.items():
+                t0 = time.perf_counter()
+                f()
+                t[k].append(time.perf_counter() - t0)
+        t = {k: min(v) for k, v in t.items()}
+        tf = t["run"]
         ratios[n] = t["forward"] / tf
         say(f"| {n} | {tf * 1e3:.0f} ms | {t['forward'] * 1e3:.0f} ms | {t['forward'] / tf:.2f}x | "
             f"{t['reverse'] * 1e3:.0f} ms | {t['reverse'] / tf:.2f}x |")  # fmt: skip

@@ -1,9 +1,12 @@
 """Gradients of E_NES with respect to the NES design, and a bounded optax optimiser.
 
-Gradients come in two modes with the same result. Forward: ``jax.jvp`` through the
-integrator's ``while_loop``, one tangent per design parameter, all pushed through the
-same loop as the run itself (``jax.vmap`` over tangents; the primal is computed once).
-Reverse: the run records every accepted step (a tape), and a second loop walks it
+Gradients come in two modes with the same result. Forward: the sensitivities
+d state / d theta ride along in the integrator's ``while_loop``. For the NES design
+(ms, alpha, cs, xs) they are the step's derivative written out
+(``stepper.substep`` with tangents: the Newton solve by the implicit-function rule),
+computed in the step's own kernels; for any other parameter (supports, loads) it is
+``jax.jvp`` through the loop, one vmapped tangent per parameter. Both agree to 1e-8
+(tested). Reverse: the run records every accepted step (a tape), and a second loop walks it
 backwards with the vjp of the step. The step-size controller is outside the
 derivative (dt is a ``stop_gradient``), so the result is the exact derivative of the
 discrete scheme along its own step sequence. With tight settings
@@ -39,6 +42,7 @@ import optax
 
 from nesjax.params import PARAM_NAMES, Params
 from nesjax.simulate import (
+    DEFAULT_RTOL,
     INACCURATE,
     Options,
     Solution,
@@ -52,7 +56,7 @@ from nesjax.simulate import (
     unflatten_lanes,
     unpack_state,
 )
-from nesjax.stepper import split, step, substep
+from nesjax.stepper import Tangent, split, step, substep
 
 DESIGN = ("ms", "alpha", "cs", "xs")
 DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
@@ -105,6 +109,33 @@ def _solve_with_tangents(flat: Params, wrt: tuple[str, ...], opts: Options, stat
     eye = jnp.eye(len(wrt))
     tangents = {n: jnp.broadcast_to(eye[i][:, None], (len(wrt), n_lanes)) for i, n in enumerate(wrt)}
     de, sol = jax.vmap(push, out_axes=(0, None))(tangents)
+    return sol, {n: de[i] for i, n in enumerate(wrt)}
+
+
+@functools.partial(jax.jit, static_argnames=("wrt", "static"))
+def _solve_sensitivities(flat: Params, wrt: tuple[str, ...], opts: Options, static: Static):
+    """Forward mode for the NES design parameters, written out: the loop carries the
+    sensitivities d state / d theta next to the state, updated by the step's own
+    derivative (``stepper.substep`` with tangents) in the same kernels. The inputs'
+    tangents (split system, drive) come from jvp once per run. Same derivative as
+    ``_solve_with_tangents`` (tested), at a fraction of its cost."""
+    one = jnp.asarray(opts.dt_min, jnp.float64) / opts.dt_min
+
+    def inputs(p):
+        system, drive = _inputs(p, static, one)
+        return split(system), drive
+
+    # ms, alpha and cs enter the drive only (constant unit seeds); xs moves the NES
+    # rows of the modal system, whose derivative comes from jvp once per run
+    sens = []
+    for name in wrt:
+        system = None
+        if name == "xs":
+            zeros = jax.tree_util.tree_map(jnp.zeros_like, flat)
+            system = jax.jvp(inputs, (flat,), (_with_fields(zeros, {"xs": jnp.ones_like(flat.xs)}),))[1][0]
+        seed = tuple(float(f == name) for f in ("alpha", "cs", "ms"))
+        sens.append(Tangent(y=None, drive=seed, system=system))
+    sol, (_, _, de) = _run(flat, opts, static, 0, tuple(sens))
     return sol, {n: de[i] for i, n in enumerate(wrt)}
 
 
@@ -189,7 +220,7 @@ def _reverse(flat: Params, wrt, opts: Options, static: Static):
     if a lane needed more steps); None when the tape would not fit in memory."""
     n_lanes = int(flat.alpha.shape[0])
     key = (static, float(opts.t_end), float(opts.rtol), float(opts.dt))
-    guess = opts.max_steps if not static.adaptive else 1600 * float(opts.t_end) * (0.02 / float(opts.rtol)) ** 0.25
+    guess = opts.max_steps if not static.adaptive else 800 * float(opts.t_end) * (DEFAULT_RTOL / float(opts.rtol)) ** 0.4
     n_tape = _tape_sizes.get(key, 1 << max(10, math.ceil(math.log2(max(guess, 1)))))
     n_fields = 2 * (static.n_modes + 2 if static.pairs else 2 * (static.n_modes + 2)) + 10
     while True:
@@ -213,7 +244,8 @@ def solve_and_grad(
 ) -> tuple[Solution, dict[str, Any]]:
     """The full ``Solution`` (status included) and {name: dE_NES/dname}.
 
-    ``mode``: "forward" (default: jvp through the loop) or "reverse" (a tape of the
+    ``mode``: "forward" (default: sensitivities carried through the loop, written
+    out for the design parameters, jvp for the others) or "reverse" (a tape of the
     accepted steps walked backwards with the step's vjp; forward mode is used instead
     under jit/vmap or when the tape would exceed 1.5 GiB). Both give the same
     derivative of the discrete scheme (tested to 1e-9). Reverse mode was measured
@@ -234,7 +266,8 @@ def solve_and_grad(
     traced = any(isinstance(v, jax.core.Tracer) for v in flat.as_dict().values())
     out = None if (mode == "forward" or traced) else _reverse(flat, wrt, opts, static)
     if out is None:  # forward mode: under jit/vmap, or when the tape would not fit
-        out = _solve_with_tangents(flat, wrt, opts, static)
+        fast = set(wrt) <= set(DESIGN)  # the written-out sensitivities cover the design
+        out = (_solve_sensitivities if fast else _solve_with_tangents)(flat, wrt, opts, static)
     sol, grads = out
     return unflatten_lanes(sol, shape), unflatten_lanes(grads, shape)
 

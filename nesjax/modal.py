@@ -20,6 +20,7 @@ a free rigid-body motion would make it defective (not diagonalisable).
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
@@ -101,9 +102,13 @@ def underdamped(k1, k2, c1, c2, n_modes: int) -> bool:
     cols = [
         np.ravel(a) for a in np.broadcast_arrays(*(np.asarray(v, float) for v in (k1, k2, c1, c2)))
     ]
-    for k1_, k2_, c1_, c2_ in np.unique(np.stack(cols, axis=1), axis=0):
-        model = assemble(Params(k1=k1_, k2=k2_, c1=c1_, c2=c2_), n_modes)
-        mu = np.linalg.eigvals(np.asarray(beam_generator(model)[0]))
-        if np.any(np.abs(mu.imag) <= 1e-9 * np.abs(mu)):
-            return False
-    return True
+    rows = np.unique(np.stack(cols, axis=1), axis=0)
+    return all(_underdamped_one(*map(float, row), int(n_modes)) for row in rows)
+
+
+@functools.lru_cache(maxsize=4096)
+def _underdamped_one(k1: float, k2: float, c1: float, c2: float, n_modes: int) -> bool:
+    # cached: the eager assembly costs ~5 ms, a quarter of one default run
+    model = assemble(Params(k1=k1, k2=k2, c1=c1, c2=c2), n_modes)
+    mu = np.linalg.eigvals(np.asarray(beam_generator(model)[0]))
+    return not np.any(np.abs(mu.imag) <= 1e-9 * np.abs(mu))

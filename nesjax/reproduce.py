@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from nesjax.params import Params
+from nesjax.simulate import DEFAULT_RTOL
 
 # The paper's values (Tables 1 and 2), to compare with.
 PAPER_TABLE1 = [8.74, 25.20, 42.12, 72.01, 126.16, 202.98]
@@ -147,7 +148,7 @@ def fig3(ctx: Context) -> Artefact:
 def _map(ctx: Context, name: str, axes: dict, rule=None):
     from nesjax.maps import efficiency_map, save_map
 
-    rtol = 0.02 if ctx.quick else 0.005
+    rtol = DEFAULT_RTOL if ctx.quick else 3e-4
     ds = efficiency_map(Params(), axes, rule=rule, rtol=rtol, workers=ctx.workers, progress=ctx.progress,
                         store=ctx.out / f".{name}_store")  # fmt: skip
     save_map(ds, ctx.out / f"{name}_map.nc")

@@ -51,11 +51,12 @@ STATUS_NAMES = {
     INACCURATE: "error estimate above requested accuracy",
 }
 
-DEFAULT_RTOL = 0.02
+DEFAULT_RTOL = 1.1e-3  # tuned on the 64 reference points: E_NES error <= 6.9e-4 there
 SAFETY = 0.9
 GROW_MAX = 4.0
 SHRINK_MIN = 0.2
-T_REF = 1.0  # error is controlled per unit of non-dimensional time
+T_REF = 1.0  # time scale of the allowed local error rtol * sqrt(h / T_REF)
+RATIO_ORDER = 2.5  # the error ratio scales as h^2.5 (see error_ratio)
 
 
 def describe_status(status: int) -> str:
@@ -180,6 +181,7 @@ class _Loop(NamedTuple):
     k_sample: Any
     buffers: Any
     tape: Any = None  # (n_tape, n_fields, lanes): start state and h of every accepted step
+    tangents: Any = None  # tuple of (n_rows, lanes): d state / d theta (forward sensitivities)
 
 
 def _drive(params: Params) -> Drive:
@@ -225,9 +227,15 @@ def error_ratio(system: SplitSystem, drive: Drive, high: StepState, low: StepSta
     The measure is tied to E_NES, not to all displacements equally: the difference
     between the step and an embedded lower-order step, expressed as the energy it can
     move (E_d and W_in increments, plus 2 sqrt(E_stored) times the energy norm of the
-    state difference, plus the NES spring's share), per unit of input work. It is
-    allowed to grow with h (error per unit time), so that the sum over steps, the
-    E_NES error, stays near ``rtol`` per unit of time.
+    state difference, plus the NES spring's share), per unit of input work.
+
+    What is allowed for a step of size h is ``rtol * sqrt(h / T_REF)``: between error
+    per step and error per unit time. The estimate is that of the 2nd-order embedded
+    step (it scales as h^3), while the 4th-order result kept is more accurate the
+    smaller h is; equidistributing the estimate per unit time (rtol h) spent steps
+    where it was most pessimistic. On the 64 reference points the square root gave
+    the same worst E_NES error with about 30 % fewer steps, and a 4x smaller median
+    error (``benchmarks/results_integrator.md``). The ratio scales as h^2.5.
     """
     e_vs = high.vs - low.vs
     e_delta = high.delta - low.delta
@@ -246,7 +254,7 @@ def error_ratio(system: SplitSystem, drive: Drive, high: StepState, low: StepSta
         + jnp.abs(drive.alpha * high.delta**3 * e_delta)
     )
     local = moved / w_ref
-    ratio = local * T_REF / (rtol * jnp.abs(h))
+    ratio = local / (rtol * jnp.sqrt(jnp.abs(h) / T_REF))
     return jnp.where(jnp.isfinite(ratio), ratio, jnp.inf), local
 
 
@@ -340,14 +348,20 @@ def unpack_state(rows, nz: int) -> tuple[StepState, Any]:
     return StepState(y=rows[:-1], nz=nz), rows[-1]
 
 
-def _run(params: Params, opts: Options, static: Static, n_tape: int):
+def _run(params: Params, opts: Options, static: Static, n_tape: int, sensitivities=None):
     """The loop of ``_solve_lanes``; with ``n_tape`` > 0 it also records the start state
-    and step of every accepted step (the tape of the reverse-mode gradient)."""
+    and step of every accepted step (the tape of the reverse-mode gradient).
+
+    ``sensitivities``: a tuple of ``stepper.Tangent``, one per design parameter theta
+    (``nesjax.design``); the loop then carries d state / d theta along the accepted
+    steps (dt held fixed) and also returns dE_NES / d theta.
+    """
     models, system = _lane_models(params, static)
     split_sys = split(system)  # once, outside the loop
     one = jnp.asarray(opts.dt_min, jnp.float64) / opts.dt_min
     drive = _drive(params)._replace(one=one)
     sys2, drive2 = with_pair_axis((split_sys, drive))
+    sens = sensitivities or ()  # stepper.Tangent's (their y unused here)
     n_lanes = params.alpha.shape[0]
     w_ref0 = _rigid_impulse_work(params)
     t_end = jnp.asarray(opts.t_end, jnp.float64)
@@ -385,16 +399,22 @@ def _run(params: Params, opts: Options, static: Static, n_tape: int):
         t_new = jnp.where(hits, tb, s0.t + h)
         on = (s0.t + 0.5 * h < 0.5 * drive.T).astype(jnp.float64) if forced else None
 
+        tans = tuple(t._replace(y=y) for t, y in zip(sens, c.tangents)) if sens else None
+        tans_high = None
         if static.adaptive and static.scheme == "newmark":  # step doubling
-            half, ok1 = substep(split_sys, drive, on, s0, 0.5 * h, static.cubic)
-            high, ok2 = substep(split_sys, drive, on, half, 0.5 * h, static.cubic)
+            half, ok1, *th = substep(split_sys, drive, on, s0, 0.5 * h, static.cubic, tans)
+            high, ok2, *th = substep(split_sys, drive, on, half, 0.5 * h, static.cubic, th[0] if th else None)
+            tans_high = th[0] if th else None
             # The embedded estimate: one plain trapezoidal step over the same h.
             low, ok_low = substep(split_sys, drive, on, s0, h, static.cubic)
             newton_ok = ok1 & ok2 & ok_low
         elif static.adaptive:
-            high, low, newton_ok = step_and_embedded(split_sys, drive, sys2, drive2, on, s0, h, static.cubic)
+            high, low, newton_ok, *th = step_and_embedded(split_sys, drive, sys2, drive2, on, s0, h, static.cubic,
+                                                          tans)  # fmt: skip
+            tans_high = th[0] if th else None
         else:
-            high, newton_ok = step(split_sys, drive, on, s0, h, static.cubic, static.scheme)
+            high, newton_ok, *th = step(split_sys, drive, on, s0, h, static.cubic, static.scheme, tans)
+            tans_high = th[0] if th else None
         high = high.with_rows(t=t_new)
         finite = jnp.all(jnp.isfinite(high.y), axis=0)
         # What went wrong in this step (0: nothing), computed once per lane.
@@ -409,7 +429,7 @@ def _run(params: Params, opts: Options, static: Static, n_tape: int):
             ratio, local = error_ratio(sg(split_sys), sg(drive), sg(high), sg(low), h, w_ref, opts.rtol)
             ratio = jnp.where(faults == 0, ratio, jnp.inf)
             accept = ratio <= 1.0
-            factor = jnp.clip(SAFETY * jax.lax.rsqrt(ratio), SHRINK_MIN, GROW_MAX)
+            factor = jnp.clip(SAFETY * ratio ** (-1.0 / RATIO_ORDER), SHRINK_MIN, GROW_MAX)
             factor = jnp.where(accept, factor, jnp.minimum(factor, 0.5))
             h_next = jnp.clip(h * factor, opts.dt_min, opts.dt_max)
             # A step at the floor that still fails ends the run instead of looping.
@@ -425,6 +445,9 @@ def _run(params: Params, opts: Options, static: Static, n_tape: int):
         status = jnp.where(running, status, OK)
 
         new_state = jax.tree_util.tree_map(lambda a, b: jnp.where(accept, a, b), high, s0)
+        new_tans = c.tangents
+        if sens:
+            new_tans = tuple(jnp.where(accept, th.y, y) for th, y in zip(tans_high, c.tangents))
         n_steps = c.n_steps + accept
         n_rej = c.n_rejected + (running & ~accept)
         over = (n_steps + n_rej >= opts.max_steps) & (t_new < t_end) & running
@@ -439,7 +462,7 @@ def _run(params: Params, opts: Options, static: Static, n_tape: int):
         return _Loop(
             state=new_state, h=jnp.where(running, h_next, c.h), n_steps=n_steps, n_rejected=n_rej,
             status=c.status | status, err_sum=c.err_sum + jnp.where(accept, local, 0.0),
-            k_sample=k, buffers=buffers, tape=tape,
+            k_sample=k, buffers=buffers, tape=tape, tangents=new_tans,
         )  # fmt: skip
 
     zeros_i = jnp.zeros(n_lanes, jnp.int32)
@@ -447,6 +470,7 @@ def _run(params: Params, opts: Options, static: Static, n_tape: int):
         state=state0, h=opts.dt * lane_ones, n_steps=zeros_i, n_rejected=zeros_i,
         status=zeros_i, err_sum=jnp.zeros(n_lanes), k_sample=k0, buffers=buffers,
         tape=jnp.zeros((n_tape, pack_state(state0, lane_ones).shape[0], n_lanes)) if n_tape else None,
+        tangents=tuple(jnp.zeros_like(state0.y) for _ in sens) if sens else None,
     )  # fmt: skip
     out = jax.lax.while_loop(lambda c: jnp.any(live(c, t_pulse)), lambda c: body(c, True), init)
     out = jax.lax.while_loop(lambda c: jnp.any(live(c, t_end)), lambda c: body(c, False), out)
@@ -473,6 +497,10 @@ def _run(params: Params, opts: Options, static: Static, n_tape: int):
         t_final=s.t,
         samples=samples,
     )
+    if sens:  # d(E_d / W_in) from the carried sensitivities
+        dy = [StepState(y=y, nz=s.nz) for y in out.tangents]
+        de = tuple((d.e_d - sol.e_nes * d.work) / work_safe for d in dy)
+        return sol, (out.tape, s, de)
     return sol, (out.tape, s)
 
 
@@ -570,7 +598,9 @@ def simulate(params: Params | None = None, **options) -> Solution:
     """Integrate the beam-NES system from rest under the two half-sine shocks.
 
     Options (all keyword): ``t_end`` (20), ``n_modes`` (7), ``rtol`` (controller
-    tolerance: E_NES error per unit time, default 0.02), ``dt`` (fixed step; None =
+    tolerance, default 1.1e-3: each step's local error estimate, per unit of input
+    work, is kept below rtol sqrt(dt); the E_NES error was <= 6.9e-4 at 64 reference
+    points at the default and <= 2.2e-5 at rtol 1e-5), ``dt`` (fixed step; None =
     adaptive), ``dt0, dt_min, dt_max``, ``max_steps``, ``n_samples`` or ``save_every``
     (uniform time series, interpolated inside steps), ``scheme`` ("yoshida4", the
     4th-order composition of Newmark steps, default, or "newmark") and ``cubic``
@@ -591,7 +621,12 @@ def flatten_lanes(params: Params) -> tuple[Params, tuple[int, ...]]:
     """Broadcast every field to the batch shape and flatten it to lanes (a scalar
     design is one lane); returns (flat params, batch shape)."""
     shape = np.broadcast_shapes(*(np.shape(v) for v in params.as_dict().values()))
-    leaves = [jnp.broadcast_to(jnp.asarray(v, jnp.float64), shape).reshape(-1) for v in params.as_dict().values()]
+
+    def flat(v):  # host values stay NumPy (no eager device ops: ~1 ms per call saved)
+        xp = jnp if isinstance(v, jax.Array) else np
+        return xp.broadcast_to(xp.asarray(v, np.float64), shape).reshape(-1)
+
+    leaves = [flat(v) for v in params.as_dict().values()]
     return Params.tree_unflatten(None, leaves), shape
 
 

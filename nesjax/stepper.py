@@ -197,7 +197,29 @@ def _cubic(d0, d1, cubic: str):
     return 0.5 * (d0**3 + d1**3), 1.5 * d1**2
 
 
-def substep(system: SplitSystem, drive: Drive, on, state: StepState, h, cubic: str):
+def _cubic_d0(d0, d1, cubic: str):
+    """dP/d(delta0) of the cubic average."""
+    if cubic == "discrete_gradient":
+        return 0.25 * (3 * d0**2 + 2 * d0 * d1 + d1**2)
+    return 1.5 * d0**2
+
+
+class Tangent(NamedTuple):
+    """Forward sensitivity of the state along one design parameter theta (ms, alpha,
+    cs or xs): ``y`` is d state / d theta (rows as ``StepState.y``), ``drive`` holds
+    d(alpha, cs, ms)/d theta as Python floats (unit seeds: the terms a zero would
+    multiply are never built, XLA does not fold 0 * x), and ``system`` the derivative
+    of the split system along theta, None when it is zero. The design parameters
+    leave the eigenvalues and the load rows of the system unchanged (the NES is
+    folded into the rank-one force): only xs moves its NES rows (index 2)."""
+
+    y: Any
+    drive: tuple
+    system: SplitSystem | None = None
+
+
+def substep(system: SplitSystem, drive: Drive, on, state: StepState, h, cubic: str, tangents=None,
+            pair_tangent: bool = False):  # fmt: skip
     """One trapezoidal step of size h (may be negative inside a composition).
 
     Layout: modes first, lanes (independent runs) last; every per-run quantity (h,
@@ -211,6 +233,13 @@ def substep(system: SplitSystem, drive: Drive, on, state: StepState, h, cubic: s
     reach outside [t, t + h], see a smooth load; ``on=None`` is the free phase after
     both pulses (no load terms are built at all: per-lane load values would be fused
     into, and recomputed by, every per-mode kernel). Returns (new state, converged).
+
+    ``tangents``: a tuple of ``Tangent``; then the derivative of the step along each
+    is returned too, (new state, converged, new tangents): the forward sensitivity of
+    this discrete step (h fixed), written out so that it shares the step's kernels.
+    The Newton solve is differentiated by the implicit-function rule at its root.
+    ``pair_tangent``: the state has a pair axis (``step_and_embedded``) and the
+    tangents follow its first entry.
     """
     s = system
     t0 = state.t
@@ -275,18 +304,102 @@ def substep(system: SplitSystem, drive: Drive, on, state: StepState, h, cubic: s
         (state.e_sup + (drive.c[0] * dchi[0] ** 2 + drive.c[1] * dchi[1] ** 2) / h)[None],
         t1[None],
     ]  # fmt: skip
-    return StepState(y=jnp.concatenate(rows), nz=state.nz), converged
+    new = StepState(y=jnp.concatenate(rows), nz=state.nz)
+    if tangents is None:
+        return new, converged
+
+    inter = _Intermediates(Rr, Ri, Dr, Di, z_lin, dz_n, chi_n, chi, d0, d1, c, h, n_bar, d_delta, dchi)
+    if pair_tangent:  # the tangent follows pair entry 0 only (the composition's substep)
+        take = lambda x: x if x is None or not jnp.ndim(x) else x[..., 0, :]  # noqa: E731
+        s, drive, fbar, inter = jax.tree_util.tree_map(take, (s, drive, fbar, inter))
+    return new, converged, tuple(_tangent_step(tan, s, drive, fbar, inter, cubic, state.nz) for tan in tangents)
 
 
-def step(system: SplitSystem, drive: Drive, on, state: StepState, h, cubic: str, scheme: str):
-    """One step of the chosen scheme; returns (state, all Newton solves converged)."""
-    if scheme == "newmark":
-        return substep(system, drive, on, state, h, cubic)
+class _Intermediates(NamedTuple):
+    """What the tangent of a substep needs of the primal substep."""
+
+    Rr: Any
+    Ri: Any
+    Dr: Any
+    Di: Any
+    z_lin: Any
+    dz_n: Any
+    chi_n: Any
+    chi: Any
+    d0: Any
+    d1: Any
+    c: Any
+    h: Any
+    n_bar: Any
+    d_delta: Any
+    dchi: Any
+
+
+def _tangent_step(tan: Tangent, s: SplitSystem, drive: Drive, fbar, k: _Intermediates, cubic: str, nz: int):
+    """The substep's derivative along one design parameter (see ``substep``)."""
+    ds, (d_alpha, d_cs, d_ms), dy = tan.system, tan.drive, StepState(y=tan.y, nz=nz)
+    h, d0, d1, c, n_bar = k.h, k.d0, k.d1, k.c, k.n_bar
+    p, p1 = _cubic(d0, d1, cubic)
+    p0 = _cubic_d0(d0, d1, cubic)
+    g_d1 = 1.0 + c * (drive.alpha * p1 + drive.cs / h)  # dG/d(delta1) > 0
+    g_d0 = c * (drive.alpha * p0 - drive.cs / h)
+    dz = tan.y[: 2 * nz]
+    dz_lin = k.Rr * dz + k.Ri * swap(dz)
+    dchi_lin = _re_dot(s.Ub, dz_lin)
+    dchi_n = None
+    if ds is not None:  # the attachment point moves the NES rows of the system
+        ddz_n = -(k.Dr * ds.Pb[2] + k.Di * ds.Pbs[2])
+        dchi_lin = dchi_lin.at[2].add(_re_dot(ds.Ub[2:], k.z_lin)[0])
+        dchi_n = _re_dot(s.Ub, ddz_n).at[2].add(_re_dot(ds.Ub[2:], k.dz_n)[0])
+    dd0 = dy.chi[2] - dy.ws
+    da = dchi_lin[2] - dy.ws - h * dy.vs
+    # G(delta1; delta0, a, c, alpha, cs) = 0  =>  d delta1 = -(d G along theta) / G_d1
+    g_theta = g_d0 * dd0 - da
+    if dchi_n is not None:
+        g_theta = g_theta - n_bar * dchi_n[2]
+    if d_ms:
+        g_theta = g_theta - n_bar * 0.5 * h**2 * d_ms / drive.ms**2
+    if d_alpha:
+        g_theta = g_theta + c * d_alpha * p
+    if d_cs:
+        g_theta = g_theta + c * d_cs * (d1 - d0) / h
+    dd1 = -g_theta / g_d1
+    dn_bar = drive.alpha * (p0 * dd0 + p1 * dd1) + drive.cs * (dd1 - dd0) / h
+    if d_alpha:
+        dn_bar = dn_bar + d_alpha * p
+    if d_cs:
+        dn_bar = dn_bar + d_cs * (d1 - d0) / h
+    dz1 = dz_lin + dn_bar * k.dz_n
+    dchi1 = dchi_lin + dn_bar * k.chi_n
+    if dchi_n is not None:
+        dz1 = dz1 + n_bar * ddz_n
+        dchi1 = dchi1 + n_bar * dchi_n
+    dvs1 = dy.vs + h * dn_bar / drive.ms
+    if d_ms:
+        dvs1 = dvs1 - h * n_bar * d_ms / drive.ms**2
+    dws1 = dy.ws + 0.5 * h * (dy.vs + dvs1)
+    ddchi = dchi1 - dy.chi
+    dd_delta = (dchi1[2] - dws1) - dd0
+    dwork = dy.work if fbar is None else dy.work + jnp.sum(fbar * ddchi[:2], axis=0)
+    de_d = dy.e_d + 2.0 * drive.cs * k.d_delta * dd_delta / h
+    if d_cs:
+        de_d = de_d + d_cs * k.d_delta**2 / h
+    de_sup = dy.e_sup + 2.0 * (drive.c[0] * k.dchi[0] * ddchi[0] + drive.c[1] * k.dchi[1] * ddchi[1]) / h
+    rows = [dz1, dws1[None], dvs1[None], dchi1, dwork[None], de_d[None], de_sup[None], jnp.zeros_like(dws1)[None]]
+    return tan._replace(y=jnp.concatenate(rows))
+
+
+def step(system: SplitSystem, drive: Drive, on, state: StepState, h, cubic: str, scheme: str, tangents=None):
+    """One step of the chosen scheme; returns (state, all Newton solves converged)
+    [, tangents] (see ``substep``)."""
     ok = jnp.array(True)
-    for g in (YOSHIDA_G1, YOSHIDA_G0, YOSHIDA_G1):
-        state, conv = substep(system, drive, on, state, g * h, cubic)
+    gs = {"newmark": (1.0,), "yoshida4": (YOSHIDA_G1, YOSHIDA_G0, YOSHIDA_G1), "_last_two": (YOSHIDA_G0, YOSHIDA_G1)}
+    for g in gs[scheme]:
+        out = substep(system, drive, on, state, g * h, cubic, tangents)
+        state, conv = out[:2]
+        tangents = out[2] if tangents is not None else None
         ok = ok & conv
-    return state, ok
+    return (state, ok) if tangents is None else (state, ok, tangents)
 
 
 def with_pair_axis(tree):
@@ -295,20 +408,22 @@ def with_pair_axis(tree):
     return jax.tree_util.tree_map(lambda a: jnp.expand_dims(a, -2) if jnp.ndim(a) else a, tree)
 
 
-def step_and_embedded(system, drive, system2, drive2, on, state: StepState, h, cubic: str):
+def step_and_embedded(system, drive, system2, drive2, on, state: StepState, h, cubic: str, tangents=None):
     """The 4th-order composition and the embedded plain trapezoidal step over the same
     h, for the error estimate: (high, low, all Newton solves converged).
 
     The composition's first substep (g1 h) and the embedded step (h) both start from
     ``state``, so they run as one substep on a stacked pair axis: one set of kernels
     instead of two (``system2``, ``drive2``: ``with_pair_axis`` of the others, made
-    once per run).
+    once per run). With ``tangents`` the composition's tangents come fourth.
     """
-    y2 = jnp.broadcast_to(state.y[:, None], (state.y.shape[0], 2, *state.y.shape[1:]))
+    pair = lambda y: jnp.broadcast_to(y[:, None], (y.shape[0], 2, *y.shape[1:]))  # noqa: E731
     h2 = jnp.stack([YOSHIDA_G1 * h, h])
     on2 = None if on is None else on[:, None]
-    both, ok2 = substep(system2, drive2, on2, StepState(y=y2, nz=state.nz), h2, cubic)
+    out = substep(system2, drive2, on2, StepState(y=pair(state.y), nz=state.nz), h2, cubic, tangents, True)
+    both, ok2 = out[:2]
     first, low = StepState(y=both.y[:, 0], nz=state.nz), StepState(y=both.y[:, 1], nz=state.nz)
-    mid, ok_mid = substep(system, drive, on, first, YOSHIDA_G0 * h, cubic)
-    high, ok_last = substep(system, drive, on, mid, YOSHIDA_G1 * h, cubic)
-    return high, low, ok2[0] & ok2[1] & ok_mid & ok_last
+    out = step(system, drive, on, first, h, cubic, "_last_two", out[2] if tangents is not None else None)
+    high, ok = out[:2]
+    ok = ok2[0] & ok2[1] & ok
+    return (high, low, ok) if tangents is None else (high, low, ok, out[2])

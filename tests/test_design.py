@@ -243,3 +243,28 @@ def test_reverse_mode_grows_a_short_tape(monkeypatch):
         np.testing.assert_allclose(float(g_r[name]), float(g_f[name]), rtol=1e-9)
     with pytest.raises(ValueError, match="mode"):
         solve_and_grad(p, mode="sideways")
+
+
+@pytest.mark.parametrize(
+    "options",
+    [dict(dt=1e-3, t_end=4.0), dict(t_end=4.0), dict(scheme="newmark", t_end=2.0, rtol=1e-4)],
+    ids=["fixed", "adaptive", "newmark-adaptive"],
+)
+def test_written_out_sensitivities_equal_jvp(options):
+    """The default forward mode for the design parameters carries hand-written step
+    sensitivities; they must equal jax.jvp through the same loop."""
+    from nesjax.design import _solve_sensitivities, _solve_with_tangents
+    from nesjax.simulate import flatten_lanes, prepare
+
+    batch = _batch(SMOOTH[:3])
+    opts, static = prepare(batch, **options)
+    flat, _ = flatten_lanes(batch)
+    sol_s, g_s = _solve_sensitivities(flat, DESIGN, opts, static)
+    sol_j, g_j = _solve_with_tangents(flat, DESIGN, opts, static)
+    np.testing.assert_allclose(np.asarray(sol_s.e_nes), np.asarray(sol_j.e_nes), rtol=1e-12)
+    for name in DESIGN:
+        np.testing.assert_allclose(np.asarray(g_s[name]), np.asarray(g_j[name]), rtol=1e-8, atol=1e-14)
+    # a subset and another order give the same columns
+    _, g_sub = _solve_sensitivities(flat, ("xs", "ms"), opts, static)
+    for name in ("xs", "ms"):
+        np.testing.assert_allclose(np.asarray(g_sub[name]), np.asarray(g_s[name]), rtol=1e-12)

@@ -48,7 +48,7 @@ def _exact_linear(p: Params, t_out, n_modes=7):
 
 def test_linear_case_matches_exact_modal_solution():
     p = Params(alpha=0.0)
-    sol = simulate(p, t_end=4.0, rtol=1e-4, n_samples=9)
+    sol = simulate(p, t_end=4.0, rtol=1e-5, n_samples=9)
     t = np.asarray(sol.samples.t)[1:]
     y = _exact_linear(p, t)
     q = np.asarray(sol.samples.q)[1:]
@@ -89,7 +89,7 @@ def test_e_nes_against_scipy_reference(name, p):
     default = simulate(p)
     assert int(default.status) == OK
     assert abs(float(default.e_nes) - ref["e_nes"]) <= 1e-3
-    tight = simulate(p, rtol=1e-4)
+    tight = simulate(p, rtol=1e-5)
     assert abs(float(tight.e_nes) - ref["e_nes"]) <= 1e-5
     assert float(tight.input_work) == pytest.approx(ref["input_work"], rel=1e-6)
     # the bracket holds the limit's lower bound and is consistent
