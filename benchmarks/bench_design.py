@@ -79,7 +79,7 @@ def main() -> None:
     batch = batch_of(SMOOTH)
     sol, grad = solve_and_grad(batch, **FIXED)
     fds = {n: fd(batch, n, 1e-5, **FIXED) for n in DESIGN}
-    say("| point | E_NES | " + " | ".join(f"dE/d{n} (jvp) | rel. diff FD" for n in DESIGN) + " |")
+    say("| point | E_NES | " + " | ".join(f"dE/d{n} (forward) | rel. diff FD" for n in DESIGN) + " |")
     say("|---|---|" + "---|---|" * len(DESIGN))
     worst = 0.0
     for i, c in enumerate(SMOOTH):
@@ -105,12 +105,12 @@ def main() -> None:
     say()
 
     # 2. cost
-    say("## 2. Cost of the 4-parameter gradient (after compilation; runs interleaved, best of 7)")
+    say("## 2. Cost of the 4-parameter gradient (after compilation; runs interleaved, best of 7, reverse mode best of 2)")
     say()
     say("| designs per call | forward run | forward mode (default) | ratio | reverse mode | ratio |")
     say("|---|---|---|---|---|---|")
     ratios = {}
-    for n in (1, 4, 8, 16, 48):
+    for n in (1, 4, 8, 16):
         p = Params() if n == 1 else Params().replace(alpha=np.geomspace(100, 2000, n))
         calls = {
             "run": lambda p=p: jax.block_until_ready(simulate(p).e_nes),
@@ -120,8 +120,10 @@ def main() -> None:
         t = {k: [] for k in calls}
         for f in calls.values():
             f()
-        for _ in range(7):  # interleaved, so that slow phases of this shared machine hit all three
+        for i in range(7):  # interleaved, so that slow phases of this shared machine hit all three
             for k, f in calls.items():
+                if k == "reverse" and i >= 2:  # opt-in and slow: best of 2
+                    continue
                 t0 = time.perf_counter()
                 f()
                 t[k].append(time.perf_counter() - t0)

@@ -72,24 +72,31 @@ def speed():
     ref = reference_solution(p)["e_nes"]
     s = nesjax.simulate(p)
     err_nj = abs(float(s.e_nes) - ref)
-    t_nj, med_nj = timed(lambda: float(nesjax.simulate(p).e_nes), repeat=15)
-    print("## Speed, paper point (after compile; best of 15 runs for nesjax, of 3 for scipy)\n")
-    print(f"nesjax default: {t_nj * 1e3:.1f} ms (median {med_nj * 1e3:.1f}), {int(s.n_steps)} steps, |error| {err_nj:.1e}")
+    run_nj = lambda: float(nesjax.simulate(p).e_nes)  # noqa: E731
+    t_nj, med_nj = timed(run_nj, repeat=15)
+    print("## Speed, paper point (after compile)\n")
+    print(f"nesjax default: best {t_nj * 1e3:.1f} ms (median {med_nj * 1e3:.1f}) of 15, {int(s.n_steps)} steps, |error| {err_nj:.1e}")
     chosen = matched = None
     for rtol in (1e-2, 1e-3, 1e-4, 1e-5, 1e-6):
         r = reference_solution(p, rtol=rtol, atol=rtol * 1e-3)
-        sec = min([r["seconds"]] + [reference_solution(p, rtol=rtol, atol=rtol * 1e-3)["seconds"] for _ in range(2)])
         err = abs(r["e_nes"] - ref)
-        print(f"scipy DOP853 rtol {rtol:g}: {sec * 1e3:.0f} ms, {r['nfev']} evaluations, |error| {err:.1e}")
+        print(f"scipy DOP853 rtol {rtol:g}: {r['seconds'] * 1e3:.0f} ms (one run), {r['nfev']} evaluations, |error| {err:.1e}")
         if chosen is None and err <= 1e-3:
-            chosen = (rtol, sec, err)
+            chosen = (rtol, err)
         if matched is None and err <= err_nj:
-            matched = (rtol, sec, err)
+            matched = (rtol, err)
+    # Side by side: rounds of (nesjax best of 3, scipy once), so that the slow phases
+    # of this shared machine hit both; the ratio is taken per round.
     print()
-    if chosen:
-        print(f"equal accuracy (<= 1e-3): DOP853 rtol {chosen[0]:g} takes {chosen[1] * 1e3:.0f} ms -> nesjax is {chosen[1] / t_nj:.1f}x faster")
-    if matched:
-        print(f"matched error (<= nesjax's {err_nj:.1e}): DOP853 rtol {matched[0]:g} takes {matched[1] * 1e3:.0f} ms -> nesjax is {matched[1] / t_nj:.1f}x faster")
+    for label, (rtol, err) in (("equal accuracy class (<= 1e-3)", chosen), (f"matched error (<= nesjax's {err_nj:.1e})", matched)):
+        ratios, t_sp = [], []
+        for _ in range(5):
+            t_n = timed(run_nj, repeat=3)[0]
+            t_s = reference_solution(p, rtol=rtol, atol=rtol * 1e-3)["seconds"]
+            ratios.append(t_s / t_n)
+            t_sp.append(t_s)
+        print(f"{label}: DOP853 rtol {rtol:g} (error {err:.1e}) takes {np.median(t_sp) * 1e3:.0f} ms -> "
+              f"nesjax is {np.median(ratios):.1f}x faster (median of 5 interleaved rounds; range {min(ratios):.1f}-{max(ratios):.1f}x)")
     print()
 
 
