@@ -312,7 +312,18 @@ def substep(system: SplitSystem, drive: Drive, on, state: StepState, h, cubic: s
     if pair_tangent:  # the tangent follows pair entry 0 only (the composition's substep)
         take = lambda x: x if x is None or not jnp.ndim(x) else x[..., 0, :]  # noqa: E731
         s, drive, fbar, inter = jax.tree_util.tree_map(take, (s, drive, fbar, inter))
-    return new, converged, tuple(_tangent_step(tan, s, drive, fbar, inter, cubic, state.nz) for tan in tangents)
+    partials = _newton_partials(inter, drive, cubic)  # shared by all tangents
+    return new, converged, tuple(_tangent_step(tan, s, drive, fbar, inter, partials, state.nz) for tan in tangents)
+
+
+def _newton_partials(k, drive: Drive, cubic: str):
+    """P, dP/d(delta0), dP/d(delta1) at the root and the partials G_d1 > 0, G_d0 of the
+    scalar NES equation G(delta1; delta0, ...) = 0."""
+    p, p1 = _cubic(k.d0, k.d1, cubic)
+    p0 = _cubic_d0(k.d0, k.d1, cubic)
+    g_d1 = 1.0 + k.c * (drive.alpha * p1 + drive.cs / k.h)
+    g_d0 = k.c * (drive.alpha * p0 - drive.cs / k.h)
+    return p, p0, p1, g_d1, g_d0
 
 
 class _Intermediates(NamedTuple):
@@ -335,14 +346,12 @@ class _Intermediates(NamedTuple):
     dchi: Any
 
 
-def _tangent_step(tan: Tangent, s: SplitSystem, drive: Drive, fbar, k: _Intermediates, cubic: str, nz: int):
-    """The substep's derivative along one design parameter (see ``substep``)."""
+def _tangent_step(tan: Tangent, s: SplitSystem, drive: Drive, fbar, k: _Intermediates, partials, nz: int):
+    """The substep's derivative along one design parameter (see ``substep``);
+    ``partials`` from ``_newton_partials``."""
     ds, (d_alpha, d_cs, d_ms), dy = tan.system, tan.drive, StepState(y=tan.y, nz=nz)
     h, d0, d1, c, n_bar = k.h, k.d0, k.d1, k.c, k.n_bar
-    p, p1 = _cubic(d0, d1, cubic)
-    p0 = _cubic_d0(d0, d1, cubic)
-    g_d1 = 1.0 + c * (drive.alpha * p1 + drive.cs / h)  # dG/d(delta1) > 0
-    g_d0 = c * (drive.alpha * p0 - drive.cs / h)
+    p, p0, p1, g_d1, g_d0 = partials
     dz = tan.y[: 2 * nz]
     dz_lin = k.Rr * dz + k.Ri * swap(dz)
     dchi_lin = _re_dot(s.Ub, dz_lin)
@@ -389,17 +398,24 @@ def _tangent_step(tan: Tangent, s: SplitSystem, drive: Drive, fbar, k: _Intermed
     return tan._replace(y=jnp.concatenate(rows))
 
 
-def step(system: SplitSystem, drive: Drive, on, state: StepState, h, cubic: str, scheme: str, tangents=None):
-    """One step of the chosen scheme; returns (state, all Newton solves converged)
-    [, tangents] (see ``substep``)."""
+SUBSTEPS = {"newmark": (1.0,), "yoshida4": (YOSHIDA_G1, YOSHIDA_G0, YOSHIDA_G1)}  # fractions of h
+
+
+def _compose(system, drive, on, state: StepState, h, cubic: str, fractions, tangents=None):
+    """Substeps of sizes f h for f in ``fractions``: (state, all converged)[, tangents]."""
     ok = jnp.array(True)
-    gs = {"newmark": (1.0,), "yoshida4": (YOSHIDA_G1, YOSHIDA_G0, YOSHIDA_G1), "_last_two": (YOSHIDA_G0, YOSHIDA_G1)}
-    for g in gs[scheme]:
-        out = substep(system, drive, on, state, g * h, cubic, tangents)
+    for f in fractions:
+        out = substep(system, drive, on, state, f * h, cubic, tangents)
         state, conv = out[:2]
         tangents = out[2] if tangents is not None else None
         ok = ok & conv
     return (state, ok) if tangents is None else (state, ok, tangents)
+
+
+def step(system: SplitSystem, drive: Drive, on, state: StepState, h, cubic: str, scheme: str, tangents=None):
+    """One step of the chosen scheme; returns (state, all Newton solves converged)
+    [, tangents] (see ``substep``)."""
+    return _compose(system, drive, on, state, h, cubic, SUBSTEPS[scheme], tangents)
 
 
 def with_pair_axis(tree):
@@ -423,7 +439,7 @@ def step_and_embedded(system, drive, system2, drive2, on, state: StepState, h, c
     out = substep(system2, drive2, on2, StepState(y=pair(state.y), nz=state.nz), h2, cubic, tangents, True)
     both, ok2 = out[:2]
     first, low = StepState(y=both.y[:, 0], nz=state.nz), StepState(y=both.y[:, 1], nz=state.nz)
-    out = step(system, drive, on, first, h, cubic, "_last_two", out[2] if tangents is not None else None)
+    out = _compose(system, drive, on, first, h, cubic, SUBSTEPS["yoshida4"][1:], out[2] if tangents is not None else None)
     high, ok = out[:2]
     ok = ok2[0] & ok2[1] & ok
     return (high, low, ok) if tangents is None else (high, low, ok, out[2])
