@@ -41,3 +41,10 @@ def map_points(n_design: int = 32, n_fig5: int = 16, seed: int = 2026) -> list[t
         alpha, k = float(np.exp(rng.uniform(np.log(50), np.log(2000)))), float(np.exp(rng.uniform(np.log(20), np.log(300))))
         pts.append((f"map fig5 alpha {alpha:.1f}, k {k:.1f}", fig5_rule(base.replace(alpha=alpha), k)))
     return pts
+
+
+def support_points() -> list[tuple[str, nesjax.Params]]:
+    """Stiff and soft supports at the paper's other parameters (t_end 5): the cases
+    where an error scale taken from a rigid beam was wrong by up to 1e6."""
+    base = nesjax.Params()
+    return [(f"supports k {k:g}", base.replace(k=k)) for k in (1e4, 1e6, 0.1, 1.0, 2.0)]

@@ -19,16 +19,62 @@ from scipy.signal import find_peaks
 MORLET_BANDWIDTH = 1.5  # B of PyWavelets' "cmorB-C": envelope exp(-t^2 / B)
 
 
-def _check_signal(signal, dt) -> tuple[np.ndarray, float]:
-    x = np.asarray(signal, dtype=float)
-    if x.ndim != 1 or x.size < 16:
-        raise ValueError(f"signal must be 1-D with at least 16 samples, got shape {x.shape}")
-    if not np.all(np.isfinite(x)):
-        raise ValueError("signal contains NaN or infinite values")
-    dt = float(dt)
+def _check_dt(dt) -> float:
+    try:
+        dt = float(dt)
+    except (TypeError, ValueError):
+        raise ValueError(f"dt must be a positive number, got {dt!r}") from None
     if not (np.isfinite(dt) and dt > 0):
         raise ValueError(f"dt must be finite and > 0, got {dt!r}")
-    return x, dt
+    return dt
+
+
+def _check_signal(signal, dt, name: str = "signal") -> tuple[np.ndarray, float]:
+    try:
+        x = np.asarray(signal, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be an array of real numbers") from None
+    if x.ndim != 1 or x.size < 16:
+        raise ValueError(f"{name} must be 1-D with at least 16 samples, got shape {x.shape}")
+    if not np.all(np.isfinite(x)):
+        raise ValueError(f"{name} contains NaN or infinite values")
+    return x, _check_dt(dt)
+
+
+def _check_imfs(imfs) -> np.ndarray:
+    try:
+        C = np.asarray(imfs, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError("imfs must be an array of real numbers [samples, imfs]") from None
+    C = np.atleast_2d(C.T).T  # a single IMF as a column
+    if C.ndim != 2 or C.shape[0] < 16 or C.shape[1] < 1:
+        raise ValueError(f"imfs must be [samples, imfs] with at least 16 samples and one IMF, got shape {C.shape}")
+    if not np.all(np.isfinite(C)):
+        raise ValueError("imfs contain NaN or infinite values")
+    zero = np.flatnonzero(~np.any(C, axis=0))
+    if zero.size:
+        raise ValueError(f"IMF {int(zero[0]) + 1} is zero everywhere: nothing to analyse")
+    return C
+
+
+def _check_pairs(pairs, what: str, *, allow_none: bool = True):
+    """A list of (a, b) number pairs (masks, bands), or None; ValueError otherwise."""
+    if pairs is None:
+        if allow_none:
+            return None
+        raise ValueError(f"{what} must be a list of pairs")
+    if isinstance(pairs, str):
+        raise ValueError(f"{what} must be a list of (number, number) pairs, got {pairs!r}")
+    out = []
+    try:
+        for item in pairs:
+            a, b = item
+            out.append((float(a), float(b)))
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} must be a list of (number, number) pairs, got {pairs!r}") from None
+    if not out:
+        raise ValueError(f"{what} is empty: give at least one pair (or None for the default)")
+    return out
 
 
 # -- spectrum and bands ----------------------------------------------------------------
@@ -133,11 +179,19 @@ def cwt(
     effect) and trims back. Returns a ``WaveletTransform``.
     """
     x, dt = _check_signal(signal, dt)
-    bands = list(split_bands(x, dt) if bands is None else bands)
+    bands = split_bands(x, dt) if bands is None else _check_pairs(bands, "bands", allow_none=False)
     nyq = np.pi / dt
     for lo, hi in bands:
         if not (0 < lo < hi <= nyq):
             raise ValueError(f"band ({lo}, {hi}) must satisfy 0 < lo < hi <= Nyquist ({nyq:.4g})")
+    if centre is not None:
+        centre = np.atleast_1d(np.asarray(centre, dtype=float))
+        if centre.ndim != 1 or centre.size != len(bands):
+            raise ValueError(f"centre must give one Morlet centre frequency per band ({len(bands)}), got {centre.size}")
+        if not np.all(np.isfinite(centre) & (centre > 0)):
+            raise ValueError(f"centre frequencies must be finite and > 0, got {centre.tolist()}")
+    if isinstance(n_per_band, bool) or int(n_per_band) != n_per_band or n_per_band < 3:
+        raise ValueError(f"n_per_band must be an integer >= 3, got {n_per_band!r}")
     centres = [(_centre_for(lo, hi) if centre is None else float(c)) for (lo, hi), c in
                zip(bands, centre if centre is not None else [None] * len(bands))]
     n = x.size
@@ -151,7 +205,7 @@ def cwt(
             w = np.asarray(omegas, float)
             w = w[(w >= lo) & ((w < hi) if b < len(bands) - 1 else (w <= hi))]
             if w.size == 0:
-                continue
+                raise ValueError(f"omegas has no frequency inside band {b} ({lo:g}, {hi:g})")
         scales = C * 2 * np.pi / (w * dt)
         coef, _ = pywt.cwt(xe, scales, f"cmor{MORLET_BANDWIDTH}-{C}", sampling_period=dt, method="fft")
         rows.append(2.0 * np.abs(coef[:, off: off + n]) / np.sqrt(scales)[:, None])
@@ -175,16 +229,24 @@ def cwt(
 
 @dataclasses.dataclass(frozen=True)
 class EMDResult:
-    """IMFs ``[samples, imfs]``, the residual, the mask frequencies (angular) and
-    amplitudes used, and the checks: ``reconstruction_error`` = max |x - sum(imfs) -
-    residual| / max |x|, ``orthogonality_index`` (Huang et al. 1998, scalar IO) and
-    ``orthogonality_matrix`` (pairwise IO_jk)."""
+    """Result of ``masked_emd``.
+
+    Attributes:
+        imfs: intrinsic mode functions, ``[samples, imfs]``.
+        residual: x - sum of the IMFs (what no IMF holds: trend and leftovers).
+        mask_omegas, mask_amps: the masking signals used (angular frequency,
+            amplitude; amplitude NaN in automatic mode).
+        residual_energy: sum(residual^2) / sum(x^2), the share of the signal's
+            energy that no IMF captured (small for a complete decomposition).
+        orthogonality_index: IO of Huang et al. (1998), scalar.
+        orthogonality_matrix: pairwise IO_jk (IMFs and residual).
+    """
 
     imfs: np.ndarray
     residual: np.ndarray
     mask_omegas: np.ndarray
     mask_amps: np.ndarray
-    reconstruction_error: float
+    residual_energy: float
     orthogonality_index: float
     orthogonality_matrix: np.ndarray
 
@@ -192,10 +254,12 @@ class EMDResult:
 def orthogonality(imfs, residual=None) -> tuple[float, np.ndarray]:
     """Scalar IO = sum_t sum_{j != k} C_j C_k / sum_t x^2 (x = sum of the components),
     and the pairwise matrix IO_jk = sum C_j C_k / (sum C_j^2 + sum C_k^2)."""
-    C = np.asarray(imfs, float)
+    C = _check_imfs(imfs)
     if residual is not None:
-        C = np.column_stack([C, residual])
+        C = np.column_stack([C, np.asarray(residual, float)])
     x = C.sum(axis=1)
+    if not np.any(x):
+        raise ValueError("orthogonality: the components sum to zero everywhere (zero signal)")
     gram = C.T @ C
     off = gram.sum() - np.trace(gram)
     io = float(abs(off) / (x @ x))
@@ -232,11 +296,15 @@ def masked_emd(
     import emd
 
     x, dt = _check_signal(signal, dt)
+    if not np.any(x - x.mean()):
+        raise ValueError("masked_emd: the signal is constant (zero everywhere after its mean): no IMFs to find")
+    if mask_amp_mode not in ("abs", "ratio_imf", "ratio_sig"):
+        raise ValueError(f"mask_amp_mode must be 'abs', 'ratio_imf' or 'ratio_sig', got {mask_amp_mode!r}")
     n = x.size
     xe = np.concatenate([x[::-1], x, x[::-1]]) if mirror else x
     off = n if mirror else 0
     if masks is not None:
-        masks = [(float(a), float(v)) for a, v in masks]
+        masks = _check_pairs(masks, "masks")
         for a, v in masks:
             if not (np.isfinite(a) and a >= 0 and np.isfinite(v) and 0 < v < np.pi / dt):
                 raise ValueError(f"mask ({a}, {v}) needs x_m >= 0 and 0 < v_m < Nyquist {np.pi / dt:.4g}")
@@ -250,10 +318,10 @@ def masked_emd(
         amps = np.full(len(freqs), np.nan)
     imf = np.asarray(imf)[off: off + n]
     residual = x - imf.sum(axis=1)
-    recon = float(np.max(np.abs(x - imf.sum(axis=1) - residual)) / max(np.max(np.abs(x)), 1e-300))
+    residual_energy = float(residual @ residual / (x @ x))
     io, pair = orthogonality(imf, residual)
     return EMDResult(imfs=imf, residual=residual, mask_omegas=2 * np.pi * np.asarray(freqs) / dt,
-                     mask_amps=np.asarray(amps), reconstruction_error=recon,
+                     mask_amps=np.asarray(amps), residual_energy=residual_energy,
                      orthogonality_index=io, orthogonality_matrix=pair)
 
 
@@ -277,7 +345,12 @@ def hilbert(imfs, dt, *, threshold: float = 0.05, trim: int = 0) -> HilbertResul
     end are masked (Hilbert end effects)."""
     import emd
 
-    imfs = np.atleast_2d(np.asarray(imfs, float).T).T
+    imfs = _check_imfs(imfs)
+    dt = _check_dt(dt)
+    if not (np.isfinite(threshold) and 0 <= threshold < 1):
+        raise ValueError(f"threshold must be in [0, 1), got {threshold!r}")
+    if isinstance(trim, bool) or int(trim) != trim or trim < 0 or 2 * trim >= imfs.shape[0]:
+        raise ValueError(f"trim must be an integer >= 0 and below half the samples ({imfs.shape[0]}), got {trim!r}")
     _, f_hz, amp = emd.spectra.frequency_transform(imfs, 1.0 / dt, "hilbert")
     omega = 2 * np.pi * f_hz
     keep = amp >= threshold * amp.max(axis=0, keepdims=True)
@@ -295,12 +368,18 @@ def hilbert_huang(imfs, dt, *, omega_edges=None, n_bins: int = 200, threshold: f
     ``emd.spectra.hilberthuang``: returns (omega bin centres, t, power[omega, t])."""
     import emd
 
-    imfs = np.atleast_2d(np.asarray(imfs, float).T).T
+    imfs = _check_imfs(imfs)
+    dt = _check_dt(dt)
     _, f_hz, amp = emd.spectra.frequency_transform(imfs, 1.0 / dt, "hilbert")
     amp = np.where(amp >= threshold * amp.max(axis=0, keepdims=True), amp, 0.0)
     if omega_edges is None:
+        if isinstance(n_bins, bool) or int(n_bins) != n_bins or n_bins < 1:
+            raise ValueError(f"n_bins must be an integer >= 1, got {n_bins!r}")
         top = np.nanpercentile(2 * np.pi * f_hz, 99.5)
-        omega_edges = np.linspace(0, top, n_bins + 1)
+        omega_edges = np.linspace(0, top, int(n_bins) + 1)
+    omega_edges = np.asarray(omega_edges, dtype=float)
+    if omega_edges.ndim != 1 or omega_edges.size < 2 or not np.all(np.diff(omega_edges) > 0):
+        raise ValueError("omega_edges must be 1-D, increasing, with at least 2 values")
     edges_hz = np.asarray(omega_edges) / (2 * np.pi)
     _, spec = emd.spectra.hilberthuang(f_hz, amp, edges=edges_hz, sum_time=False, sample_rate=1.0 / dt)
     centres = 0.5 * (omega_edges[1:] + omega_edges[:-1])
@@ -352,5 +431,5 @@ def analyze_response(samples, omega_linear=None, *, signal: str = "relative",
         "omega_linear": None if omega_linear is None else np.asarray(omega_linear),
         "dominant_frequencies": dominant_frequencies(x, dt),
         "orthogonality_index": {"beam": emd_beam.orthogonality_index, "nes": emd_nes.orthogonality_index},
-        "reconstruction_error": max(emd_beam.reconstruction_error, emd_nes.reconstruction_error),
+        "residual_energy": {"beam": emd_beam.residual_energy, "nes": emd_nes.residual_energy},
     }

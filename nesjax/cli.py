@@ -176,7 +176,7 @@ def _cmd_analyze(args) -> int:
         "dominant_frequencies": report["dominant_frequencies"].tolist(),
         "linear_frequencies": omega_lin.tolist(),
         "orthogonality_index": report["orthogonality_index"],
-        "reconstruction_error": report["reconstruction_error"],
+        "residual_energy": report["residual_energy"],
         "imf_mean_frequencies": {"beam": report["hilbert_beam"].mean_frequency.tolist(),
                                  "nes": report["hilbert_nes"].mean_frequency.tolist()},
         "mask_omegas": {"beam": report["emd_beam"].mask_omegas.tolist(),
@@ -192,8 +192,8 @@ def _cmd_analyze(args) -> int:
         print("IMF mean frequencies, beam edge: " + ", ".join(f"{w:.1f}" for w in summary["imf_mean_frequencies"]["beam"]))
         print("IMF mean frequencies, NES: " + ", ".join(f"{w:.1f}" for w in summary["imf_mean_frequencies"]["nes"]))
         print(f"orthogonality index: beam {summary['orthogonality_index']['beam']:.3f}, "
-              f"NES {summary['orthogonality_index']['nes']:.3f}; reconstruction error "
-              f"{summary['reconstruction_error']:.1e}")
+              f"NES {summary['orthogonality_index']['nes']:.3f}; energy left in the residual: beam "
+              f"{summary['residual_energy']['beam']:.1e}, NES {summary['residual_energy']['nes']:.1e}")
         if args.plot_dir:
             print(f"figures 7-9 written to {args.plot_dir}")
     return 0

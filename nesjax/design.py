@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from nesjax.io import atomic_write_bytes
 from nesjax.params import PARAM_NAMES, Params
 from nesjax.simulate import (
     DEFAULT_RTOL,
@@ -521,10 +522,11 @@ def _save_checkpoint(path: pathlib.Path, key: str, u, state, rec, elapsed: float
     leaves = jax.tree_util.tree_leaves(state)
     arrays = {f"state_{i}": np.asarray(v) for i, v in enumerate(leaves)}
     arrays |= {f"rec_{k}": np.stack(v) for k, v in rec.items()}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.npz")
-    np.savez(tmp, key=np.array(key), u=np.asarray(u), elapsed=np.array(elapsed), **arrays)
-    os.replace(tmp, path)
+    import io
+
+    buf = io.BytesIO()
+    np.savez(buf, key=np.array(key), u=np.asarray(u), elapsed=np.array(elapsed), **arrays)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def _load_checkpoint(path: pathlib.Path, key: str, state_like):

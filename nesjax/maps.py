@@ -32,6 +32,7 @@ import math
 import os
 import pathlib
 import time
+import warnings
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -39,12 +40,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from nesjax.io import atomic_path, atomic_write_bytes, commit
 from nesjax.params import PARAM_NAMES, Params, check_params, expand_shorthands
-from nesjax.simulate import INACCURATE, Options, Static, prepare
+from nesjax.simulate import (
+    COARSE_FACTOR,
+    DEFAULT_ACCURACY,
+    FAILED,
+    INACCURATE,
+    Options,
+    Static,
+    coarse_options,
+    prepare,
+)
 from nesjax.simulate import _solve_lanes as solve_lanes
 
-COARSE_FACTOR = 4.0
-DEFAULT_ACCURACY = 1e-3
 DEFAULT_CHUNK = 256
 AXIS_ALIASES = ("k", "c", "A", "T")
 RESULT_FIELDS = ("e_nes", "e_nes_upper", "status", "n_steps", "n_rejected", "input_work",
@@ -83,7 +92,10 @@ def _check_axes(axes: Mapping[str, Any]) -> dict[str, np.ndarray]:
     for name, values in axes.items():
         if name not in known:
             raise ValueError(f"unknown axis {name!r}: use a Params field ({', '.join(PARAM_NAMES)}) or k, c, A, T")
-        arr = np.asarray(values, dtype=float)
+        raw = np.asarray(values)
+        if raw.dtype.kind not in "iuf":
+            raise ValueError(f"axis {name!r} must hold real numbers, got {values!r}")
+        arr = raw.astype(float)
         if arr.ndim != 1:
             raise ValueError(f"axis {name!r} must be 1-D, got shape {arr.shape}")
         if arr.size == 0:
@@ -137,52 +149,99 @@ def _fingerprint(points: Params, record: dict) -> str:
     return h.hexdigest()
 
 
+class StoreWarning(UserWarning):
+    """A chunk file of a map store could not be trusted and is being recomputed."""
+
+
+CHUNK_FORMAT = "nesjax-map-chunk/2"
+
+
+def _digest(data: Mapping[str, np.ndarray]) -> str:
+    h = hashlib.sha256()
+    for key in sorted(data):
+        arr = np.ascontiguousarray(data[key])
+        h.update(key.encode() + str(arr.dtype).encode() + str(arr.shape).encode() + arr.tobytes())
+    return h.hexdigest()
+
+
 class _Store:
-    """A directory of finished chunks (``<pass>-<index>.npz``) and a manifest."""
+    """A directory of finished chunks (``<pass>-<index>.npz``) and a manifest.
+
+    Every chunk carries the fingerprint of the whole map (its points and options),
+    its pass and index, and a digest of its arrays; a chunk that fails any check on
+    load (unreadable, from another map, another chunk's file, altered) is recomputed
+    with a ``StoreWarning`` naming the file. The manifest records the map's settings
+    for people, and makes a rerun with other settings fail early with a clear error.
+    """
 
     def __init__(self, path, key: str, record: dict):
         self.path = pathlib.Path(path)
+        self.key = key
+        if self.path.exists() and not self.path.is_dir():
+            raise ValueError(f"store {str(self.path)!r} exists and is not a directory")
         self.path.mkdir(parents=True, exist_ok=True)
         manifest = self.path / "manifest.json"
-        mine = {"format": "nesjax-map-store/1", "key": key, "record": record}
+        mine = {"format": "nesjax-map-store/2", "key": key, "record": record}
+        theirs = None
         if manifest.exists():
-            theirs = json.loads(manifest.read_text())
-            if theirs.get("key") != key:
-                diff = sorted(k for k in set(record) | set(theirs.get("record", {}))
-                              if record.get(k) != theirs.get("record", {}).get(k))  # fmt: skip
-                what = ", ".join(diff) if diff else "the per-point parameters"
-                raise ValueError(
-                    f"store {str(self.path)!r} holds a map made with other settings (differs in: "
-                    f"{what}); use a new store path or delete this one"
-                )
-        elif jax.process_index() == 0:
-            _atomic_write_bytes(manifest, json.dumps(mine, indent=1, sort_keys=True).encode())
+            try:
+                theirs = json.loads(manifest.read_text())
+                if not isinstance(theirs, dict):
+                    raise ValueError
+            except (ValueError, OSError, UnicodeDecodeError):
+                warnings.warn(f"store: {manifest} is unreadable; rewriting it (every chunk is still "
+                              "checked on its own)", StoreWarning, stacklevel=3)  # fmt: skip
+                theirs = None
+        if theirs is not None and theirs.get("key") != key:
+            old = theirs.get("record", {}) if isinstance(theirs.get("record"), dict) else {}
+            diff = sorted(k for k in set(record) | set(old) if record.get(k) != old.get(k))
+            what = ", ".join(diff) if diff else "the per-point parameters"
+            raise ValueError(
+                f"store {str(self.path)!r} holds a map made with other settings (differs in: "
+                f"{what}); use a new store path or delete this one"
+            )
+        if theirs is None and jax.process_index() == 0:
+            atomic_write_bytes(manifest, json.dumps(mine, indent=1, sort_keys=True).encode())
 
     def chunk_path(self, name: str, i: int) -> pathlib.Path:
         return self.path / f"{name}-{i:05d}.npz"
 
-    def load(self, name: str, i: int):
+    def load(self, name: str, i: int, expected_index: np.ndarray):
+        """The chunk's arrays, or None when it is missing or fails a check (warned)."""
         p = self.chunk_path(name, i)
         if not p.exists():
             return None
-        with np.load(p) as z:
-            return {k: z[k] for k in z.files}
+        why = None
+        try:
+            with open(p, "rb") as fh, np.load(fh, allow_pickle=False) as z:
+                data = {k: z[k] for k in z.files}
+            meta = json.loads(str(data.pop("meta")))
+            if meta.get("format") != CHUNK_FORMAT:
+                why = "it has an unknown format"
+            elif meta.get("key") != self.key:
+                why = "it belongs to another map (other points or options)"
+            elif meta.get("pass") != name or meta.get("chunk") != i:
+                why = f"it holds chunk {meta.get('pass')}-{meta.get('chunk')}, not {name}-{i}"
+            elif meta.get("digest") != _digest(data):
+                why = "its contents do not match its digest"
+            elif not np.array_equal(data.get("index"), expected_index):
+                why = "its point indices are not this chunk's"
+            elif any(data.get(f) is None or np.shape(data[f]) != expected_index.shape for f in RESULT_FIELDS):
+                why = "a result field is missing or has the wrong size"
+        except Exception as exc:  # noqa: BLE001 - any unreadable file is recomputed
+            why = f"it is unreadable ({type(exc).__name__}: {str(exc)[:80]})"
+        if why is not None:
+            warnings.warn(f"store: ignoring {p}: {why}; recomputing it", StoreWarning, stacklevel=3)
+            return None
+        return data
 
     def save(self, name: str, i: int, data: dict) -> None:
         import io
 
+        meta = {"format": CHUNK_FORMAT, "key": self.key, "pass": name, "chunk": i, "digest": _digest(data)}
         buf = io.BytesIO()
-        np.savez(buf, **data)
-        _atomic_write_bytes(self.chunk_path(name, i), buf.getvalue())
-
-
-def _atomic_write_bytes(path: pathlib.Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+        np.savez(buf, meta=np.array(json.dumps(meta)), **data)
+        atomic_write_bytes(self.chunk_path(name, i), buf.getvalue())
 
 
 # ---------------------------------------------------------------------------- runner
@@ -236,7 +295,7 @@ def _sweep(name, points, order, opts, static, chunk, store, progress, timeout, s
     me, n_proc = share
     todo = []
     for i in range(n_chunks):
-        loaded = store.load(name, i) if store is not None else None
+        loaded = store.load(name, i, order[i * chunk : (i + 1) * chunk]) if store is not None else None
         if loaded is not None:
             pieces[i] = loaded
         elif i % n_proc == me:
@@ -263,7 +322,13 @@ def _sweep(name, points, order, opts, static, chunk, store, progress, timeout, s
             bar.close()
     if n_proc > 1:
         _wait_for(store, name, n_chunks, timeout)
-        pieces = [p if p is not None else store.load(name, i) for i, p in enumerate(pieces)]
+        for i, p in enumerate(pieces):
+            if p is None:
+                idx = order[i * chunk : (i + 1) * chunk]
+                pieces[i] = store.load(name, i, idx)
+                if pieces[i] is None:  # another process's chunk failed its check: redo it here
+                    pieces[i] = _run_chunk(points, idx, opts, static, chunk)
+                    store.save(name, i, pieces[i])
     index = np.concatenate([p["index"] for p in pieces])
     results = {}
     for f in RESULT_FIELDS:  # back from run order to point order
@@ -395,9 +460,7 @@ def efficiency_map(
     timings = {}
     coarse = None
     if estimate:
-        c_opts = opts._replace(rtol=opts.rtol * COARSE_FACTOR) if static.adaptive else opts._replace(dt=2 * opts.dt)
-        if not static.adaptive:
-            c_opts = c_opts._replace(max_steps=int(math.ceil(opts.t_end / c_opts.dt)) + 8)
+        c_opts = coarse_options(opts, static)
         coarse, timings["coarse_seconds"] = _sweep(
             "coarse", points, natural, c_opts, static, chunk, st, progress, timeout, (me, n_share)
         )
@@ -417,7 +480,9 @@ def efficiency_map(
     shape = tuple(v.size for v in axes.values())
     dims = tuple(axes)
     err = np.abs(fine["e_nes"] - coarse["e_nes"]) if coarse is not None else np.full(n, np.nan)
-    status = fine["status"] | np.where(err > accuracy, INACCURATE, 0).astype(fine["status"].dtype)
+    unverified = (err > accuracy) | (~np.isfinite(err) if coarse is not None else False)
+    unverified &= (fine["status"] & FAILED) == 0  # a failed point says so already
+    status = fine["status"] | np.where(unverified, INACCURATE, 0).astype(fine["status"].dtype)
     data = {name: (dims, fine[name].reshape(shape)) for name in RESULT_FIELDS}
     data["status"] = (dims, status.reshape(shape))
     data["error_estimate"] = (dims, err.reshape(shape))
@@ -483,28 +548,55 @@ def points_per_second(ds) -> float:
 
 
 def save_map(ds, path) -> pathlib.Path:
-    """Write a map atomically: ``.nc`` (NetCDF3 through scipy) or ``.zarr`` (a directory)."""
+    """Write a map atomically: ``.nc`` (NetCDF3 through scipy) or ``.zarr`` (a directory).
+
+    Args:
+        ds: the ``xarray.Dataset`` of ``efficiency_map`` (or any Dataset).
+        path: the file (``.nc``) or directory (``.zarr``) to write.
+
+    Returns:
+        The path written.
+
+    Raises:
+        ValueError: the suffix is neither ``.nc`` nor ``.zarr``.
+    """
     import shutil
 
     path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    if path.suffix == ".nc":
-        ds.to_netcdf(tmp, engine="scipy", format="NETCDF3_64BIT")
-        os.replace(tmp, path)
-    elif path.suffix == ".zarr":
-        shutil.rmtree(tmp, ignore_errors=True)
-        ds.to_zarr(tmp, mode="w", zarr_format=2)  # v2: readable by every zarr reader
-        if path.exists():
-            shutil.rmtree(path)
-        os.replace(tmp, path)
-    else:
+    if path.suffix not in (".nc", ".zarr"):
         raise ValueError(f"map output must end in .nc or .zarr, got {str(path)!r}")
+    path, tmp = atomic_path(path)
+    try:
+        if path.suffix == ".nc":
+            ds.to_netcdf(tmp, engine="scipy", format="NETCDF3_64BIT")
+            commit(tmp, path)
+        else:
+            tmp.unlink()
+            ds.to_zarr(tmp, mode="w", zarr_format=2)  # v2: readable by every zarr reader
+            if path.exists():
+                shutil.rmtree(path)
+            commit(tmp, path)
+    finally:
+        if tmp.is_dir():
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            tmp.unlink(missing_ok=True)
     return path
 
 
 def save_mat(ds, path) -> pathlib.Path:
-    """MATLAB export: every variable and axis as an array (axes in dimension order)."""
+    """MATLAB export: every variable and axis as an array (axes in dimension order).
+
+    Args:
+        ds: the ``xarray.Dataset`` of ``efficiency_map``.
+        path: a ``.mat`` file name.
+
+    Returns:
+        The path written.
+
+    Raises:
+        ValueError: the suffix is not ``.mat``.
+    """
     import scipy.io
 
     path = pathlib.Path(path)
@@ -515,8 +607,10 @@ def save_mat(ds, path) -> pathlib.Path:
         out[f"axis_{name}"] = np.asarray(ds[name].values, dtype=float)
     out["axis_names"] = np.array(list(ds.dims), dtype=object)
     out["attrs"] = {k: v for k, v in ds.attrs.items()}
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.mat")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    scipy.io.savemat(tmp, out, do_compression=True)
-    os.replace(tmp, path)
+    path, tmp = atomic_path(path)
+    try:
+        scipy.io.savemat(tmp, out, do_compression=True)
+        commit(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
     return path

@@ -40,15 +40,24 @@ _POSITIVE = ("ms", "T1", "T2")
 def check_params(values: dict[str, Any]) -> None:
     """Raise ``ValueError`` naming the first invalid parameter; tracers are skipped.
 
-    Arrays (a batch of designs) are checked element by element.
+    Arrays (a batch of designs) are checked element by element, and their shapes
+    must broadcast together.
     """
+    shapes = {}
     for name, value in values.items():
-        if isinstance(value, jax.core.Tracer) or value is None:
+        if isinstance(value, jax.core.Tracer):
+            shapes[name] = np.shape(value)
             continue
+        if value is None or isinstance(value, str | bytes | bool):
+            raise ValueError(f"parameter {name!r} must be a real number, got {value!r}")
         try:
-            arr = np.asarray(value, dtype=float)
+            arr = np.asarray(value)
+            if arr.dtype.kind not in "iuf":
+                raise TypeError
+            arr = arr.astype(float)
         except (TypeError, ValueError):
-            raise ValueError(f"parameter {name!r} must be a real number, got {value!r}") from None
+            raise ValueError(f"parameter {name!r} must be a real number (or an array of them), got {value!r}") from None
+        shapes[name] = arr.shape
         if not np.all(np.isfinite(arr)):
             raise ValueError(f"parameter {name!r} must be finite, got {value!r}")
         if name in _POSITIVE and np.any(arr <= 0):
@@ -59,6 +68,11 @@ def check_params(values: dict[str, Any]) -> None:
             raise ValueError(
                 f"parameter 'xs' (attachment point) must lie on the beam, in [-0.5, 0.5], got {value!r}"
             )
+    try:
+        np.broadcast_shapes(*shapes.values())
+    except ValueError:
+        batched = {n: s for n, s in shapes.items() if s}
+        raise ValueError(f"the batch shapes of the parameters do not broadcast together: {batched}") from None
 
 
 @jax.tree_util.register_pytree_node_class

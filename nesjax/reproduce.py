@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import json
 import pathlib
 import time
@@ -23,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from nesjax.io import atomic_write_text
 from nesjax.params import Params
 from nesjax.simulate import DEFAULT_RTOL
 
@@ -57,18 +59,15 @@ class Artefact:
 
 
 def _write_csv(path: pathlib.Path, header: Sequence[str], rows: Sequence[Sequence[Any]]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(header)
-        w.writerows(rows)
-    tmp.replace(path)
+    buf = io.StringIO(newline="")
+    w = csv.writer(buf)
+    w.writerow(header)
+    w.writerows(rows)
+    atomic_write_text(path, buf.getvalue())
 
 
 def _write_json(path: pathlib.Path, obj: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2))
-    tmp.replace(path)
+    atomic_write_text(path, json.dumps(obj, indent=2))
 
 
 def _verdict(ok: bool) -> str:
@@ -190,26 +189,38 @@ def fig4(ctx: Context) -> Artefact:
 def fig5(ctx: Context) -> Artefact:
     from nesjax.plots import plot_map
 
-    na, nk = (20, 13) if ctx.quick else (64, 41)
-    axes = {"alpha": np.geomspace(50, 2000, na), "k": np.geomspace(20, 300, nk)}
+    na, nk = (20, 15) if ctx.quick else (64, 41)
+    # k from 1: the paper gives no range, and its trend lives below k ~ 20
+    axes = {"alpha": np.geomspace(50, 2000, na), "k": np.geomspace(1, 300, nk)}
     ds = _map(ctx, "fig5", axes, rule="fig5")
     plot_map(ds, ctx.out / "fig5_map.png", title=f"Fig. 5: E_NES over alpha and support stiffness ({na} x {nk})")
     e = ds["e_nes"].values
+    k = axes["k"]
     third = nk // 3
     low_k, high_k = e[:, :third], e[:, -third:]
     low_a, high_a = slice(0, na // 3), slice(na - na // 3, na)
     gap_low_a = float(high_k[low_a].mean() - low_k[low_a].mean())
     gap_high_a = float(high_k[high_a].mean() - low_k[high_a].mean())
     rough = float(np.mean(np.abs(np.diff(e, axis=0))))
+    mean_k = e.mean(axis=0)
+    plateau = float(np.median(mean_k[k >= 30]))
+    # the stiffness below which the alpha-mean falls more than 0.05 under its plateau
+    below = np.flatnonzero(mean_k < plateau - 0.05)
+    k_onset = float(k[below.max()]) if below.size else float("nan")
     rows = [
-        ("lower efficiency at low support stiffness", "yes", f"mean {low_k.mean():.3f} (lowest third of k) vs "
-         f"{high_k.mean():.3f} (highest third)", _verdict(low_k.mean() < high_k.mean())),
-        ("more pronounced at low alpha", "yes", f"gap {gap_low_a:.3f} at low alpha vs {gap_high_a:.3f} at high alpha",
+        ("lower efficiency at low support stiffness", "yes", f"mean {low_k.mean():.3f} (lowest third of k, "
+         f"{k[0]:g}-{k[third - 1]:.2g}) vs {high_k.mean():.3f} (highest third, {k[-third]:.0f}-{k[-1]:.0f})",
+         _verdict(low_k.mean() < high_k.mean() - 0.02)),
+        ("where the drop appears", "(no k range given)", f"below k ~ {k_onset:.0f}: the alpha-mean falls from a "
+         f"plateau {plateau:.3f} (k >= 30) to {mean_k[0]:.3f} at k = {k[0]:g}", ""),
+        ("more pronounced at low alpha", "yes", f"drop {gap_low_a:.3f} at low alpha vs {gap_high_a:.3f} at high alpha",
          _verdict(gap_low_a > max(gap_high_a, 0.0))),
         ("non-smooth variation", "yes", f"mean |Delta E_NES| between neighbouring alpha {rough:.3f}", ""),
     ]  # fmt: skip
     notes = [f"{e.size} points, rtol {ds.attrs['rtol']:g}, {int(ds.attrs['n_flagged'])} flagged, "
-             f"{ds.attrs['wall_seconds']:.0f} s. Rule per point: k1 = k2 = k, A = 0.5 k, T = 0.1 2 pi / omega_1(k)."]  # fmt: skip
+             f"{ds.attrs['wall_seconds']:.0f} s. Rule per point: k1 = k2 = k, A = 0.5 k, T = 0.1 2 pi / omega_1(k). "
+             "Over the paper's stiffer range alone (k 20-300) the alpha-means are flat: the trend is a soft-support "
+             "effect."]  # fmt: skip
     return Artefact("fig5", "Fig. 5: E_NES over alpha and the support stiffness", ["fig5_map.png", "fig5_map.nc"],
                     rows, notes)  # fmt: skip
 
@@ -300,13 +311,14 @@ def fig8(ctx: Context) -> Artefact:
     hb, hn = rep["hilbert_beam"], rep["hilbert_nes"]
     _write_json(ctx.out / "fig8_imfs.json", {
         "masks_beam": TABLE3_BEAM, "masks_nes": TABLE3_NES, "orthogonality_index": io,
-        "reconstruction_error": rep["reconstruction_error"],
+        "residual_energy": rep["residual_energy"],
         "mean_frequency_beam": np.asarray(hb.mean_frequency).tolist(),
         "mean_frequency_nes": np.asarray(hn.mean_frequency).tolist()})  # fmt: skip
     rows = [
         ("masking signals", "Table 3", "Table 3 (same x_m, v_m)", ""),
         ("IMFs sufficiently orthogonal", "yes (IO not given)", f"IO beam {io['beam']:.3f}, NES {io['nes']:.3f}", ""),
-        ("reconstruction", "-", f"max error {rep['reconstruction_error']:.1e}", ""),
+        ("signal energy left in the residual", "-", f"beam {rep['residual_energy']['beam']:.1e}, "
+         f"NES {rep['residual_energy']['nes']:.1e}", ""),
         ("IMF mean frequencies, beam edge", "-", ", ".join(f"{v:.1f}" for v in np.asarray(hb.mean_frequency)), ""),
         ("IMF mean frequencies, NES", "-", ", ".join(f"{v:.1f}" for v in np.asarray(hn.mean_frequency)), ""),
     ]  # fmt: skip
@@ -450,7 +462,5 @@ def run(out="nesjax-reproduce", *, quick: bool = True, only: Sequence[str] | Non
         if progress:
             bar.write(f"{art.title}: {art.seconds:.1f} s")
         report = out / "report.md"
-        tmp = report.with_name(".report.md.tmp")
-        tmp.write_text(_report(ctx, done, time.perf_counter() - t_all))
-        tmp.replace(report)
+        atomic_write_text(report, _report(ctx, done, time.perf_counter() - t_all))
     return done

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import os
 from typing import Any, NamedTuple
 
 import jax
@@ -43,16 +44,22 @@ MAX_STEPS = 1
 DT_MIN = 2
 NEWTON_FAILED = 4
 NONFINITE = 8
-INACCURATE = 16  # set by sweeps when the error estimate exceeds the requested accuracy
+INACCURATE = 16  # set when the E_NES error estimate exceeds the requested accuracy
+NO_INPUT = 32  # the loads put no energy in: E_NES = E_d / W_in is undefined (NaN)
 STATUS_NAMES = {
     MAX_STEPS: "max_steps reached",
     DT_MIN: "dt below dt_min",
     NEWTON_FAILED: "Newton not converged",
     NONFINITE: "non-finite state",
     INACCURATE: "error estimate above requested accuracy",
+    NO_INPUT: "no input energy (E_NES undefined)",
 }
+# Bits that mean the numbers are not to be used at all (INACCURATE: use with care).
+FAILED = MAX_STEPS | DT_MIN | NEWTON_FAILED | NONFINITE | NO_INPUT
 
 DEFAULT_RTOL = 1.1e-3  # tuned on the 64 reference points: E_NES error <= 6.9e-4 there
+DEFAULT_ACCURACY = 1e-3  # E_NES error estimates above it set INACCURATE
+COARSE_FACTOR = 4.0  # the estimate's companion run: rtol x 4 (adaptive) or dt x 2 (fixed)
 SAFETY = 0.9
 GROW_MAX = 4.0
 SHRINK_MIN = 0.2
@@ -114,18 +121,27 @@ class Samples:
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Solution:
-    """Result of ``simulate`` (a pytree: under vmap every field gains a batch axis).
+    """Result of ``simulate`` (a pytree: for a batch every field gains its batch axes).
 
-    e_nes: E_d(t_end) / W_in(t_end), the NES efficiency (paper eq. 12).
-    e_nes_upper: (E_d + stored) / W_in; the limit E_NES(infinity) lies in
-        [e_nes, e_nes_upper] since the stored energy is eventually dissipated by the
-        NES or the supports.
-    input_work, nes_dissipation, support_dissipation, stored_energy: final values.
-    energy_residual: W_in - stored - E_d - E_support (discrete balance).
-    error_estimate: accumulated local error estimate of E_NES (controller's own,
-        conservative; 0 in fixed-step mode).
-    status: OR of the status bits (0 = ok); n_steps accepted, n_rejected rejected.
-    samples: ``Samples`` or None.
+    Attributes:
+        e_nes: E_d(t_end) / W_in(t_end), the NES efficiency (paper eq. 12).
+        e_nes_upper: (E_d + stored) / W_in. The limit E_NES(infinity) lies in
+            [e_nes, e_nes_upper]: the energy still stored is eventually dissipated by
+            the NES or by the supports.
+        input_work, nes_dissipation, support_dissipation, stored_energy: energies at
+            t_end (non-dimensional).
+        energy_residual: W_in - stored - E_d - E_support, the discrete energy balance
+            (round-off with the default discrete-gradient cubic).
+        error_estimate: estimated error of ``e_nes``, in E_NES units:
+            |E_NES - E_NES of a coarser companion run| (``simulate(estimate=True)``);
+            NaN when not estimated.
+        local_error_sum: the step-size controller's accumulated local error
+            measure (per unit input energy). A conservative figure of the controller,
+            not an estimate of the E_NES error; 0 in fixed-step mode.
+        status: OR of the status bits (0 = ok; see ``describe_status``).
+        n_steps, n_rejected: accepted and rejected steps.
+        t_final: time reached (t_end unless the run stopped early).
+        samples: ``Samples`` (uniform time series) or None.
     """
 
     e_nes: Any
@@ -136,6 +152,7 @@ class Solution:
     stored_energy: Any
     energy_residual: Any
     error_estimate: Any
+    local_error_sum: Any
     status: Any
     n_steps: Any
     n_rejected: Any
@@ -144,12 +161,23 @@ class Solution:
 
     @property
     def ok(self):
+        """True (per lane) where no status bit is set."""
         return self.status == OK
 
     def raise_if_failed(self) -> Solution:
-        """Raise ``RuntimeError`` on the host if any run (lane) has a failure bit."""
+        """Raise on the host if any run (lane) failed.
+
+        INACCURATE alone (an error estimate above the requested accuracy) is not a
+        failure: the numbers are usable with their estimate.
+
+        Returns:
+            The solution itself, so that calls chain.
+
+        Raises:
+            RuntimeError: naming how many lanes failed and why the first one did.
+        """
         status = np.atleast_1d(np.asarray(self.status))
-        bad = np.flatnonzero(status & ~INACCURATE)
+        bad = np.flatnonzero(status & FAILED)
         if bad.size:
             first = int(bad[0])
             raise RuntimeError(
@@ -159,7 +187,7 @@ class Solution:
         return self
 
     def summary(self) -> dict[str, Any]:
-        """Host-side dict of the scalar results (for JSON)."""
+        """Host-side dict of the scalar results (for JSON), with ``status_text``."""
         out = {}
         for f in dataclasses.fields(self):
             if f.name == "samples":
@@ -170,6 +198,20 @@ class Solution:
             describe_status(out["status"]) if np.ndim(out["status"]) == 0 else None
         )
         return out
+
+    def __repr__(self) -> str:
+        shape = np.shape(self.e_nes)
+        if shape:
+            e = np.asarray(self.e_nes)
+            bad = int(np.count_nonzero(np.asarray(self.status) & FAILED))
+            return (f"Solution(batch {shape}, e_nes in [{np.nanmin(e):.4g}, {np.nanmax(e):.4g}], "
+                    f"{bad} failed, samples={'yes' if self.samples is not None else 'no'})")
+        est = float(self.error_estimate)
+        est_txt = "not estimated" if math.isnan(est) else f"{est:.1e}"
+        return (f"Solution(e_nes={float(self.e_nes):.6g}, e_nes_upper={float(self.e_nes_upper):.6g}, "
+                f"error_estimate={est_txt}, input_work={float(self.input_work):.4g}, "
+                f"status={int(self.status)} ({describe_status(self.status)}), n_steps={int(self.n_steps)}, "
+                f"samples={'yes' if self.samples is not None else 'no'})")
 
 
 class _Loop(NamedTuple):
@@ -196,11 +238,22 @@ def _drive(params: Params) -> Drive:
     )
 
 
-def _rigid_impulse_work(params: Params):
-    """Energy the two pulses would give a rigid free beam (a scale for the error)."""
-    i1 = params.A1 * params.T1 / jnp.pi
-    i2 = params.A2 * params.T2 / jnp.pi
-    return 0.5 * (i1 + i2) ** 2 + 6.0 * (0.5 * (i1 - i2)) ** 2
+def linear_input_energy(system: ModalSystem, params: Params):
+    """Energy the two half-sine pulses give the structure without its NES, from its
+    modes: sum_j weight_j |sum_l P_lj F_l(mu_j)|^2 with F(mu) = int f(t) e^(-mu t) dt
+    over the pulse (exact for undamped modes; light damping changes it little). The
+    controller's error scale before the run's own input work has built up.
+    (lanes last)"""
+    mu = system.mu  # (2nb | nb, lanes)
+    amps = jnp.stack([params.A1, params.A2])  # (2, lanes)
+    periods = jnp.stack([params.T1, params.T2])
+    w0 = 2.0 * jnp.pi / periods
+    # int_0^{T/2} A sin(w0 t) e^(-mu t) dt = A w0 (1 + e^(-mu T/2)) / (mu^2 + w0^2)
+    F = amps[:, None] * w0[:, None] * (1.0 + jnp.exp(-mu[None] * 0.5 * periods[:, None])) / (
+        mu[None] ** 2 + w0[:, None] ** 2
+    )
+    z = jnp.sum(system.P[:2] * F, axis=0)
+    return jnp.sum(system.weight * jnp.abs(z) ** 2, axis=0)
 
 
 def _lanes_last(tree):
@@ -254,7 +307,8 @@ def error_ratio(system: SplitSystem, drive: Drive, high: StepState, low: StepSta
         + 2.0 * share * jnp.sqrt(stored * norm2)
         + jnp.abs(drive.alpha * high.delta**3 * e_delta)
     )
-    local = moved / w_ref
+    # nothing moved (no input yet): no error, whatever the scale
+    local = jnp.where(moved > 0, moved / jnp.where(w_ref > 0, w_ref, 1.0), 0.0)
     ratio = local / (rtol * jnp.sqrt(jnp.abs(h) / T_REF))
     return jnp.where(jnp.isfinite(ratio), ratio, jnp.inf), local
 
@@ -362,12 +416,12 @@ def _run(params: Params, opts: Options, static: Static, n_tape: int, sensitiviti
     """
     models, system = _lane_models(params, static) if lanes is None else lanes
     split_sys = split(system)  # once, outside the loop
+    w_scale = linear_input_energy(system, params)
     one = jnp.asarray(opts.dt_min, jnp.float64) / opts.dt_min
     drive = _drive(params)._replace(one=one)
     sys2, drive2 = with_pair_axis((split_sys, drive))
     sens = sensitivities or ()  # stepper.Tangent's (their y unused here)
     n_lanes = params.alpha.shape[0]
-    w_ref0 = _rigid_impulse_work(params)
     t_end = jnp.asarray(opts.t_end, jnp.float64)
     # Two loops: while a pulse acts (to the end of the later pulse), then free
     # vibration, whose step builds no load terms at all. Pulse ends are breaks: no
@@ -429,7 +483,10 @@ def _run(params: Params, opts: Options, static: Static, n_tape: int, sensitiviti
             # tangent flows through it (nor through the embedded step, which then
             # costs nothing in forward-mode derivatives).
             sg = jax.lax.stop_gradient
-            w_ref = jnp.maximum(sg(high.work), sg(w_ref0))
+            # The error scale is the energy this run's loads put into this structure:
+            # its linear estimate, or the input work so far where that is larger. It is
+            # taken at the step's start, so a wrong step cannot inflate its own scale.
+            w_ref = jnp.maximum(jnp.abs(sg(s0.work)), sg(w_scale))
             ratio, local = error_ratio(sg(split_sys), sg(drive), sg(high), sg(low), h, w_ref, opts.rtol)
             ratio = jnp.where(faults == 0, ratio, jnp.inf)
             accept = ratio <= 1.0
@@ -497,8 +554,9 @@ def _run(params: Params, opts: Options, static: Static, n_tape: int, sensitiviti
         support_dissipation=s.e_sup,
         stored_energy=stored,
         energy_residual=s.work - stored - s.e_d - s.e_sup,
-        error_estimate=out.err_sum,
-        status=out.status | jnp.where(jnp.isfinite(s.e_d / work_safe), 0, NONFINITE),
+        error_estimate=jnp.full(n_lanes, jnp.nan),
+        local_error_sum=out.err_sum,
+        status=out.status | _final_bits(s.e_d / work_safe, w_scale, out.n_steps),
         n_steps=out.n_steps,
         n_rejected=out.n_rejected,
         t_final=s.t,
@@ -511,6 +569,14 @@ def _run(params: Params, opts: Options, static: Static, n_tape: int, sensitiviti
     return sol, (out.tape, s)
 
 
+def _final_bits(e_nes, w_scale, n_steps):
+    """NO_INPUT where the loads put no energy in; NONFINITE where E_NES is not finite
+    although steps were taken and there was input (no step at all: DT_MIN says why)."""
+    no_input = w_scale == 0
+    bad = ~jnp.isfinite(e_nes) & ~no_input & (n_steps > 0)
+    return jnp.where(no_input, NO_INPUT, 0) | jnp.where(bad, NONFINITE, 0)
+
+
 def _solve(params: Params, opts: Options, static: Static) -> Solution:
     """One run (scalar ``params`` fields): ``_solve_lanes`` with a single lane."""
     flat = jax.tree_util.tree_map(lambda a: jnp.reshape(jnp.asarray(a, jnp.float64), (1,)), params)
@@ -521,6 +587,8 @@ def _solve(params: Params, opts: Options, static: Static) -> Solution:
 def _positive(name, value, *, allow_none=False):
     if value is None and allow_none:
         return None
+    if isinstance(value, bool | str) or value is None:
+        raise ValueError(f"{name} must be a positive number, got {value!r}")
     try:
         v = float(value)
     except (TypeError, ValueError):
@@ -531,9 +599,49 @@ def _positive(name, value, *, allow_none=False):
 
 
 def _positive_int(name, value, minimum=1):
-    if isinstance(value, bool) or int(value) != value or value < minimum:
+    ok = isinstance(value, int | np.integer) and not isinstance(value, bool)
+    if not ok and isinstance(value, float | np.floating) and math.isfinite(value) and value == int(value):
+        ok = True
+    if not ok or value < minimum:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
     return int(value)
+
+
+# Output buffers larger than this share of the machine's memory are refused up front.
+_MEMORY_SHARE = 0.5
+
+
+def _physical_memory() -> float:
+    try:
+        return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):  # not POSIX: assume 8 GiB
+        return 8.0 * 2**30
+
+
+def check_sample_memory(n_samples: int, n_lanes: int, n_dof: int) -> None:
+    """Refuse a time series that would not fit in memory (before any compile)."""
+    per_sample = (2 * n_dof + 13) * 8.0  # q, v and the scalar series, float64
+    need = n_samples * n_lanes * per_sample * 2  # buffers plus the result copy
+    limit = _MEMORY_SHARE * _physical_memory()
+    if need > limit:
+        raise ValueError(
+            f"n_samples={n_samples} for {n_lanes} run(s) needs about {need / 2**30:.1f} GiB for the time "
+            f"series, more than {limit / 2**30:.1f} GiB ({_MEMORY_SHARE:.0%} of this machine's memory); "
+            "use fewer samples, a shorter t_end or smaller batches"
+        )
+
+
+def check_input(params: Params) -> None:
+    """ValueError when a design (lane) has no load at all: E_NES = E_d / W_in is then
+    undefined. Traced values are not checked (those lanes get the NO_INPUT bit)."""
+    amps = [params.A1, params.A2]
+    if any(isinstance(a, jax.core.Tracer) for a in amps):
+        return
+    none = (np.asarray(amps[0], float) == 0) & (np.asarray(amps[1], float) == 0)
+    if np.any(none):
+        where = "" if np.ndim(none) == 0 else f" at {int(np.count_nonzero(none))} of {none.size} design(s)"
+        raise ValueError(f"parameters 'A1' and 'A2' are both 0{where}: no load, no input energy, so "
+                         "E_NES = E_d / W_in is undefined; give at least one non-zero shock amplitude")
 
 
 def prepare(
@@ -552,7 +660,12 @@ def prepare(
     scheme: str = "yoshida4",
     cubic: str = "discrete_gradient",
 ) -> tuple[Options, Static]:
-    """Validate ``simulate``'s options on the host and split them into traced/static."""
+    """Validate ``simulate``'s options on the host and split them into traced/static.
+
+    Raises:
+        TypeError: ``params`` is not a ``Params``.
+        ValueError: naming the first invalid parameter or option.
+    """
     if not isinstance(params, Params):
         raise TypeError(f"params must be a nesjax.Params, got {type(params).__name__}")
     check_params(params.as_dict())
@@ -563,8 +676,11 @@ def prepare(
                 f"parameter {name!r} must be > 0 for simulation (a free rigid-body motion "
                 f"has no equilibrium to return to), got {val!r}"
             )
+    check_input(params)
     t_end = _positive("t_end", t_end)
     rtol = _positive("rtol", rtol)
+    if rtol >= 1:
+        raise ValueError(f"rtol must be in (0, 1), got {rtol!r}")
     dt = _positive("dt", dt, allow_none=True)
     dt_min = _positive("dt_min", dt_min)
     dt_max = _positive("dt_max", dt_max)
@@ -583,6 +699,8 @@ def prepare(
         if not math.isclose((n_samples - 1) * save_every, t_end, rel_tol=1e-9):
             raise ValueError(f"save_every ({save_every}) must divide t_end ({t_end})")
     n_samples = 0 if n_samples is None else _positive_int("n_samples", n_samples, minimum=2)
+    if n_samples:
+        check_sample_memory(n_samples, batch_size(params), n_modes + N_RIGID)
     adaptive = dt is None
     if max_steps is None:
         max_steps = 2_000_000 if adaptive else int(math.ceil(t_end / dt)) + 8
@@ -601,27 +719,105 @@ def prepare(
     return opts, Static(n_modes, scheme, cubic, adaptive, n_samples, pairs)
 
 
-def simulate(params: Params | None = None, **options) -> Solution:
+def coarse_options(opts: Options, static: Static) -> Options:
+    """Options of the companion run behind an error estimate: rtol x ``COARSE_FACTOR``
+    and dt_max x the step growth that rtol change allows (so that a run pinned at
+    dt_max is still compared with a coarser one), or twice the fixed dt."""
+    if static.adaptive:
+        grow = COARSE_FACTOR ** (1.0 / RATIO_ORDER)
+        return opts._replace(rtol=opts.rtol * COARSE_FACTOR, dt_max=opts.dt_max * grow)
+    dt = 2.0 * opts.dt
+    return opts._replace(dt=dt, max_steps=int(math.ceil(opts.t_end / dt)) + 8)
+
+
+def with_estimate(fine: Solution, coarse: Solution, accuracy: float) -> Solution:
+    """``fine`` with its error estimate |E_NES(fine) - E_NES(coarse)| and the
+    INACCURATE bit where that exceeds ``accuracy`` (or cannot be computed)."""
+    err = jnp.abs(fine.e_nes - coarse.e_nes)
+    failed = (fine.status & FAILED) != 0
+    bad = ~failed & ((err > accuracy) | ~jnp.isfinite(err))
+    status = fine.status | jnp.where(bad, INACCURATE, 0).astype(fine.status.dtype)
+    return dataclasses.replace(fine, error_estimate=err, status=status)
+
+
+def simulate(
+    params: Params | None = None,
+    *,
+    t_end: float = 20.0,
+    n_modes: int = 7,
+    rtol: float = DEFAULT_RTOL,
+    dt: float | None = None,
+    dt0: float | None = None,
+    dt_min: float = 1e-9,
+    dt_max: float = 0.05,
+    max_steps: int | None = None,
+    n_samples: int | None = None,
+    save_every: float | None = None,
+    scheme: str = "yoshida4",
+    cubic: str = "discrete_gradient",
+    estimate: bool = False,
+    accuracy: float = DEFAULT_ACCURACY,
+) -> Solution:
     """Integrate the beam-NES system from rest under the two half-sine shocks.
 
-    Options (all keyword): ``t_end`` (20), ``n_modes`` (7), ``rtol`` (controller
-    tolerance, default 1.1e-3: each step's local error estimate, per unit of input
-    work, is kept below rtol sqrt(dt); the E_NES error was <= 6.9e-4 at 64 reference
-    points at the default and <= 2.2e-5 at rtol 1e-5), ``dt`` (fixed step; None =
-    adaptive), ``dt0, dt_min, dt_max``, ``max_steps``, ``n_samples`` or ``save_every``
-    (uniform time series, interpolated inside steps), ``scheme`` ("yoshida4", the
-    4th-order composition of Newmark steps, default, or "newmark") and ``cubic``
-    ("discrete_gradient", default, or "textbook"). Returns a ``Solution``; failures are
-    reported in ``status`` (``raise_if_failed()`` raises on the host).
-
     Fields of ``params`` may be arrays (a batch of designs, broadcast together): the
-    runs are vmapped and every field of the ``Solution`` gets that batch shape.
+    runs then advance together in one compiled loop and every field of the
+    ``Solution`` gets that batch shape.
+
+    Args:
+        params: the non-dimensional parameters (default: the paper's design).
+        t_end: final time.
+        n_modes: number of elastic free-free modes N.
+        rtol: controller tolerance: each step's local error measure, per unit of
+            input energy, is kept below rtol sqrt(dt). Must be in (0, 1).
+        dt: a fixed step size instead of the adaptive controller.
+        dt0, dt_min, dt_max: first, smallest and largest adaptive step.
+        max_steps: limit on accepted + rejected steps (default 2e6 adaptive).
+        n_samples: number of uniformly spaced output samples on [0, t_end]
+            (interpolated inside steps); or ``save_every``: their spacing.
+        scheme: "yoshida4" (4th-order composition of trapezoidal steps, default)
+            or "newmark" (plain trapezoidal steps).
+        cubic: "discrete_gradient" (exact discrete energy balance, default) or
+            "textbook" (the cubic force averaged over the step's ends).
+        estimate: also run a coarser companion (rtol x 4, or dt x 2) and report
+            ``error_estimate`` = |difference of E_NES|, an estimate of the E_NES
+            error in E_NES units; costs about 60 % of another run.
+        accuracy: with ``estimate``, runs whose estimate exceeds it get INACCURATE.
+
+    Returns:
+        A ``Solution``; failures are reported in ``status`` (``raise_if_failed()``
+        raises on the host).
+
+    Raises:
+        TypeError: ``params`` is not a ``Params``.
+        ValueError: an invalid parameter or option (named in the message).
     """
     params = Params() if params is None else params
-    opts, static = prepare(params, **options)
+    opts, static = prepare(
+        params, t_end=t_end, n_modes=n_modes, rtol=rtol, dt=dt, dt0=dt0, dt_min=dt_min, dt_max=dt_max,
+        max_steps=max_steps, n_samples=n_samples, save_every=save_every, scheme=scheme, cubic=cubic,
+    )  # fmt: skip
+    accuracy = _positive("accuracy", accuracy)
     flat, shape = flatten_lanes(params)
     sol = _solve_lanes(flat, opts, static)
+    if estimate:  # same static options: the compiled program is reused
+        sol = with_estimate(sol, _solve_lanes(flat, coarse_options(opts, static), static), accuracy)
     return unflatten_lanes(sol, shape)
+
+
+def batch_size(params: Params) -> int:
+    """Number of designs (lanes) in ``params`` once its fields are broadcast.
+
+    Raises:
+        ValueError: the fields' shapes do not broadcast together.
+    """
+    shapes = {n: np.shape(v) for n, v in params.as_dict().items()}
+    try:
+        shape = np.broadcast_shapes(*shapes.values())
+    except ValueError:
+        bad = {n: s for n, s in shapes.items() if s}
+        raise ValueError(f"the Params fields' batch shapes do not broadcast together: {bad}") from None
+    return int(np.prod(shape))
 
 
 def flatten_lanes(params: Params) -> tuple[Params, tuple[int, ...]]:

@@ -64,7 +64,8 @@ def test_analyze_json_and_figures(tmp_path, capsys):
     argv = ["analyze", "--t-end", "5", "--n-samples", "5001", "--json", "--plot-dir", str(tmp_path)]
     assert main(argv) == 0
     out = json.loads(capsys.readouterr().out)
-    assert out["reconstruction_error"] <= 1e-10
+    # the Table 3 masks capture most of the signal: less than a quarter is left over
+    assert 0 < out["residual_energy"]["beam"] < 0.25 and 0 < out["residual_energy"]["nes"] < 0.25
     assert set(out["orthogonality_index"]) == {"beam", "nes"} and len(out["imf_mean_frequencies"]["nes"]) == 3
     for name in ("fig7_wavelet.png", "fig8_imfs.png", "fig9_instantaneous_frequency.png"):
         assert (tmp_path / name).stat().st_size > 20_000

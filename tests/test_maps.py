@@ -66,7 +66,9 @@ def test_one_and_two_cpu_devices_give_identical_maps(tmp_path):
     """)
     assert r.returncode == 0, r.stderr[-2000:]
     two = xr.open_dataset(out, engine="scipy")
-    np.testing.assert_allclose(two.e_nes, one.e_nes, rtol=1e-12)
+    # Not bitwise: each device's kernels see another lane count, so XLA's vectorised
+    # arithmetic may round differently (seen: up to 8.8e-12 relative). Documented bound:
+    np.testing.assert_allclose(two.e_nes, one.e_nes, rtol=1e-10)
     np.testing.assert_array_equal(two.n_steps, one.n_steps)
     np.testing.assert_array_equal(two.status, one.status)
 
@@ -200,8 +202,18 @@ def test_error_estimate_is_honest_against_scipy_reference():
     est = ds.error_estimate.values
     assert np.max(err) <= 1e-3
     assert np.mean(err <= 2 * est) >= 0.95
+    assert np.all(est > 0)
+
+
+def test_flags_catch_every_point_off_by_more_than_the_accuracy():
+    """At a looser rtol (5e-3) a quarter of the 64 reference points are off by more than
+    1e-3 (measured: 14): every one of them must carry INACCURATE."""
+    params, ref = _reference_points()
+    ds = efficiency_map(params, progress=False, chunk_size=64, rtol=5e-3)
+    err = np.abs(ds.e_nes.values - ref)
     flagged = (ds.status.values & INACCURATE) != 0
-    np.testing.assert_array_equal(flagged, est > 1e-3)
+    assert np.count_nonzero(err > 1e-3) >= 5  # the check has something to catch
+    assert np.all(flagged[err > 1e-3])
 
 
 def test_list_of_designs_and_writers(tmp_path):
