@@ -1,23 +1,16 @@
 """nesjax: simulate, analyse and design nonlinear energy sinks on flexible structures.
 
 Everything in nesjax is float64: importing the package switches JAX's x64 mode on,
-so users never have to remember ``jax.config.update("jax_enable_x64", True)``.
+so users never have to remember ``jax.config.update("jax_enable_x64", True)``. That is
+the only process-wide setting an import makes; ``nesjax.configure()`` opts in to the
+others (a persistent compilation cache, in-process CPU devices for maps).
 """
 
-import os as _os
-
-# Single-threaded Eigen inside XLA:CPU's kernels: nesjax's kernels are small and
-# elementwise, so it costs nothing (measured slightly faster). (The hang once blamed
-# on the Eigen pool was jaxlib's batched LAPACK: see simulate._lane_models.) Read when
-# the backend starts; set NESJAX_KEEP_XLA_FLAGS=1 to leave XLA_FLAGS alone.
-if not _os.environ.get("NESJAX_KEEP_XLA_FLAGS") and "xla_cpu_multi_thread_eigen" not in _os.environ.get("XLA_FLAGS", ""):
-    _os.environ["XLA_FLAGS"] = (_os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
-
-import jax as _jax  # noqa: E402
+import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
 
-from nesjax.design import e_nes_and_grad, optimize, solve_and_grad  # noqa: E402
+from nesjax.config import configure  # noqa: E402
 from nesjax.linear import mode_shapes, natural_frequencies  # noqa: E402
 from nesjax.maps import efficiency_map, fig5_rule, save_map, save_mat  # noqa: E402
 from nesjax.model import Model, assemble  # noqa: E402
@@ -26,6 +19,7 @@ from nesjax.params import PARAM_NAMES, Params  # noqa: E402
 from nesjax.simulate import Samples, Solution, describe_status, simulate  # noqa: E402
 
 __all__ = [
+    "configure",
     "Params",
     "PARAM_NAMES",
     "Model",
@@ -50,3 +44,20 @@ __all__ = [
 ]
 
 __version__ = "0.1.0"
+
+# Imported on first use: the optimiser stack (optax) is not needed to simulate.
+_LAZY = {"e_nes_and_grad": "nesjax.design", "optimize": "nesjax.design", "solve_and_grad": "nesjax.design"}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'nesjax' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))

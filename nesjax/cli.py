@@ -1,8 +1,9 @@
-"""The ``nesjax`` command line: one entry point, one subcommand per job.
+"""nesjax: simulate, analyse and design nonlinear energy sinks on a beam.
 
 Every ``Params`` field is a flag of the same name (``--k1``, ``--alpha``, ...), and
 ``--k``, ``--c``, ``--A``, ``--T`` set both edges at once. Errors in the flags or the
-values print one line and exit with code 2 (no traceback).
+values print one line and exit with code 2 (no traceback). The command line calls
+``nesjax.configure`` (persistent compilation cache, one CPU device per core).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from nesjax.params import PARAM_NAMES, Params, expand_shorthands
+from nesjax.params import PARAM_HELP, PARAM_NAMES, Params, expand_shorthands
 
 
 class _Parser(argparse.ArgumentParser):
@@ -24,25 +25,32 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def _enable_compilation_cache() -> None:
-    """Persistent XLA cache, so a second process skips compilation."""
+def _configure() -> None:
+    """Persistent compilation cache (a second process skips compiling) and one
+    in-process CPU device per core (maps shard over them); see nesjax.configure."""
     import jax
 
-    path = os.environ.get("NESJAX_CACHE_DIR", str(pathlib.Path.home() / ".cache" / "nesjax" / "jax"))
-    jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    from nesjax.config import configure
+
+    devices = None
+    if not os.environ.get("JAX_PLATFORMS") or "cpu" in os.environ.get("JAX_PLATFORMS", ""):
+        devices = int(os.environ.get("NESJAX_CPU_DEVICES", "0")) or os.cpu_count() or 1
+    try:
+        configure(cpu_devices=devices if jax.config.jax_num_cpu_devices in (-1, None, 1) else None)
+    except RuntimeError:  # the backend is already up (the CLI called from Python): keep it
+        configure()
 
 
 def _add_param_flags(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("model parameters (non-dimensional, defaults: the paper's)")
+    g = p.add_argument_group("model parameters (non-dimensional; defaults: the paper's design)")
     defaults = Params()
     for name in PARAM_NAMES:
         g.add_argument(f"--{name}", type=float, default=None, metavar="X",
-                       help=f"default {getattr(defaults, name)}")
-    for short, what in (("k", "stiffness"), ("c", "damping"), ("A", "amplitude"), ("T", "period")):
+                       help=f"{PARAM_HELP[name]}; default {getattr(defaults, name):g}")
+    for short, what in (("k", "support stiffness"), ("c", "support damping"), ("A", "shock amplitude"),
+                        ("T", "shock period")):  # fmt: skip
         g.add_argument(f"--{short}", type=float, default=None, metavar="X",
-                       help=f"support {what} at both edges ({short}1 = {short}2)")
+                       help=f"{what} at both edges ({short}1 = {short}2)")
 
 
 def _add_run_flags(p: argparse.ArgumentParser) -> None:
@@ -85,12 +93,13 @@ def _cmd_modes(args) -> int:
         _print_json({"omega": omega.tolist(), "params": params.to_floats(),
                      "n_modes": args.n_modes, "with_nes": args.with_nes})
     else:
-        kind = "damped, with NES" if args.with_nes else "no NES"
-        print(f"natural frequencies ({kind}, {args.n_modes} elastic modes):")
+        kind = "damped, with the linearised NES" if args.with_nes else "no NES"
+        print(f"{omega.size} natural frequencies ({kind}; 2 rigid-body-dominated modes on the supports "
+              f"+ {args.n_modes} elastic modes):")
         for j, w in enumerate(omega, 1):
             print(f"  mode {j:2d}: {w:10.4f}")
-        if args.plot:
-            print(f"mode shapes written to {args.plot}")
+    if args.plot:
+        print(f"wrote {args.plot}", file=sys.stderr if args.json else sys.stdout)
     return 0
 
 
@@ -106,7 +115,7 @@ def _cmd_simulate(args) -> int:
     want_series = bool(args.plot or args.save)
     if want_series:
         opts["n_samples"] = args.n_samples
-    sol = simulate(params, **opts)
+    sol = simulate(params, estimate=args.estimate, accuracy=args.accuracy, **opts)
     summary = sol.summary()
     summary["params"] = params.to_floats()
     if args.plot:
@@ -120,15 +129,21 @@ def _cmd_simulate(args) -> int:
         from nesjax.io import save_samples
 
         save_samples(sol, params, args.save)
+    summary |= {"plot": args.plot, "save": args.save}
     if args.json:
         _print_json(summary)
     else:
-        print(f"E_NES(t_end={args.t_end:g}) = {summary['e_nes']:.6f}  "
-              f"(limit in [{summary['e_nes']:.6f}, {summary['e_nes_upper']:.6f}])")
+        est = summary["error_estimate"]
+        est_txt = f" +- {est:.1e} (estimate)" if np.isfinite(est) else " (error not estimated)"
+        print(f"E_NES(t_end={args.t_end:g}) = {summary['e_nes']:.6f}{est_txt}; "
+              f"E_NES(infinity) in [{summary['e_nes']:.6f}, {summary['e_nes_upper']:.6f}]")
         print(f"input work {summary['input_work']:.6g}, NES dissipation {summary['nes_dissipation']:.6g}, "
               f"support dissipation {summary['support_dissipation']:.6g}, stored {summary['stored_energy']:.3g}")
         print(f"energy residual {summary['energy_residual']:.3g}; steps {summary['n_steps']} "
               f"(+{summary['n_rejected']} rejected); status: {summary['status_text']}")
+        for what in ("plot", "save"):
+            if summary[what]:
+                print(f"wrote {summary[what]}")
     return 0 if summary["status"] == 0 else 1
 
 
@@ -239,10 +254,7 @@ def _cmd_map(args) -> int:
     for path, kinds in ((args.out, (".nc", ".zarr")), (args.mat, (".mat",)), (args.plot, (".png", ".pdf", ".svg"))):
         if path and pathlib.Path(path).suffix not in kinds:
             raise ValueError(f"{path!r}: expected a {' or '.join(kinds)} file")
-    n_points = int(np.prod([v.size for v in axes.values()]))
-    workers = args.workers
-    if workers is None:  # one process per core when there is enough work to share
-        workers = max(1, min(os.cpu_count() or 1, n_points // max(args.chunk_size, 1)))
+    workers = 1 if args.workers is None else args.workers  # in-process devices share the cores
     ds = efficiency_map(params, axes, rule=args.rule, chunk_size=args.chunk_size, store=args.store,
                         progress=not args.quiet, accuracy=args.accuracy, workers=workers, **opts)
     if args.out:
@@ -266,7 +278,7 @@ def _cmd_map(args) -> int:
     }  # fmt: skip
     if args.json:
         _print_json(summary)
-    elif not args.quiet:
+    else:
         print(f"{summary['n_points']} points, E_NES in [{summary['e_nes_min']:.4f}, {summary['e_nes_max']:.4f}], "
               f"best at " + ", ".join(f"{k} = {v:.4g}" for k, v in summary["best"].items()))
         print(f"{summary['n_flagged']} flagged (error estimate > {args.accuracy:g} or failed); "
@@ -349,7 +361,7 @@ def _cmd_optimize(args) -> int:
     summary |= {"out": args.out, "plot": args.plot}
     if args.json:
         _print_json(summary)
-    elif not args.quiet:
+    else:
         design_txt = ", ".join(f"{k} = {v:.4g}" for k, v in summary["design"].items())
         print(f"best: {design_txt}; E_NES = {res.e_nes:.4f}"
               + ("" if amps is None else f", robust objective = {res.objective:.4f}"))
@@ -365,7 +377,7 @@ def _cmd_reproduce(args) -> int:
 
     only = None if args.only is None else [n.strip() for n in args.only.split(",") if n.strip()]
     done = run(args.out, quick=not args.full, only=only, workers=args.workers, progress=not args.quiet)
-    if not args.quiet:
+    if True:  # results are printed even with --quiet (it silences progress only)
         print(f"{len(done)} artefacts in {sum(a.seconds for a in done):.0f} s; report: "
               f"{pathlib.Path(args.out) / 'report.md'}")
     return 0
@@ -391,8 +403,16 @@ def build_parser() -> argparse.ArgumentParser:
     _add_param_flags(p)
     _add_run_flags(p)
     p.add_argument("--dt", type=float, default=None, help="fixed step instead of adaptive")
-    p.add_argument("--scheme", choices=["yoshida4", "newmark"], default="yoshida4")
-    p.add_argument("--cubic", choices=["discrete_gradient", "textbook"], default="discrete_gradient")
+    p.add_argument("--scheme", choices=["yoshida4", "newmark"], default="yoshida4",
+                   help="yoshida4: 4th-order composition of trapezoidal steps (default); newmark: plain "
+                        "average-acceleration (trapezoidal) steps, 2nd order")
+    p.add_argument("--cubic", choices=["discrete_gradient", "textbook"], default="discrete_gradient",
+                   help="discrete_gradient: the cubic force averaged so that the energy balance closes to "
+                        "round-off (default); textbook: the force at the step's ends, balance O(dt^2)")
+    p.add_argument("--no-estimate", dest="estimate", action="store_false",
+                   help="skip the error estimate (a coarser companion run, ~60%% of the cost)")
+    p.add_argument("--accuracy", type=float, default=1e-3,
+                   help="flag the result (status 16, exit 1) when its error estimate exceeds this (default 1e-3)")
     p.add_argument("--n-samples", type=int, default=20001, help="time-series samples for --plot/--save")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.add_argument("--plot", metavar="FILE", help="draw paper Fig. 6 (response with/without NES, D(t))")
@@ -431,13 +451,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--chunk-size", type=int, default=256, help="points per compiled call (default 256)")
     p.add_argument("--store", metavar="DIR", help="keep finished chunks here; rerun to resume")
     p.add_argument("--workers", type=int, default=None,
-                   help="local worker processes sharing the chunks (default: one per core "
-                        "when there are at least that many chunks)")
+                   help="worker processes sharing the chunks through the store (default 1: the map is "
+                        "already sharded over one in-process CPU device per core)")
     p.add_argument("--out", metavar="FILE", help="write the map (.nc NetCDF or .zarr)")
     p.add_argument("--plot", metavar="FILE", help="contour plot (paper Fig. 4/5 style)")
     p.add_argument("--mat", metavar="FILE", help="MATLAB export (.mat)")
     p.add_argument("--json", action="store_true", help="print a summary as JSON")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", action="store_true", help="no progress bar (results are still printed)")
     p.set_defaults(func=_cmd_map)
 
     p = sub.add_parser("optimize", help="gradient-based NES design (optax, multi-start, bounds)",
@@ -461,7 +481,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--map-grid", default="24:17", metavar="NA:NX",
                    help="resolution of the background map of --plot (default 24:17)")
     p.add_argument("--json", action="store_true", help="print the optimum and the history as JSON")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", action="store_true", help="no progress bar (results are still printed)")
     p.set_defaults(func=_cmd_optimize)
 
     p = sub.add_parser("reproduce", help="regenerate the paper's tables and figures, and our designs, with a report",
@@ -472,8 +492,8 @@ def build_parser() -> argparse.ArgumentParser:
     mode.add_argument("--full", action="store_true", help="the paper's resolution (64 x 41 maps)")
     p.add_argument("--out", default="nesjax-reproduce", help="output folder (default nesjax-reproduce)")
     p.add_argument("--only", metavar="NAMES", help="comma-separated subset: table1,table2,fig3,...,fig9,design")
-    p.add_argument("--workers", type=int, default=None, help="worker processes for the maps (default: up to 2)")
-    p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.add_argument("--workers", type=int, default=None, help="worker processes for the maps (default 1: maps shard over in-process CPU devices)")
+    p.add_argument("--quiet", action="store_true", help="no progress display (the summary is still printed)")
     p.set_defaults(func=_cmd_reproduce)
     return parser
 
@@ -487,9 +507,16 @@ def _version() -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    _enable_compilation_cache()
+    _configure()
+    import warnings
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        print(f"nesjax {args.command}: warning: {message}", file=sys.stderr)
+
     try:
-        return args.func(args)
+        with warnings.catch_warnings():
+            warnings.showwarning = show
+            return args.func(args)
     except (ValueError, TypeError, FileExistsError) as exc:
         print(f"nesjax {args.command}: error: {exc}", file=sys.stderr)
         return 2

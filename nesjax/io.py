@@ -74,7 +74,16 @@ def samples_dataset(solution, params: Params):
     attrs = {f"param_{k}": v for k, v in params.to_floats().items()}
     attrs.update({k: float(np.asarray(v)) for k, v in solution.summary().items()
                   if k not in ("status_text",) and np.ndim(v) == 0})
-    return xr.Dataset(data, coords={"t": np.asarray(s.t), "dof": dofs}, attrs=attrs)
+    attrs["status_text"] = solution.summary()["status_text"] or ""
+    attrs["units"] = "non-dimensional (paper eq. 14): length L, time t0 = sqrt(m L^4 / EI), energy EI / L"
+    ds = xr.Dataset(data, coords={"t": np.asarray(s.t), "dof": dofs}, attrs=attrs)
+    from nesjax.simulate import SAMPLE_META
+
+    for name, (long_name, units) in SAMPLE_META.items():
+        if name in ds.variables:
+            ds[name].attrs.update(long_name=long_name, units=units)
+    ds["dof"].attrs.update(long_name="generalised coordinate")
+    return ds
 
 
 def save_samples(solution, params: Params, path) -> pathlib.Path:

@@ -277,12 +277,17 @@ def _run_chunk(points: Params, idx: np.ndarray, opts: Options, static: Static, c
     return out
 
 
-def _wait_for(store: _Store, name: str, n_chunks: int, timeout: float) -> None:
+def _wait_for(store: _Store, name: str, n_chunks: int, timeout: float, tick=None) -> None:
     """Multi-process: wait until every process has written its chunks of a pass."""
     deadline = time.monotonic() + timeout
     while not all(store.chunk_path(name, i).exists() for i in range(n_chunks)):
         if time.monotonic() > deadline:
             raise TimeoutError(f"waited {timeout:.0f} s for the other processes' chunks in {store.path}")
+        if tick is not None:
+            tick()
+        for proc in _WORKERS:
+            if proc.poll() not in (None, 0):
+                raise RuntimeError(_worker_failure(proc))
         time.sleep(0.2)
 
 
@@ -300,12 +305,25 @@ def _sweep(name, points, order, opts, static, chunk, store, progress, timeout, s
             pieces[i] = loaded
         elif i % n_proc == me:
             todo.append(i)
+    sizes = [min(chunk, n - i * chunk) for i in range(n_chunks)]
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
         done = sum(p["index"].size for p in pieces if p is not None)
-        bar = tqdm(total=n, initial=done, desc=f"{name} pass", unit="pt", smoothing=0.3)
+        label = f"{name} pass" + (f" ({n_proc} processes)" if n_proc > 1 else "")
+        bar = tqdm(total=n, initial=done, desc=label, unit="pt", smoothing=0.3)
+
+    def show_progress():  # the whole map's: chunks written by every process count
+        if bar is None:
+            return
+        if n_proc > 1:
+            bar.n = sum(s for i, s in enumerate(sizes) if pieces[i] is not None or store.chunk_path(name, i).exists())
+            bar.refresh()
+        else:
+            bar.n = sum(s for i, s in enumerate(sizes) if pieces[i] is not None)
+            bar.refresh()
+
     seconds = 0.0
     try:
         for i in todo:
@@ -315,13 +333,14 @@ def _sweep(name, points, order, opts, static, chunk, store, progress, timeout, s
             seconds += time.perf_counter() - t0
             if store is not None:
                 store.save(name, i, pieces[i])
-            if bar is not None:
-                bar.update(idx.size)
+            show_progress()
+        if n_proc > 1:
+            _wait_for(store, name, n_chunks, timeout, show_progress)
+            show_progress()
     finally:
         if bar is not None:
             bar.close()
     if n_proc > 1:
-        _wait_for(store, name, n_chunks, timeout)
         for i, p in enumerate(pieces):
             if p is None:
                 idx = order[i * chunk : (i + 1) * chunk]
@@ -396,6 +415,7 @@ def efficiency_map(
 
     wall0 = time.perf_counter()
     params = Params() if params is None else params
+    call_params, call_axes = params, axes  # as given: what worker processes are started with
     if not isinstance(params, Params):
         raise TypeError(f"params must be a nesjax.Params, got {type(params).__name__}")
     ndims = [np.ndim(v) for v in params.as_dict().values()]
@@ -450,30 +470,34 @@ def efficiency_map(
     procs = []
     if workers > 1 and me == 0 and share == (0, workers):
         procs = _start_workers(
-            dict(params=params, axes=axes, t_end=t_end, rule=rule, chunk_size=chunk_size, store=store,
+            dict(params=call_params, axes=call_axes, t_end=t_end, rule=rule, chunk_size=chunk_size, store=store,
                  progress=False, accuracy=accuracy, estimate=estimate, sort=sort, timeout=timeout,
                  **simulate_options),
-            workers,
+            workers, store,
         )  # fmt: skip
 
     natural = np.arange(n)
     timings = {}
     coarse = None
-    if estimate:
-        c_opts = coarse_options(opts, static)
-        coarse, timings["coarse_seconds"] = _sweep(
-            "coarse", points, natural, c_opts, static, chunk, st, progress, timeout, (me, n_share)
+    try:
+        if estimate:
+            c_opts = coarse_options(opts, static)
+            coarse, timings["coarse_seconds"] = _sweep(
+                "coarse", points, natural, c_opts, static, chunk, st, progress, timeout, (me, n_share)
+            )
+        order = natural
+        if coarse is not None and sort:
+            order = np.argsort(coarse["n_steps"], kind="stable")
+        fine, timings["fine_seconds"] = _sweep(
+            "fine", points, order, opts, static, chunk, st, progress, timeout, (me, n_share)
         )
-    order = natural
-    if coarse is not None and sort:
-        order = np.argsort(coarse["n_steps"], kind="stable")
-    fine, timings["fine_seconds"] = _sweep(
-        "fine", points, order, opts, static, chunk, st, progress, timeout, (me, n_share)
-    )
-    for p in procs:
-        p.join()
-        if p.exitcode != 0:
-            raise RuntimeError(f"map worker process exited with code {p.exitcode}")
+    except BaseException:
+        _stop_workers(procs, kill=True)
+        raise
+    _stop_workers(procs)
+    for proc in procs:
+        if proc.returncode != 0:
+            raise RuntimeError(_worker_failure(proc))
     if tmp_store is not None:
         tmp_store.cleanup()
 
@@ -512,24 +536,65 @@ def efficiency_map(
     return ds
 
 
-def _worker_main(kwargs: dict, share: tuple[int, int], cache_dir: str | None) -> None:
-    if cache_dir:  # reuse the parent's compiled programs
-        jax.config.update("jax_compilation_cache_dir", cache_dir)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    efficiency_map(**kwargs, share=share)
+_WORKERS: list = []  # the worker processes of the map in progress (this process's)
 
 
-def _start_workers(kwargs: dict, workers: int) -> list:
-    """Worker processes 1 .. workers-1 (this process is worker 0)."""
-    import multiprocessing
+def _worker_entry(path: str, index: int, workers: int) -> None:
+    """A worker process: load the map's arguments and run its share of the chunks."""
+    import pickle
 
-    ctx = multiprocessing.get_context("spawn")  # a fresh interpreter: no forked XLA state
-    cache = jax.config.jax_compilation_cache_dir
-    procs = [ctx.Process(target=_worker_main, args=(kwargs, (i, workers), cache), daemon=True)
-             for i in range(1, workers)]  # fmt: skip
-    for p in procs:
-        p.start()
+    from nesjax.config import configure
+
+    with open(path, "rb") as fh:
+        kwargs, cache_dir = pickle.load(fh)
+    configure(compilation_cache=cache_dir or False)  # the parent's compiled programs
+    efficiency_map(**kwargs, share=(index, workers))
+
+
+def _start_workers(kwargs: dict, workers: int, store_path) -> list:
+    """Worker processes 1 .. workers-1 (this process is worker 0): fresh interpreters
+    started with ``python -c`` that import nesjax, not the caller's script (so a plain
+    script with no ``if __name__ == "__main__"`` guard works)."""
+    import pickle
+    import subprocess
+    import sys
+
+    rule = kwargs.get("rule")
+    if callable(rule) and getattr(rule, "__module__", None) in ("__main__", None):
+        raise ValueError("rule: worker processes cannot import a rule function defined in the running script "
+                         "(__main__); put it in a module, or use workers=1 with nesjax.configure(cpu_devices=...)")
+    try:
+        payload = pickle.dumps((kwargs, jax.config.jax_compilation_cache_dir))
+    except (pickle.PicklingError, AttributeError, TypeError) as exc:
+        raise ValueError(f"workers: the map's arguments cannot be sent to worker processes ({exc}); "
+                         "use workers=1") from None
+    path = pathlib.Path(store_path) / f".workers-{os.getpid()}.pkl"
+    atomic_write_bytes(path, payload)
+    code = "import sys; from nesjax.maps import _worker_entry; _worker_entry(sys.argv[1], int(sys.argv[2]), int(sys.argv[3]))"
+    procs = []
+    for i in range(1, workers):
+        log = open(pathlib.Path(store_path) / f".worker-{i}.log", "wb")  # noqa: SIM115 - closed in _stop_workers
+        proc = subprocess.Popen([sys.executable, "-c", code, str(path), str(i), str(workers)],
+                                stdout=log, stderr=subprocess.STDOUT)  # fmt: skip
+        proc.log = log
+        procs.append(proc)
+    _WORKERS[:] = procs
     return procs
+
+
+def _worker_failure(proc) -> str:
+    proc.log.flush()
+    tail = pathlib.Path(proc.log.name).read_text(errors="replace").strip().splitlines()[-5:]
+    return f"map worker process exited with code {proc.returncode}: " + " | ".join(tail)
+
+
+def _stop_workers(procs, *, kill: bool = False) -> None:
+    for proc in procs:
+        if kill and proc.poll() is None:
+            proc.kill()
+        proc.wait()
+        proc.log.close()
+    _WORKERS.clear()
 
 
 def expand_axes(axes: Mapping[str, Any]) -> set[str]:

@@ -27,8 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nesjax.model import N_RIGID, WS, Model, assemble
-from nesjax.params import Params
+from nesjax.model import N_RIGID, WS, Model
+from nesjax.modes import free_free_roots, phi_numpy
 
 
 def beam_index(n_modes: int) -> np.ndarray:
@@ -108,7 +108,19 @@ def underdamped(k1, k2, c1, c2, n_modes: int) -> bool:
 
 @functools.lru_cache(maxsize=4096)
 def _underdamped_one(k1: float, k2: float, c1: float, c2: float, n_modes: int) -> bool:
-    # cached: the eager assembly costs ~5 ms, a quarter of one default run
-    model = assemble(Params(k1=k1, k2=k2, c1=c1, c2=c2), n_modes)
-    mu = np.linalg.eigvals(np.asarray(beam_generator(model)[0]))
+    # NumPy only, no JAX: an eager JAX assembly compiles ~60 one-op programs on a
+    # fresh process (1.5 s), before the simulation's own compile.
+    rows = np.stack([beam_point_row(x, n_modes) for x in (-0.5, 0.5)])  # (2, nb)
+    nb = rows.shape[1]
+    m = np.concatenate([[1.0 / 12.0, 1.0], np.ones(n_modes)])
+    k = np.diag(np.concatenate([[0.0, 0.0], free_free_roots(n_modes) ** 4]))
+    k = k + k1 * np.outer(rows[0], rows[0]) + k2 * np.outer(rows[1], rows[1])
+    c = c1 * np.outer(rows[0], rows[0]) + c2 * np.outer(rows[1], rows[1])
+    A = np.block([[np.zeros((nb, nb)), np.eye(nb)], [-k / m[:, None], -c / m[:, None]]])
+    mu = np.linalg.eigvals(A)
     return not np.any(np.abs(mu.imag) <= 1e-9 * np.abs(mu))
+
+
+def beam_point_row(x: float, n_modes: int) -> np.ndarray:
+    """b(x) on the beam coordinates [theta, w_r, eta_1..eta_N], in NumPy."""
+    return np.concatenate([[-x, 1.0], np.asarray(phi_numpy(x, n_modes))])

@@ -19,12 +19,13 @@ import math
 
 import jax.numpy as jnp
 import numpy as np
-from scipy.optimize import brentq
 
 
 @functools.cache
 def free_free_roots(n: int) -> np.ndarray:
     """The first ``n`` positive roots b_j of cos(b) cosh(b) = 1 (b_1 = 4.7300...)."""
+    from scipy.optimize import brentq  # here: scipy.optimize costs 0.4 s to import
+
     if n < 0:
         raise ValueError(f"n must be >= 0, got {n}")
     # cos b - sech b changes sign once on each [j pi, (j+1) pi], j >= 1.
@@ -58,6 +59,14 @@ def phi(x, n: int):
     """Mode shapes phi_1..phi_n at points ``x`` (any shape); result shape ``x.shape + (n,)``."""
     b, sigma, bs, decay, grow = _parts(x, n)
     return jnp.cos(bs) - sigma * jnp.sin(bs) + decay + grow
+
+
+def phi_numpy(x, n: int) -> np.ndarray:
+    """``phi`` in NumPy, for host-side checks that must not start JAX computations."""
+    b, sigma, g = _coefficients(n)
+    s = np.asarray(x, dtype=float)[..., None] + 0.5
+    bs = b * s
+    return np.cos(bs) - sigma * np.sin(bs) + 0.5 * (1.0 + sigma) * np.exp(-bs) + g * np.exp(b * (s - 1.0))
 
 
 def dphi(x, n: int):

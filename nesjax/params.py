@@ -30,6 +30,22 @@ PARAM_NAMES: tuple[str, ...] = (
     "k1", "k2", "c1", "c2", "cs", "alpha", "ms", "xs", "A1", "A2", "T1", "T2",
 )  # fmt: skip
 
+# One line per field, for help texts (the CLI's flags) and reports.
+PARAM_HELP: dict[str, str] = {
+    "k1": "support stiffness at x = -1/2 (k L^3 / EI)",
+    "k2": "support stiffness at x = +1/2 (k L^3 / EI)",
+    "c1": "support damping at x = -1/2 (c L / sqrt(EI m))",
+    "c2": "support damping at x = +1/2 (c L / sqrt(EI m))",
+    "cs": "NES damping (c_s L / sqrt(EI m))",
+    "alpha": "NES cubic stiffness (alpha L^5 / EI)",
+    "ms": "NES mass / beam mass",
+    "xs": "NES attachment point x_s / L, in [-0.5, 0.5]",
+    "A1": "shock amplitude at x = -1/2 (A L^2 / EI)",
+    "A2": "shock amplitude at x = +1/2 (A L^2 / EI)",
+    "T1": "shock period at x = -1/2 (the half-sine lasts T/2; in t0 = sqrt(m L^4 / EI))",
+    "T2": "shock period at x = +1/2 (the half-sine lasts T/2)",
+}
+
 # Physical values of the paper (eq. 15), SI units.
 PAPER_PHYSICAL = {"E": 70e9, "I": 3.34e-8, "m": 2.7, "L": 1.0}
 
@@ -141,10 +157,11 @@ class Params:
         k2: float | None = None,
         c1: float | None = None,
         c2: float | None = None,
-        cs: float,
-        alpha: float,
-        Ms: float,
-        xs: float,
+        cs: float | None = None,
+        alpha: float | None = None,
+        Ms: float | None = None,
+        ms: float | None = None,
+        xs: float | None = None,
         A1: float | None = None,
         A2: float | None = None,
         T1: float | None = None,
@@ -156,26 +173,51 @@ class Params:
     ) -> Params:
         """Build from SI quantities by the paper's eq. 14.
 
-        E [Pa], I [m^4] (second moment of area), m [kg/m], L [m]; k [N/m], c [N s/m],
-        cs [N s/m], alpha [N/m^3], Ms [kg], xs [m] from the beam's centre,
-        A [N] shock amplitude, T [s] shock period. ``k, c, A, T`` set both edges.
+        Every quantity left out takes the paper's non-dimensional value (the
+        ``Params()`` default) on the given beam: with the paper's E, I, m, L (the
+        defaults) that is the paper's SI value (eq. 15).
+
+        Args:
+            E: Young's modulus [Pa]. I: second moment of area [m^4].
+            m: mass per unit length [kg/m]. L: length [m].
+            k1, k2: support stiffnesses [N/m]; ``k`` sets both.
+            c1, c2: support dampings [N s/m]; ``c`` sets both.
+            cs: NES damping [N s/m]. alpha: NES cubic stiffness [N/m^3].
+            Ms: NES mass [kg] (``ms`` is accepted as the same thing, in kg).
+            xs: attachment point [m] from the beam's centre.
+            A1, A2: shock amplitudes [N]; ``A`` sets both.
+            T1, T2: shock periods [s] (a pulse lasts T/2); ``T`` sets both.
+
+        Returns:
+            The non-dimensional ``Params``.
+
+        Raises:
+            ValueError: a non-positive or non-finite beam property, a quantity given
+                twice (``k`` and ``k1``; ``Ms`` and ``ms``), or an invalid value.
         """
         for name, val in {"E": E, "I": I, "m": m, "L": L}.items():
-            if not (math.isfinite(val) and val > 0):
+            if not (isinstance(val, int | float) and math.isfinite(val) and val > 0):
                 raise ValueError(f"parameter {name!r} must be finite and > 0, got {val!r}")
-        k1, k2 = _both("k", k, k1, k2)
-        c1, c2 = _both("c", c, c1, c2)
-        A1, A2 = _both("A", A, A1, A2)
-        T1, T2 = _both("T", T, T1, T2)
+        if Ms is not None and ms is not None:
+            raise ValueError("give the NES mass as Ms or ms (both mean kilograms here), not both")
+        Ms = ms if Ms is None else Ms
         EI = E * I
         t0 = cls.time_scale(E, I, m, L)
         kf = L**3 / EI
         cf = L / math.sqrt(EI * m)
-        return cls(
-            k1=k1 * kf, k2=k2 * kf, c1=c1 * cf, c2=c2 * cf, cs=cs * cf,
-            alpha=alpha * L**5 / EI, ms=Ms / (m * L), xs=xs / L,
-            A1=A1 * L**2 / EI, A2=A2 * L**2 / EI, T1=T1 / t0, T2=T2 / t0,
-        )  # fmt: skip
+        nd = {"k1": _both("k", k, k1, k2), "c1": _both("c", c, c1, c2), "A1": _both("A", A, A1, A2),
+              "T1": _both("T", T, T1, T2)}  # fmt: skip
+        d = cls()  # the paper's design: the non-dimensional default of everything left out
+        out = {}
+        for short, factor in (("k", kf), ("c", cf), ("A", L**2 / EI), ("T", 1.0 / t0)):
+            first, second = nd[short + "1"]
+            out[short + "1"] = getattr(d, short + "1") if first is None else first * factor
+            out[short + "2"] = getattr(d, short + "2") if second is None else second * factor
+        out["cs"] = d.cs if cs is None else cs * cf
+        out["alpha"] = d.alpha if alpha is None else alpha * L**5 / EI
+        out["ms"] = d.ms if Ms is None else Ms / (m * L)
+        out["xs"] = d.xs if xs is None else xs / L
+        return cls(**out)
 
     def to_physical(
         self,
@@ -202,12 +244,11 @@ class Params:
 
 
 def _both(name, both, first, second):
+    """(first, second) from the shorthand ``both`` or the two edge values (None: unset)."""
     if both is not None:
         if first is not None or second is not None:
             raise ValueError(f"give either {name!r} (both edges) or {name}1/{name}2, not both")
         return both, both
-    if first is None or second is None:
-        raise ValueError(f"parameter {name!r} (or both {name}1 and {name}2) is required")
     return first, second
 
 

@@ -22,10 +22,10 @@ def plot_mode_shapes(omega, x, shapes, path) -> None:
             continue
         ax.plot(x, shapes[j], color="C0", lw=1.8)
         ax.axhline(0.0, color="0.6", lw=0.6)
-        ax.plot([-0.5, 0.5], [0, 0], "k^", ms=7)  # the springs
+        ax.plot([-0.5, 0.5], [0, 0], "k^", ms=7, clip_on=False)  # the springs, drawn whole
         ax.set_title(f"mode {j + 1}: $\\bar\\omega$ = {omega[j]:.2f}", fontsize=10)
         ax.set_ylim(-1.15, 1.15)
-        ax.set_xlim(-0.5, 0.5)
+        ax.set_xlim(-0.56, 0.56)
         if j % cols == 0:
             ax.set_ylabel("deflection (normalised)")
         if j >= n - cols:
@@ -59,10 +59,17 @@ def plot_response(samples, samples_bare, path, *, title: str | None = None) -> N
     plt.close(fig)
 
 
-def _wt_panel(ax, wt, omega_linear=None, *, ymax=None, cmap="viridis"):
+def _wt_panel(ax, wt, omega_linear=None, *, ymax=None, cmap="viridis", band_edges: bool = True):
+    from matplotlib import patheffects
+
     amp = np.asarray(wt.amplitude)
     mesh = ax.pcolormesh(wt.t[::4], wt.omega, amp[:, ::4], shading="auto", cmap=cmap)
-    ax.plot(wt.t, wt.coi, color="w", lw=0.8, ls="--", label="cone of influence")
+    # white with a black outline: visible on the dark map and in the white legend box
+    ax.plot(wt.t, wt.coi, color="w", lw=0.9, ls="--", label="cone of influence",
+            path_effects=[patheffects.withStroke(linewidth=2.2, foreground="k")])
+    if band_edges:  # each band has its own Morlet centre frequency: a seam, marked
+        for k, (_, hi) in enumerate(wt.bands[:-1]):
+            ax.axhline(hi, color="orange", lw=0.7, ls=":", label="band edge (new Morlet centre)" if k == 0 else None)
     if omega_linear is not None:
         for w in np.asarray(omega_linear):
             if w <= (ymax or wt.omega.max()):
@@ -118,15 +125,18 @@ def plot_fig9(report, samples, path) -> None:
     from nesjax.analysis import cwt, response_signal
 
     dt = report["dt"]
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.8), sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.8))
     for ax, which, h, title in ((axes[0], "edge", report["hilbert_beam"], "beam edge"),
                                 (axes[1], "nes", report["hilbert_nes"], "NES")):
         wt = cwt(response_signal(samples, which), dt, n_per_band=40)
-        _wt_panel(ax, wt, report.get("omega_linear"), cmap="Greys")
+        _wt_panel(ax, wt, report.get("omega_linear"), cmap="Greys", band_edges=False)
         t = np.asarray(samples.t)
         for j in range(h.frequency.shape[1]):
             ax.plot(t, h.frequency[:, j], lw=0.7, label=f"IMF {j + 1}")
-        ax.set_ylim(wt.omega.min(), wt.omega.max())
+        # every IMF in view (the beam's IMF 1 sits near 130, above the WT's top band)
+        top = max(float(wt.omega.max()), 1.25 * float(np.nanpercentile(h.frequency, 99)))
+        ax.set_ylim(wt.omega.min(), top)
+        ax.set_ylabel("$\\bar\\omega$ (rad per unit time)")
         ax.set_title(f"{title}: IMF instantaneous frequencies over the WT")
         ax.set_xlabel("$\\bar t$")
         ax.legend(fontsize=7, loc="upper right")
@@ -251,8 +261,12 @@ def plot_off_design(amplitudes, e_nominal, e_robust, nominal: dict, robust: dict
     """E_NES of the nominal and the robust optimum over shock amplitudes (designs given
     as dicts with ``alpha`` and ``xs``), with the robust objective's range shaded."""
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
-    for e, d, style, name in ((e_nominal, nominal, "-o", "nominal"), (e_robust, robust, "-s", "robust")):
-        ax.plot(amplitudes, e, style, ms=3, label=f"{name} optimum (alpha {d['alpha']:.0f}, x_s {d['xs']:.2f})")
+    same = np.allclose([nominal["alpha"], nominal["xs"]], [robust["alpha"], robust["xs"]], rtol=1e-6, atol=1e-9)
+    for e, d, style, name in ((e_nominal, nominal, "-o", "nominal"), (e_robust, robust, "--s", "robust")):
+        label = f"{name} optimum (alpha {d['alpha']:.0f}, x_s {d['xs']:.2f})"
+        if same and name == "robust":
+            label = "robust optimum: the same design (the curves coincide)"
+        ax.plot(amplitudes, e, style, ms=3, mfc="none" if name == "robust" else None, label=label)
     ax.axvspan(objective_range[0], objective_range[-1], color="0.9", label="robust objective's range")
     ax.axvline(a_nominal, color="k", lw=0.8, ls="--", label=f"nominal shock A = {a_nominal:g}")
     ax.set_xlabel("shock amplitude A (non-dimensional)")

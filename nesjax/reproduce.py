@@ -351,17 +351,22 @@ def design(ctx: Context) -> Artefact:
     from nesjax.reference import reference_solution
     from nesjax.simulate import simulate
 
-    steps, starts = (12, 4) if ctx.quick else (24, 8)
+    steps, starts = (16, 6) if ctx.quick else (24, 8)
     bounds = {"alpha": (50.0, 2000.0)}
-    nom = optimize(Params(), design=("alpha", "xs"), bounds=bounds, steps=steps, starts=starts,
+    paper = Params().to_floats()
+    # The paper's design is one of the starts: an optimum never falls below it.
+    box2 = make_box(("alpha", "xs"), bounds)
+    x_nom = np.vstack([start_points(box2, starts), [[paper["alpha"], paper["xs"]]]])
+    nom = optimize(Params(), design=("alpha", "xs"), bounds=bounds, steps=steps, starts=x_nom,
                    progress=ctx.progress)  # fmt: skip
     save_map(nom.history, ctx.out / "design_nominal_history.nc")
-    full = optimize(Params(), steps=steps, starts=starts, progress=ctx.progress)
+    box4 = make_box()
+    x_full = np.vstack([start_points(box4, starts), [[paper[n] for n in box4.names]]])
+    full = optimize(Params(), steps=steps, starts=x_full, progress=ctx.progress)
     save_map(full.history, ctx.out / "design_full_history.nc")
     amps = np.linspace(20.0, 120.0, 4 if ctx.quick else 6)
-    box = make_box(("alpha", "xs"), bounds)
     best = nom.params.to_floats()
-    x0 = np.vstack([start_points(box, starts, seed=1), [[best["alpha"], best["xs"]]]])
+    x0 = np.vstack([start_points(box2, starts, seed=1), [[best["alpha"], best["xs"]]], [[paper["alpha"], paper["xs"]]]])
     rob = optimize(Params(), design=("alpha", "xs"), bounds=bounds, objective="robust", amplitudes=amps,
                    starts=x0, steps=steps, progress=ctx.progress)  # fmt: skip
     save_map(rob.history, ctx.out / "design_robust_history.nc")
@@ -384,17 +389,25 @@ def design(ctx: Context) -> Artefact:
                "scipy_check": {"full": ref_full["e_nes"], "paper": ref_paper["e_nes"]},
                "off_design": {"A": check.tolist(), "nominal": e_nom.tolist(), "robust": e_rob.tolist()}}  # fmt: skip
     _write_json(ctx.out / "design.json", summary)
+    def moved(res) -> str:  # say so when the optimiser never improved on its starts
+        if res.best_iteration == 0:
+            return "; NOT converged: the best design is a start point (iteration 0), give more steps/starts"
+        return f"; best at iteration {res.best_iteration} of {steps}"
+
+    same = np.allclose([rb["alpha"], rb["xs"]], [best["alpha"], best["xs"]], rtol=1e-6)
     rows = [
         ("paper's design (alpha 570, ms 0.04, cs 0.1, x_s -0.5)", "(no optimisation in the paper)",
          f"E_NES {ref_paper['e_nes']:.4f} (scipy, rtol 1e-10)", ""),
         ("optimum over (alpha, x_s), alpha in [50, 2000]", "-", f"E_NES {nom.e_nes:.4f} at alpha {best['alpha']:.0f}, "
-         f"x_s {best['xs']:.2f}", f"{nom.n_simulations} simulations"),
+         f"x_s {best['xs']:.2f}", f"{nom.n_simulations} simulations (the paper's design among the starts)" + moved(nom)),
         ("optimum over (ms, alpha, cs, x_s)", "-", f"E_NES {full.e_nes:.4f} at ms {fb['ms']:.3f}, alpha "
          f"{fb['alpha']:.0f}, cs {fb['cs']:.3f}, x_s {fb['xs']:.2f}",
-         f"scipy: {ref_full['e_nes']:.4f}; gain over the paper's design {ref_full['e_nes'] - ref_paper['e_nes']:+.4f}"),
+         f"scipy: {ref_full['e_nes']:.4f}; gain over the paper's design {ref_full['e_nes'] - ref_paper['e_nes']:+.4f}"
+         + moved(full)),
         ("robust optimum over A in [20, 120]", "-", f"alpha {rb['alpha']:.0f}, x_s {rb['xs']:.2f}: mean E_NES "
          f"{e_rob[inside].mean():.4f}, worst {e_rob[inside].min():.4f}",
-         f"nominal optimum: mean {e_nom[inside].mean():.4f}, worst {e_nom[inside].min():.4f}"),
+         f"nominal optimum: mean {e_nom[inside].mean():.4f}, worst {e_nom[inside].min():.4f}" + moved(rob)
+         + ("; the robust optimum IS the nominal one" if same else "")),
     ]  # fmt: skip
     files = ["design_paths.png", "design_robust.png", "design.json", "design_nominal_history.nc",
              "design_full_history.nc", "design_robust_history.nc"]  # fmt: skip
@@ -435,7 +448,6 @@ def _report(ctx: Context, done: list[Artefact], total_seconds: float) -> str:
 def run(out="nesjax-reproduce", *, quick: bool = True, only: Sequence[str] | None = None, workers: int | None = None,
         progress: bool = True) -> list[Artefact]:  # fmt: skip
     """Run the artefacts (all, or ``only``) into folder ``out`` and write ``report.md``."""
-    import os
 
     import matplotlib
 
@@ -448,7 +460,7 @@ def run(out="nesjax-reproduce", *, quick: bool = True, only: Sequence[str] | Non
         raise ValueError(f"unknown artefact(s) {unknown}; known: {', '.join(ARTEFACTS)}")
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    workers = min(2, os.cpu_count() or 1) if workers is None else int(workers)
+    workers = 1 if workers is None else int(workers)
     ctx = Context(out=out, quick=quick, workers=workers, progress=False)
     done: list[Artefact] = []
     t_all = time.perf_counter()

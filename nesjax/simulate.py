@@ -20,6 +20,7 @@ import numpy as np
 
 from nesjax.modal import ModalSystem, modal_system, underdamped
 from nesjax.model import N_RIGID, WS, assemble
+from nesjax.params import PARAM_NAMES as PARAM_FIELDS
 from nesjax.params import Params, check_params
 from nesjax.stepper import (
     CUBIC_FORMS,
@@ -100,22 +101,64 @@ class Options(NamedTuple):
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Samples:
-    """Uniformly sampled time series (interpolated inside steps)."""
+    """Uniformly sampled time series of a run (cubic Hermite interpolation inside the
+    steps). Every field has the sample axis first (after any batch axes); all values
+    are non-dimensional.
+
+    Attributes:
+        t: sample times, 0 to t_end.
+        q, v: generalised coordinates [theta, w_r, w_s, eta_1..eta_N] and their
+            velocities, shape (n, N + 3).
+        w_attach: beam deflection at the attachment point x_s.
+        w_left, w_right: beam deflection at x = -1/2 and x = +1/2.
+        w_s: NES displacement.
+        delta: NES stretch w(x_s) - w_s.
+        input_work, nes_dissipation, support_dissipation: running energies
+            W_in(t), E_d(t), E_support(t).
+        stored_energy: kinetic + elastic + NES spring energy.
+        nes_energy: kinetic and spring energy of the NES.
+        D: nes_energy / stored_energy, a fraction in [0, 1] (paper eq. 13; the
+            plots show it in percent).
+    """
 
     t: Any
-    q: Any  # (n, n_dof) generalised coordinates [theta, w_r, w_s, eta...]
-    v: Any  # (n, n_dof) their velocities
-    w_attach: Any  # beam deflection at the attachment point xs
-    w_left: Any  # beam deflection at x = -1/2
-    w_right: Any  # beam deflection at x = +1/2
-    w_s: Any  # NES displacement
-    delta: Any  # NES stretch w(xs) - w_s
+    q: Any
+    v: Any
+    w_attach: Any
+    w_left: Any
+    w_right: Any
+    w_s: Any
+    delta: Any
     input_work: Any
     nes_dissipation: Any
     support_dissipation: Any
     stored_energy: Any
-    nes_energy: Any  # kinetic + spring energy of the NES
-    D: Any  # nes_energy / stored_energy (paper eq. 13)
+    nes_energy: Any
+    D: Any
+
+    def __repr__(self) -> str:
+        t = np.asarray(self.t)
+        return (f"Samples({t.shape[-1]} samples, t in [{t.min():.4g}, {t.max():.4g}], batch {t.shape[:-1]}; "
+                f"fields: {', '.join(f.name for f in dataclasses.fields(self))})")
+
+
+# Units and long names of the sampled series (for files and plots).
+SAMPLE_META = {
+    "t": ("time", "t0 = sqrt(m L^4 / EI)"),
+    "q": ("generalised coordinates [theta, w_r, w_s, eta_1..eta_N]", "L (theta: rad)"),
+    "v": ("generalised velocities", "L / t0 (theta: rad / t0)"),
+    "w_attach": ("beam deflection at the attachment point x_s", "L"),
+    "w_left": ("beam deflection at x = -1/2", "L"),
+    "w_right": ("beam deflection at x = +1/2", "L"),
+    "w_s": ("NES displacement", "L"),
+    "delta": ("NES stretch w(x_s) - w_s", "L"),
+    "input_work": ("input work W_in(t)", "EI / L"),
+    "nes_dissipation": ("energy dissipated by the NES damper E_d(t)", "EI / L"),
+    "support_dissipation": ("energy dissipated by the support dampers", "EI / L"),
+    "stored_energy": ("kinetic + elastic + NES spring energy", "EI / L"),
+    "nes_energy": ("kinetic + spring energy of the NES", "EI / L"),
+    "D": ("share of the stored energy held by the NES (paper eq. 13)", "1 (fraction)"),
+}
 
 
 @jax.tree_util.register_dataclass
@@ -733,10 +776,13 @@ def coarse_options(opts: Options, static: Static) -> Options:
 def with_estimate(fine: Solution, coarse: Solution, accuracy: float) -> Solution:
     """``fine`` with its error estimate |E_NES(fine) - E_NES(coarse)| and the
     INACCURATE bit where that exceeds ``accuracy`` (or cannot be computed)."""
-    err = jnp.abs(fine.e_nes - coarse.e_nes)
-    failed = (fine.status & FAILED) != 0
-    bad = ~failed & ((err > accuracy) | ~jnp.isfinite(err))
-    status = fine.status | jnp.where(bad, INACCURATE, 0).astype(fine.status.dtype)
+    leaves = (fine.e_nes, coarse.e_nes, fine.status)
+    xp = jnp if any(isinstance(a, jax.core.Tracer) for a in leaves) else np  # no eager device ops
+    e_fine, e_coarse, status = (xp.asarray(a) for a in leaves)
+    err = xp.abs(e_fine - e_coarse)
+    failed = (status & FAILED) != 0
+    bad = ~failed & ((err > accuracy) | ~xp.isfinite(err))
+    status = status | xp.where(bad, INACCURATE, 0).astype(status.dtype)
     return dataclasses.replace(fine, error_estimate=err, status=status)
 
 
@@ -799,10 +845,60 @@ def simulate(
     )  # fmt: skip
     accuracy = _positive("accuracy", accuracy)
     flat, shape = flatten_lanes(params)
-    sol = _solve_lanes(flat, opts, static)
+    traced = any(isinstance(v, jax.core.Tracer) for v in flat.as_dict().values())
+    solve = _differentiable_solve if traced else _solve_lanes
+    sol = solve(flat, opts, static)
     if estimate:  # same static options: the compiled program is reused
-        sol = with_estimate(sol, _solve_lanes(flat, coarse_options(opts, static), static), accuracy)
+        sol = with_estimate(sol, solve(flat, coarse_options(opts, static), static), accuracy)
     return unflatten_lanes(sol, shape)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1, 2))
+def _differentiable_solve(flat: Params, opts: Options, static: Static) -> Solution:
+    """``_solve_lanes`` that ``jax.grad`` and ``jax.vjp`` can go through.
+
+    Reverse mode cannot differentiate a ``while_loop``; this rule computes the
+    Jacobian of every output with respect to all 12 parameters by forward mode
+    (12 stacked tangents through the loop, dt held fixed) and returns J @ tangent,
+    which is linear in the tangent, so JAX can transpose it. ``e_nes_and_grad``
+    computes only the gradient asked for, several times faster.
+    """
+    return _solve_lanes(flat, opts, static)
+
+
+@_differentiable_solve.defjvp
+def _differentiable_solve_jvp(opts, static, primals, tangents):
+    (flat,), (d_flat,) = primals, tangents
+    sol, jac = _solve_jacobian(flat, opts, static)
+    d_leaves = jax.tree_util.tree_leaves(d_flat)  # 12 of shape (lanes,)
+
+    def push(out, j):
+        if not jnp.issubdtype(out.dtype, jnp.floating):
+            return np.zeros(out.shape, jax.dtypes.float0)
+        extra = (1,) * (out.ndim - 1)
+        return sum(j[i] * d.reshape(d.shape + extra) for i, d in enumerate(d_leaves))
+
+    return sol, jax.tree_util.tree_map(push, sol, jac)
+
+
+@functools.partial(jax.jit, static_argnames=("static",))
+def _solve_jacobian(flat: Params, opts: Options, static: Static):
+    """The solution and d(every float output)/d(each parameter), stacked first."""
+    n = len(PARAM_FIELDS)
+    lanes = flat.alpha.shape[0]
+
+    def run(p):
+        sol = _solve_lanes(p, opts, static)
+        floats = jax.tree_util.tree_map(lambda a: a if jnp.issubdtype(a.dtype, jnp.floating) else jnp.zeros(a.shape), sol)
+        return floats, sol
+
+    def push(i):
+        tangent = Params.tree_unflatten(None, [jnp.where(i == k, 1.0, 0.0) * jnp.ones(lanes) for k in range(n)])
+        _, d_sol, sol = jax.jvp(run, (flat,), (tangent,), has_aux=True)
+        return d_sol, sol
+
+    jac, sol = jax.vmap(push, out_axes=(0, None))(jnp.arange(n))
+    return sol, jac
 
 
 def batch_size(params: Params) -> int:
@@ -820,19 +916,45 @@ def batch_size(params: Params) -> int:
     return int(np.prod(shape))
 
 
+def lane_bucket(n: int) -> int:
+    """Lanes a batch of n designs is run with: 1, then powers of two up to 256, then
+    multiples of 256. Padding (copies of the last design) costs a little arithmetic;
+    every distinct lane count is a compile of its own (seconds)."""
+    if n <= 1:
+        return 1
+    if n <= 256:
+        return 1 << (n - 1).bit_length()
+    return 256 * math.ceil(n / 256)
+
+
 def flatten_lanes(params: Params) -> tuple[Params, tuple[int, ...]]:
     """Broadcast every field to the batch shape and flatten it to lanes (a scalar
-    design is one lane); returns (flat params, batch shape)."""
+    design is one lane), padded to ``lane_bucket`` lanes when the values are concrete;
+    returns (flat params, batch shape)."""
     shape = np.broadcast_shapes(*(np.shape(v) for v in params.as_dict().values()))
+    values = list(params.as_dict().values())
+    traced = any(isinstance(v, jax.core.Tracer) for v in values)
+    n = int(np.prod(shape))
+    pad = 0 if traced else lane_bucket(n) - n
 
-    def flat(v):  # host values stay NumPy (no eager device ops: ~1 ms per call saved)
-        xp = jnp if isinstance(v, jax.Array) else np
-        return xp.broadcast_to(xp.asarray(v, np.float64), shape).reshape(-1)
+    def flat(v):  # host values stay NumPy (no eager device ops: each compiles in a new process)
+        if isinstance(v, jax.core.Tracer):
+            return jnp.broadcast_to(jnp.asarray(v, jnp.float64), shape).reshape(-1)
+        a = np.broadcast_to(np.asarray(v, np.float64), shape).reshape(-1)
+        return np.concatenate([a, np.repeat(a[-1:], pad)]) if pad else a
 
-    leaves = [flat(v) for v in params.as_dict().values()]
-    return Params.tree_unflatten(None, leaves), shape
+    return Params.tree_unflatten(None, [flat(v) for v in values]), shape
 
 
 def unflatten_lanes(tree, shape: tuple[int, ...]):
-    """Undo ``flatten_lanes`` on every leaf of a result (lanes first)."""
-    return jax.tree_util.tree_map(lambda a: a.reshape(shape + a.shape[1:]), tree)
+    """Undo ``flatten_lanes`` on every leaf of a result (lanes first; padding lanes
+    dropped). Concrete results come back as NumPy arrays: reshaping on the device would
+    compile one small program per leaf and shape in every new process."""
+    n = int(np.prod(shape))
+
+    def back(a):
+        if isinstance(a, jax.core.Tracer):
+            return a[:n].reshape(shape + a.shape[1:])
+        return np.asarray(a)[:n].reshape(shape + a.shape[1:])
+
+    return jax.tree_util.tree_map(back, tree)

@@ -26,6 +26,16 @@ def test_physical_round_trip():
         assert getattr(q, name) == pytest.approx(getattr(p, name), rel=1e-14, abs=1e-15)
 
 
+def test_from_physical_defaults_are_the_papers_design():
+    """Left-out quantities take the paper's values: with the paper's beam, Params();
+    ms= is the NES mass in kg like Ms=."""
+    assert Params.from_physical() == Params()
+    p = Params.from_physical(ms=0.108)  # 4 % of the paper's 2.7 kg beam
+    assert p.ms == pytest.approx(0.04) and p.alpha == 570.0
+    si = Params().to_physical()
+    assert Params.from_physical(k=si["k1"] * 2).k2 == pytest.approx(300.0)
+
+
 def test_from_physical_uses_eq14():
     E, I, m, L = 70e9, 3.34e-8, 2.7, 1.0
     EI = E * I
@@ -56,7 +66,9 @@ def test_bad_physical_values_rejected():
     with pytest.raises(ValueError, match="'E'"):
         Params.from_physical(E=-1.0, k=1.0, c=0.0, cs=1.0, alpha=1.0, Ms=0.1, xs=0.0, A=1.0, T=0.1)
     with pytest.raises(ValueError, match="'k'"):
-        Params.from_physical(c=0.0, cs=1.0, alpha=1.0, Ms=0.1, xs=0.0, A=1.0, T=0.1)
+        Params.from_physical(k=1.0, k1=2.0)
+    with pytest.raises(ValueError, match="Ms or ms"):
+        Params.from_physical(Ms=0.1, ms=0.1)
     with pytest.raises(ValueError, match="ms"):
         Params.from_physical(k=1.0, c=0.0, cs=1.0, alpha=1.0, Ms=-0.1, xs=0.0, A=1.0, T=0.1)
 
