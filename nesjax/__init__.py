@@ -11,12 +11,40 @@ import jax as _jax
 _jax.config.update("jax_enable_x64", True)
 
 from nesjax.config import configure  # noqa: E402
+from nesjax.engine import (  # noqa: E402  # noqa: E402
+    EnesController,
+    FixedStep,
+    Newmark,
+    Samples,
+    SaveAt,
+    Solution,
+    Yoshida4,
+    describe_status,
+    solve,
+)
 from nesjax.linear import mode_shapes, natural_frequencies  # noqa: E402
 from nesjax.maps import efficiency_map, fig5_rule, save_map, save_mat  # noqa: E402
 from nesjax.model import Model, assemble  # noqa: E402
 from nesjax.modes import ddphi, dphi, free_free_roots, phi  # noqa: E402
 from nesjax.params import PARAM_NAMES, Params  # noqa: E402
-from nesjax.simulate import Samples, Solution, describe_status, simulate  # noqa: E402
+from nesjax.physics import (  # noqa: E402
+    NES,
+    CantileverBeam,
+    Chain,
+    CubicSpring,
+    FreeFreeBeam,
+    HalfSine,
+    Harmonic,
+    Impulse,
+    InitialConditions,
+    MatrixStructure,
+    Oscillator,
+    PinnedBeam,
+    Rectangular,
+    Sampled,
+    System,
+)
+from nesjax.simulate import simulate  # noqa: E402
 
 __all__ = [
     "configure",
@@ -33,6 +61,27 @@ __all__ = [
     "Solution",
     "Samples",
     "simulate",
+    "solve",
+    "System",
+    "FreeFreeBeam",
+    "PinnedBeam",
+    "CantileverBeam",
+    "Oscillator",
+    "Chain",
+    "MatrixStructure",
+    "NES",
+    "CubicSpring",
+    "HalfSine",
+    "Rectangular",
+    "Harmonic",
+    "Sampled",
+    "Impulse",
+    "InitialConditions",
+    "Yoshida4",
+    "Newmark",
+    "EnesController",
+    "FixedStep",
+    "SaveAt",
     "describe_status",
     "efficiency_map",
     "fig5_rule",

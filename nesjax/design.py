@@ -25,7 +25,6 @@ can be used unchanged.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import hashlib
 import json
 import math
@@ -40,24 +39,21 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from nesjax.engine import DEFAULT_RTOL, INACCURATE, Solution
+from nesjax.engine.schemes import make_scheme
+from nesjax.engine.sensitivities import (
+    FAST,
+    fast_path_applies,
+    jvp_gradients,
+    reverse,
+    written_out_gradients,
+)
+from nesjax.engine.solve import SaveAt, plan, squeeze_single, unflatten
 from nesjax.io import atomic_write_bytes
 from nesjax.params import PARAM_NAMES, Params
-from nesjax.simulate import (
-    DEFAULT_RTOL,
-    INACCURATE,
-    Options,
-    Solution,
-    Static,
-    _drive,
-    _lane_models,
-    _run,
-    _solve_lanes,
-    flatten_lanes,
-    prepare,
-    unflatten_lanes,
-    unpack_state,
-)
-from nesjax.stepper import Tangent, nes_weights, split, step, substep
+from nesjax.physics import System
+from nesjax.physics.system import resolve
+from nesjax.simulate import check_input, make_controller, to_system
 
 DESIGN = ("ms", "alpha", "cs", "xs")
 DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
@@ -66,257 +62,136 @@ DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
     "cs": (0.01, 1.0),
     "xs": (-0.5, 0.5),
 }
-LOG_SCALED = frozenset({"alpha"})  # optimised in log space (spans decades)
+# the same bounds under the leaf paths of a system's first NES
+DEFAULT_BOUNDS |= {"nes[0].mass": DEFAULT_BOUNDS["ms"], "nes[0].alpha": DEFAULT_BOUNDS["alpha"],
+                   "nes[0].damping": DEFAULT_BOUNDS["cs"], "nes[0].at": DEFAULT_BOUNDS["xs"]}  # fmt: skip
+LOG_SCALED = frozenset({"alpha"})  # optimised in log space (spans decades); so is every "*.alpha" leaf
 OBJECTIVES = ("e_nes", "robust")
 GRAD_MODES = ("forward", "reverse")
 GRADIENT_NAMES = PARAM_NAMES
 
 
-def _check_wrt(wrt: Sequence[str], allowed: Sequence[str] = GRADIENT_NAMES) -> tuple[str, ...]:
+def _check_wrt(wrt: Sequence[str], system: System | None = None, allowed: Sequence[str] | None = None) -> tuple[str, ...]:
+    """The names to differentiate with respect to: ``Params`` fields (and k, c, A, T),
+    or for a ``System`` any leaf path or paper alias resolving on it."""
     if isinstance(wrt, str):
         wrt = (wrt,)
     wrt = tuple(wrt)
     if not wrt:
         raise ValueError("wrt must name at least one parameter")
     for name in wrt:
-        if name not in allowed:
-            raise ValueError(f"wrt: cannot differentiate with respect to {name!r}; choose from {', '.join(allowed)}")
+        if allowed is not None:
+            if name not in allowed:
+                raise ValueError(f"wrt: cannot differentiate with respect to {name!r}; choose from {', '.join(allowed)}")
+        elif system is not None:
+            try:
+                resolve(system, name)
+            except ValueError as exc:
+                raise ValueError(f"wrt: {exc}") from None
     if len(set(wrt)) != len(wrt):
         raise ValueError(f"wrt names a parameter twice: {wrt}")
     return wrt
 
 
-def _with_fields(params: Params, values: Mapping[str, Any]) -> Params:
-    """``params`` with some leaves replaced, without validation (they may be tracers)."""
-    d = {**params.as_dict(), **values}
-    return Params.tree_unflatten(None, [d[n] for n in PARAM_NAMES])
-
-
-@functools.partial(jax.jit, static_argnames=("wrt", "static"))
-def _solve_with_tangents(flat: Params, wrt: tuple[str, ...], opts: Options, static: Static):
-    """Solution of every lane and dE_NES/dp for p in ``wrt`` (lanes are independent,
-    so one all-ones tangent per parameter gives every lane's derivative)."""
-    x = {n: getattr(flat, n) for n in wrt}
-    n_lanes = flat.alpha.shape[0]
-
-    def run(x):
-        sol = _solve_lanes(_with_fields(flat, x), opts, static)
-        return sol.e_nes, sol
-
-    def push(tangent):
-        _, de, sol = jax.jvp(run, (x,), (tangent,), has_aux=True)
-        return de, sol
-
-    eye = jnp.eye(len(wrt))
-    tangents = {n: jnp.broadcast_to(eye[i][:, None], (len(wrt), n_lanes)) for i, n in enumerate(wrt)}
-    de, sol = jax.vmap(push, out_axes=(0, None))(tangents)
-    return sol, {n: de[i] for i, n in enumerate(wrt)}
-
-
-# Tangents stacked per group (``stepper.Tangent``). XLA:CPU runs the kernels of a
-# loop body inline only while every buffer is <= 512 bytes; beyond that it schedules
-# them on its thread pool, which costs several times more for kernels this small. A
-# pair of 27-row tangents of one run is 432 bytes. Measured, 4 parameters: pairs 2.5x
-# a forward run, singles 2.9x, all four 6.1x (1 design); at 4-16 designs pairs were
-# the fastest too (benchmarks/results_design.md).
-TANGENT_GROUP = 2
-
-
-@functools.partial(jax.jit, static_argnames=("wrt", "static", "group_size"))
-def _solve_sensitivities(flat: Params, wrt: tuple[str, ...], opts: Options, static: Static, group_size: int = 0):
-    """Forward mode for the NES design parameters, written out: the loop carries the
-    sensitivities d state / d theta next to the state, updated by the step's own
-    derivative (``stepper.substep`` with tangents), stacked in groups of
-    ``group_size`` (default ``TANGENT_GROUP``). The inputs' tangents (NES rows of the
-    split system, ``NesWeights``) come from jvp once per run. Same derivative as
-    ``_solve_with_tangents`` (tested, for every group size), at a fraction of its
-    cost."""
-
-    def inputs(p):
-        lanes = _lane_models(p, static)
-        return split(lanes[1]), nes_weights(lanes[1]), lanes
-
-    # ms, alpha and cs enter the drive only (constant unit seeds); xs moves the NES
-    # rows of the modal system, whose derivative comes from jvp once per run. The
-    # modal system is computed once and handed to the run.
-    d_rows = d_nes = None
-    if "xs" in wrt:
-        zeros = jax.tree_util.tree_map(jnp.zeros_like, flat)
-        (_, nes, lanes), (d_sys, d_nes, _) = jax.jvp(
-            inputs, (flat,), (_with_fields(zeros, {"xs": jnp.ones_like(flat.xs)}),)
-        )
-        d_rows = (d_sys.Pb[2], d_sys.Pbs[2], d_sys.Ub[2])
-    else:
-        _, nes, lanes = inputs(flat)
-    size = group_size or TANGENT_GROUP
-    sens = []
-    for i in range(0, len(wrt), size):
-        names = wrt[i : i + size]
-        seeds = tuple(tuple(float(f == n) for n in names) for f in ("alpha", "cs", "ms"))
-        stack = lambda a, names=names: jnp.stack([a if n == "xs" else jnp.zeros_like(a) for n in names], -1)  # noqa: E731
-        with_xs = "xs" in names
-        sens.append(Tangent(
-            y=None, drive=seeds, nes=nes,
-            system=jax.tree_util.tree_map(stack, d_rows) if with_xs else None,
-            d_nes=jax.tree_util.tree_map(stack, d_nes) if with_xs else None,
-        ))  # fmt: skip
-    sol, (_, _, de) = _run(flat, opts, static, 0, tuple(sens), lanes)
-    return sol, {n: de[i] for i, n in enumerate(wrt)}
-
-
-def _inputs(params: Params, static: Static, one):
-    """What the step needs of the parameters: the modal system and the drive."""
-    _, system = _lane_models(params, static)
-    return system, _drive(params)._replace(one=one)
-
-
-@functools.partial(jax.jit, static_argnames=("wrt", "static", "n_tape"))
-def _solve_reverse(flat: Params, wrt: tuple[str, ...], opts: Options, static: Static, n_tape: int):
-    """Reverse mode: the run records the start state and dt of every accepted step (the
-    tape); a second loop walks it backwards with the step's vjp, accumulating the
-    cotangents of the modal system and the drive, which the vjp of their assembly
-    maps to the parameters. Same derivative as forward mode (dt held constant)."""
-    sol, (tape, final) = _run(flat, opts, static, n_tape)
-    one = jnp.asarray(opts.dt_min, jnp.float64) / opts.dt_min
-    (system, drive), vjp_inputs = jax.vjp(lambda p: _inputs(p, static, one), flat)
-    n_lanes = flat.alpha.shape[0]
-    lanes = jnp.arange(n_lanes)
-    nz = system.mu.shape[0]
-    n = sol.n_steps
-    work = jnp.where(final.work != 0, final.work, jnp.nan)
-    zero = jax.tree_util.tree_map(jnp.zeros_like, final)
-    lam0 = zero.with_rows(e_d=1.0 / work, work=-final.e_d / work**2)  # dE_NES / d(final state)
-
-    def advance(st, sy, dr, on, h):
-        if static.adaptive and static.scheme == "newmark":  # step doubling, as in the run
-            half, _ = substep(sy, dr, on, st, 0.5 * h, static.cubic)
-            return substep(sy, dr, on, half, 0.5 * h, static.cubic)[0]
-        return step(sy, dr, on, st, h, static.cubic, static.scheme)[0]
-
-    # Only the system's fields that depend on the parameters asked for get cotangents:
-    # the eigenvalues depend on the supports alone (their cotangent is the costly part).
-    supports = {"k1", "k2", "c1", "c2"} & set(wrt)
-    keys = [f.name for f in dataclasses.fields(system)] if supports else ["P", "U", "Uv"]
-    sub0 = {key: getattr(system, key) for key in keys}
-    t_pulse = jnp.minimum(0.5 * jnp.maximum(flat.T1, flat.T2), opts.t_end)
-
-    def walk(c, forced: bool):
-        """Step every lane whose next tape entry belongs to this phase one step back."""
-        j, lam, g_sub, g_drv = c
-        st, h = unpack_state(tape[jnp.maximum(j, 0), :, lanes].T, nz)
-        active = (j >= 0) if forced else (j >= 0) & (st.t >= t_pulse)
-        on = (st.t + 0.5 * h < 0.5 * drive.T).astype(jnp.float64) if forced else None
-
-        def f(st_, sub, dr):
-            return advance(st_, split(dataclasses.replace(system, **sub)), dr, on, h)
-
-        _, vjp = jax.vjp(f, st, sub0, drive)
-        l_st, l_sub, l_drv = vjp(lam)
-        keep = lambda a, b: jnp.where(active, a, b)  # noqa: E731
-        lam = jax.tree_util.tree_map(keep, l_st, lam)
-        g_sub = jax.tree_util.tree_map(lambda g, d: g + jnp.where(active, d, 0), g_sub, l_sub)
-        l_drv, g_one = l_drv._replace(one=0 * lanes), g_drv.one  # a run-time constant, not a parameter
-        g_drv = jax.tree_util.tree_map(lambda g, d: g + jnp.where(active, d, 0), g_drv._replace(one=0 * lanes), l_drv)
-        return j - active, lam, g_sub, g_drv._replace(one=g_one)
-
-    def pending(c, forced: bool):
-        j = c[0]
-        if forced:
-            return jnp.any(j >= 0)
-        t = tape[jnp.maximum(j, 0), 2 * nz + 8, lanes]
-        return jnp.any((j >= 0) & (t >= t_pulse))
-
-    init = (n - 1, lam0, jax.tree_util.tree_map(jnp.zeros_like, sub0), jax.tree_util.tree_map(jnp.zeros_like, drive))
-    # Free vibration first (the last steps), without load terms, then the pulse phase.
-    c = jax.lax.while_loop(lambda c: pending(c, False), lambda c: walk(c, False), init)
-    _, _, g_sub, g_drv = jax.lax.while_loop(lambda c: pending(c, True), lambda c: walk(c, True), c)
-    g_sys = jax.tree_util.tree_map(jnp.zeros_like, system)
-    g_sys = dataclasses.replace(g_sys, **g_sub)
-    (g_params,) = vjp_inputs((g_sys, g_drv))
-    return sol, {name: getattr(g_params, name) for name in wrt}, jnp.max(n)
-
-
-_TAPE_BYTES_MAX = 1.5 * 2**30
-_tape_sizes: dict = {}  # last tape length that sufficed, per (static, t_end, rtol, dt)
-
-
-def _reverse(flat: Params, wrt, opts: Options, static: Static):
-    """Reverse-mode gradients with a tape long enough for every lane (grown and rerun
-    if a lane needed more steps); None when the tape would not fit in memory."""
-    n_lanes = int(flat.alpha.shape[0])
-    key = (static, float(opts.t_end), float(opts.rtol), float(opts.dt))
-    guess = opts.max_steps if not static.adaptive else 800 * float(opts.t_end) * (DEFAULT_RTOL / float(opts.rtol)) ** 0.4
-    n_tape = _tape_sizes.get(key, 1 << max(10, math.ceil(math.log2(max(guess, 1)))))
-    n_fields = 2 * (static.n_modes + 2 if static.pairs else 2 * (static.n_modes + 2)) + 10
-    while True:
-        if n_tape * n_fields * n_lanes * 8 > _TAPE_BYTES_MAX:
-            return None
-        sol, grads, n_max = _solve_reverse(flat, wrt, opts, static, n_tape)
-        n_max = int(n_max)
-        if n_max <= n_tape:
-            _tape_sizes[key] = n_tape
-            return sol, grads
-        n_tape = 1 << math.ceil(math.log2(n_max))
+def _numeric_at(system: System) -> bool:
+    return len(system.nes) == 1 and not isinstance(system.nes[0].at, str)
 
 
 def solve_and_grad(
-    params: Params | None = None,
+    params: Params | System | None = None,
     wrt: Sequence[str] = DESIGN,
     *,
     t_end: float = 20.0,
     mode: str = "forward",
-    **simulate_options,
+    n_modes: int = 7,
+    rtol: float = DEFAULT_RTOL,
+    dt: float | None = None,
+    dt0: float | None = None,
+    dt_min: float = 1e-9,
+    dt_max: float = 0.05,
+    max_steps: int | None = None,
+    scheme: str = "yoshida4",
+    cubic: str = "discrete_gradient",
+    group_size: int = 0,
+    n_samples: int | None = None,
+    save_every: float | None = None,
 ) -> tuple[Solution, dict[str, Any]]:
     """The full ``Solution`` (status included) and {name: dE_NES/dname}.
 
-    ``mode``: "forward" (default: sensitivities carried through the loop, written
-    out for the design parameters, jvp for the others) or "reverse" (a tape of the
-    accepted steps walked backwards with the step's vjp; forward mode is used instead
-    under jit/vmap or when the tape would exceed 1.5 GiB). Both give the same
-    derivative of the discrete scheme (tested to 1e-9). Reverse mode is opt-in: on
-    CPU it costs 13-25x a forward run against forward mode's 2.4-2.6x (a 54-design,
-    t_end 20 batch: 12.0 s against 1.7 s).
+    Args:
+        params: the paper's ``Params`` or any ``System``; leaves may be batched
+            (every output then has the batch shape).
+        wrt: names to differentiate with respect to: ``Params`` fields (default: the
+            NES design ``("ms", "alpha", "cs", "xs")``; ``k``, ``c``, ``A``, ``T``
+            set both edges), or for a ``System`` any leaf path (``"nes[1].alpha"``,
+            ``"structure.k1"``, ``"loads[0].amplitude"``) or paper alias.
+        t_end: final time.
+        mode: "forward" (default: sensitivities carried through the loop, written out
+            for one NES's design, jvp for any other leaf) or "reverse" (a tape of the
+            accepted steps walked backwards with the step's vjp; forward mode is used
+            instead under jit/vmap or when the tape would exceed 1.5 GiB). Both give
+            the same derivative of the discrete scheme (tested to 1e-9).
+        group_size: tangents stacked per group in the written-out forward mode
+            (0: the default, pairs).
+        n_modes, rtol, dt, dt0, dt_min, dt_max, max_steps, scheme, cubic: as for
+            ``simulate``.
 
-    Like ``simulate``, fields of ``params`` may be arrays (a batch of designs): every
-    output then has the batch shape. Works under ``jax.vmap`` and ``jax.jit`` too.
+    Returns:
+        (Solution, {name: derivative of E_NES}) with the batch shape.
+
+    Raises:
+        ValueError: unknown names, bad options.
     """
-    params = Params() if params is None else params
-    wrt = _check_wrt(wrt)
-    if simulate_options.get("n_samples") or simulate_options.get("save_every"):
+    if n_samples or save_every:
         raise ValueError("solve_and_grad computes no time series: drop n_samples/save_every")
+    system = to_system(params, n_modes)
+    check_input(system)
+    wrt = _check_wrt(wrt, system)
     if mode not in GRAD_MODES:
         raise ValueError(f"mode must be one of {GRAD_MODES}, got {mode!r}")
-    opts, static = prepare(params, t_end=t_end, **simulate_options)
-    flat, shape = flatten_lanes(params)
-    traced = any(isinstance(v, jax.core.Tracer) for v in flat.as_dict().values())
-    out = None if (mode == "forward" or traced) else _reverse(flat, wrt, opts, static)
+    controller = make_controller(rtol=rtol, dt=dt, dt0=dt0, dt_min=dt_min, dt_max=dt_max)
+    flat, shape, controller, opts, static = plan(system, t_end=t_end, scheme=make_scheme(scheme, cubic),
+                                                 controller=controller, saveat=SaveAt(), max_steps=max_steps)  # fmt: skip
+    paths = {name: resolve(system, name) for name in wrt}
+    leaves = tuple(dict.fromkeys(p for ps in paths.values() for p in ps))  # distinct leaf paths
+    traced = any(isinstance(v, jax.core.Tracer) for v in jax.tree_util.tree_leaves(flat))
+    out = None if (mode == "forward" or traced) else reverse(flat, leaves, controller, opts, static, 1.5 * 2**30)
     if out is None:  # forward mode: under jit/vmap, or when the tape would not fit
-        fast = set(wrt) <= set(DESIGN)  # the written-out sensitivities cover the design
-        out = (_solve_sensitivities if fast else _solve_with_tangents)(flat, wrt, opts, static)
-    sol, grads = out
-    return unflatten_lanes(sol, shape), unflatten_lanes(grads, shape)
+        if fast_path_applies(static.layout, leaves, _numeric_at(system)):
+            order = tuple(p for p in FAST if p in leaves)  # the written-out tangents' own order
+            out = written_out_gradients(flat, order, controller, opts, static, int(group_size))
+        else:
+            out = jvp_gradients(flat, leaves, controller, opts, static)
+    sol, g = out
+    grads = {name: sum(g[p] for p in ps) for name, ps in paths.items()}  # k = both supports: the sum
+    return squeeze_single(unflatten(sol, shape), static.layout), unflatten(grads, shape)
 
 
 def e_nes_and_grad(
-    params: Params | None = None,
+    params: Params | System | None = None,
     wrt: Sequence[str] = DESIGN,
     *,
     t_end: float = 20.0,
     check: bool = True,
-    **simulate_options,
+    **options,
 ) -> tuple[Any, dict[str, Any]]:
     """E_NES(t_end) and its gradient {name: dE_NES/dname} with respect to ``wrt``.
 
-    ``wrt`` (default ``("ms", "alpha", "cs", "xs")``): NES mass, cubic stiffness,
-    damping and attachment point; any other parameter may be added. ``mode`` (an
-    option, default "forward"): see ``solve_and_grad``. The other options are
-    ``simulate``'s.
+    Args:
+        params, wrt, t_end: see ``solve_and_grad``.
+        check: raise when a run failed (concrete inputs only).
+        **options: ``solve_and_grad``'s (``mode``, ``rtol``, ``dt``, ...).
 
-    A run that failed (status other than ok) raises ``RuntimeError`` when the inputs
-    are concrete and ``check`` is true; otherwise its values are NaN-free but
-    meaningless, so use ``solve_and_grad`` to read the status of every lane.
+    Returns:
+        (E_NES, {name: derivative}) with the batch shape.
+
+    Raises:
+        RuntimeError: a run failed (status other than ok) and ``check`` is true;
+            otherwise its values are meaningless: read the status with
+            ``solve_and_grad``.
+        ValueError: unknown names, bad options.
     """
-    sol, grads = solve_and_grad(params, wrt, t_end=t_end, **simulate_options)
+    sol, grads = solve_and_grad(params, wrt, t_end=t_end, **options)
     if check and not isinstance(sol.status, jax.core.Tracer):
         sol.raise_if_failed()
     return sol.e_nes, grads
@@ -335,7 +210,7 @@ class Box:
 
     @property
     def log(self) -> np.ndarray:
-        return np.array([n in LOG_SCALED for n in self.names])
+        return np.array([n in LOG_SCALED or n.endswith(".alpha") for n in self.names])
 
     def _ends(self):
         lo, hi = np.array(self.lower), np.array(self.upper)
@@ -366,13 +241,26 @@ class Box:
         return bool(np.all(x >= np.array(self.lower) - rtol * span) & np.all(x <= np.array(self.upper) + rtol * span))
 
 
-def make_box(design: Sequence[str] = DESIGN, bounds: Mapping[str, Sequence[float]] | None = None) -> Box:
-    """Validated ``Box``: names to optimise and their (min, max); unset ones default."""
-    design = _check_wrt(design, allowed=tuple(DEFAULT_BOUNDS))
+def make_box(design: Sequence[str] = DESIGN, bounds: Mapping[str, Sequence[float]] | None = None,
+             system: System | None = None) -> Box:  # fmt: skip
+    """Validated ``Box``: names to optimise and their (min, max); unset ones default
+    (the NES design: ms, alpha, cs, xs, or the paths of a system's first NES). For a
+    ``System`` any leaf may be a design variable, with bounds given.
+
+    Raises:
+        ValueError: unknown names, bounds for names not optimised, bad bounds.
+    """
     bounds = {} if bounds is None else dict(bounds)
+    if system is None:
+        design = _check_wrt(design, allowed=DESIGN)
+    else:
+        design = _check_wrt(design, system)
+        for name in design:
+            if name not in DEFAULT_BOUNDS and name not in bounds:
+                raise ValueError(f"bounds: give (min, max) for {name!r} (defaults exist for {', '.join(DEFAULT_BOUNDS)})")
     for name in bounds:
-        if name not in DEFAULT_BOUNDS:
-            raise ValueError(f"bounds: unknown design parameter {name!r}; known: {', '.join(DEFAULT_BOUNDS)}")
+        if system is None and name not in DEFAULT_BOUNDS:
+            raise ValueError(f"bounds: unknown design parameter {name!r}; known: {', '.join(DESIGN)}")
         if name not in design:
             raise ValueError(f"bounds given for {name!r}, which is not in design {design}")
     lower, upper = [], []
@@ -386,9 +274,10 @@ def make_box(design: Sequence[str] = DESIGN, bounds: Mapping[str, Sequence[float
             raise ValueError(f"bounds[{name!r}] must be finite, got {pair!r}")
         if lo >= hi:
             raise ValueError(f"bounds[{name!r}]: min ({lo}) must be < max ({hi})")
-        if name == "xs" and (lo < -0.5 or hi > 0.5):
-            raise ValueError(f"bounds['xs'] must lie on the beam, in [-0.5, 0.5], got {pair!r}")
-        if name != "xs" and lo <= 0:
+        position = name in ("xs",) or name.endswith(".at")
+        if position and (lo < -0.5 or hi > 0.5):
+            raise ValueError(f"bounds[{name!r}] must lie on the beam, in [-0.5, 0.5], got {pair!r}")
+        if not position and lo <= 0 and (system is None or name in DEFAULT_BOUNDS or name.endswith(".alpha")):
             raise ValueError(f"bounds[{name!r}]: min must be > 0, got {lo}")
         lower.append(lo)
         upper.append(hi)
@@ -421,7 +310,8 @@ def default_optimizer(steps: int) -> optax.GradientTransformation:
 class OptimizeResult:
     """What ``optimize`` found.
 
-    params: the best design evaluated (all starts, all iterations) as ``Params``.
+    params: the best design evaluated (all starts, all iterations), a ``Params`` or a
+    ``System`` like the one optimised.
     e_nes: its E_NES at the nominal shock; objective: its objective value (the
     robust objective when ``objective="robust"``, else equal to e_nes).
     history: ``xarray.Dataset`` over (iteration, start[, amplitude]): the design
@@ -442,9 +332,10 @@ class OptimizeResult:
 
     def summary(self) -> dict[str, Any]:
         """Host-side dict (for JSON): the optimum, its design, counts, bounds."""
-        best = self.params.to_floats()
+        best = _floats(self.params)
         return {
-            "design": {n: best[n] for n in self.design},
+            "design": {n: float(np.asarray(self.params.get(n) if isinstance(self.params, System)
+                                           else getattr(self.params, n))) for n in self.design},  # fmt: skip
             "params": best,
             "e_nes": self.e_nes,
             "objective": self.objective,
@@ -479,14 +370,37 @@ def _starts(box: Box, starts, seed: int) -> np.ndarray:
     return box.to_unit(x)
 
 
-def _amplitudes(params: Params, objective: str, amplitudes) -> np.ndarray | None:
+def _floats(model) -> dict[str, float]:
+    """Host-side floats of a ``Params`` or of a ``System``'s leaves (by path)."""
+    if isinstance(model, Params):
+        return model.to_floats()
+    from nesjax.physics._tree import named_leaves
+
+    return {k: np.asarray(v).tolist() for k, v in named_leaves(model).items()}
+
+
+def _amplitude_leaves(params) -> tuple[list[str], np.ndarray]:
+    """The names of the shock amplitudes a robust objective scales together (their
+    ratio kept): A1, A2 for ``Params``; every force load's amplitude for a system."""
+    if isinstance(params, Params):
+        return ["A1", "A2"], np.array([float(params.A1), float(params.A2)])
+    names = [f"loads[{i}].amplitude" for i, ld in enumerate(params.loads) if hasattr(ld, "amplitude")]
+    if not names:
+        return [], np.ones(0)
+    return names, np.array([float(params.get(n)) for n in names])
+
+
+def _amplitudes(params, objective: str, amplitudes) -> np.ndarray | None:
     if objective not in OBJECTIVES:
         raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
     if objective == "e_nes":
         if amplitudes is not None:
             raise ValueError('amplitudes are used only with objective="robust"')
         return None
-    a_nom = max(float(params.A1), float(params.A2))
+    names, values = _amplitude_leaves(params)
+    if not names:
+        raise ValueError("objective='robust' needs loads with an amplitude to scale")
+    a_nom = float(np.max(np.abs(values)))
     amps = np.linspace(0.5 * a_nom, 1.5 * a_nom, 5) if amplitudes is None else np.atleast_1d(np.asarray(amplitudes, float))
     if amps.ndim != 1 or amps.size < 1 or not np.all(np.isfinite(amps)) or np.any(amps <= 0):
         raise ValueError(f"amplitudes must be positive finite shock amplitudes, got {amplitudes!r}")
@@ -510,7 +424,7 @@ def robust_value(e, softmin: float | None):
 def _checkpoint_key(params, box, objective, amps, softmin, steps, u0, t_end, simulate_options) -> str:
     """Fingerprint of everything that decides the iterates (the optimizer excepted)."""
     record = {
-        "params": params.to_floats(), "names": box.names, "lower": box.lower, "upper": box.upper,
+        "params": _floats(params), "names": box.names, "lower": box.lower, "upper": box.upper,
         "objective": objective, "amplitudes": None if amps is None else np.asarray(amps).tolist(),
         "softmin": softmin, "steps": steps, "starts": np.asarray(u0).tolist(), "t_end": t_end,
         "options": {k: repr(v) for k, v in sorted(simulate_options.items())},
@@ -581,7 +495,12 @@ def optimize(
     from tqdm.auto import tqdm
 
     params = Params() if params is None else params
-    box = make_box(design, bounds)
+    if not isinstance(params, Params | System):
+        raise TypeError(f"params must be a nesjax.Params or nesjax.System, got {type(params).__name__}")
+    is_system = isinstance(params, System)
+    if is_system and tuple(design) == DESIGN:
+        design = ("nes[0].mass", "nes[0].alpha", "nes[0].damping", "nes[0].at")
+    box = make_box(design, bounds, params if is_system else None)
     steps = int(steps)
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
@@ -591,17 +510,24 @@ def optimize(
     u = _starts(box, starts, seed)
     n_starts, k = u.shape
     opt = optax.chain(default_optimizer(steps) if optimizer is None else optimizer, project_unit_box())
-    # Validate everything (and build the static options) before any compile.
-    prepare(params, t_end=t_end, **simulate_options)
+    # Validate everything before any compile.
+    system0 = to_system(params, simulate_options.get("n_modes", 7))
+    check_input(system0)
+    plan(system0, t_end=t_end, scheme=make_scheme(simulate_options.get("scheme", "yoshida4"),
+                                                  simulate_options.get("cubic", "discrete_gradient")),
+         controller=make_controller(**{k: v for k, v in simulate_options.items()
+                                       if k in ("rtol", "dt", "dt0", "dt_min", "dt_max")}),
+         saveat=SaveAt(), max_steps=simulate_options.get("max_steps"))  # fmt: skip
 
     n_amp = 1 if amps is None else amps.size
-    a_ratio = (np.array([float(params.A1), float(params.A2)]) / max(float(params.A1), float(params.A2)))
+    amp_names, amp_values = _amplitude_leaves(params)
+    a_ratio = amp_values / np.max(np.abs(amp_values))
 
-    def lanes_for(x: np.ndarray) -> Params:
+    def lanes_for(x: np.ndarray):
         values = {n: np.repeat(x[:, i], n_amp) for i, n in enumerate(box.names)}
         if amps is not None:
             a = np.tile(amps, n_starts)
-            values |= {"A1": a * a_ratio[0], "A2": a * a_ratio[1]}
+            values |= {n: a * r for n, r in zip(amp_names, a_ratio)}
         return params.replace(**{n: np.asarray(v) for n, v in values.items()})
 
     state = jax.vmap(opt.init)(jnp.asarray(u))

@@ -9,8 +9,6 @@ import tempfile
 
 import numpy as np
 
-from nesjax.params import Params
-
 
 def atomic_path(path: str | os.PathLike) -> tuple[pathlib.Path, pathlib.Path]:
     """A temporary sibling of ``path`` to write first and ``commit`` after (the file
@@ -56,39 +54,63 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> pathlib.Path:
     return atomic_write_bytes(path, text.encode())
 
 
-def samples_dataset(solution, params: Params):
-    """The sampled time series as an ``xarray.Dataset`` (dims ``t`` and ``dof``)."""
+def samples_dataset(solution, model=None):
+    """The sampled time series as an ``xarray.Dataset`` (dims ``t``, ``dof``, and
+    ``point`` / ``nes`` where there are such axes), with long names and units.
+
+    Args:
+        solution: a ``Solution`` with samples (one run).
+        model: the ``Params`` (written as ``param_*`` attributes) or ``System`` run.
+
+    Raises:
+        ValueError: the solution has no time series.
+    """
     import xarray as xr
+
+    from nesjax.engine.solution import SAMPLE_META
+    from nesjax.params import Params
 
     s = solution.samples
     if s is None:
         raise ValueError("the solution has no time series: simulate(..., n_samples=...)")
+    dims = {"q": ("t", "dof"), "v": ("t", "dof"), "points": ("t", "point")}
     data = {}
     for f in dataclasses.fields(s):
-        if f.name == "t":
+        if f.name in ("t", "point_names", "dof_names"):
             continue
         val = np.asarray(getattr(s, f.name))
-        data[f.name] = (("t", "dof") if val.ndim == 2 else ("t",), val)
-    n_dof = np.asarray(s.q).shape[1]
-    dofs = ["theta", "w_r", "w_s"] + [f"eta_{j}" for j in range(1, n_dof - 2)]
-    attrs = {f"param_{k}": v for k, v in params.to_floats().items()}
-    attrs.update({k: float(np.asarray(v)) for k, v in solution.summary().items()
-                  if k not in ("status_text",) and np.ndim(v) == 0})
-    attrs["status_text"] = solution.summary()["status_text"] or ""
+        data[f.name] = (dims.get(f.name, ("t", "nes") if val.ndim == 2 else ("t",)), val)
+    attrs = {}
+    if isinstance(model, Params):
+        attrs = {f"param_{k}": v for k, v in model.to_floats().items()}
+    summary = solution.summary()
+    attrs.update({k: float(np.asarray(v)) for k, v in summary.items() if k != "status_text" and np.ndim(v) == 0})
+    attrs["status_text"] = summary["status_text"] or ""
     attrs["units"] = "non-dimensional (paper eq. 14): length L, time t0 = sqrt(m L^4 / EI), energy EI / L"
-    ds = xr.Dataset(data, coords={"t": np.asarray(s.t), "dof": dofs}, attrs=attrs)
-    from nesjax.simulate import SAMPLE_META
-
+    coords = {"t": np.asarray(s.t), "dof": list(s.dof_names), "point": list(s.point_names)}
+    ds = xr.Dataset(data, coords=coords, attrs=attrs)
     for name, (long_name, units) in SAMPLE_META.items():
         if name in ds.variables:
             ds[name].attrs.update(long_name=long_name, units=units)
     ds["dof"].attrs.update(long_name="generalised coordinate")
+    ds["point"].attrs.update(long_name="point of the structure")
     return ds
 
 
-def save_samples(solution, params: Params, path) -> pathlib.Path:
-    """Write the time series to ``.nc`` (NetCDF3 via scipy) or ``.npz``."""
-    ds = samples_dataset(solution, params)
+def save_samples(solution, model, path) -> pathlib.Path:
+    """Write the time series to ``.nc`` (NetCDF3 via scipy) or ``.npz``, atomically.
+
+    Args:
+        solution: a ``Solution`` with samples. model: the ``Params`` or ``System``.
+        path: a ``.nc`` or ``.npz`` file.
+
+    Returns:
+        The path written.
+
+    Raises:
+        ValueError: no time series, or an unknown suffix.
+    """
+    ds = samples_dataset(solution, model)
     path, tmp = atomic_path(path)
     try:
         if path.suffix == ".npz":

@@ -40,19 +40,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from nesjax.engine import COARSE_FACTOR, DEFAULT_ACCURACY, FAILED, INACCURATE
+from nesjax.engine.schemes import make_scheme
+from nesjax.engine.solve import Options, Static, make_options, make_static, solve_lanes
 from nesjax.io import atomic_path, atomic_write_bytes, commit
 from nesjax.params import PARAM_NAMES, Params, check_params, expand_shorthands
-from nesjax.simulate import (
-    COARSE_FACTOR,
-    DEFAULT_ACCURACY,
-    FAILED,
-    INACCURATE,
-    Options,
-    Static,
-    coarse_options,
-    prepare,
-)
-from nesjax.simulate import _solve_lanes as solve_lanes
+from nesjax.physics import System
+from nesjax.physics._tree import named_leaves
+from nesjax.physics.system import flatten_batch, resolve, with_leaves
+from nesjax.simulate import check_input, make_controller
 
 DEFAULT_CHUNK = 256
 AXIS_ALIASES = ("k", "c", "A", "T")
@@ -84,13 +80,15 @@ RULES: dict[str, Callable[[Params], Params]] = {"fig5": fig5_rule}
 # ------------------------------------------------------------------------------ grid
 
 
-def _check_axes(axes: Mapping[str, Any]) -> dict[str, np.ndarray]:
+def _check_axes(axes: Mapping[str, Any], system: System | None = None) -> dict[str, np.ndarray]:
     if not isinstance(axes, Mapping) or not axes:
         raise ValueError("axes must be a non-empty mapping {parameter name: 1-D values}")
     known = set(PARAM_NAMES) | set(AXIS_ALIASES)
     out = {}
     for name, values in axes.items():
-        if name not in known:
+        if system is not None:
+            resolve(system, name)  # ValueError naming the leaves when unknown
+        elif name not in known:
             raise ValueError(f"unknown axis {name!r}: use a Params field ({', '.join(PARAM_NAMES)}) or k, c, A, T")
         raw = np.asarray(values)
         if raw.dtype.kind not in "iuf":
@@ -105,7 +103,7 @@ def _check_axes(axes: Mapping[str, Any]) -> dict[str, np.ndarray]:
         if np.unique(arr).size != arr.size:
             raise ValueError(f"axis {name!r} has repeated values")
         out[name] = arr
-    covered = [expand_shorthands({n: 0.0}) for n in out]
+    covered = [resolve(system, n) if system is not None else expand_shorthands({n: 0.0}) for n in out]
     fields = [f for c in covered for f in c]
     if len(fields) != len(set(fields)):
         raise ValueError(f"axes {list(out)} set the same parameter twice")
@@ -142,10 +140,10 @@ def _flat_points(params: Params, n: int, rule=None) -> Params:
 # ----------------------------------------------------------------------------- store
 
 
-def _fingerprint(points: Params, record: dict) -> str:
+def _fingerprint(points: System, record: dict) -> str:
     h = hashlib.sha256(json.dumps(record, sort_keys=True).encode())
-    for v in points.as_dict().values():
-        h.update(np.ascontiguousarray(v, dtype=np.float64).tobytes())
+    for path, v in named_leaves(points).items():
+        h.update(path.encode() + np.ascontiguousarray(v, dtype=np.float64).tobytes())
     return h.hexdigest()
 
 
@@ -260,18 +258,18 @@ def _runner(static: Static) -> tuple[Callable, Any]:
     if key not in _RUNNERS:
         mesh = Mesh(np.array(devices), ("lanes",))
         fn = jax.shard_map(
-            lambda p, o: solve_lanes(p, o, static),
-            mesh=mesh, in_specs=(P("lanes"), P()), out_specs=P("lanes"), check_vma=False,
+            lambda p, c, o: solve_lanes(p, c, o, static),
+            mesh=mesh, in_specs=(P("lanes"), P(), P()), out_specs=P("lanes"), check_vma=False,
         )  # fmt: skip
         _RUNNERS[key] = (jax.jit(fn), NamedSharding(mesh, P("lanes")))
     return _RUNNERS[key]
 
 
-def _run_chunk(points: Params, idx: np.ndarray, opts: Options, static: Static, chunk: int) -> dict:
+def _run_chunk(points: System, idx: np.ndarray, controller, opts: Options, static: Static, chunk: int) -> dict:
     fn, sharding = _runner(static)
     pad = np.concatenate([idx, np.full(chunk - idx.size, idx[-1])])  # repeat the last point
-    fields = [jax.device_put(jnp.asarray(v[pad]), sharding) for v in points.as_dict().values()]
-    sol = fn(Params.tree_unflatten(None, fields), opts)
+    sub = jax.tree_util.tree_map(lambda v: jax.device_put(jnp.asarray(np.asarray(v)[pad]), sharding), points)
+    sol = fn(sub, controller, opts)
     out = {name: np.asarray(getattr(sol, name))[: idx.size] for name in RESULT_FIELDS}
     out["index"] = idx
     return out
@@ -291,7 +289,7 @@ def _wait_for(store: _Store, name: str, n_chunks: int, timeout: float, tick=None
         time.sleep(0.2)
 
 
-def _sweep(name, points, order, opts, static, chunk, store, progress, timeout, share) -> tuple[dict, float]:
+def _sweep(name, points, order, controller, opts, static, chunk, store, progress, timeout, share) -> tuple[dict, float]:
     """Run the points ``order`` (indices into ``points``) in chunks; returns the results
     in point order and the wall time spent computing."""
     n = order.size
@@ -329,7 +327,7 @@ def _sweep(name, points, order, opts, static, chunk, store, progress, timeout, s
         for i in todo:
             idx = order[i * chunk : (i + 1) * chunk]
             t0 = time.perf_counter()
-            pieces[i] = _run_chunk(points, idx, opts, static, chunk)
+            pieces[i] = _run_chunk(points, idx, controller, opts, static, chunk)
             seconds += time.perf_counter() - t0
             if store is not None:
                 store.save(name, i, pieces[i])
@@ -346,7 +344,7 @@ def _sweep(name, points, order, opts, static, chunk, store, progress, timeout, s
                 idx = order[i * chunk : (i + 1) * chunk]
                 pieces[i] = store.load(name, i, idx)
                 if pieces[i] is None:  # another process's chunk failed its check: redo it here
-                    pieces[i] = _run_chunk(points, idx, opts, static, chunk)
+                    pieces[i] = _run_chunk(points, idx, controller, opts, static, chunk)
                     store.save(name, i, pieces[i])
     index = np.concatenate([p["index"] for p in pieces])
     results = {}
@@ -371,12 +369,43 @@ def _lane_efficiency(steps_in_order: np.ndarray, chunk: int, n_dev: int) -> floa
 # ------------------------------------------------------------------------------- API
 
 
+def _system_grid(system: System, axes: Mapping[str, Any] | None, rule):
+    """The flat grid of a ``System``: (checked axes, flat lanes-first System, n)."""
+    from nesjax.physics.system import batch_shape
+
+    if axes is None:
+        shape = batch_shape(system)
+        if len(shape) != 1:
+            raise ValueError("a list of designs needs leaves with one batch axis (one value per point)")
+        flat, _ = flatten_batch(system)
+        n = shape[0]
+        axes = {"point": np.arange(n, dtype=float)}
+    else:
+        if batch_shape(system) != ():
+            raise ValueError("the base system must be a single design; put the varying leaves in axes")
+        axes = _check_axes(axes, system)
+        mesh = np.meshgrid(*axes.values(), indexing="ij")
+        flat = with_leaves(system, {name: m.ravel() for name, m in zip(axes, mesh)})
+        flat, _ = flatten_batch(flat)
+        n = mesh[0].size
+    if rule is not None:
+        if isinstance(rule, str) or not callable(rule):
+            raise ValueError(f"rule {rule!r}: the paper's rules act on Params; for a System give a function "
+                             "System -> System (flat, one value per point)")  # fmt: skip
+        flat = rule(flat)
+        if not isinstance(flat, System):
+            raise TypeError("a rule must return a nesjax.System")
+        flat, _ = flatten_batch(flat)
+    flat.check()
+    return axes, flat, n
+
+
 def efficiency_map(
-    params: Params | None = None,
+    params: Params | System | None = None,
     axes: Mapping[str, Any] | None = None,
     *,
     t_end: float = 20.0,
-    rule: str | Callable[[Params], Params] | None = None,
+    rule: str | Callable | None = None,
     chunk_size: int = DEFAULT_CHUNK,
     store: str | os.PathLike | None = None,
     progress: bool = True,
@@ -386,28 +415,54 @@ def efficiency_map(
     workers: int = 1,
     share: tuple[int, int] | None = None,
     timeout: float = 3600.0,
-    **simulate_options,
+    n_modes: int = 7,
+    rtol: float | None = None,
+    dt: float | None = None,
+    dt0: float | None = None,
+    dt_min: float = 1e-9,
+    dt_max: float = 0.05,
+    max_steps: int | None = None,
+    scheme: str = "yoshida4",
+    cubic: str = "discrete_gradient",
 ):
-    """E_NES over a grid of parameters, as an ``xarray.Dataset``.
+    """E_NES over a grid of parameters (or a list of designs), as an ``xarray.Dataset``.
 
-    params: the base design (defaults: the paper's), or, with ``axes=None``, a list
-    of designs (1-D fields, one value per point; the result has a ``point``
-    dimension); axes: {name: 1-D values} with
-    names any ``Params`` field or the shorthands k, c, A, T (both supports / pulses);
-    rule: ``"fig5"`` or a function Params -> Params deriving other parameters per
-    point (it gets and returns flat arrays); chunk_size: lanes per compiled call
-    (memory is bounded by it, not by the grid size); store: a directory where every
-    finished chunk is kept (resume by calling again with the same arguments);
-    accuracy: points whose error estimate exceeds it are flagged INACCURATE in
-    ``status``; estimate: run the coarse pass that gives the per-point error
-    estimate (and the cost used to sort points into chunks); other keywords go to
-    ``simulate`` (rtol, n_modes, dt, scheme, ...).
+    Args:
+        params: the base design: the paper's ``Params`` (default) or any ``System``;
+            with ``axes=None``, a list of designs (leaves with one batch axis, one
+            value per point; the result has a ``point`` dimension).
+        axes: {name: 1-D values}. For ``Params``: any field, or the shorthands
+            k, c, A, T (both supports / pulses). For a ``System``: any leaf path
+            (``"nes[0].alpha"``, ``"structure.k1"``, ``"loads[0].amplitude"``) or a
+            paper alias that resolves on it.
+        t_end: final time.
+        rule: ``"fig5"`` or a function deriving other parameters per point (it gets
+            and returns flat arrays: ``Params -> Params``, or ``System -> System``).
+        chunk_size: lanes per compiled call (memory is bounded by it, not by the
+            grid size); split over all local devices.
+        store: a directory where every finished chunk is kept, verified on load
+            (resume by calling again with the same arguments).
+        progress: a progress bar per pass (the whole map's, across processes).
+        accuracy: points whose error estimate exceeds it are flagged INACCURATE.
+        estimate: run the coarse pass that gives the per-point error estimate (and
+            the cost used to sort points into chunks).
+        sort: run the fine pass in chunks of similar cost (needs ``estimate``).
+        workers: worker processes sharing the chunks through the store (on CPU,
+            in-process devices, ``nesjax.configure(cpu_devices=...)``, are faster).
+        share: (i, n): this process's share under ``jax.distributed``.
+        timeout: seconds to wait for other processes' chunks.
+        n_modes, rtol, dt, dt0, dt_min, dt_max, max_steps, scheme, cubic: as for
+            ``simulate`` (``n_modes`` for ``Params`` only).
 
-    Returns a Dataset with one dimension per axis and the variables ``e_nes``,
-    ``e_nes_upper``, ``status``, ``n_steps``, ``n_rejected``, ``error_estimate``
-    (NaN when ``estimate=False``), ``input_work``, ``stored_energy``,
-    ``energy_residual``, the per-point values of parameters a rule changed, and the
-    base parameters and run settings as attributes.
+    Returns:
+        A Dataset with one dimension per axis and the variables ``e_nes``,
+        ``e_nes_upper``, ``status``, ``n_steps``, ``n_rejected``, ``error_estimate``
+        (NaN when ``estimate=False``), ``e_nes_coarse``, ``input_work``,
+        ``stored_energy``, ``energy_residual``, the per-point values of parameters a
+        rule changed, and the base parameters and run settings as attributes.
+
+    Raises:
+        TypeError, ValueError: bad arguments, named, before any compile.
     """
     import xarray as xr
 
@@ -416,15 +471,8 @@ def efficiency_map(
     wall0 = time.perf_counter()
     params = Params() if params is None else params
     call_params, call_axes = params, axes  # as given: what worker processes are started with
-    if not isinstance(params, Params):
-        raise TypeError(f"params must be a nesjax.Params, got {type(params).__name__}")
-    ndims = [np.ndim(v) for v in params.as_dict().values()]
-    if axes is None and not any(ndims):
-        raise ValueError("axes is required, e.g. {'alpha': np.geomspace(50, 2000, 64)}")
-    if axes is not None and any(ndims):
-        raise ValueError("params must be a single design (scalar fields); put the varying ones in axes")
-    if axes is None and max(ndims) > 1:
-        raise ValueError("a list of designs needs 1-D params fields (one value per point)")
+    if not isinstance(params, Params | System):
+        raise TypeError(f"params must be a nesjax.Params or nesjax.System, got {type(params).__name__}")
     if isinstance(chunk_size, bool) or int(chunk_size) != chunk_size or chunk_size < 1:
         raise ValueError(f"chunk_size must be an integer >= 1, got {chunk_size!r}")
     if not (isinstance(accuracy, int | float) and math.isfinite(accuracy) and accuracy > 0):
@@ -438,23 +486,51 @@ def efficiency_map(
         raise ValueError(f"share must be (i, n) with 0 <= i < n, got {share!r}")
     if n_share > 1 and store is None:
         raise ValueError("several processes (workers, jax.distributed) need a shared store= directory")
-    if axes is None:  # a list of designs: params fields are (n,) arrays, broadcast
-        n = np.broadcast_shapes(*(np.shape(v) for v in params.as_dict().values()))[0]
-        points = _flat_points(params, n, rule)
-        axes = {"point": np.arange(n, dtype=float)}
-        params = Params.tree_unflatten(None, [float(np.ravel(v)[0]) for v in points.as_dict().values()])
+    controller = make_controller(rtol=nesjax.engine.DEFAULT_RTOL if rtol is None else rtol, dt=dt, dt0=dt0,
+                                 dt_min=dt_min, dt_max=dt_max)  # fmt: skip
+    scheme_obj = make_scheme(scheme, cubic)
+    derived, base_attrs = {}, {}
+    if isinstance(params, Params):
+        ndims = [np.ndim(v) for v in params.as_dict().values()]
+        if axes is None and not any(ndims):
+            raise ValueError("axes is required, e.g. {'alpha': np.geomspace(50, 2000, 64)}")
+        if axes is not None and any(ndims):
+            raise ValueError("params must be a single design (scalar fields); put the varying ones in axes")
+        if axes is None and max(ndims) > 1:
+            raise ValueError("a list of designs needs 1-D params fields (one value per point)")
+        if axes is None:  # a list of designs: params fields are (n,) arrays, broadcast
+            n = np.broadcast_shapes(*(np.shape(v) for v in params.as_dict().values()))[0]
+            pts = _flat_points(params, n, rule)
+            axes = {"point": np.arange(n, dtype=float)}
+            params = Params.tree_unflatten(None, [float(np.ravel(v)[0]) for v in pts.as_dict().values()])
+        else:
+            axes, pts = grid_points(params, axes, rule)
+        if isinstance(n_modes, bool) or not isinstance(n_modes, int | np.integer) or n_modes < 1:
+            raise ValueError(f"n_modes must be an integer >= 1, got {n_modes!r}")
+        base_flat = params.to_floats()
+        base_attrs = {f"param_{k}": v for k, v in base_flat.items()}
+        for name, v in pts.as_dict().items():
+            if name not in expand_axes(axes) and not np.all(v == base_flat[name]):
+                derived[name] = v
+        points, _ = flatten_batch(pts.to_system(n_modes=int(n_modes)))
+        n = pts.alpha.shape[0]
+        description = {"base": base_flat, "n_modes": int(n_modes)}
     else:
-        axes, points = grid_points(params, axes, rule)
-    opts, static = prepare(points, t_end=t_end, **simulate_options)
+        axes, points, n = _system_grid(params, axes, rule)
+        description = {"base": {k: np.asarray(v).tolist() for k, v in named_leaves(params).items()}
+                       if call_axes is not None else "list", "system": repr(jax.tree_util.tree_structure(params))}  # fmt: skip
+    check_input(points)
+    opts = make_options(t_end, controller, max_steps)
     chunk = int(chunk_size)
     n_dev = len(jax.local_devices())
     chunk = n_dev * math.ceil(chunk / n_dev)  # every device gets the same number of lanes
-    n = points.alpha.shape[0]
     chunk = min(chunk, n_dev * math.ceil(n / n_dev))
+    static = make_static(points, n, _template(points), scheme_obj, controller)
     record = {
         "axes": {k: v.tolist() for k, v in axes.items()}, "rule": getattr(rule, "__name__", rule),
-        "base": params.to_floats(), "options": {k: float(v) for k, v in opts._asdict().items()},
-        "static": list(static), "chunk": chunk, "estimate": bool(estimate), "sort": bool(sort),
+        **description, "options": {**{k: float(v) for k, v in opts._asdict().items()},
+                                   **{k: float(v) for k, v in named_leaves(controller).items()}},
+        "static": repr(static), "chunk": chunk, "estimate": bool(estimate), "sort": bool(sort),
         "coarse_factor": COARSE_FACTOR,
     }  # fmt: skip
     tmp_store = None
@@ -471,8 +547,9 @@ def efficiency_map(
     if workers > 1 and me == 0 and share == (0, workers):
         procs = _start_workers(
             dict(params=call_params, axes=call_axes, t_end=t_end, rule=rule, chunk_size=chunk_size, store=store,
-                 progress=False, accuracy=accuracy, estimate=estimate, sort=sort, timeout=timeout,
-                 **simulate_options),
+                 progress=False, accuracy=accuracy, estimate=estimate, sort=sort, timeout=timeout, n_modes=n_modes,
+                 rtol=rtol, dt=dt, dt0=dt0, dt_min=dt_min, dt_max=dt_max, max_steps=max_steps, scheme=scheme,
+                 cubic=cubic),
             workers, store,
         )  # fmt: skip
 
@@ -481,15 +558,15 @@ def efficiency_map(
     coarse = None
     try:
         if estimate:
-            c_opts = coarse_options(opts, static)
             coarse, timings["coarse_seconds"] = _sweep(
-                "coarse", points, natural, c_opts, static, chunk, st, progress, timeout, (me, n_share)
-            )
+                "coarse", points, natural, controller.coarse(COARSE_FACTOR), opts, static, chunk, st, progress,
+                timeout, (me, n_share),
+            )  # fmt: skip
         order = natural
         if coarse is not None and sort:
             order = np.argsort(coarse["n_steps"], kind="stable")
         fine, timings["fine_seconds"] = _sweep(
-            "fine", points, order, opts, static, chunk, st, progress, timeout, (me, n_share)
+            "fine", points, order, controller, opts, static, chunk, st, progress, timeout, (me, n_share)
         )
     except BaseException:
         _stop_workers(procs, kill=True)
@@ -512,15 +589,16 @@ def efficiency_map(
     data["error_estimate"] = (dims, err.reshape(shape))
     if coarse is not None:
         data["e_nes_coarse"] = (dims, coarse["e_nes"].reshape(shape))
-    base_flat = params.to_floats()
-    for name, v in points.as_dict().items():
-        if name not in expand_axes(axes) and not np.all(v == base_flat[name]):
-            data[name] = (dims, v.reshape(shape))
-    attrs = {f"param_{k}": v for k, v in base_flat.items()}
+    for name, v in derived.items():
+        data[name] = (dims, v.reshape(shape))
+    lay = static.layout
+    attrs = dict(base_attrs)
     attrs.update(
-        nesjax_version=nesjax.__version__, t_end=float(opts.t_end), rtol=float(opts.rtol),
-        n_modes=static.n_modes, scheme=static.scheme, cubic=static.cubic,
-        fixed_dt=float(opts.dt) if not static.adaptive else 0.0, rule=str(record["rule"] or ""),
+        nesjax_version=nesjax.__version__, t_end=float(opts.t_end),
+        rtol=float(controller.rtol) if controller.adaptive else 0.0,
+        n_modes=int(n_modes) if isinstance(call_params, Params) else 0, structure=lay.structure,
+        scheme=scheme_obj.name, cubic=scheme_obj.cubic,
+        fixed_dt=float(controller.dt) if not controller.adaptive else 0.0, rule=str(record["rule"] or ""),
         accuracy=float(accuracy), coarse_factor=COARSE_FACTOR if estimate else 0.0,
         chunk_size=chunk, n_devices=n_dev, n_processes=n_share,
         n_points=n, n_flagged=int(np.count_nonzero(status)),
@@ -530,10 +608,30 @@ def efficiency_map(
     )  # fmt: skip
     coords = {name: (name, v) for name, v in axes.items()}
     ds = xr.Dataset(data, coords=coords, attrs=attrs)
-    ds["e_nes"].attrs.update(long_name="NES efficiency E_d / W_in at t_end")
-    ds["error_estimate"].attrs.update(long_name=f"|E_NES(rtol) - E_NES({COARSE_FACTOR:g} rtol)|")
-    ds["status"].attrs.update(long_name="status bits (0 ok; 16: error estimate above accuracy)")
+    _annotate(ds)
     return ds
+
+
+def _template(flat: System) -> System:
+    """One design of a flat system (for its layout: shapes and point names)."""
+    return jax.tree_util.tree_map(lambda a: np.asarray(a)[0], flat)
+
+
+def _annotate(ds) -> None:
+    """Long names and units of a map's variables."""
+    meta = {
+        "e_nes": ("NES efficiency E_d / W_in at t_end", "1"),
+        "e_nes_upper": ("(E_d + stored) / W_in at t_end: upper end of E_NES(infinity)", "1"),
+        "e_nes_coarse": (f"E_NES of the coarse companion run (rtol x {COARSE_FACTOR:g})", "1"),
+        "error_estimate": (f"|E_NES(rtol) - E_NES({COARSE_FACTOR:g} rtol)|, the E_NES error estimate", "1"),
+        "status": ("status bits (0 ok; 16: error estimate above accuracy; see nesjax.describe_status)", "1"),
+        "n_steps": ("accepted steps", "1"), "n_rejected": ("rejected steps", "1"),
+        "input_work": ("input work W_in at t_end", "EI / L"), "stored_energy": ("energy stored at t_end", "EI / L"),
+        "energy_residual": ("W_in - stored - dissipated (discrete energy balance)", "EI / L"),
+    }  # fmt: skip
+    for name, (long_name, units) in meta.items():
+        if name in ds:
+            ds[name].attrs.update(long_name=long_name, units=units)
 
 
 _WORKERS: list = []  # the worker processes of the map in progress (this process's)

@@ -79,3 +79,53 @@ def ddphi(x, n: int):
     """Second derivatives d^2 phi_j / dx^2 (curvatures)."""
     b, sigma, bs, decay, grow = _parts(x, n)
     return b**2 * (-jnp.cos(bs) + sigma * jnp.sin(bs) + decay + grow)
+
+
+# -- other boundary conditions (beam on x in [-1/2, 1/2], s = x + 1/2) ----------------
+
+
+def pinned_phi(x, n: int):
+    """Pinned-pinned (simply supported) modes sqrt(2) sin(j pi s), j = 1..n; modal
+    stiffness (j pi)^4, unit modal mass."""
+    xp = np if isinstance(x, int | float | np.ndarray | np.floating) else jnp
+    j = np.arange(1, n + 1)
+    return math.sqrt(2.0) * xp.sin(j * math.pi * (xp.asarray(x)[..., None] + 0.5))
+
+
+def pinned_roots(n: int) -> np.ndarray:
+    """b_j = j pi (pinned-pinned), so that the modal stiffness is b_j^4."""
+    return math.pi * np.arange(1, n + 1, dtype=np.float64)
+
+
+@functools.cache
+def cantilever_roots(n: int) -> np.ndarray:
+    """The first ``n`` positive roots of cos(b) cosh(b) = -1 (b_1 = 1.8751...)."""
+    from scipy.optimize import brentq
+
+    f = lambda b: math.cos(b) + 1.0 / math.cosh(b)  # noqa: E731
+    # cos b + sech b changes sign once on each [(j - 1) pi, j pi], j >= 1
+    brackets = [(0.5, math.pi)] + [((j - 1) * math.pi, j * math.pi) for j in range(2, n + 1)]
+    return np.array([brentq(f, a, b, xtol=1e-14, rtol=1e-15) for a, b in brackets], dtype=np.float64)
+
+
+@functools.cache
+def _cantilever_coefficients(n: int):
+    b = cantilever_roots(n)
+    e = np.exp(-b)
+    den = 1.0 - e**2 + 2.0 * e * np.sin(b)  # = 2 e^{-b} (sinh b + sin b)
+    sigma = (1.0 + e**2 + 2.0 * e * np.cos(b)) / den  # (cosh b + cos b) / (sinh b + sin b)
+    g = (np.sin(b) - np.cos(b) - e) / den  # (1 - sigma) e^{b} / 2, rewritten without overflow
+    return b, sigma, g
+
+
+def cantilever_phi(x, n: int):
+    """Clamped (x = -1/2) - free (x = +1/2) modes
+    cosh(bs) - cos(bs) - sigma (sinh(bs) - sin(bs)), normalised to int phi^2 = 1
+    (modal stiffness b_j^4), in the overflow-free form of ``phi``."""
+    xp = np if isinstance(x, int | float | np.ndarray | np.floating) else jnp
+    b, sigma, g = _cantilever_coefficients(n)
+    s = xp.asarray(x)[..., None] + 0.5
+    bs = b * s
+    # cosh(bs) - sigma sinh(bs) = (1 + sigma)/2 e^{-bs} + (1 - sigma)/2 e^{bs}
+    hyper = 0.5 * (1.0 + sigma) * xp.exp(-bs) + g * xp.exp(b * (s - 1.0))
+    return hyper - xp.cos(bs) + sigma * xp.sin(bs)

@@ -136,6 +136,24 @@ class Params:
         """A copy with some fields changed; ``k``, ``c``, ``A``, ``T`` set both edges."""
         return Params(**{**self.as_dict(), **expand_shorthands(changes)})
 
+    def to_system(self, n_modes: int = 7):
+        """The same model as a ``nesjax.System``: a ``FreeFreeBeam`` (k1, k2, c1, c2),
+        one ``NES`` (ms, alpha, cs at xs) and two ``HalfSine`` shocks at the ends
+        (A1, T1 at ``"x1"``; A2, T2 at ``"x2"``). ``simulate`` of either gives the same
+        result; the paper's names stay aliases of its leaves (``nesjax.physics.ALIASES``).
+
+        Args:
+            n_modes: number of elastic free-free modes N.
+        """
+        from nesjax.physics import NES, FreeFreeBeam, HalfSine, System
+
+        return System(
+            structure=FreeFreeBeam(k1=self.k1, k2=self.k2, c1=self.c1, c2=self.c2, n_modes=n_modes),
+            nes=[NES(mass=self.ms, alpha=self.alpha, damping=self.cs, at=self.xs)],
+            loads=[HalfSine(amplitude=self.A1, period=self.T1, at="x1"),
+                   HalfSine(amplitude=self.A2, period=self.T2, at="x2")],
+        )  # fmt: skip
+
     def to_floats(self) -> dict[str, float]:
         """Host-side plain floats (for JSON, attributes, reports)."""
         return {n: float(np.asarray(v)) for n, v in self.as_dict().items()}

@@ -1,9 +1,10 @@
-"""Independent reference: scipy ``solve_ivp`` on the same equations (NumPy only).
+"""Independent reference: scipy ``solve_ivp`` on the same equations, in physical
+coordinates with the full matrices (no modal basis, no Newmark), NumPy only.
 
-The first-order system y = [q, q', W_in, E_d, E_sup] is integrated piecewise between
-the load's kinks (the pulse ends t = T_i / 2), so a high-order method (DOP853) sees a
-smooth right-hand side on each piece. At rtol 1e-12 its E_NES is a reference for the
-Newmark integrator.
+The first-order system y = [q, q', W_in, E_d (per NES), E_damp] is integrated
+piecewise between the loads' break times (pulse ends, sample times), so a high-order
+method (DOP853) sees a smooth right-hand side on each piece. At rtol 1e-12 its E_NES
+is a reference for the integrator, for the paper's ``Params`` or any ``System``.
 """
 
 from __future__ import annotations
@@ -11,25 +12,61 @@ from __future__ import annotations
 import time
 from typing import Any
 
+import jax
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from nesjax.model import assemble
 from nesjax.params import Params
+from nesjax.physics import System
+from nesjax.physics.loads import (
+    HalfSine,
+    Harmonic,
+    Impulse,
+    InitialConditions,
+    Rectangular,
+    Sampled,
+)
 
 
-def _system(params: Params, n_modes: int):
-    model = assemble(params, n_modes)
-    M = np.asarray(model.M)
-    Minv = 1.0 / np.diag(M)
-    K, C = np.asarray(model.K), np.asarray(model.C)
-    b1, b2, s = np.asarray(model.b1), np.asarray(model.b2), np.asarray(model.s)
-    p = params.to_floats()
-    return M, Minv, K, C, b1, b2, s, p
+def _load_function(ld):
+    """(force(t, on), break times) of a force load, written here in NumPy on its own
+    (independent of the integrator's load code). ``on``: whether the piece of the
+    current integration interval is inside the load's support."""
+    f = lambda name: float(np.asarray(getattr(ld, name)))  # noqa: E731
+    if isinstance(ld, HalfSine):
+        A, T, s = f("amplitude"), f("period"), f("start")
+        return (lambda t, on: on * A * np.sin(2 * np.pi * (t - s) / T)), [s, s + 0.5 * T], (s, s + 0.5 * T)
+    if isinstance(ld, Rectangular):
+        A, d, s = f("amplitude"), f("duration"), f("start")
+        return (lambda t, on: on * A), [s, s + d], (s, s + d)
+    if isinstance(ld, Harmonic):
+        A, w, s, ph = f("amplitude"), f("omega"), f("start"), f("phase")
+        stop = np.inf if ld.duration is None else s + f("duration")
+        return (lambda t, on: on * A * np.sin(w * (t - s) + ph)), [s, stop], (s, stop)
+    if isinstance(ld, Sampled):
+        ts, fs = np.asarray(ld.t, float), np.asarray(ld.f, float)
+        return (lambda t, on: on * np.interp(t, ts, fs)), list(ts), (ts[0], ts[-1])
+    raise TypeError(f"no reference for load {type(ld).__name__}")
+
+
+def _host(system: System):
+    """Matrices, rows and the load functions of one concrete design, in NumPy."""
+    M, C, K = (np.asarray(a) for a in jax.jit(lambda s: s.matrices())(system))
+    n = system.n_dof
+    S = np.array([np.asarray(system.nes_direction(j)) for j in range(len(system.nes))]).reshape(-1, n)
+    alpha_nes = np.array([float(nes.alpha) for nes in system.nes])
+    c_nes = np.array([float(nes.damping) for nes in system.nes])
+    k_nes = np.array([float(nes.linear_stiffness) for nes in system.nes])
+    R = np.array([np.asarray(system.point_row(sp.at)) for sp in system.springs]).reshape(-1, n)
+    alpha_sp = np.array([float(sp.alpha) for sp in system.springs])
+    loads = [(_load_function(ld), np.asarray(system.point_row(ld.at))) for ld in system.force_loads]
+    # the structure's own damping, without the NES dampers (booked apart)
+    C_struct = C - (S.T * c_nes) @ S if len(system.nes) else C
+    return M, C, C_struct, K, S, alpha_nes, c_nes, k_nes, R, alpha_sp, loads
 
 
 def reference_solution(
-    params: Params | None = None,
+    model: Params | System | None = None,
     *,
     t_end: float = 20.0,
     n_modes: int = 7,
@@ -40,37 +77,63 @@ def reference_solution(
 ) -> dict[str, Any]:
     """E_NES and the energy terms from scipy's ``solve_ivp`` (piecewise in time).
 
-    Returns a dict with ``e_nes, input_work, nes_dissipation, support_dissipation,
-    stored_energy, nfev, seconds`` and, when ``t_eval`` is given, ``t`` and ``y``.
+    Args:
+        model: the paper's ``Params`` (default) or a ``System`` (one design).
+        t_end: final time. n_modes: elastic modes (``Params`` only).
+        rtol, atol, method: ``solve_ivp``'s.
+        t_eval: optional output times (then ``t`` and ``y`` are returned too).
+
+    Returns:
+        A dict with ``e_nes, e_nes_each, input_work, nes_dissipation,
+        support_dissipation, stored_energy, nfev, seconds`` (and ``t``, ``y``).
+
+    Raises:
+        RuntimeError: ``solve_ivp`` failed on a piece.
     """
-    params = Params() if params is None else params
-    M, Minv, K, C, b1, b2, s, p = _system(params, n_modes)
+    model = Params() if model is None else model
+    system = model.to_system(n_modes=n_modes) if isinstance(model, Params) else model
+    M, C, C_struct, K, S, alpha_nes, c_nes, k_nes, R, alpha_sp, loads = _host(system)
     n = M.shape[0]
-    A = np.array([p["A1"], p["A2"]])
-    T = np.array([p["T1"], p["T2"]])
-    alpha, cs = p["alpha"], p["cs"]
+    k = S.shape[0]
+    Minv = np.linalg.inv(M)
 
-    def rhs(t, y, on):
+    def forces(t, pieces):
+        f = np.zeros(n)
+        for ((force, _, _), row), on in zip(loads, pieces):
+            f = f + force(t, on) * row
+        return f
+
+    def rhs(t, y, pieces):
         q, v = y[:n], y[n : 2 * n]
-        F = on * A * np.sin(2 * np.pi * t / T)
-        f = F[0] * b1 + F[1] * b2
-        d, dd = s @ q, s @ v
-        fn = alpha * d**3 + cs * dd
-        acc = Minv * (f - C @ v - K @ q - fn * s)
-        return np.concatenate([v, acc, [f @ v, cs * dd**2, v @ C @ v]])
+        f = forces(t, pieces)
+        d, dd = S @ q, S @ v
+        fn = S.T @ (alpha_nes * d**3) + R.T @ (alpha_sp * (R @ q) ** 3) if (k or R.size) else 0.0
+        acc = Minv @ (f - C @ v - K @ q - fn)
+        return np.concatenate([v, acc, [f @ v], c_nes * dd**2, [v @ C_struct @ v]])
 
-    cuts = sorted({float(x) for x in 0.5 * T if 0 < x < t_end} | {0.0, float(t_end)})
-    y = np.zeros(2 * n + 3)
+    breaks = {0.0, float(t_end)}
+    for (_, times, _), _row in loads:
+        for b in times:
+            if 0 < b < t_end:
+                breaks.add(float(b))
+    cuts = sorted(breaks)
+    q0, v0 = (np.asarray(a) for a in jax.jit(lambda s: s.initial_state())(system))
+    e0 = 0.5 * v0 @ M @ v0 + 0.5 * q0 @ K @ q0 + np.sum(0.25 * alpha_nes * (S @ q0) ** 4) \
+        + np.sum(0.25 * alpha_sp * (R @ q0) ** 4)  # fmt: skip
+    if not any(isinstance(ld, Impulse | InitialConditions) for ld in system.loads):
+        e0 = 0.0
+    y = np.concatenate([q0, v0, [0.0], np.zeros(k), [0.0]])
     nfev = 0
     ts, ys = [], []
     start = time.perf_counter()
     for t0, t1 in zip(cuts[:-1], cuts[1:]):
-        on = (0.5 * (t0 + t1) < 0.5 * T).astype(float)
+        mid = 0.5 * (t0 + t1)
+        pieces = [float(lo <= mid < hi) for (_, _, (lo, hi)), _row in loads]
         te = None
         if t_eval is not None:
             t_eval = np.asarray(t_eval)
             te = t_eval[(t_eval >= t0) & (t_eval <= t1)]
-        sol = solve_ivp(rhs, (t0, t1), y, method=method, rtol=rtol, atol=atol, args=(on,), t_eval=te)
+        sol = solve_ivp(rhs, (t0, t1), y, method=method, rtol=rtol, atol=atol, args=(pieces,), t_eval=te)
         if not sol.success:
             raise RuntimeError(f"solve_ivp failed on [{t0}, {t1}]: {sol.message}")
         nfev += sol.nfev
@@ -80,14 +143,18 @@ def reference_solution(
             ys.append(sol.y.T)
     seconds = time.perf_counter() - start
     q, v = y[:n], y[n : 2 * n]
-    stored = 0.5 * v @ M @ v + 0.5 * q @ K @ q + 0.25 * alpha * (s @ q) ** 4
-    work, e_d, e_sup = y[2 * n :]
+    stored = 0.5 * v @ M @ v + 0.5 * q @ K @ q + np.sum(0.25 * alpha_nes * (S @ q) ** 4) \
+        + np.sum(0.25 * alpha_sp * (R @ q) ** 4)  # fmt: skip
+    work = y[2 * n] + e0
+    e_d_each = y[2 * n + 1 : 2 * n + 1 + k]
+    e_sup = y[2 * n + 1 + k]
     out = {
-        "e_nes": e_d / work,
-        "input_work": work,
-        "nes_dissipation": e_d,
-        "support_dissipation": e_sup,
-        "stored_energy": stored,
+        "e_nes": float(np.sum(e_d_each) / work),
+        "e_nes_each": (e_d_each / work).tolist(),
+        "input_work": float(work),
+        "nes_dissipation": float(np.sum(e_d_each)),
+        "support_dissipation": float(e_sup),
+        "stored_energy": float(stored),
         "nfev": nfev,
         "seconds": seconds,
     }

@@ -221,22 +221,20 @@ def test_reverse_mode_equals_forward_mode(options):
 
 
 def test_reverse_mode_grows_a_short_tape(monkeypatch):
-    import nesjax.design as design
+    import nesjax.engine.sensitivities as sens
 
     p = Params().replace(alpha=100.0)
     _, g_f = solve_and_grad(p, mode="forward", dt=1e-3, t_end=3.0)
-    monkeypatch.setattr(design, "_tape_sizes", {})
+    monkeypatch.setattr(sens, "_tape_sizes", {})
     sizes = []
-    real = design._solve_reverse
+    real = sens.reverse_gradients
 
-    def spy(flat, wrt, opts, static, n_tape):
+    def spy(flat, wrt, controller, opts, static, n_tape):
         sizes.append(n_tape)
-        return real(flat, wrt, opts, static, n_tape)
+        return real(flat, wrt, controller, opts, static, n_tape)
 
-    monkeypatch.setattr(design, "_solve_reverse", spy)
-    monkeypatch.setattr(design, "_TAPE_BYTES_MAX", 2**40)
-    opts, static = design.prepare(p, dt=1e-3, t_end=3.0)
-    design._tape_sizes[(static, 3.0, float(opts.rtol), 1e-3)] = 1024  # too short for 3000 steps
+    monkeypatch.setattr(sens, "reverse_gradients", spy)
+    monkeypatch.setattr(sens, "_initial_tape", lambda *a: 1024)  # too short for 3000 steps
     _, g_r = solve_and_grad(p, mode="reverse", dt=1e-3, t_end=3.0)
     assert sizes == [1024, 4096]
     for name in DESIGN:
@@ -253,14 +251,21 @@ def test_reverse_mode_grows_a_short_tape(monkeypatch):
 def test_written_out_sensitivities_equal_jvp(options):
     """The default forward mode for the design parameters carries hand-written step
     sensitivities; they must equal jax.jvp through the same loop."""
-    from nesjax.design import _solve_sensitivities, _solve_with_tangents
-    from nesjax.simulate import flatten_lanes, prepare
+    from nesjax.engine.schemes import make_scheme
+    from nesjax.engine.sensitivities import FAST, jvp_gradients, written_out_gradients
+    from nesjax.engine.solve import SaveAt, plan
+    from nesjax.simulate import make_controller
 
     batch = _batch(SMOOTH[:3])
-    opts, static = prepare(batch, **options)
-    flat, _ = flatten_lanes(batch)
-    sol_s, g_s = _solve_sensitivities(flat, DESIGN, opts, static)
-    sol_j, g_j = _solve_with_tangents(flat, DESIGN, opts, static)
+    opts = dict(options)
+    t_end, scheme = opts.pop("t_end"), make_scheme(opts.pop("scheme", "yoshida4"))
+    flat, _, ctrl, o, static = plan(batch.to_system(), t_end=t_end, scheme=scheme, controller=make_controller(**opts),
+                                    saveat=SaveAt(), max_steps=None)  # fmt: skip
+    names = dict(zip(DESIGN, FAST))  # ms, alpha, cs, xs -> nes[0].mass, .alpha, .damping, .at
+    sol_s, g_s = written_out_gradients(flat, FAST, ctrl, o, static)
+    sol_j, g_j = jvp_gradients(flat, FAST, ctrl, o, static)
+    g_s = {n: g_s[names[n]] for n in DESIGN}
+    g_j = {n: g_j[names[n]] for n in DESIGN}
     np.testing.assert_allclose(np.asarray(sol_s.e_nes), np.asarray(sol_j.e_nes), rtol=1e-12)
     for name in DESIGN:
         np.testing.assert_allclose(np.asarray(g_s[name]), np.asarray(g_j[name]), rtol=1e-8, atol=1e-14)
@@ -270,6 +275,7 @@ def test_written_out_sensitivities_equal_jvp(options):
     if options == dict(t_end=4.0):  # the default path: every stacking (compiles are slow)
         variants += [(("cs", "xs", "alpha"), 0), (DESIGN, 1), (DESIGN, 4)]
     for wrt, group in variants:
-        _, g_sub = _solve_sensitivities(flat, wrt, opts, static, group)
+        _, g_sub = written_out_gradients(flat, tuple(names[n] for n in wrt), ctrl, o, static, group)
         for name in wrt:
-            np.testing.assert_allclose(np.asarray(g_sub[name]), np.asarray(g_s[name]), rtol=1e-10, err_msg=f"{wrt} {group}")
+            np.testing.assert_allclose(np.asarray(g_sub[names[name]]), np.asarray(g_s[name]), rtol=1e-10,
+                                       err_msg=f"{wrt} {group}")  # fmt: skip

@@ -65,10 +65,7 @@ def test_zero_input_is_a_clear_error_or_its_own_status_bit():
     import jax
     import jax.numpy as jnp
 
-    from nesjax.simulate import _solve, prepare
-
-    opts, static = prepare(Params(), t_end=0.5)
-    out = jax.jit(jax.vmap(lambda a: _solve(Params().replace(A=a), opts, static)))(jnp.array([70.0, 0.0]))
+    out = jax.jit(jax.vmap(lambda a: simulate(Params().replace(A=a), t_end=0.5)))(jnp.array([70.0, 0.0]))
     status = np.asarray(out.status)
     assert status[0] == OK and status[1] == NO_INPUT
     assert nesjax.describe_status(NO_INPUT) == "no input energy (E_NES undefined)"

@@ -52,6 +52,10 @@ def test_linear_case_matches_exact_modal_solution():
     t = np.asarray(sol.samples.t)[1:]
     y = _exact_linear(p, t)
     q = np.asarray(sol.samples.q)[1:]
+    # the exact solution is in the paper's order [theta, w_r, w_s, eta..]; the
+    # system's is [theta, w_r, eta.., w_s]
+    order = [0, 1, *range(3, 10), 2]
+    y = y[:, order + [10 + i for i in order]]
     scale = np.max(np.abs(y[:, :10]))
     assert np.max(np.abs(q - y[:, :10])) <= 1e-6 * scale
     # fixed-step plain Newmark converges to it at second order
@@ -59,7 +63,7 @@ def test_linear_case_matches_exact_modal_solution():
     dts = [1e-3, 5e-4, 2.5e-4]  # asymptotic range: omega_max dt < 0.6
     for dt in dts:
         s = simulate(p, t_end=4.0, dt=dt, scheme="newmark", n_samples=9)
-        errs.append(np.max(np.abs(np.asarray(s.samples.q)[1:] - y[:, :10])))
+        errs.append(np.max(np.abs(np.asarray(s.samples.q)[1:] - y[:, :10])))  # (same order as above)
     slope = np.polyfit(np.log(dts), np.log(errs), 1)[0]
     assert 1.8 < slope < 2.2
 
@@ -121,9 +125,8 @@ def test_samples_are_consistent():
     assert float(s.input_work[-1]) == pytest.approx(float(sol.input_work), rel=1e-12)
     assert float(s.stored_energy[-1]) == pytest.approx(float(sol.stored_energy), rel=1e-10)
     # derived series agree with q
-    m = assemble(p, 7)
     q = np.asarray(s.q)
-    np.testing.assert_allclose(np.asarray(s.delta), q @ np.asarray(m.s), atol=1e-14)
+    np.testing.assert_allclose(np.asarray(s.delta), q @ np.asarray(p.to_system().nes_direction(0)), atol=1e-14)
     np.testing.assert_allclose(np.asarray(s.w_attach), np.asarray(s.w_left), atol=1e-14)  # NES at x = -1/2
     # sampling does not change the run (same steps; the two programs fuse differently,
     # so agreement is to rounding, not bitwise)
@@ -151,10 +154,7 @@ def test_nan_parameters_error_or_status():
     import jax
     import jax.numpy as jnp
 
-    from nesjax.simulate import _solve, prepare
-
-    opts, static = prepare(Params(), t_end=1.0)
-    run = jax.jit(jax.vmap(lambda a: _solve(Params().replace(alpha=a), opts, static)))
+    run = jax.jit(jax.vmap(lambda a: simulate(Params().replace(alpha=a), t_end=1.0)))
     out = run(jnp.array([570.0, jnp.nan]))
     status = np.asarray(out.status)
     assert status[0] == OK and status[1] & NONFINITE
@@ -185,9 +185,17 @@ def test_argument_validation(kwargs, needle):
         simulate(Params(), **kwargs)
 
 
-def test_zero_support_stiffness_rejected_for_simulation():
-    with pytest.raises(ValueError, match="k1"):
-        simulate(Params(k1=0.0))
+def test_free_free_beam_without_supports_runs_its_rigid_motions_exactly():
+    """k = c = 0: the rigid rotation and translation are free (a defective generator
+    before they are split off). The run matches DOP853 on the same equations, and
+    its energy balance still closes to round-off. (Simulating this used to be refused.)"""
+    p = Params(k1=0.0, k2=0.0, c1=0.0, c2=0.0, A2=30.0)
+    sol = simulate(p, t_end=3.0, rtol=1e-6)
+    ref = reference_solution(p, t_end=3.0, rtol=1e-11, atol=1e-13)
+    assert int(sol.status) == OK
+    assert float(sol.e_nes) == pytest.approx(ref["e_nes"], abs=1e-5)
+    assert float(sol.input_work) == pytest.approx(ref["input_work"], rel=1e-6)
+    assert abs(float(sol.energy_residual)) <= 1e-11 * float(sol.input_work)
 
 
 def test_save_every_and_saving(tmp_path):

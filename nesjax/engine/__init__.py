@@ -1,0 +1,28 @@
+"""How a ``System`` is integrated: the modal basis, the step, the schemes, the
+controller, the saving and the driver. Knows nothing of grids or designs."""
+
+from nesjax.engine.controller import DEFAULT_RTOL, EnesController, FixedStep
+from nesjax.engine.saving import SaveAt
+from nesjax.engine.schemes import Newmark, Scheme, Yoshida4
+from nesjax.engine.solution import (
+    BAD_BASIS,
+    DT_MIN,
+    FAILED,
+    INACCURATE,
+    MAX_STEPS,
+    NEWTON_FAILED,
+    NO_INPUT,
+    NONFINITE,
+    OK,
+    STATUS_NAMES,
+    Samples,
+    Solution,
+    describe_status,
+)
+from nesjax.engine.solve import COARSE_FACTOR, DEFAULT_ACCURACY, solve
+
+__all__ = [
+    "DEFAULT_RTOL", "EnesController", "FixedStep", "SaveAt", "Newmark", "Scheme", "Yoshida4", "BAD_BASIS",
+    "DT_MIN", "FAILED", "INACCURATE", "MAX_STEPS", "NEWTON_FAILED", "NO_INPUT", "NONFINITE", "OK",
+    "STATUS_NAMES", "Samples", "Solution", "describe_status", "COARSE_FACTOR", "DEFAULT_ACCURACY", "solve",
+]  # fmt: skip

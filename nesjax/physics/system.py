@@ -1,0 +1,269 @@
+"""A ``System``: a linear structure, nonlinear attachments and loads, as one pytree.
+
+Coordinates of a system: the structure's own (``structure.dof_names``), then one
+displacement per NES (``"w_s1"``, ...). Every leaf can be batched (leading axes,
+broadcast together), mapped (``efficiency_map`` axes) and differentiated
+(``e_nes_and_grad``), and is named by its path: ``structure.k1``, ``nes[0].alpha``,
+``loads[1].amplitude``. The paper's parameter names are aliases of paths for
+systems made by ``Params.to_system()`` (``ALIASES``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from nesjax.physics._tree import leaf_core_ndims, named_leaves, path_name, physics_dataclass, static
+from nesjax.physics.attachments import NES, CubicSpring
+from nesjax.physics.loads import Impulse, InitialConditions, Load
+from nesjax.physics.structures import Structure
+
+# The paper's names (``Params`` fields) as paths of ``Params.to_system()``; ``k``,
+# ``c``, ``A``, ``T`` set both edges.
+ALIASES: dict[str, tuple[str, ...]] = {
+    "k1": ("structure.k1",), "k2": ("structure.k2",), "c1": ("structure.c1",), "c2": ("structure.c2",),
+    "cs": ("nes[0].damping",), "alpha": ("nes[0].alpha",), "ms": ("nes[0].mass",), "xs": ("nes[0].at",),
+    "A1": ("loads[0].amplitude",), "A2": ("loads[1].amplitude",), "T1": ("loads[0].period",),
+    "T2": ("loads[1].period",),
+    "k": ("structure.k1", "structure.k2"), "c": ("structure.c1", "structure.c2"),
+    "A": ("loads[0].amplitude", "loads[1].amplitude"), "T": ("loads[0].period", "loads[1].period"),
+}  # fmt: skip
+
+
+@physics_dataclass
+class System:
+    """A linear structure with NES, cubic springs and loads.
+
+    Args:
+        structure: a ``Structure`` (``FreeFreeBeam``, ``Oscillator``, ``Chain``,
+            ``PinnedBeam``, ``CantileverBeam``, ``MatrixStructure``).
+        nes: ``NES`` attachments (a list; one or several, or none).
+        springs: ``CubicSpring`` attachments to the ground.
+        loads: force loads (``HalfSine``, ``Rectangular``, ``Harmonic``, ``Sampled``)
+            and initial conditions (``Impulse``, ``InitialConditions``).
+
+    Raises:
+        ValueError: an attachment or load at an unknown point or off the structure,
+            bad values (named by path), batch shapes that do not broadcast.
+    """
+
+    structure: Any
+    nes: tuple = ()
+    springs: tuple = ()
+    loads: tuple = ()
+    labels: tuple = static(())
+
+    def __init__(self, structure, nes: Sequence = (), springs: Sequence = (), loads: Sequence = ()):
+        object.__setattr__(self, "structure", structure)
+        object.__setattr__(self, "nes", tuple(nes))
+        object.__setattr__(self, "springs", tuple(springs))
+        object.__setattr__(self, "loads", tuple(loads))
+        object.__setattr__(self, "labels", ())
+        self.check()
+
+    # -- validation -----------------------------------------------------------------
+    def check(self) -> None:
+        if not isinstance(self.structure, Structure):
+            raise ValueError(f"System.structure must be a nesjax structure, got {type(self.structure).__name__}")
+        for name, items, kinds in (("nes", self.nes, (NES,)), ("springs", self.springs, (CubicSpring,)),
+                                   ("loads", self.loads, (Load,))):  # fmt: skip
+            for i, item in enumerate(items):
+                if not isinstance(item, kinds):
+                    raise ValueError(f"System.{name}[{i}] must be a {' or '.join(k.__name__ for k in kinds)}, "
+                                     f"got {type(item).__name__}")  # fmt: skip
+        self.structure.check()
+        for i, item in enumerate(self.nes):
+            item.check(f"nes[{i}]")
+            self.structure.check_point(item.at, f"nes[{i}].at")
+        for i, item in enumerate(self.springs):
+            item.check(f"springs[{i}]")
+            self.structure.check_point(item.at, f"springs[{i}].at")
+        for i, item in enumerate(self.loads):
+            item.check(f"loads[{i}]")
+            if isinstance(item, InitialConditions):
+                for field in ("displacement", "velocity"):
+                    v = getattr(item, field)
+                    if v is not None and np.shape(v)[-1] != self.n_dof:
+                        raise ValueError(f"loads[{i}].{field} needs {self.n_dof} entries ({', '.join(self.dof_names)}),"
+                                         f" got {np.shape(v)[-1]}")  # fmt: skip
+            else:
+                self.structure.check_point(item.at, f"loads[{i}].at")
+        if not self.loads:
+            raise ValueError("System.loads is empty: give a load or initial conditions (no input, no E_NES)")
+        batch_shape(self)  # raises when the batch shapes do not broadcast
+
+    # -- coordinates ----------------------------------------------------------------
+    @property
+    def n_dof(self) -> int:
+        return self.structure.n_dof + len(self.nes)
+
+    @property
+    def dof_names(self) -> tuple[str, ...]:
+        return tuple(self.structure.dof_names) + tuple(f"w_s{i + 1}" for i in range(len(self.nes)))
+
+    @property
+    def force_loads(self) -> tuple:
+        return tuple(ld for ld in self.loads if not ld.is_initial)
+
+    @property
+    def initial_loads(self) -> tuple:
+        return tuple(ld for ld in self.loads if ld.is_initial)
+
+    def matrices(self):
+        """Full (M, C, K) over all coordinates, the NES's linear spring and damper
+        included (the cubic springs are the nonlinear part)."""
+        Ms, Cs, Ks = self.structure.matrices()
+        ns, k = self.structure.n_dof, len(self.nes)
+        n = ns + k
+        M = jnp.zeros((n, n)).at[:ns, :ns].set(Ms)
+        C = jnp.zeros((n, n)).at[:ns, :ns].set(Cs)
+        K = jnp.zeros((n, n)).at[:ns, :ns].set(Ks)
+        for j, nes in enumerate(self.nes):
+            s = self.nes_direction(j)
+            M = M.at[ns + j, ns + j].set(nes.mass)
+            C = C + nes.damping * jnp.outer(s, s)
+            K = K + nes.linear_stiffness * jnp.outer(s, s)
+        return M, C, K
+
+    def point_row(self, at):
+        """The row over all coordinates of a structure point (NES columns zero)."""
+        return jnp.concatenate([self.structure.point_row(at), jnp.zeros(len(self.nes))])
+
+    def nes_direction(self, j: int):
+        """s_j: delta_j = s_j . q, the stretch of NES j."""
+        s = self.point_row(self.nes[j].at)
+        return s.at[self.structure.n_dof + j].add(-1.0)
+
+    def nonlinear_force(self, q):
+        """Vector of the cubic forces alpha delta^3 on all coordinates (the NES's and
+        springs' cubic parts), for a state q (reference integrators, FEP)."""
+        f = jnp.zeros(self.n_dof)
+        for j, nes in enumerate(self.nes):
+            s = self.nes_direction(j)
+            f = f + nes.alpha * (s @ q) ** 3 * s
+        for sp in self.springs:
+            b = self.point_row(sp.at)
+            f = f + sp.alpha * (b @ q) ** 3 * b
+        return f
+
+    def potential(self, q):
+        """Elastic energy: 1/2 q^T K q plus the cubic springs' alpha delta^4 / 4."""
+        _, _, K = self.matrices()
+        e = 0.5 * q @ K @ q
+        for j, nes in enumerate(self.nes):
+            e = e + 0.25 * nes.alpha * (self.nes_direction(j) @ q) ** 4
+        for sp in self.springs:
+            e = e + 0.25 * sp.alpha * (self.point_row(sp.at) @ q) ** 4
+        return e
+
+    def initial_state(self):
+        """(q0, v0) over all coordinates from the initial-condition loads (zeros
+        without any): impulses give v0 = M^-1 b I."""
+        M, _, _ = self.matrices()
+        q0, v0 = jnp.zeros(self.n_dof), jnp.zeros(self.n_dof)
+        for ld in self.initial_loads:
+            if isinstance(ld, Impulse):
+                v0 = v0 + jnp.linalg.solve(M, self.point_row(ld.at) * ld.impulse)
+            else:
+                if ld.displacement is not None:
+                    q0 = q0 + jnp.asarray(ld.displacement, jnp.float64)
+                if ld.velocity is not None:
+                    v0 = v0 + jnp.asarray(ld.velocity, jnp.float64)
+        return q0, v0
+
+    # -- leaves by name -------------------------------------------------------------
+    def leaf_names(self) -> tuple[str, ...]:
+        """Paths of every leaf: ``structure.k1``, ``nes[0].alpha``, ..."""
+        return tuple(named_leaves(self))
+
+    def get(self, name: str):
+        """The leaf at a path (or a paper alias of a system made by ``Params``)."""
+        paths = resolve(self, name)
+        return named_leaves(self)[paths[0]]
+
+    def replace(self, **changes) -> System:
+        """A copy with leaves changed, by path: ``system.replace(**{"nes[0].alpha": 900})``
+        or paper aliases (``alpha=900``); the new values are validated."""
+        out = with_leaves(self, changes)
+        out.check()
+        return out
+
+
+def resolve(system: System, name: str) -> tuple[str, ...]:
+    """Leaf paths a name stands for: itself, or a paper alias (``k`` -> both supports).
+
+    Raises:
+        ValueError: the name matches no leaf of this system.
+    """
+    leaves = named_leaves(system)
+    if name in leaves:
+        return (name,)
+    if name in ALIASES and all(p in leaves for p in ALIASES[name]):
+        return ALIASES[name]
+    close = [n for n in leaves if n.split(".")[-1] == name.split(".")[-1]]
+    hint = f"; did you mean {', '.join(close)}?" if close else ""
+    raise ValueError(f"unknown leaf {name!r} of this system; its leaves are {', '.join(leaves)}{hint}")
+
+
+def with_leaves(system: System, changes: Mapping[str, Any]) -> System:
+    """``system`` with leaves replaced by path or alias (no validation: values may be
+    tracers). A numeric position replaces a point name only if the leaf exists."""
+    flat, treedef = jax.tree_util.tree_flatten_with_path(system)
+    index = {path_name(p): i for i, (p, _) in enumerate(flat)}
+    values = [v for _, v in flat]
+    for name, value in changes.items():
+        for path in resolve(system, name):
+            values[index[path]] = value
+    return jax.tree_util.tree_unflatten(treedef, values)
+
+
+def batch_shape(tree) -> tuple[int, ...]:
+    """Broadcast batch shape of a system's (or any physics pytree's) leaves.
+
+    Raises:
+        ValueError: naming the leaves whose batch shapes do not broadcast.
+    """
+    flat = jax.tree_util.tree_flatten_with_path(tree)[0]
+    cores = leaf_core_ndims(tree)
+    shapes = {}
+    for (path, leaf), core in zip(flat, cores):
+        shape = np.shape(leaf)
+        shapes[path_name(path)] = shape[: len(shape) - core] if core else shape
+    try:
+        return tuple(np.broadcast_shapes(*shapes.values())) if shapes else ()
+    except ValueError:
+        batched = {n: s for n, s in shapes.items() if s}
+        raise ValueError(f"the batch shapes of the system's leaves do not broadcast together: {batched}") from None
+
+
+def flatten_batch(system: System, n_pad: int = 0) -> tuple[System, tuple[int, ...]]:
+    """Every leaf broadcast to the batch shape and flattened to one lane axis (the
+    first; core axes kept), with ``n_pad`` copies of the last design appended; returns
+    (flat system, batch shape). Concrete leaves stay NumPy (no device work)."""
+    shape = batch_shape(system)
+    n = int(np.prod(shape))
+    flat, treedef = jax.tree_util.tree_flatten(system)
+    cores = leaf_core_ndims(system)
+    out = []
+    for leaf, core in zip(flat, cores):
+        leaf_shape = np.shape(leaf)
+        core_shape = leaf_shape[len(leaf_shape) - core :] if core else ()
+        if isinstance(leaf, jax.core.Tracer):
+            a = jnp.broadcast_to(jnp.asarray(leaf, jnp.float64), shape + core_shape).reshape((n,) + core_shape)
+        else:
+            a = np.broadcast_to(np.asarray(leaf, np.float64), shape + core_shape).reshape((n,) + core_shape)
+            if n_pad:
+                a = np.concatenate([a, np.repeat(a[-1:], n_pad, axis=0)])
+        out.append(a)
+    return jax.tree_util.tree_unflatten(treedef, out), shape
+
+
+def lane(system: System, i: int) -> System:
+    """Design i of a flat (lanes-first) system."""
+    return jax.tree_util.tree_map(lambda a: a[i], system)
+
+
