@@ -527,12 +527,15 @@ def reverse_gradients(flat: System, wrt: tuple[str, ...], controller, opts: Opti
     init = (n - 1, lam0, zeros_like(sub0), zeros_like(drive))
     # Free vibration first (the last steps), without load terms, then the loaded phase.
     c = jax.lax.while_loop(lambda c: pending(c, False), lambda c: walk(c, False), init)
-    _, lam, g_sub, g_drv = jax.lax.while_loop(lambda c: pending(c, True), lambda c: walk(c, True), c)
+    if layout.n_loads:
+        c = jax.lax.while_loop(lambda c: pending(c, True), lambda c: walk(c, True), c)
+    _, lam, g_sub, g_drv = c
     # The initial state depends on the leaves too (initial conditions): its cotangent
     # is lam at t = 0 pushed through initial_state, and the final work's e0.
     g_modal = dataclasses.replace(zeros_like(modal), **g_sub)
     g_modal = _add_initial_cotangent(g_modal, modal, lam, layout)
-    g_drv = g_drv._replace(e0=g_drv.e0 + (-final.e_d / work_safe**2))
+    if layout.n_initial:
+        g_drv = g_drv._replace(e0=g_drv.e0 + (-final.e_d / work_safe**2))
     (g_x,) = vjp_inputs((g_modal, g_drv))
     return sol, g_x, jnp.max(n)
 

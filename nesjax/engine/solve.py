@@ -94,16 +94,15 @@ def make_drive(flat: System, layout: Layout, modal: ModalSystem, one) -> Drive:
         alpha=stack([n.alpha for n in nes] + [sp.alpha for sp in springs]),
         lin=stack([n.linear_stiffness for n in nes] + zeros), cs=stack([n.damping for n in nes] + zeros),
         ms=stack([n.mass for n in nes]), loads=tuple(_lanes_last(ld) for ld in flat.force_loads),
-        c=jnp.moveaxis(coeffs, 0, -1), e0=modal.e0, one=one,
+        c=jnp.moveaxis(coeffs, 0, -1), e0=modal.e0 if layout.n_initial else 0.0, one=one,
     )  # fmt: skip
 
 
-def _breaks(drive: Drive, t_end):
+def _breaks(drive: Drive, t_end, lanes):
     """Break times (n, lanes) and the end of the forced phase (lanes,)."""
     t_end = jnp.asarray(t_end, jnp.float64)
-    lanes = drive.e0.shape
-    if not drive.loads:
-        return jnp.zeros((0, *lanes)), jnp.zeros(lanes)
+    if not drive.loads:  # initial conditions only: no forced phase
+        return jnp.zeros((1, *lanes)), jnp.zeros(lanes)
     ends = jnp.stack([jnp.broadcast_to(ld.end(), lanes) for ld in drive.loads])
     t_forced = jnp.minimum(jnp.max(ends, axis=0), t_end)
     br = [jnp.broadcast_to(ld.breaks(), (ld.breaks().shape[0], *lanes)) for ld in drive.loads]
@@ -154,7 +153,7 @@ def prepare_run(flat: System, controller, opts: Options, static: Static, modal: 
     sys_ = split(modal)
     drive = make_drive(flat, layout, modal, one)
     sys2, drive2 = with_pair_axis((sys_, drive))
-    breaks, t_forced = _breaks(drive, opts.t_end)
+    breaks, t_forced = _breaks(drive, opts.t_end, modal.mu.shape[1:])
     n = static.n_samples
     ts = jnp.asarray(opts.t_end, jnp.float64) * jnp.arange(n) / max(n - 1, 1)
     mats = sample_matrices(flat, layout) if n else None
@@ -255,7 +254,9 @@ def run_loops(flat: System, controller, opts: Options, static: Static, hooks=Non
     live = lambda c, t_stop: jnp.any((c.state.t < t_stop) & (c.status == OK))  # noqa: E731
     t_end = jnp.asarray(opts.t_end, jnp.float64)
     body = functools.partial(step_body, run=run, controller=controller, opts=opts, static=static, hooks=hooks)
-    out = jax.lax.while_loop(lambda c: live(c, run.t_forced), lambda c: body(c, forced=True), init)
+    out = init
+    if layout.n_loads:  # (initial conditions only: no forced phase)
+        out = jax.lax.while_loop(lambda c: live(c, run.t_forced), lambda c: body(c, forced=True), out)
     if hooks is not None:
         out = hooks.free_phase(out, run)
     out = jax.lax.while_loop(lambda c: live(c, t_end), lambda c: body(c, forced=False), out)

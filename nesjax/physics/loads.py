@@ -229,7 +229,7 @@ class Sampled(Load):
         return jnp.asarray(self.t, jnp.float64)
 
     def end(self):
-        return jnp.asarray(self.t, jnp.float64)[..., -1]
+        return jnp.asarray(self.t, jnp.float64)[-1]  # (the integrator's loads are lanes-last)
 
     # Inside the integrator leaves are lanes-last: the sample axis is the first one.
     def piece(self, t):
