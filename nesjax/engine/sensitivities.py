@@ -510,10 +510,10 @@ def reverse_gradients(flat: System, wrt: tuple[str, ...], controller, opts: Opti
         l_y, l_sub, l_drv = vjp(lam)
         lam = jnp.where(active, l_y, lam)
         g_sub = jax.tree_util.tree_map(lambda g, d: g + jnp.where(active, d, 0), g_sub, l_sub)
-        g_one = g_drv.one  # a run-time constant, not a parameter
-        g_drv = jax.tree_util.tree_map(lambda g, d: g + jnp.where(active, d, 0), g_drv._replace(one=0 * active),
-                                       l_drv._replace(one=0 * active))  # fmt: skip
-        g_drv = g_drv._replace(one=g_one)
+        # scalar leaves (the run-time 1.0, a zero initial energy) are constants, not
+        # parameters: left as they are
+        g_drv = jax.tree_util.tree_map(lambda g, d: g if jnp.ndim(g) == 0 else g + jnp.where(active, d, 0),
+                                       g_drv, l_drv)  # fmt: skip
         return j - active, lam, g_sub, g_drv
 
     def pending(c, forced: bool):
