@@ -637,7 +637,7 @@ def _annotate(ds) -> None:
 _WORKERS: list = []  # the worker processes of the map in progress (this process's)
 
 
-def _worker_entry(path: str, index: int, workers: int) -> None:
+def worker_entry(path: str, index: int, workers: int) -> None:
     """A worker process: load the map's arguments and run its share of the chunks."""
     import pickle
 
@@ -668,7 +668,7 @@ def _start_workers(kwargs: dict, workers: int, store_path) -> list:
                          "use workers=1") from None
     path = pathlib.Path(store_path) / f".workers-{os.getpid()}.pkl"
     atomic_write_bytes(path, payload)
-    code = "import sys; from nesjax.maps import _worker_entry; _worker_entry(sys.argv[1], int(sys.argv[2]), int(sys.argv[3]))"
+    code = "import sys; from nesjax.maps import worker_entry; worker_entry(sys.argv[1], int(sys.argv[2]), int(sys.argv[3]))"
     procs = []
     for i in range(1, workers):
         log = open(pathlib.Path(store_path) / f".worker-{i}.log", "wb")  # noqa: SIM115 - closed in _stop_workers

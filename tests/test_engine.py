@@ -18,7 +18,29 @@ def lo_nes():
                      loads=[nj.Impulse(impulse=0.5, at="x")])  # fmt: skip
 
 
+def fe_cantilever(n_el: int = 8):
+    """A user's finite-element model: Euler-Bernoulli cantilever elements with Rayleigh
+    damping (strongly damped high modes: an error scale that ignored the decay of a
+    damped mode overestimated the input energy 1e19 times)."""
+    h = 1.0 / n_el
+    ke = np.array([[12, 6 * h, -12, 6 * h], [6 * h, 4 * h**2, -6 * h, 2 * h**2],
+                   [-12, -6 * h, 12, -6 * h], [6 * h, 2 * h**2, -6 * h, 4 * h**2]]) / h**3
+    me = h / 420 * np.array([[156, 22 * h, 54, -13 * h], [22 * h, 4 * h**2, 13 * h, -3 * h**2],
+                             [54, 13 * h, 156, -22 * h], [-13 * h, -3 * h**2, -22 * h, 4 * h**2]])  # fmt: skip
+    n = 2 * (n_el + 1)
+    M, K = np.zeros((n, n)), np.zeros((n, n))
+    for e in range(n_el):
+        M[2 * e : 2 * e + 4, 2 * e : 2 * e + 4] += me
+        K[2 * e : 2 * e + 4, 2 * e : 2 * e + 4] += ke
+    M, K = M[2:, 2:], K[2:, 2:]
+    row = lambda node: np.eye(n - 2)[2 * node - 2]  # noqa: E731
+    fem = nj.MatrixStructure(M, 0.001 * M + 1e-5 * K, K, points={"tip": row(n_el), "mid": row(n_el // 2)})
+    return nj.System(structure=fem, nes=[nj.NES(mass=0.04, alpha=570.0, damping=0.1, at="tip")],
+                     loads=[nj.HalfSine(amplitude=20.0, period=0.2, at="mid")])  # fmt: skip
+
+
 CASES = {
+    "finite-element cantilever (MatrixStructure)": (fe_cantilever, 3.0),
     "LO + NES, impulse": (lo_nes, 300.0),
     "two NES on the paper's beam": (lambda: nj.System(
         structure=nj.FreeFreeBeam(), loads=PAPER_LOADS,

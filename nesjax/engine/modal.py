@@ -149,18 +149,22 @@ def modal_system(system: System, layout: Layout, t_end=jnp.inf) -> ModalSystem:
 
 
 def linear_input_energy(system: System, layout: Layout, mu, P, weight, B, t_end):
-    """Energy the force loads give the structure without its attachments:
-    sum_j weight_j |sum_l P_lj F_l(mu_j)|^2 (+ 1/2 |sum_l B_l F_l(0)|^2 for the rigid
-    modes), with F(mu) = int f(t) e^(-mu t) dt (``Load.transform``): exact for undamped
-    modes after the loads end, close for light damping."""
+    """Energy the force loads give the structure without its attachments, at the end
+    of the last load: sum_j weight_j |z_j|^2 with z_j = sum_l P_lj e^(mu_j (t_e -
+    t_l)) R_l(mu_j) (``Load.response``: the mode's response at the load's own end t_l),
+    plus 1/2 |sum_l B_l R_l(0)|^2 for the rigid modes. Exact for a linear structure
+    whose modes decouple in energy (undamped, or classically damped)."""
     loads = system.force_loads
     if not loads:
         return jnp.zeros(())
-    z = sum(P[row] * ld.transform(mu, t_end) for ld, row in zip(loads, layout.load_rows))
+    ends = [jnp.minimum(ld.end_time(t_end), t_end) for ld in loads]
+    t_e = functools.reduce(jnp.maximum, ends)
+    z = sum(P[row] * jnp.exp(mu * (t_e - end)) * ld.response(mu, t_end)
+            for ld, row, end in zip(loads, layout.load_rows, ends))  # fmt: skip
     e = jnp.sum(weight * jnp.abs(z) ** 2)
     if layout.n_rigid:
-        impulse = sum(B[row] * jnp.real(ld.transform(jnp.zeros((), jnp.complex128), t_end))
-                      for ld, row in zip(loads, layout.load_rows))  # fmt: skip
+        zero = jnp.zeros((), jnp.complex128)
+        impulse = sum(B[row] * jnp.real(ld.response(zero, t_end)) for ld, row in zip(loads, layout.load_rows))
         e = e + 0.5 * jnp.sum(impulse**2)
     return e
 

@@ -43,11 +43,11 @@ from nesjax.engine.solve import (
 from nesjax.engine.stepper import (
     StepState,
     StepSystem,
-    _cubic,
-    _re_dot,
+    cubic_average,
     cubic_d0,
     materialize,
     msum,
+    re_dot,
     split,
     substep,
     swap,
@@ -189,7 +189,7 @@ def _newton_partials(k, drive, layout, cubic: str):
     """P, dP/d(delta0), dP/d(delta1) at the root and the partials G_d1 > 0, G_d0 of the
     scalar NES equation G(delta1; delta0, ...) = 0."""
     alpha, cs = drive.alpha[0], drive.cs[0]
-    p, p1 = _cubic(k.d0, k.d1, cubic)
+    p, p1 = cubic_average(k.d0, k.d1, cubic)
     p0 = cubic_d0(k.d0, k.d1, cubic)
     g_d1 = 1.0 + k.c * (alpha * p1 + cs / k.h)
     g_d0 = k.c * (alpha * p0 - cs / k.h)
@@ -222,12 +222,12 @@ def tangent_step(tan: Tangent, s: StepSystem, drive, layout, fbar, k, partials, 
     dchi_n = None
     if forced:
         chi_n, dz_n, i_n = k.chi_n, k.dz_n, nr
-        dchi_lin = _re_dot(s.Ub, dz_lin)
+        dchi_lin = re_dot(s.Ub, dz_lin)
         if ds is not None:  # the attachment point moves the NES rows of the system
             d_pb, d_pbs, d_ub = ds
             ddz_n = -(k.Dr * d_pb + k.Di * d_pbs)
             dchi_lin = dchi_lin.at[nr].add(msum(d_ub * k.z_lin))
-            dchi_n = _re_dot(s.Ub, ddz_n).at[nr].add(msum(d_ub * k.dz_n))
+            dchi_n = re_dot(s.Ub, ddz_n).at[nr].add(msum(d_ub * k.dz_n))
     else:  # dz holds d zeta (``to_nes_coordinates``): the NES row is a plain sum
         chi_n, dz_n, i_n = k.chi_n[nr : nr + 1], -(k.Dr * nes.qb + k.Di * nes.qbs), 0
         dchi_lin = msum(dz_lin[:nz])[None]

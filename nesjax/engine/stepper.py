@@ -211,7 +211,7 @@ def msum(x):
     return functools.reduce(operator.add, [x[k] for k in range(x.shape[0])])
 
 
-def _re_dot(Ub, z):
+def re_dot(Ub, z):
     """Re(U z) for block rows Ub (rows, 2nz, lanes) and z (2nz, lanes)."""
     return functools.reduce(operator.add, [Ub[:, k] * z[k] for k in range(z.shape[0])])
 
@@ -257,7 +257,7 @@ def initial_state(system: ModalSystem, layout: Layout) -> StepState:
     return StepState(y=jnp.concatenate([jnp.asarray(p, jnp.float64) for p in parts]), rows=rows)
 
 
-def _cubic(d0, d1, cubic: str):
+def cubic_average(d0, d1, cubic: str):
     """P and dP/d(delta1) of the cubic average."""
     if cubic == "discrete_gradient":
         return 0.25 * (d0**3 + d0**2 * d1 + d0 * d1**2 + d1**3), 0.25 * (d0**2 + 2 * d0 * d1 + 3 * d1**2)
@@ -358,16 +358,16 @@ def substep(system: StepSystem, drive: Drive, layout: Layout, pieces, state: Ste
         if r:  # a'' = sum_l fbar_l B_l: exact for the trapezoidal rule
             acc = sum(fbar[i] * s.B[row] for i, row in enumerate(layout.load_rows))
             a_lin, va_lin = a_lin + 0.5 * h**2 * acc, va_lin + h * acc
-    chi_lin = _re_dot(s.Ub, z_lin)
+    chi_lin = re_dot(s.Ub, z_lin)
     if r:
-        chi_lin = chi_lin + _re_dot(s.B, a_lin)
+        chi_lin = chi_lin + re_dot(s.B, a_lin)
     k_el, k_nes = layout.n_elements, layout.n_nes
     el_rows = layout.element_rows
     # change of z (and of every point row) per unit force of each element: -D P_j
     dz_n = [-(Dr * s.Pb[row] + Di * s.Pbs[row]) for row in el_rows]
-    chi_n = [_re_dot(s.Ub, d) for d in dz_n]
+    chi_n = [re_dot(s.Ub, d) for d in dz_n]
     if r:
-        chi_n = [c - 0.5 * h**2 * _re_dot(s.B, s.B[row]) for c, row in zip(chi_n, el_rows)]
+        chi_n = [c - 0.5 * h**2 * re_dot(s.B, s.B[row]) for c, row in zip(chi_n, el_rows)]
     chi = state.chi
     ws, vs = state.ws, state.vs
     # per element, (lanes,) arrays in Python lists: no stacking inside the step
@@ -435,7 +435,7 @@ def _newton(d0, a, Cm, drive: Drive, layout: Layout, h, cubic: str):
     lin = [drive.lin[j] for j in range(k)] if layout.linear_nes else None
 
     def force(j, d1):
-        p, dp = _cubic(d0[j], d1, cubic)
+        p, dp = cubic_average(d0[j], d1, cubic)
         n_bar = alpha[j] * p + cs[j] * (d1 - d0[j]) / h
         dn = alpha[j] * dp + cs[j] / h
         if lin is not None:

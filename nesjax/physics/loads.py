@@ -10,9 +10,11 @@ A force load gives the integrator what it needs, and nothing about how it integr
   reach outside the step, see a smooth force);
 * ``force(t, piece, sin)``: F(t) on that piece (``sin``: the integrator's sine);
 * ``end()``: the time after which F is zero for good (inf: never);
-* ``transform(mu, t_end)``: int_0^t_end F(t) e^(-mu t) dt for complex mu, from which
-  the energy this load gives a linear structure follows mode by mode (the
-  integrator's error scale, before the run's own input work has built up).
+* ``response(mu, t_end)``: the response of a mode z' = mu z + F(t), z(0) = 0, at the
+  end of the load (``end_time``): int F(tau) e^(mu (t_e - tau)) dtau for complex mu
+  with Re mu <= 0, written so that no exponential grows. From it the energy this
+  load gives a linear structure follows mode by mode (the integrator's error scale,
+  before the run's own input work has built up).
 
 Initial conditions act at t = 0 only; their energy counts as input.
 """
@@ -32,6 +34,23 @@ def _phi1(x):
     small = jnp.abs(x) < 1e-6
     safe = jnp.where(small, 1.0, x)
     return jnp.where(small, 1.0 + 0.5 * x + x * x / 6.0, (jnp.exp(safe) - 1.0) / safe)
+
+
+def _psi(x):
+    """int_0^1 u e^(x u) du = (e^x (x - 1) + 1) / x^2, also for x -> 0."""
+    small = jnp.abs(x) < 1e-4
+    safe = jnp.where(small, 1.0, x)
+    return jnp.where(small, 0.5 + x / 3.0 + x * x / 8.0, (jnp.exp(safe) * (safe - 1.0) + 1.0) / safe**2)
+
+
+def _expdiff(x, y, d):
+    """(e^(x d) - e^(y d)) / (x - y), also for x -> y: d e^(y d) (1 + w/2 + w^2/6),
+    w = (x - y) d. Both exponentials stay bounded for Re x, Re y <= 0."""
+    w = (x - y) * d
+    small = jnp.abs(w) < 1e-6
+    safe = jnp.where(small, 1.0, x - y)
+    return jnp.where(small, d * jnp.exp(y * d) * (1.0 + 0.5 * w + w * w / 6.0),
+                     (jnp.exp(x * d) - jnp.exp(y * d)) / safe)  # fmt: skip
 
 
 class Load:
@@ -83,10 +102,13 @@ class HalfSine(Load):
     def force(self, t, piece, sin=jnp.sin):
         return self.amplitude * piece * sin(2.0 * jnp.pi * (t - self.start) / self.period)
 
-    def transform(self, mu, t_end):
+    def end_time(self, t_end):
+        return self.start + 0.5 * self.period
+
+    def response(self, mu, t_end):
+        # int_0^{T/2} A sin(w0 u) e^(mu (T/2 - u)) du = A w0 (e^(mu T/2) + 1) / (mu^2 + w0^2)
         w0 = 2.0 * jnp.pi / self.period
-        shift = jnp.exp(-mu * self.start)
-        return shift * self.amplitude * w0 * (1.0 + jnp.exp(-mu * 0.5 * self.period)) / (mu**2 + w0**2)
+        return self.amplitude * w0 * (jnp.exp(mu * 0.5 * self.period) + 1.0) / (mu**2 + w0**2)
 
 
 @physics_dataclass
@@ -124,10 +146,12 @@ class Rectangular(Load):
     def force(self, t, piece, sin=jnp.sin):
         return self.amplitude * piece + 0.0 * t
 
-    def transform(self, mu, t_end):
-        d = jnp.minimum(self.duration, jnp.maximum(t_end - self.start, 0.0))
-        # int_s^{s+d} A e^(-mu t) dt = A e^(-mu s) d phi1(-mu d)
-        return self.amplitude * jnp.exp(-mu * self.start) * d * _phi1(-mu * d)
+    def end_time(self, t_end):
+        return jnp.minimum(self.start + self.duration, jnp.maximum(t_end, self.start))
+
+    def response(self, mu, t_end):
+        d = self.end_time(t_end) - self.start
+        return self.amplitude * d * _phi1(mu * d)  # int_0^d A e^(mu u) du
 
 
 @physics_dataclass
@@ -174,17 +198,16 @@ class Harmonic(Load):
     def force(self, t, piece, sin=jnp.sin):
         return self.amplitude * piece * sin(self.omega * (t - self.start) + self.phase)
 
-    def transform(self, mu, t_end):
-        stop = jnp.minimum(self._stop(), t_end)
-        d = jnp.maximum(stop - self.start, 0.0)
-        # sin(w tau + p) = Im e^{i(w tau + p)}, so with e(x) = int_0^d e^{x tau} dtau:
-        # int_0^d sin(w tau + p) e^{-mu tau} dtau = (e^{ip} e(iw - mu) - e^{-ip} e(-iw - mu)) / 2i
-        def integral(x):
-            return d * _phi1(x * d)
+    def end_time(self, t_end):
+        return jnp.minimum(self._stop(), jnp.maximum(t_end, self.start))
 
+    def response(self, mu, t_end):
+        # sin(w u + p) = (e^{i(w u + p)} - e^{-i(w u + p)}) / 2i and
+        # int_0^d e^{x u} e^{mu (d - u)} du = (e^{x d} - e^{mu d}) / (x - mu)
+        d = self.end_time(t_end) - self.start
         iw = 1j * self.omega
-        val = (jnp.exp(1j * self.phase) * integral(iw - mu) - jnp.exp(-1j * self.phase) * integral(-iw - mu)) / 2j
-        return self.amplitude * jnp.exp(-mu * self.start) * val
+        val = (jnp.exp(1j * self.phase) * _expdiff(iw, mu, d) - jnp.exp(-1j * self.phase) * _expdiff(-iw, mu, d)) / 2j
+        return self.amplitude * val
 
 
 @physics_dataclass
@@ -248,21 +271,20 @@ class Sampled(Load):
         t0, t1, f0, f1 = at(ts, i), at(ts, i + 1), at(fs, i), at(fs, i + 1)
         return on * (f0 + (f1 - f0) * (t - t0) / (t1 - t0))
 
-    def transform(self, mu, t_end):
-        # exact for the piecewise-linear force: sum over segments [a, b] of
-        # int (f_a + s (t - a)) e^{-mu t} dt, written with phi-functions
+    def end_time(self, t_end):
+        return jnp.asarray(self.t, jnp.float64)[..., -1]
+
+    def response(self, mu, t_end):
+        # exact for the piecewise-linear force: per segment [a, b] (h = b - a), with
+        # v = b - tau: int_0^h (f_b - s v) e^(mu v) dv = f_b h phi1(mu h) - s h^2 psi(mu h),
+        # carried to the end by e^(mu (t_e - b)) (bounded)
         ts, fs = jnp.asarray(self.t, jnp.float64), jnp.asarray(self.f, jnp.float64)
         a, b = ts[:-1], ts[1:]
         fa, fb = fs[:-1], fs[1:]
         h = b - a
-        x = -mu[..., None] * h
-        e_a = jnp.exp(-mu[..., None] * a)
-        phi1 = _phi1(x)
-        # int_0^h (fa + (fb - fa) u / h) e^{x u / h} du = h [fa phi1 + (fb - fa) phi2], phi2 = (phi1 - 1) / x
-        small = jnp.abs(x) < 1e-4
-        phi2 = jnp.where(small, 0.5 + x / 6.0, (phi1 - 1.0) / jnp.where(small, 1.0, x))
-        inside = (a < t_end).astype(jnp.float64)
-        return jnp.sum(inside * e_a * h * (fa * phi1 + (fb - fa) * phi2), axis=-1)
+        m = mu[..., None]
+        seg = fb * h * _phi1(m * h) - (fb - fa) * h * _psi(m * h)
+        return jnp.sum(jnp.exp(m * (ts[-1] - b)) * seg, axis=-1)
 
 
 @physics_dataclass
