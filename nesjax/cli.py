@@ -372,6 +372,68 @@ def _cmd_optimize(args) -> int:
     return 0
 
 
+def _parse_energy(text: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise ValueError(f"--energy {text!r}: expected LO:HI, e.g. 1e-6:1e2") from None
+    return lo, hi
+
+
+def _cmd_fep(args) -> int:
+    from nesjax import fep
+
+    try:
+        modes = [int(m) for m in args.modes.split(",") if m.strip()]
+    except ValueError:
+        raise ValueError(f"--modes {args.modes!r}: expected comma-separated integers, e.g. 1,2,3,4") from None
+    if not modes:
+        raise ValueError("--modes: give at least one mode")
+    energy = _parse_energy(args.energy)
+    for path, kinds in ((args.out, (".nc",)), (args.plot, (".png", ".pdf", ".svg"))):
+        if path and pathlib.Path(path).suffix not in kinds:
+            raise ValueError(f"{path!r}: expected a {' or '.join(kinds)} file")
+    params = _params_from(args)
+    system = params.to_system(n_modes=args.n_modes)
+    fep._check_energy_range(energy)
+    branches = []
+    for m in modes:
+        if not args.quiet:
+            print(f"mode {m}: continuing ...", file=sys.stderr, flush=True)
+        branches.append(fep.backbone(system, mode=m, energy=energy, n_points=args.n_points))
+    overlay = fep.response_ridge(system, t_end=args.t_end)[:3] if args.overlay else None
+    if args.plot:
+        from nesjax.plots import plot_fep
+
+        plot_fep(branches, args.plot, overlay=overlay, linear=fep.frequencies(system)[: max(modes) + 1],
+                 title="Frequency-energy plot" + (" with the damped response's WT ridge" if overlay else ""))  # fmt: skip
+    if args.out:
+        import xarray as xr
+
+        from nesjax.maps import save_map
+
+        ds = xr.concat([b.assign_coords(mode=b.attrs["mode"]).expand_dims("mode") for b in branches], dim="mode",
+                       join="outer", combine_attrs="drop")  # fmt: skip
+        save_map(ds.assign(stable=ds["stable"].astype(float)), args.out)
+    summary = {"branches": [{
+        "mode": b.attrs["mode"], "linear_frequency": b.attrs["linear_frequency"], "points": int(b.point.size),
+        "reached": bool(b.attrs["reached"]), "stop_reason": b.attrs["stop_reason"],
+        "energy": b["energy"].values.tolist(), "frequency": b["frequency"].values.tolist(),
+        "stable": b["stable"].values.tolist()} for b in branches], "params": params.to_floats(),
+        "out": args.out, "plot": args.plot}  # fmt: skip
+    if args.json:
+        _print_json(summary)
+    else:
+        for b in summary["branches"]:
+            print(f"mode {b['mode']}: {b['points']} points from omega {b['frequency'][0]:.4f} (linear "
+                  f"{b['linear_frequency']:.4f}) to {b['frequency'][-1]:.4f} at E = {b['energy'][-1]:.3g}; "
+                  f"{sum(not s for s in b['stable'])} unstable; {b['stop_reason']}")
+        for what in ("out", "plot"):
+            if summary[what]:
+                print(f"wrote {summary[what]}")
+    return 0
+
+
 def _cmd_reproduce(args) -> int:
     from nesjax.reproduce import run
 
@@ -483,6 +545,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the optimum and the history as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar (results are still printed)")
     p.set_defaults(func=_cmd_optimize)
+
+    p = sub.add_parser("fep", help="frequency-energy plot: nonlinear normal modes by shooting and continuation",
+                       description="Backbones of the conservative system (dampers and loads removed): periodic "
+                                   "orbits continued from each linear mode, with their Floquet stability; "
+                                   "--overlay draws the wavelet ridge of the damped shock response on top. "
+                                   "Example: nesjax fep --modes 1,2,3,4 --energy 1e-6:1e2 --plot fep.png")
+    _add_param_flags(p)
+    p.add_argument("--modes", default="1,2,3,4", help="linear modes to continue (default 1,2,3,4)")
+    p.add_argument("--energy", default="1e-6:1e2", metavar="LO:HI", help="energy range (default 1e-6:1e2)")
+    p.add_argument("--n-points", type=int, default=60, help="about how many points per branch (default 60)")
+    p.add_argument("--n-modes", type=int, default=7, help="number of elastic modes N (default 7)")
+    p.add_argument("--overlay", action="store_true", help="draw the WT ridge of the damped response on the plot")
+    p.add_argument("--t-end", type=float, default=20.0, help="duration of the damped run of --overlay (default 20)")
+    p.add_argument("--plot", metavar="FILE", help="the frequency-energy plot (PNG/PDF/SVG)")
+    p.add_argument("--out", metavar="FILE", help="the branches (.nc)")
+    p.add_argument("--json", action="store_true", help="print the branches as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress lines (results are still printed)")
+    p.set_defaults(func=_cmd_fep)
 
     p = sub.add_parser("reproduce", help="regenerate the paper's tables and figures, and our designs, with a report",
                        description="Run every artefact (Tables 1-2, Fig. 3-9, optimised designs) into --out "

@@ -277,3 +277,42 @@ def plot_off_design(amplitudes, e_nominal, e_robust, nominal: dict, robust: dict
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
+
+
+def plot_fep(branches, path, *, overlay=None, title: str | None = None, linear=None) -> None:
+    """Frequency-energy plot: frequency against log10 energy of each branch
+    (``nesjax.fep.backbone`` Datasets), stable parts solid, unstable parts dashed;
+    ``overlay``: (t, ridge frequency, energy) of a damped run (``fep.response_ridge``)
+    drawn on top, coloured by time; ``linear``: linear frequencies marked on the right."""
+    fig, ax = plt.subplots(figsize=(7.5, 5))
+    for k, b in enumerate(branches):
+        e, w, st = np.asarray(b["energy"]), np.asarray(b["frequency"]), np.asarray(b["stable"], bool)
+        color = f"C{k}"
+        x = np.log10(e)
+        # consecutive points of one stability: a line each
+        start = 0
+        for i in range(1, len(x) + 1):
+            if i == len(x) or st[i] != st[start]:
+                seg = slice(start, min(i + 1, len(x)))
+                ax.plot(x[seg], w[seg], color=color, lw=1.6 if st[start] else 1.0, ls="-" if st[start] else "--",
+                        label=f"mode {b.attrs['mode']} backbone" if start == 0 else None)  # fmt: skip
+                start = i
+    if linear is not None:
+        for w in np.asarray(linear):
+            ax.axhline(w, color="0.85", lw=0.6, zorder=0)
+    if overlay is not None:
+        t, ridge, energy = (np.asarray(a) for a in overlay)
+        keep = (energy > 0) & np.isfinite(ridge)
+        sc = ax.scatter(np.log10(energy[keep])[::20], ridge[keep][::20], c=t[keep][::20], s=3, cmap="viridis",
+                        zorder=3, label="WT ridge of the damped response")  # fmt: skip
+        fig.colorbar(sc, ax=ax, label="time of the damped response")
+    ax.plot([], [], "k-", lw=1.6, label="stable")
+    ax.plot([], [], "k--", lw=1.0, label="unstable")
+    ax.set_xlabel("log10 (conservative energy)")
+    ax.set_ylabel(r"$\bar\omega$ (angular frequency)")
+    ax.set_title(title or "Frequency-energy plot", fontsize=11)
+    ax.legend(fontsize=7, loc="best")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)

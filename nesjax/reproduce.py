@@ -414,9 +414,49 @@ def design(ctx: Context) -> Artefact:
     return Artefact("design", "Optimised NES designs (nesjax; not in the paper)", files, rows)
 
 
+def fep_artefact(ctx: Context) -> Artefact:
+    """The frequency-energy plot of the paper's beam with its NES (not a figure of the
+    paper; its introduction names it as the tool that explains TET), with the WT ridge
+    of the Fig. 6 response on top."""
+    from nesjax import fep
+    from nesjax.plots import plot_fep
+
+    system = Params().to_system()
+    n_points = 40 if ctx.quick else 120
+    branches = [fep.backbone(system, mode=m, energy=(1e-6, 1e2), n_points=n_points) for m in (1, 2, 3, 4)]
+    t, ridge, energy, _ = fep.response_ridge(system)
+    lin = fep.frequencies(system)
+    plot_fep(branches, ctx.out / "fep.png", overlay=(t, ridge, energy), linear=lin[:5],
+             title="FEP of the paper's beam with its NES; WT ridge of the Fig. 6 response")  # fmt: skip
+    import xarray as xr
+
+    ds = xr.concat([b.assign_coords(mode=b.attrs["mode"]).expand_dims("mode") for b in branches], dim="mode",
+                   join="outer", combine_attrs="drop")  # fmt: skip
+    from nesjax.maps import save_map
+
+    save_map(ds.assign(stable=ds["stable"].astype(float)), ctx.out / "fep.nc")
+    early = (t > 0.2) & (t < 2.0)
+    late = (t > 8) & (t < 16)
+    rows = [(f"mode {b.attrs['mode']} backbone", "(FEP not drawn in the paper)",
+             f"from omega {b['frequency'].values[0]:.3f} (linear {lin[b.attrs['mode'] - 1]:.3f}) to "
+             f"{b['frequency'].values[-1]:.2f} at E {b['energy'].values[-1]:.3g}; "
+             f"{int(np.count_nonzero(~b['stable'].values))} of {b.point.size} points unstable",
+             b.attrs["stop_reason"]) for b in branches]  # fmt: skip
+    rows += [
+        ("WT ridge, first regime (t < 2)", "TRC between modes 2 and 4",
+         f"omega {np.median(ridge[early]):.1f} at energies {np.min(energy[early]):.2g}-{np.max(energy[early]):.2g}", ""),
+        ("WT ridge, second regime (8 < t < 16)", "near mode 1",
+         f"omega {np.median(ridge[late]):.2f} at energies {np.min(energy[late]):.2g}-{np.max(energy[late]):.2g}", ""),
+    ]  # fmt: skip
+    notes = ["Backbones: periodic orbits of the undamped, unforced system by shooting (jax.jacfwd through the "
+             "Yoshida-composed trapezoidal step) and pseudo-arclength continuation in energy (nesjax.fep)."]
+    return Artefact("fep", "Frequency-energy plot of the beam with its NES (nesjax; not in the paper)",
+                    ["fep.png", "fep.nc"], rows, notes)  # fmt: skip
+
+
 ARTEFACTS: dict[str, Callable[[Context], Artefact]] = {
     "table1": table1, "table2": table2, "fig3": fig3, "fig4": fig4, "fig5": fig5, "fig6": fig6,
-    "fig7": fig7, "fig8": fig8, "fig9": fig9, "design": design,
+    "fig7": fig7, "fig8": fig8, "fig9": fig9, "design": design, "fep": fep_artefact,
 }  # fmt: skip
 
 

@@ -184,7 +184,7 @@ BAD = [
     ("zero NES mass", lambda: nj.NES(mass=0.0), "NES.mass"),
     ("mismatched batch shapes", lambda: nj.System(nj.FreeFreeBeam(k1=np.ones(3)), nes=[nj.NES(alpha=np.ones(4))],
                                                   loads=PAPER_LOADS), "broadcast"),
-    ("no loads", lambda: nj.System(nj.Oscillator(), nes=[nj.NES(at="x")]), "loads is empty"),
+    ("no loads", lambda: nj.simulate(nj.System(nj.Oscillator(), nes=[nj.NES(at="x")])), "no energy"),
     ("zero loads", lambda: nj.simulate(nj.System(nj.Oscillator(), loads=[nj.Impulse(impulse=0.0)])), "no energy"),
     ("unknown leaf", lambda: lo_nes().replace(**{"nes[0].beta": 1.0}), "unknown leaf"),
     ("sampled times not increasing", lambda: nj.Sampled(t=[0.0, 0.2, 0.1], f=[0.0, 1.0, 0.0]), "increasing"),

@@ -42,7 +42,8 @@ class ModalSystem:
     P: (n_force_rows, nz) modal images of G b for the force rows.
     U: (n_rows, nz) the point deflections are Re(U z) (+ the rigid part).
     Uv: (n_rows, nz) the same for velocities.
-    V: (2m, nz) eigenvectors (z -> y, doubled with pairs); Q: (n_s, m), N: (n_s, r).
+    V: (2m, nz) eigenvectors (z -> y, doubled with pairs); Vinv: (nz, 2m), y -> z.
+    Q: (n_s, m), N: (n_s, r).
     weight: (nz,) energy weights, stored linear energy ~ sum weight |z|^2.
     B: (n_rows, r) rows of the rigid-body modes: w = Re(U z) + B a.
     cond: condition number of V (huge: a defective generator, flagged).
@@ -57,6 +58,7 @@ class ModalSystem:
     U: Any
     Uv: Any
     V: Any
+    Vinv: Any
     Q: Any
     N: Any
     weight: Any
@@ -144,7 +146,7 @@ def modal_system(system: System, layout: Layout, t_end=jnp.inf) -> ModalSystem:
         z0, a0, va0 = jnp.zeros(mu.shape, mu.dtype), jnp.zeros(r), jnp.zeros(r)
         ws0, vs0, e0 = jnp.zeros(k), jnp.zeros(k), jnp.zeros(())
     w_scale = linear_input_energy(system, layout, mu, P, weight, B, t_end) + e0
-    return ModalSystem(mu=mu, P=P, U=U, Uv=Uv, V=V, Q=jnp.eye(n) if Q is None else Q, N=N, weight=weight, B=B,
+    return ModalSystem(mu=mu, P=P, U=U, Uv=Uv, V=V, Vinv=Vinv, Q=jnp.eye(n) if Q is None else Q, N=N, weight=weight, B=B,
                        cond=cond, z0=z0, a0=a0, va0=va0, ws0=ws0, vs0=vs0, e0=e0, w_scale=w_scale)  # fmt: skip
 
 

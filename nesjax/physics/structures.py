@@ -18,6 +18,7 @@ length L, time in sqrt(m L^4 / EI), forces in EI / L^2 (paper eq. 14).
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import jax
@@ -72,6 +73,10 @@ class Structure:
 
     def check(self) -> None:
         pass
+
+    def undamped(self) -> Structure:
+        """The same structure without damping."""
+        raise NotImplementedError
 
     def check_point(self, at, what: str) -> None:
         if isinstance(at, str):
@@ -171,6 +176,9 @@ class FreeFreeBeam(_Beam):
     def damper_names(self):
         return ("support x1", "support x2")
 
+    def undamped(self):
+        return dataclasses.replace(self, c1=0.0, c2=0.0)
+
     def damper_points(self):
         return ("x1", "x2")
 
@@ -231,6 +239,9 @@ class PinnedBeam(_Beam):
     def damper_names(self):
         return tuple(f"mode {j}" for j in range(1, self.n_modes + 1))
 
+    def undamped(self):
+        return dataclasses.replace(self, damping=0.0)
+
 
 @physics_dataclass
 class CantileverBeam(_Beam):
@@ -281,6 +292,9 @@ class CantileverBeam(_Beam):
     def damper_names(self):
         return tuple(f"mode {j}" for j in range(1, self.n_modes + 1))
 
+    def undamped(self):
+        return dataclasses.replace(self, damping=0.0)
+
 
 # -- lumped structures ------------------------------------------------------------
 
@@ -330,6 +344,9 @@ class Oscillator(Structure):
 
     def damper_names(self):
         return ("damper",)
+
+    def undamped(self):
+        return dataclasses.replace(self, damping=0.0)
 
     def damper_points(self):
         return ("x",)
@@ -416,6 +433,9 @@ class Chain(Structure):
     def damper_points(self):
         return (("x1",) if self.grounded else ()) + (None,) * (self.n_dof - 1)
 
+    def undamped(self):
+        return dataclasses.replace(self, dampings=np.zeros(np.shape(self.stiffnesses)))
+
 
 @physics_dataclass
 class MatrixStructure(Structure):
@@ -501,6 +521,9 @@ class MatrixStructure(Structure):
 
     def damper_names(self):
         return tuple(f"C mode {i + 1}" for i in range(self.n_dof))
+
+    def undamped(self):
+        return MatrixStructure(self.M, np.zeros(np.shape(self.C)), self.K, _rows=self.rows, _names=self.names)
 
 
 def _as_array(v):

@@ -10,6 +10,7 @@ systems made by ``Params.to_system()`` (``ALIASES``).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -92,8 +93,6 @@ class System:
                                          f" got {np.shape(v)[-1]}")  # fmt: skip
             else:
                 self.structure.check_point(item.at, f"loads[{i}].at")
-        if not self.loads:
-            raise ValueError("System.loads is empty: give a load or initial conditions (no input, no E_NES)")
         batch_shape(self)  # raises when the batch shapes do not broadcast
 
     # -- coordinates ----------------------------------------------------------------
@@ -174,6 +173,17 @@ class System:
                 if ld.velocity is not None:
                     v0 = v0 + jnp.asarray(ld.velocity, jnp.float64)
         return q0, v0
+
+    def undamped(self) -> System:
+        """The conservative system: every damper (structure and NES) removed, no loads
+        (what a frequency-energy plot is drawn for)."""
+        out = object.__new__(System)
+        object.__setattr__(out, "structure", self.structure.undamped())
+        object.__setattr__(out, "nes", tuple(dataclasses.replace(n, damping=0.0) for n in self.nes))
+        object.__setattr__(out, "springs", self.springs)
+        object.__setattr__(out, "loads", ())
+        object.__setattr__(out, "labels", ())
+        return out
 
     # -- leaves by name -------------------------------------------------------------
     def leaf_names(self) -> tuple[str, ...]:

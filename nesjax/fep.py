@@ -1,0 +1,439 @@
+"""Frequency-energy plots: nonlinear normal modes by shooting and continuation.
+
+The frequency-energy plot (FEP) of a system is the family of periodic orbits of its
+conservative part (every damper removed, no loads) drawn as frequency against
+energy. Each branch (backbone) continues a linear mode of the structure from low
+energy, where the NES rests and the orbit is the linear mode, to high energy, where
+the attachments' cubic springs detune it.
+
+**Shooting.** A periodic orbit is a state x0 = (q0, v0) and a period T with
+phi_T(x0) = x0, phi the flow of the conservative system. phi is the engine's
+fixed-step scheme (the energy-conserving trapezoidal step with the discrete-gradient
+cubic, composed to 4th order, ``Yoshida4``), n steps per period. The Jacobian of the
+shooting residual, the monodromy matrix included, comes from ``jax.jacfwd`` through
+those steps: no hand-coded sensitivities. Its eigenvalues are the Floquet
+multipliers (``stable`` where none exceeds 1 in modulus beyond ``STABILITY_TOL``).
+
+**How n is chosen.** Each branch starts with ``steps_per_period`` (64) steps; at
+every converged point the orbit is checked against 2n steps: when the periodicity
+residual over 2n steps exceeds ``n_tol`` (relative), n doubles and the point is
+solved again. ``steps_per_period`` in the result records the n of each point.
+
+**Continuation.** Pseudo-arclength in scaled unknowns u = (xi, T / T0, log E), with
+x0 = sqrt(E) xi (so the orbit's shape is O(1) over many decades of energy) and the
+conditions: periodicity, a phase condition (the velocity of the structure's dof with
+the largest modal amplitude is zero at t = 0: the orbit starts at a turning point)
+and H(x0) = E. The 2n + 2 equations in 2n + 2 unknowns have a one-dimensional
+solution set (one periodicity equation is redundant: energy is conserved), traced
+with a tangent predictor and Gauss-Newton corrector (least squares, SVD) on the
+equations plus the arclength condition. The step length adapts to the corrector's
+iterations, and halves on a failure, on a hard correction or on a sharp turn of the
+tangent (cos < 0.9: a step that may have jumped to another part of the curve). Turning points in energy and the excursions of
+internal-resonance tongues are followed like any other part of the curve (arclength,
+not energy, parametrises it). The zero-stiffness NES at low energy (a purely cubic
+spring has no linear stiffness: a double multiplier at 1, a near-singular Jacobian)
+is handled by the least-squares solve, which takes the minimum-norm correction and so
+leaves the resting NES at rest.
+
+Damping and loads of the system are dropped for the FEP.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from nesjax.engine.layout import make_layout
+from nesjax.engine.modal import analyse_structures, modal_lanes
+from nesjax.engine.saving import physical
+from nesjax.engine.schemes import Yoshida4
+from nesjax.engine.solve import make_drive
+from nesjax.engine.stepper import StepState, rows_of, split
+from nesjax.params import Params
+from nesjax.physics.system import System, batch_shape, flatten_batch
+
+STABILITY_TOL = 1e-5  # |multiplier| above 1 + this: unstable
+MAX_STEPS_PER_PERIOD = 8192  # n stops doubling here (points beyond n_tol are flagged)
+STALL_POINTS = 25  # a branch that moves less than this many points' worth ...
+STALL_LOG_E, STALL_FREQ = 1e-3, 1e-5  # ... in log energy and relative frequency is stopped
+N_TOL = 1e-7  # relative periodicity residual over 2n steps that makes n double (measured on the
+# beam and the Duffing oscillator: the frequency error is about 1/50 of it)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Conservative:
+    """The conservative system, ready to integrate (one design, one lane); a pytree
+    (its layout is static)."""
+
+    system: System  # undamped, no loads
+    flat: System
+    layout: Any = dataclasses.field(metadata=dict(static=True))
+    modal: Any
+    step_system: Any
+    drive: Any
+    M: np.ndarray
+    K: np.ndarray
+    omega: np.ndarray  # linear frequencies of the structure (NES at rest), ascending
+    shapes: np.ndarray  # (n_s, modes) M-normalised linear mode shapes
+
+    @property
+    def n_dof(self) -> int:
+        return self.system.n_dof
+
+
+def conservative(system: System) -> Conservative:
+    """Prepare the conservative part of ``system`` (see the module docstring).
+
+    Raises:
+        ValueError: a batched system, no nonlinear element, or free rigid-body modes.
+    """
+    if isinstance(system, Params):
+        system = system.to_system()
+    if not isinstance(system, System):
+        raise TypeError(f"expected a nesjax.System or Params, got {type(system).__name__}")
+    if batch_shape(system) != ():
+        raise ValueError("fep: give one design (no batch axes)")
+    if not system.nes and not system.springs:
+        raise ValueError("fep: the system has no nonlinear element (NES or cubic spring): its periodic orbits are "
+                         "the linear modes, at every energy")  # fmt: skip
+    cons = system.undamped()
+    flat, _ = flatten_batch(cons)
+    n_rigid, _ = analyse_structures(flat.structure, 1)
+    if n_rigid:
+        raise ValueError("fep: structures with free rigid-body modes are not supported (their orbits are not periodic)")
+    layout = make_layout(cons, n_rigid=0, pairs=True)
+    t_end = 1.0
+    modal = modal_lanes(flat, layout, t_end)
+    one = jnp.ones(())
+    drive = make_drive(flat, layout, modal, one)
+    M, _, K = (np.asarray(a) for a in jax.jit(lambda s: s.matrices())(cons))
+    ns = cons.structure.n_dof
+    Ms, Ks = M[:ns, :ns], K[:ns, :ns]
+    lam, vec = _generalized_eigh(Ks, Ms)
+    return Conservative(system=cons, flat=flat, layout=layout, modal=modal, step_system=split(modal), drive=drive,
+                        M=M, K=K, omega=np.sqrt(np.clip(lam, 0.0, None)), shapes=vec)  # fmt: skip
+
+
+def _generalized_eigh(K, M):
+    L = np.linalg.cholesky(M)
+    Li = np.linalg.inv(L)
+    lam, w = np.linalg.eigh(Li @ K @ Li.T)
+    return lam, Li.T @ w
+
+
+def _state(c: Conservative, q, v) -> StepState:
+    """The packed step state (one lane) of a physical state (q, v) over all dofs."""
+    lay = c.layout
+    ns = lay.n_s
+    y_f = jnp.concatenate([q[:ns], v[:ns]])
+    z = c.modal.Vinv[..., 0] @ y_f.astype(c.modal.Vinv.dtype)
+    chi = jnp.real(c.modal.U[..., 0] @ z)
+    nz = z.shape[0]
+    rows = rows_of(lay, nz)
+    parts = [jnp.real(z), jnp.imag(z), q[ns:], v[ns:], chi, jnp.zeros(lay.n_loads), jnp.zeros(lay.n_nes),
+             jnp.zeros(lay.n_dampers), jnp.zeros(1)]  # fmt: skip
+    return StepState(y=jnp.concatenate(parts)[:, None], rows=rows)
+
+
+def flow(c: Conservative, q0, v0, period, n_steps):
+    """(q, v) after ``n_steps`` steps of size period / n_steps from (q0, v0)."""
+    scheme = Yoshida4()
+    h = jnp.reshape(period / n_steps, (1,))
+    state = _state(c, q0, v0)
+
+    def body(_, st):
+        return scheme.step(c.step_system, c.drive, c.layout, None, st, h)[0]
+
+    state = jax.lax.fori_loop(0, n_steps, body, state)
+    q, v = physical(c.modal, state, c.layout)
+    return q[:, 0], v[:, 0]
+
+
+def energy(c: Conservative, q, v):
+    """Conservative energy: kinetic + elastic + the cubic springs' alpha delta^4 / 4."""
+    return 0.5 * v @ c.M @ v + c.system.potential(q)
+
+
+@functools.partial(jax.jit, static_argnames=("phase",))
+def _residual_and_jacobian(c: Conservative, u, n_steps, phase: int, t0):
+    """Residual R(u) = [periodicity (2n), phase, energy] and its Jacobian, for
+    u = (xi, T / t0, log E)."""
+
+    def residual(u):
+        n = c.n_dof
+        lam = u[-1]
+        scale = jnp.exp(0.5 * lam)
+        xi = u[: 2 * n]
+        period = u[2 * n] * t0
+        q0, v0 = scale * xi[:n], scale * xi[n:]
+        q1, v1 = flow(c, q0, v0, period, n_steps)
+        per = (jnp.concatenate([q1, v1]) - jnp.concatenate([q0, v0])) / scale
+        e = energy(c, q0, v0) / jnp.exp(lam) - 1.0
+        return jnp.concatenate([per, xi[n + phase][None], e[None]])
+
+    return residual(u), jax.jacfwd(residual)(u)
+
+
+def _periodicity(c: Conservative, u, n_steps, t0) -> float:
+    n = c.n_dof
+    scale = math.exp(0.5 * float(u[-1]))
+    q0, v0 = scale * u[:n], scale * u[n : 2 * n]
+    q1, v1 = _flow_jit(c, jnp.asarray(q0), jnp.asarray(v0), float(u[2 * n]) * t0, n_steps)
+    x0 = np.concatenate([q0, v0])
+    return float(np.linalg.norm(np.concatenate([q1, v1]) - x0) / max(np.linalg.norm(x0), 1e-300))
+
+
+_flow_jit = jax.jit(flow)
+
+
+def _lstsq(A, b):
+    return np.linalg.lstsq(A, b, rcond=1e-13)[0]
+
+
+def _null_vector(J, previous=None) -> np.ndarray:
+    """The branch's tangent: the null vector of J. Where J has more near-null
+    directions (the zero-stiffness NES at low energy: its offset costs no energy), the
+    one in that subspace closest to the previous tangent (continuity)."""
+    _, s, vt = np.linalg.svd(J)
+    if previous is None:
+        return vt[-1]
+    near = vt[s < max(1e-7 * s[0], s[-1] * 1e3)] if s.size else vt[-1:]
+    near = np.vstack([near, vt[-1:]]) if near.shape[0] == 0 else near
+    t = near.T @ (near @ previous)
+    norm = np.linalg.norm(t)
+    return t / norm if norm > 1e-3 else vt[-1]
+
+
+def _correct(c, u, n_steps, phase, t0, tangent=None, u_pred=None, fixed_lambda=False, max_iter=10, tol=1e-10):
+    """Gauss-Newton on R(u) = 0 (+ the arclength condition, or with log E fixed):
+    (u, evaluations, residual norm, Jacobian at u). Converged when the residual
+    (periodicity and energy relative, phase in units of the orbit's scale) is below
+    ``tol``; the Jacobian returned is that of the final u."""
+    for it in range(1, max_iter + 1):
+        r, J = (np.asarray(a) for a in _residual_and_jacobian(c, jnp.asarray(u), n_steps, phase, t0))
+        if not (np.all(np.isfinite(r)) and np.all(np.isfinite(J))):
+            return u, it, np.inf, J
+        arc = 0.0 if fixed_lambda else float(tangent @ (u - u_pred))
+        res = float(np.linalg.norm(r))
+        if res <= tol and abs(arc) <= tol:
+            return u, it, res, J
+        if fixed_lambda:
+            du = np.concatenate([_lstsq(J[:, :-1], -r), [0.0]])
+        else:
+            du = _lstsq(np.vstack([J, tangent[None]]), -np.concatenate([r, [arc]]))
+        u = u + du
+    return u, max_iter, res, J
+
+
+def _check_energy_range(energy_range) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in energy_range)
+    except (TypeError, ValueError):
+        raise ValueError(f"energy must be a (low, high) pair of positive numbers, got {energy_range!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo > 0 and hi > 0):
+        raise ValueError(f"energy range must be positive and finite, got {energy_range!r}")
+    if lo >= hi:
+        raise ValueError(f"energy range reversed or empty: low ({lo}) must be < high ({hi})")
+    return lo, hi
+
+
+def backbone(
+    system: System | Params,
+    mode: int = 1,
+    energy: Sequence[float] = (1e-6, 1e2),
+    *,
+    n_points: int = 60,
+    max_points: int | None = None,
+    steps_per_period: int = 64,
+    n_tol: float = N_TOL,
+    progress: bool = False,
+):  # noqa: C901 - one continuation loop, read top to bottom
+    """The branch of periodic orbits that continues linear mode ``mode`` of the
+    structure (the NES at rest) from ``energy[0]`` up to ``energy[1]``.
+
+    Damping and loads of ``system`` are dropped (the FEP is a property of its
+    conservative part).
+
+    Args:
+        system: a ``System`` (one design) or the paper's ``Params``.
+        mode: 1 for the lowest linear mode of the structure, 2 for the next, ...
+        energy: (low, high) conservative energies.
+        n_points: about how many points the branch gets (sets the first step).
+        max_points: hard limit on points (default 6 n_points).
+        steps_per_period: steps per period to start with (doubled where needed).
+        n_tol: relative periodicity residual over twice the steps that makes the
+            steps double.
+        progress: print one line per point.
+
+    Returns:
+        An ``xarray.Dataset`` over ``point``: ``energy``, ``frequency`` (angular,
+        2 pi / period), ``period``, ``q0`` and ``v0`` (over ``dof``),
+        ``multipliers`` (Floquet, complex as ``multiplier_re``/``_im``, and
+        ``multiplier_abs``), ``stable``, ``newton_iterations``, ``residual``,
+        ``steps_per_period``, ``discretization`` (the periodicity residual over
+        twice the steps: the frequency error is about 1/50 of it); attributes: the
+        mode, its linear frequency, ``reached`` (whether the branch got to
+        energy[1]) and ``stop_reason``.
+
+    Raises:
+        ValueError: an unknown mode, a reversed or non-positive energy range, a
+            system with no nonlinear element.
+    """
+    import xarray as xr
+
+    lo, hi = _check_energy_range(energy)
+    c = conservative(system)
+    n_modes = c.omega.size
+    if isinstance(mode, bool) or not isinstance(mode, int | np.integer) or not 1 <= mode <= n_modes:
+        raise ValueError(f"mode must be an integer in 1..{n_modes} (the structure's linear modes), got {mode!r}")
+    if isinstance(n_points, bool) or int(n_points) != n_points or n_points < 2:
+        raise ValueError(f"n_points must be an integer >= 2, got {n_points!r}")
+    max_points = 6 * int(n_points) if max_points is None else int(max_points)
+    n = c.n_dof
+    ns = c.system.structure.n_dof
+    omega0 = float(c.omega[mode - 1])
+    if omega0 <= 0:
+        raise ValueError(f"mode {mode} has zero frequency (a rigid-body mode): no backbone")
+    shape = c.shapes[:, mode - 1]
+    phase = int(np.argmax(np.abs(shape)))  # this dof's velocity is zero at t = 0
+    # start: the linear mode at energy lo, the NES at rest
+    amp = math.sqrt(2.0 * lo) / omega0  # E = 1/2 omega^2 a^2 (M-normalised)
+    q0 = np.concatenate([amp * shape, np.zeros(n - ns)])
+    t0 = 2 * math.pi / omega0
+    u = np.concatenate([q0 / math.sqrt(lo), np.zeros(n), [1.0], [math.log(lo)]])
+    n_steps = int(steps_per_period)
+    while True:  # the first point, with as many steps per period as it needs
+        u, it, res, J = _correct(c, u, n_steps, phase, t0, fixed_lambda=True)
+        disc = _periodicity(c, u, 2 * n_steps, t0)
+        if disc <= n_tol or n_steps >= MAX_STEPS_PER_PERIOD:
+            break
+        n_steps *= 2
+    lam_lo, lam_hi = math.log(lo), math.log(hi)
+    ds0 = (lam_hi - lam_lo) / (n_points - 1)
+    ds, ds_max = ds0, 1.25 * ds0
+    tangent = _null_vector(J)
+    if tangent[-1] < 0:
+        tangent = -tangent
+    records = []
+
+    def record(u, it, res, J, n_steps, disc):
+        mono = J[: 2 * n, : 2 * n] + np.eye(2 * n)  # d phi_T / d x0 (xi scaling cancels)
+        mult = np.linalg.eigvals(mono)
+        e = math.exp(u[-1])
+        records.append(dict(energy=e, period=u[2 * n] * t0, q0=u[:n] * math.sqrt(e), v0=u[n : 2 * n] * math.sqrt(e),
+                            mult=mult, it=it, res=res, n=n_steps, disc=disc))  # fmt: skip
+        if progress:
+            print(f"point {len(records):4d}: E {e:.4g}, omega {omega0 / u[2 * n]:.6g}, {it} iterations, "
+                  f"{n_steps} steps/period", flush=True)  # fmt: skip
+
+    record(u, it, res, J, n_steps, disc)
+    reached, stop_reason = False, f"max_points ({max_points}) reached"
+    while len(records) < max_points:
+        u_pred = u + ds * tangent
+        u_new, it, res, J = _correct(c, u_pred, n_steps, phase, t0, tangent=tangent, u_pred=u_pred)
+        if not (np.isfinite(res) and res <= 1e-10):
+            ds *= 0.5
+            if ds < 1e-6 * ds0:
+                stop_reason = "the corrector failed at the smallest step"
+                break
+            continue
+        # steps per period: check the orbit against twice as many steps
+        disc = _periodicity(c, u_new, 2 * n_steps, t0)
+        if disc > n_tol and n_steps < MAX_STEPS_PER_PERIOD:
+            n_steps *= 2
+            u_new, it, res, J = _correct(c, u_new, n_steps, phase, t0, tangent=tangent, u_pred=u_pred)
+            if not (np.isfinite(res) and res <= 1e-10):
+                ds *= 0.5
+                continue
+            disc = _periodicity(c, u_new, 2 * n_steps, t0)
+        t_new = _null_vector(J, tangent)
+        if t_new @ tangent < 0:
+            t_new = -t_new
+        # a corrector that had to work hard, or a tangent that turned sharply, may have
+        # jumped to another part of the curve: take a shorter step instead
+        if (it >= 7 or t_new @ tangent < 0.9) and ds > 1e-3 * ds0:
+            ds *= 0.5
+            continue
+        u, tangent = u_new, t_new
+        record(u, it, res, J, n_steps, disc)
+        if u[-1] >= lam_hi:
+            reached, stop_reason = True, "reached the top energy"
+            break
+        if u[-1] < lam_lo - 2.0:
+            stop_reason = "turned back below the start energy"
+            break
+        if len(records) > STALL_POINTS:
+            last = records[-STALL_POINTS:]
+            log_e = np.log([r["energy"] for r in last])
+            freq = np.array([1.0 / r["period"] for r in last])
+            if np.ptp(log_e) < STALL_LOG_E and np.ptp(freq) < STALL_FREQ * freq.mean():
+                stop_reason = "stalled: no progress in energy or frequency (a fold or a tongue's tip)"
+                break
+        ds = min(ds * (1.4 if it <= 3 else (0.6 if it >= 7 else 1.0)), ds_max)
+    mult = np.array([r["mult"] for r in records])
+    ab = np.abs(mult)
+    data = {
+        "energy": ("point", np.array([r["energy"] for r in records])),
+        "period": ("point", np.array([r["period"] for r in records])),
+        "frequency": ("point", 2 * np.pi / np.array([r["period"] for r in records])),
+        "q0": (("point", "dof"), np.array([r["q0"] for r in records])),
+        "v0": (("point", "dof"), np.array([r["v0"] for r in records])),
+        "multiplier_re": (("point", "floquet"), mult.real),
+        "multiplier_im": (("point", "floquet"), mult.imag),
+        "multiplier_abs": (("point", "floquet"), ab),
+        "stable": ("point", np.all(ab <= 1.0 + STABILITY_TOL, axis=1)),
+        "newton_iterations": ("point", np.array([r["it"] for r in records])),
+        "residual": ("point", np.array([r["res"] for r in records])),
+        "steps_per_period": ("point", np.array([r["n"] for r in records])),
+        "discretization": ("point", np.array([r["disc"] for r in records])),
+    }
+    ds_out = xr.Dataset(data, coords={"point": np.arange(len(records)), "dof": list(c.system.dof_names)},
+                        attrs={"mode": int(mode), "linear_frequency": omega0, "reached": int(reached),
+                               "stop_reason": stop_reason,
+                               "energy_low": lo, "energy_high": hi, "phase_dof": c.system.dof_names[phase]})  # fmt: skip
+    ds_out["energy"].attrs.update(long_name="conservative energy of the orbit")
+    ds_out["frequency"].attrs.update(long_name="angular frequency 2 pi / T")
+    return ds_out
+
+
+def frequencies(system: System | Params) -> np.ndarray:
+    """Linear natural frequencies of the structure (NES detached), ascending: the
+    low-energy limits of the backbones."""
+    return conservative(system).omega
+
+
+# -- the overlay: the damped response on the FEP ------------------------------------
+
+
+def response_ridge(system: System | Params, *, t_end: float = 20.0, n_samples: int = 20001, signal: str = "delta",
+                   bands=None):  # fmt: skip
+    """The wavelet-transform ridge of a damped run and its instantaneous conservative
+    energy: (t, ridge angular frequency, energy(t)), for drawing over the FEP.
+
+    Args:
+        system: the system with its damping and loads (what ``simulate`` runs).
+        t_end, n_samples: the run's span and sampling.
+        signal: "delta" (the first NES's stretch, default) or a point name of the
+            structure (its deflection).
+        bands: the WT's bands (default: split around the spectral peaks).
+    """
+    from nesjax.analysis import cwt
+    from nesjax.simulate import simulate
+
+    sol = simulate(system, t_end=t_end, n_samples=n_samples)
+    sol.raise_if_failed()
+    s = sol.samples
+    t = np.asarray(s.t)
+    x = np.asarray(s.delta if signal == "delta" else s.at(signal))
+    if x.ndim > 1:
+        x = x[:, 0]
+    wt = cwt(x, float(t[1] - t[0]), bands=bands)
+    return t, wt.ridge(), np.asarray(s.stored_energy), wt
