@@ -102,9 +102,7 @@ def timed(fn, *args, repeat: int = 1):
 def main() -> None:
     import platform
 
-    from nesjax.cli import _enable_compilation_cache
-
-    _enable_compilation_cache()  # worker processes reuse the parent's compiled programs
+    nesjax.configure()  # worker processes reuse the parent's compiled programs
     say("# Map throughput (t_end = 20, N = 7)")
     say()
     say(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; "

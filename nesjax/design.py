@@ -133,8 +133,17 @@ def solve_and_grad(
             the same derivative of the discrete scheme (tested to 1e-9).
         group_size: tangents stacked per group in the written-out forward mode
             (0: the default, pairs).
-        n_modes, rtol, dt, dt0, dt_min, dt_max, max_steps, scheme, cubic: as for
-            ``simulate``.
+        n_modes: as for ``simulate``.
+        rtol: as for ``simulate``.
+        dt: as for ``simulate``.
+        dt0: as for ``simulate``.
+        dt_min: as for ``simulate``.
+        dt_max: as for ``simulate``.
+        max_steps: as for ``simulate``.
+        scheme: as for ``simulate``.
+        cubic: as for ``simulate``.
+        n_samples: refused (no time series here).
+        save_every: refused.
 
     Returns:
         (Solution, {name: derivative of E_NES}) with the batch shape.
@@ -178,7 +187,9 @@ def e_nes_and_grad(
     """E_NES(t_end) and its gradient {name: dE_NES/dname} with respect to ``wrt``.
 
     Args:
-        params, wrt, t_end: see ``solve_and_grad``.
+        params: see ``solve_and_grad``.
+        wrt: see ``solve_and_grad``.
+        t_end: final time.
         check: raise when a run failed (concrete inputs only).
         **options: ``solve_and_grad``'s (``mode``, ``rtol``, ``dt``, ...).
 
@@ -473,23 +484,39 @@ def optimize(
 ) -> OptimizeResult:
     """Maximise E_NES (or a robust version) over the NES design, from several starts.
 
-    params: the structure and the shock; its design fields are only the default for
-        the names not optimised. design: names to optimise (subset of ms, alpha, cs,
-        xs). bounds: {name: (min, max)}; defaults ms [0.01, 0.1], alpha [10, 1e4]
-        (optimised in log space), cs [0.01, 1], xs [-0.5, 0.5].
-    objective: "e_nes" (E_NES at t_end for the given shock) or "robust": the mean of
-        E_NES over shock ``amplitudes`` (both edges' amplitudes scaled together, their
-        ratio kept; default 5 values from 0.5 to 1.5 times the nominal one), or its
-        soft minimum with ``softmin`` = tau (all amplitudes run as lanes of one call).
-    optimizer: an optax ``GradientTransformation`` acting in the unit box (default:
-        ``default_optimizer(steps)``); a projection onto the box is appended.
-    steps: gradient evaluations per start (one more evaluates the last iterate).
-    starts: number of quasi-random (Sobol', ``seed``) starts, or an array (n, k) of
-        start designs. All starts run as lanes of one vectorised solve per iteration.
-    checkpoint: a file (.npz) written atomically after every iteration; rerunning with
-        the same arguments resumes from it (and refuses one made with other settings).
-    Returns an ``OptimizeResult``; failed lanes (status not ok) are reported in
-    ``history.status``, take no step and can never be the optimum.
+    Args:
+        params: the structure and the shock (``Params`` or a ``System``); its design
+            values are the default of the names not optimised.
+        design: names to optimise: a subset of ms, alpha, cs, xs (for a ``System``:
+            leaf paths, with bounds).
+        bounds: {name: (min, max)}; defaults ms [0.01, 0.1], alpha [10, 1e4]
+            (optimised in log space), cs [0.01, 1], xs [-0.5, 0.5].
+        objective: "e_nes" (E_NES at t_end for the given shock) or "robust": the mean
+            of E_NES over shock ``amplitudes``.
+        amplitudes: the robust objective's shock amplitudes (both edges scaled
+            together, their ratio kept; default 5 values from 0.5 to 1.5 times the
+            nominal one), all run as lanes of one call.
+        softmin: with "robust", a soft minimum with this temperature instead of the mean.
+        optimizer: an optax ``GradientTransformation`` acting in the unit box
+            (default ``default_optimizer(steps)``); a projection onto the box is appended.
+        steps: gradient evaluations per start (one more evaluates the last iterate).
+        starts: number of quasi-random (Sobol', ``seed``) starts, or an array (n, k)
+            of start designs; all starts run as lanes of one solve per iteration.
+        seed: seed of the Sobol' starts.
+        t_end: final time of every run.
+        progress: a progress bar.
+        checkpoint: a file (.npz) written atomically after every iteration; rerunning
+            with the same arguments resumes from it (and refuses one made with other
+            settings).
+        **simulate_options: ``solve_and_grad``'s (rtol, dt, n_modes, ...).
+
+    Returns:
+        An ``OptimizeResult``; failed lanes (status not ok) are reported in
+        ``history.status``, take no step and can never be the optimum.
+
+    Raises:
+        ValueError: bad names, bounds, starts, steps or options, before any compile.
+        RuntimeError: every evaluation failed.
     """
     import xarray as xr
     from tqdm.auto import tqdm

@@ -420,7 +420,8 @@ def response_ridge(system: System | Params, *, t_end: float = 20.0, n_samples: i
 
     Args:
         system: the system with its damping and loads (what ``simulate`` runs).
-        t_end, n_samples: the run's span and sampling.
+        t_end: the run's span.
+        n_samples: its samples.
         signal: "delta" (the first NES's stretch, default) or a point name of the
             structure (its deflection).
         bands: the WT's bands (default: split around the spectral peaks).

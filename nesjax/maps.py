@@ -451,8 +451,15 @@ def efficiency_map(
             in-process devices, ``nesjax.configure(cpu_devices=...)``, are faster).
         share: (i, n): this process's share under ``jax.distributed``.
         timeout: seconds to wait for other processes' chunks.
-        n_modes, rtol, dt, dt0, dt_min, dt_max, max_steps, scheme, cubic: as for
-            ``simulate`` (``n_modes`` for ``Params`` only).
+        n_modes: as for ``simulate`` (``Params`` only).
+        rtol: as for ``simulate``.
+        dt: as for ``simulate``.
+        dt0: as for ``simulate``.
+        dt_min: as for ``simulate``.
+        dt_max: as for ``simulate``.
+        max_steps: as for ``simulate``.
+        scheme: as for ``simulate``.
+        cubic: as for ``simulate``.
 
     Returns:
         A Dataset with one dimension per axis and the variables ``e_nes``,

@@ -196,15 +196,27 @@ class Params:
         defaults) that is the paper's SI value (eq. 15).
 
         Args:
-            E: Young's modulus [Pa]. I: second moment of area [m^4].
-            m: mass per unit length [kg/m]. L: length [m].
-            k1, k2: support stiffnesses [N/m]; ``k`` sets both.
-            c1, c2: support dampings [N s/m]; ``c`` sets both.
-            cs: NES damping [N s/m]. alpha: NES cubic stiffness [N/m^3].
-            Ms: NES mass [kg] (``ms`` is accepted as the same thing, in kg).
+            E: Young's modulus [Pa].
+            I: second moment of area [m^4].
+            m: mass per unit length [kg/m].
+            L: length [m].
+            k1: support stiffness at x = -L/2 [N/m].
+            k2: support stiffness at x = +L/2 [N/m].
+            c1: support damping at x = -L/2 [N s/m].
+            c2: support damping at x = +L/2 [N s/m].
+            cs: NES damping [N s/m].
+            alpha: NES cubic stiffness [N/m^3].
+            Ms: NES mass [kg].
+            ms: the same as ``Ms`` (kilograms here), for convenience.
             xs: attachment point [m] from the beam's centre.
-            A1, A2: shock amplitudes [N]; ``A`` sets both.
-            T1, T2: shock periods [s] (a pulse lasts T/2); ``T`` sets both.
+            A1: shock amplitude at x = -L/2 [N].
+            A2: shock amplitude at x = +L/2 [N].
+            T1: shock period at x = -L/2 [s] (a pulse lasts T/2).
+            T2: shock period at x = +L/2 [s].
+            k: both support stiffnesses [N/m].
+            c: both support dampings [N s/m].
+            A: both shock amplitudes [N].
+            T: both shock periods [s].
 
         Returns:
             The non-dimensional ``Params``.

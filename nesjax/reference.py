@@ -79,8 +79,11 @@ def reference_solution(
 
     Args:
         model: the paper's ``Params`` (default) or a ``System`` (one design).
-        t_end: final time. n_modes: elastic modes (``Params`` only).
-        rtol, atol, method: ``solve_ivp``'s.
+        t_end: final time.
+        n_modes: elastic modes (``Params`` only).
+        rtol: ``solve_ivp``'s relative tolerance.
+        atol: its absolute tolerance.
+        method: its method.
         t_eval: optional output times (then ``t`` and ``y`` are returned too).
 
     Returns:

@@ -7,8 +7,9 @@ executes a selection, and writes ``report.md`` (rewritten after each artefact, s
 interrupted run keeps what it finished). The scripts in ``experiments/`` call one
 artefact each; ``nesjax reproduce`` calls them all.
 
-``quick`` lowers the map resolutions and the optimiser's budget so that everything
-runs in a few minutes on two cores; ``full`` uses the paper's resolution.
+``quick`` lowers the map resolutions, the optimiser's budget and the FEP's points so
+that everything runs in a few minutes on two cores; ``full`` uses the paper's
+resolution.
 """
 
 from __future__ import annotations
@@ -422,8 +423,9 @@ def fep_artefact(ctx: Context) -> Artefact:
     from nesjax.plots import plot_fep
 
     system = Params().to_system()
-    n_points = 40 if ctx.quick else 120
-    branches = [fep.backbone(system, mode=m, energy=(1e-6, 1e2), n_points=n_points) for m in (1, 2, 3, 4)]
+    n_points, max_points = (25, 60) if ctx.quick else (120, 400)
+    branches = [fep.backbone(system, mode=m, energy=(1e-6, 1e2), n_points=n_points, max_points=max_points)
+                for m in (1, 2, 3, 4)]  # fmt: skip
     t, ridge, energy, _ = fep.response_ridge(system)
     lin = fep.frequencies(system)
     plot_fep(branches, ctx.out / "fep.png", overlay=(t, ridge, energy), linear=lin[:5],

@@ -165,10 +165,13 @@ def simulate(
         rtol: controller tolerance: each step's local error measure, per unit of the
             run's energy scale, is kept below rtol sqrt(dt). Must be in (0, 1).
         dt: a fixed step size instead of the adaptive controller.
-        dt0, dt_min, dt_max: first, smallest and largest adaptive step.
+        dt0: first adaptive step.
+        dt_min: smallest adaptive step.
+        dt_max: largest adaptive step.
         max_steps: limit on accepted + rejected steps (default 2e6 adaptive).
         n_samples: number of uniformly spaced output samples on [0, t_end]
-            (interpolated inside steps); or ``save_every``: their spacing.
+            (interpolated inside steps).
+        save_every: their spacing instead (must divide t_end).
         scheme: "yoshida4" (4th-order composition of trapezoidal steps, default)
             or "newmark" (plain trapezoidal steps).
         cubic: "discrete_gradient" (exact discrete energy balance, default) or

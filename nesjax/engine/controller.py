@@ -49,10 +49,14 @@ class EnesController:
 
     Args:
         rtol: tolerance, in (0, 1).
-        dt0, dt_min, dt_max: first, smallest and largest step.
-        safety, grow_max, shrink_min: the usual step-size factors (static).
-        t_ref: time scale of the allowed error (static). order: the ratio scales as
-            h^order (static).
+        dt0: first step.
+        dt_min: smallest step.
+        dt_max: largest step.
+        safety: step-size safety factor (static).
+        grow_max: largest growth of a step (static).
+        shrink_min: smallest shrink factor of a rejected step (static).
+        t_ref: time scale of the allowed error (static).
+        order: the error ratio scales as h^order (static).
     """
 
     rtol: Any = DEFAULT_RTOL

@@ -200,15 +200,19 @@ _HOST_TOL = 1e-9
 
 
 def structure_matrices_numpy(structure) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(M, C, K) of one concrete design as NumPy arrays, through one small jitted
-    program per structure type (no eager one-op programs; cached on disk)."""
-    with jax.ensure_compile_time_eval():  # concrete even inside an outer jit trace
-        return tuple(np.asarray(a) for a in _matrices_jit(structure))
+    """(M, C, K) of one concrete design as NumPy arrays, through one small compiled
+    program per structure type and shape (no eager one-op programs; cached on disk).
+    A compiled program runs on concrete values even inside an outer jit trace."""
+    leaves, treedef = jax.tree_util.tree_flatten(structure)
+    leaves = [np.asarray(v, np.float64) for v in leaves]
+    key = (treedef, tuple(v.shape for v in leaves))
+    if key not in _COMPILED:
+        args = jax.tree_util.tree_unflatten(treedef, leaves)
+        _COMPILED[key] = jax.jit(lambda s: s.matrices()).lower(args).compile()
+    return tuple(np.asarray(a) for a in _COMPILED[key](jax.tree_util.tree_unflatten(treedef, leaves)))
 
 
-@jax.jit
-def _matrices_jit(structure):
-    return structure.matrices()
+_COMPILED: dict = {}
 
 
 @functools.lru_cache(maxsize=4096)

@@ -22,7 +22,7 @@ from nesjax.physics._tree import check_real, physics_dataclass
 class NES:
     """A nonlinear energy sink: mass, cubic spring (and optional linear spring), damper.
 
-    Args:
+    Attributes:
         mass: the NES mass (non-dimensional, e.g. in units of the beam's mass).
         alpha: cubic stiffness (force alpha delta^3).
         damping: viscous damping of the NES damper (force damping * delta').
@@ -54,7 +54,7 @@ class NES:
 class CubicSpring:
     """A cubic spring from a structure point to the ground (force alpha w(at)^3).
 
-    Args:
+    Attributes:
         alpha: cubic stiffness (alpha >= 0: hardening).
         at: a point name of the structure or a position (a number, on beams).
     """

@@ -70,9 +70,11 @@ class HalfSine(Load):
     """F(t) = amplitude sin(2 pi (t - start) / period) for start <= t <= start + period/2,
     else 0: the paper's shock (eq. 16).
 
-    Args:
-        amplitude: peak force. period: the sine's period (the pulse lasts period / 2).
-        at: point name or position. start: when the pulse begins.
+    Attributes:
+        amplitude: peak force.
+        period: the sine's period (the pulse lasts period / 2).
+        at: point name or position.
+        start: when the pulse begins.
     """
 
     amplitude: Any = 70.0
@@ -115,8 +117,11 @@ class HalfSine(Load):
 class Rectangular(Load):
     """F(t) = amplitude for start <= t <= start + duration, else 0 (a step load).
 
-    Args:
-        amplitude, duration, at, start.
+    Attributes:
+        amplitude: the force.
+        duration: how long it acts.
+        at: point name or position.
+        start: when it begins.
     """
 
     amplitude: Any = 1.0
@@ -159,8 +164,13 @@ class Harmonic(Load):
     """F(t) = amplitude sin(omega (t - start) + phase) for start <= t <= start + duration
     (duration None: until the end of the run).
 
-    Args:
-        amplitude, omega (angular frequency), at, duration, start, phase.
+    Attributes:
+        amplitude: peak force.
+        omega: angular frequency.
+        at: point name or position.
+        duration: how long it acts (None: to the end of the run).
+        start: when it begins.
+        phase: phase at the start.
     """
 
     amplitude: Any = 1.0
@@ -215,8 +225,10 @@ class Sampled(Load):
     """A force given by samples, linear between them and zero outside [t[0], t[-1]]
     (a measured or computed load history). Every sample time is a step boundary.
 
-    Args:
-        t: (m,) increasing sample times, m >= 2. f: (m,) forces. at: point.
+    Attributes:
+        t: (m,) increasing sample times, m >= 2.
+        f: (m,) forces.
+        at: point name or position.
     """
 
     t: Any = (0.0, 1.0)
@@ -293,8 +305,9 @@ class Impulse(Load):
     v0 = M^-1 b(at) impulse, from rest. How the targeted-energy-transfer literature
     excites its linear oscillator + NES systems.
 
-    Args:
-        impulse: the momentum delivered. at: point name or position.
+    Attributes:
+        impulse: the momentum delivered.
+        at: point name or position.
     """
 
     impulse: Any = 1.0
@@ -322,8 +335,9 @@ class InitialConditions(Load):
     system (the structure's, then one per NES), in ``System.dof_names`` order; their
     energy counts as input.
 
-    Args:
-        displacement: (n,) or None (zeros). velocity: (n,) or None (zeros).
+    Attributes:
+        displacement: (n,) or None (zeros).
+        velocity: (n,) or None (zeros).
     """
 
     displacement: Any = None

@@ -120,9 +120,11 @@ class FreeFreeBeam(_Beam):
     x in [-1/2, 1/2] given as a number. With k1 = k2 = 0 (and no damping) the rigid-body
     motions are free; the engine integrates them exactly.
 
-    Args:
-        k1, k2: support stiffnesses k L^3 / EI at x = -1/2, +1/2.
-        c1, c2: support dampings c L / sqrt(EI m).
+    Attributes:
+        k1: support stiffness k L^3 / EI at x = -1/2.
+        k2: support stiffness at x = +1/2.
+        c1: support damping c L / sqrt(EI m) at x = -1/2.
+        c2: support damping at x = +1/2.
         n_modes: number N of elastic modes (static).
     """
 
@@ -196,7 +198,7 @@ class PinnedBeam(_Beam):
     sqrt(2) sin(j pi (x + 1/2)), frequencies (j pi)^2, modal damping ratio ``damping``
     for every mode. Points: ``"mid"`` (x = 0) and any position given as a number.
 
-    Args:
+    Attributes:
         damping: modal damping ratio zeta (C = diag(2 zeta omega_j)).
         n_modes: number of modes (static).
     """
@@ -249,7 +251,7 @@ class CantileverBeam(_Beam):
     cos(b) cosh(b) = -1, frequencies b_j^2), modal damping ratio ``damping``.
     Points: ``"tip"`` (x = +1/2), ``"mid"`` and any position given as a number.
 
-    Args:
+    Attributes:
         damping: modal damping ratio zeta.
         n_modes: number of modes (static).
     """
@@ -304,8 +306,10 @@ class Oscillator(Structure):
     """One mass on a spring and a damper to the ground: the linear oscillator (LO) of
     the targeted-energy-transfer literature. One point, ``"x"``.
 
-    Args:
-        mass, stiffness, damping: m, k, c of m x'' + c x' + k x = f.
+    Attributes:
+        mass: m of m x'' + c x' + k x = f.
+        stiffness: k.
+        damping: c.
     """
 
     mass: Any = 1.0
@@ -358,7 +362,7 @@ class Chain(Structure):
     mass is also tied to the ground (n springs), else the chain flies free (n - 1
     springs, a rigid-body translation). Points ``"x1"`` .. ``"xn"``.
 
-    Args:
+    Attributes:
         masses: (n,) masses.
         stiffnesses: spring stiffnesses, (n,) grounded (ground-1, 1-2, ...) or (n-1,).
         dampings: damper coefficients in parallel with the springs, same shape (or a
@@ -443,7 +447,7 @@ class MatrixStructure(Structure):
     not. ``points`` names the rows that map q to the displacement of a point along the
     direction an NES, spring or load acts.
 
-    Args:
+    Attributes:
         M: (n, n) mass matrix, symmetric positive definite.
         C: (n, n) damping matrix, symmetric positive semi-definite.
         K: (n, n) stiffness matrix, symmetric positive semi-definite (singular: the

@@ -1,0 +1,91 @@
+"""Start-up: the first simulate, map chunk and gradient of a fresh Python process,
+with an empty compilation cache (cold) and with the cache the cold run filled (warm),
+each in its own process; optionally the test suite's time for this tree and an older
+one, in the same run.
+
+    python benchmarks/bench_startup.py [--suite OLD_TREE]   # writes results_startup.md
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import platform
+import subprocess
+import sys
+import tempfile
+import textwrap
+import time
+
+HERE = pathlib.Path(__file__).resolve().parent
+ROOT = HERE.parent
+
+CODE = """
+import json, sys, time
+t0 = time.perf_counter()
+import jax, numpy as np
+import nesjax as nj
+t1 = time.perf_counter()
+nj.configure(compilation_cache=sys.argv[2])
+what = sys.argv[1]
+if what == "simulate":
+    jax.block_until_ready(nj.simulate().e_nes)
+elif what == "map":
+    nj.efficiency_map(axes={"alpha": np.geomspace(100, 2000, 4), "xs": np.linspace(-0.5, 0.5, 4)}, progress=False)
+else:
+    nj.e_nes_and_grad(nj.Params())
+t2 = time.perf_counter()
+print("RESULT" + json.dumps({"import": t1 - t0, "first": t2 - t1}))
+"""
+
+
+def first_call(what: str, cache: str) -> dict:
+    r = subprocess.run([sys.executable, "-c", textwrap.dedent(CODE), what, cache], capture_output=True, text=True,
+                       check=True, cwd=ROOT)  # fmt: skip
+    return json.loads([ln for ln in r.stdout.splitlines() if ln.startswith("RESULT")][0][6:])
+
+
+def suite(tree: pathlib.Path) -> float:
+    env = {**os.environ}
+    env.pop("NESJAX_CACHE_DIR", None)
+    with tempfile.TemporaryDirectory() as home:  # an empty user cache, like a fresh machine
+        env["HOME"] = home
+        subprocess.run(["rm", "-rf", str(tree / ".pytest_cache")], check=False)
+        t = time.perf_counter()
+        r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider"], cwd=tree, env=env,
+                           capture_output=True, text=True)  # fmt: skip
+        seconds = time.perf_counter() - t
+    tail = r.stdout.strip().splitlines()[-1] if r.stdout.strip() else r.stderr[-200:]
+    return seconds, tail
+
+
+def main(argv) -> None:
+    lines = ["# Start-up and compile", "",
+             f"machine: {platform.machine()}, {os.cpu_count()} cores; command: `python benchmarks/bench_startup.py"
+             f"{' --suite OLD_TREE' if '--suite' in argv else ''}`; each figure a fresh process", "",
+             "| first call | import | cold (empty cache) | warm (cache filled) |", "|---|---|---|---|"]  # fmt: skip
+    for what in ("simulate", "map", "gradient"):
+        with tempfile.TemporaryDirectory() as cache:
+            cold = first_call(what, cache)
+            warm = first_call(what, cache)
+        label = {"simulate": "`simulate(Params())`", "map": "`efficiency_map` of 16 points (both passes)",
+                 "gradient": "`e_nes_and_grad(Params())` (4 derivatives)"}[what]  # fmt: skip
+        lines.append(f"| {label} | {cold['import']:.2f} s | {cold['first']:.2f} s | {warm['first']:.2f} s |")
+        print(lines[-1], flush=True)
+    if "--suite" in argv:
+        old = pathlib.Path(argv[argv.index("--suite") + 1]).resolve()
+        lines += ["", "| test suite (empty caches) | wall time | result |", "|---|---|---|"]
+        for name, tree in (("before (old tree)", old), ("now", ROOT)):
+            seconds, tail = suite(tree)
+            lines.append(f"| {name} | {seconds:.0f} s | {tail} |")
+            print(lines[-1], flush=True)
+    text = "\n".join(lines) + "\n"
+    print(text)
+    tmp = HERE / "results_startup.md.tmp"
+    tmp.write_text(text)
+    tmp.replace(HERE / "results_startup.md")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,51 @@
+"""The documentation builds in strict mode (a broken reference, a docstring the API
+reference cannot parse, a missing page fail here), and the README's Python snippets
+run as plain scripts."""
+
+import os
+import pathlib
+import re
+import subprocess
+import sys
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.slow
+def test_mkdocs_build_strict(tmp_path):
+    pytest.importorskip("mkdocs")
+    r = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "-d", str(tmp_path / "site")],
+                       cwd=ROOT, capture_output=True, text=True, env={**os.environ, "NO_MKDOCS_2_WARNING": "1"})  # fmt: skip
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    assert (tmp_path / "site" / "api" / "index.html").stat().st_size > 50_000
+
+
+def _snippets():
+    text = (ROOT / "README.md").read_text()
+    return re.findall(r"```python\n(.*?)```", text, flags=re.S)
+
+
+def test_readme_has_python_snippets():
+    assert len(_snippets()) >= 2
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("index", range(len(_snippets())))
+def test_readme_snippet_runs_as_a_plain_script(index, tmp_path):
+    script = tmp_path / f"snippet{index}.py"
+    script.write_text(_snippets()[index])
+    r = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+
+
+def test_readme_is_a_front_page():
+    text = (ROOT / "README.md").read_text()
+    assert len(text.splitlines()) <= 250
+    for phrase in ("this round", "last session", "the issue", "goal met", "MODEL_NOTES"):
+        assert phrase.lower() not in text.lower(), phrase
+    commands = re.search(r"## Quickstart\n+```bash\n(.*?)```", text, flags=re.S).group(1).strip().splitlines()
+    assert len(commands) == 2
+    ci = (ROOT / ".ci" / "run").read_text()
+    assert commands[1].split("#")[0].strip() in ci  # CI runs the README's test command verbatim
