@@ -106,6 +106,7 @@ def test_bad_masks_and_dt_rejected():
         A.cwt(x, DT, bands=[(50.0, 10.0)])
 
 
+@pytest.mark.slow
 def test_paper_case_analysis_content():
     """The Fig. 6 case (~20 000 samples; its analysis time is in
     benchmarks/bench_analysis.py): the WT holds high frequencies early (t < 2) and

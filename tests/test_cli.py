@@ -32,6 +32,7 @@ def test_modes_flags_and_plot(tmp_path, capsys):
         (["modes", "--alpha", "abc"], "invalid float"),
     ],
 )
+@pytest.mark.slow
 def test_bad_flags_one_line_exit_2(argv, needle):
     r = subprocess.run([sys.executable, "-m", "nesjax.cli", *argv], capture_output=True, text=True)
     assert r.returncode == 2
@@ -39,6 +40,7 @@ def test_bad_flags_one_line_exit_2(argv, needle):
     assert len(lines) == 1 and needle in lines[0] and "Traceback" not in r.stderr
 
 
+@pytest.mark.slow
 def test_help_everywhere():
     for argv in (["--help"], ["modes", "--help"], ["simulate", "--help"], ["map", "--help"]):
         r = subprocess.run([sys.executable, "-m", "nesjax.cli", *argv], capture_output=True, text=True)
@@ -60,6 +62,7 @@ def test_simulate_bad_option_exit_2(capsys):
     assert "t_end" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_analyze_json_and_figures(tmp_path, capsys):
     argv = ["analyze", "--t-end", "5", "--n-samples", "5001", "--json", "--plot-dir", str(tmp_path)]
     assert main(argv) == 0
@@ -108,6 +111,7 @@ def test_map_fig5_rule_cli(tmp_path, capsys):
         (["map", "--axis", "alpha=100,200", "--rule", "fig9"], "invalid choice"),
     ],
 )
+@pytest.mark.slow
 def test_map_bad_flags_one_line_exit_2(argv, needle):
     r = subprocess.run([sys.executable, "-m", "nesjax.cli", *argv], capture_output=True, text=True)
     assert r.returncode == 2, r.stderr

@@ -33,6 +33,7 @@ def _central_fd(batch, name, rel, **kw):
     return (e(x + h) - e(x - h)) / (2 * h)
 
 
+@pytest.mark.slow
 def test_gradient_matches_finite_differences_at_smooth_points():
     batch = _batch(SMOOTH)
     sol, grad = solve_and_grad(batch, **FIXED)
@@ -44,6 +45,7 @@ def test_gradient_matches_finite_differences_at_smooth_points():
         assert np.all(rel <= 1e-3), (name, g, fd, rel)
 
 
+@pytest.mark.slow
 def test_adaptive_gradient_converges_to_the_fixed_step_one():
     """The adaptive run's gradient (dt frozen) is that of its own step sequence; at a
     tight tolerance it approaches the fine fixed-step gradient."""
@@ -54,6 +56,7 @@ def test_adaptive_gradient_converges_to_the_fixed_step_one():
         assert abs(float(g_adapt[name]) - float(g_fine[name])) <= 1e-2 * abs(float(g_fine[name])), name
 
 
+@pytest.mark.slow
 def test_batched_and_vmapped_gradients_equal_single_ones():
     changes = SMOOTH[:3]
     batch = _batch(changes)
@@ -68,6 +71,7 @@ def test_batched_and_vmapped_gradients_equal_single_ones():
             np.testing.assert_allclose(float(g_v[name][i]), float(g_1[name]), rtol=1e-9, atol=1e-14)
 
 
+@pytest.mark.slow
 def test_support_and_load_gradients_match_finite_differences():
     """wrt may name any parameter: supports (through the eigenbasis) and loads too."""
     p = Params().replace(alpha=100.0)
@@ -130,6 +134,7 @@ def test_box_maps_alpha_in_log_space_and_round_trips():
     np.testing.assert_allclose(mid[1], np.sqrt(10.0 * 1e4), rtol=1e-12)  # geometric middle
 
 
+@pytest.mark.slow
 def test_optimizer_improves_a_poor_start_and_keeps_the_bounds():
     bounds = {"alpha": (20.0, 2000.0), "xs": (-0.5, 0.3)}
     res = optimize(Params(), design=("alpha", "xs"), bounds=bounds, starts=[[30.0, 0.25], [1500.0, -0.45]],
@@ -148,6 +153,7 @@ def test_optimizer_improves_a_poor_start_and_keeps_the_bounds():
     assert np.all(np.asarray(h["status"].values) == 0)
 
 
+@pytest.mark.slow
 def test_robust_objective_is_the_mean_over_amplitudes():
     amps = np.array([30.0, 70.0, 110.0])
     res = optimize(Params(), design=("alpha",), objective="robust", amplitudes=amps, starts=[[570.0]],
@@ -158,6 +164,7 @@ def test_robust_objective_is_the_mean_over_amplitudes():
     np.testing.assert_allclose(res.history["objective"].values[0, 0], direct.mean(), rtol=1e-10)
 
 
+@pytest.mark.slow
 def test_cli_optimize_json_and_plot(tmp_path, capsys):
     plot = tmp_path / "opt.png"
     rc = main(["optimize", "--design", "alpha,xs", "--bounds", "alpha=100:1000", "--starts", "2", "--steps", "2",
@@ -210,6 +217,7 @@ def test_interrupted_optimisation_resumes_from_its_checkpoint(tmp_path, monkeypa
 
 
 @pytest.mark.parametrize("options", [dict(dt=1e-3, t_end=5.0), dict(t_end=5.0)], ids=["fixed", "adaptive"])
+@pytest.mark.slow
 def test_reverse_mode_equals_forward_mode(options):
     batch = _batch(SMOOTH[:3])
     wrt = ("ms", "alpha", "cs", "xs", "k1", "A2")
@@ -220,6 +228,7 @@ def test_reverse_mode_equals_forward_mode(options):
         np.testing.assert_allclose(np.asarray(g_r[name]), np.asarray(g_f[name]), rtol=1e-9, atol=1e-14)
 
 
+@pytest.mark.slow
 def test_reverse_mode_grows_a_short_tape(monkeypatch):
     import nesjax.engine.sensitivities as sens
 
@@ -248,6 +257,7 @@ def test_reverse_mode_grows_a_short_tape(monkeypatch):
     [dict(dt=1e-3, t_end=4.0), dict(t_end=4.0), dict(scheme="newmark", t_end=2.0, rtol=1e-4)],
     ids=["fixed", "adaptive", "newmark-adaptive"],
 )
+@pytest.mark.slow
 def test_written_out_sensitivities_equal_jvp(options):
     """The default forward mode for the design parameters carries hand-written step
     sensitivities; they must equal jax.jvp through the same loop."""

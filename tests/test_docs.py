@@ -33,6 +33,7 @@ def test_readme_has_python_snippets():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("index", range(len(_snippets())))
+@pytest.mark.slow
 def test_readme_snippet_runs_as_a_plain_script(index, tmp_path):
     script = tmp_path / f"snippet{index}.py"
     script.write_text(_snippets()[index])

@@ -76,6 +76,7 @@ CASES = {
 
 
 @pytest.mark.parametrize("name", list(CASES))
+@pytest.mark.slow
 def test_against_scipy_reference_and_energy_balance(name):
     make, t_end = CASES[name]
     system = make()
@@ -93,6 +94,7 @@ def test_against_scipy_reference_and_energy_balance(name):
     np.testing.assert_allclose(np.sum(np.asarray(default.e_nes_each)), float(default.e_nes), rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_matrix_structure_of_the_papers_beam_gives_the_same_run():
     """A MatrixStructure built from FreeFreeBeam's own M, C, K and point rows is the
     same physics through another path (dense solves, damping by eigenvectors of C)."""
@@ -129,6 +131,7 @@ def _fd(system, name, rel=1e-5, **kw):
     ("two NES on the paper's beam", "nes[1].alpha"),
     ("LO + NES, harmonic load", "loads[0].amplitude"),
 ])  # fmt: skip
+@pytest.mark.slow
 def test_gradients_of_new_kinds_of_leaves_match_finite_differences(case, name):
     make, _ = CASES[case]
     system = make()
@@ -138,6 +141,7 @@ def test_gradients_of_new_kinds_of_leaves_match_finite_differences(case, name):
     assert float(g[name]) == pytest.approx(fd, rel=1e-4), (name, float(g[name]), fd)
 
 
+@pytest.mark.slow
 def test_leaf_paths_and_paper_aliases_in_maps_and_gradients():
     system = nj.Params().to_system()
     ds = nj.efficiency_map(system, {"nes[0].alpha": [300.0, 900.0], "structure.k1": [100.0, 200.0]}, t_end=1.0,

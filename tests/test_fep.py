@@ -35,6 +35,7 @@ def test_duffing_frequency_matches_the_elliptic_integral_along_the_branch(duffin
     assert w[-1] > 1.5  # the branch spans a real range, not the linear limit only
 
 
+@pytest.mark.slow
 def test_each_branch_starts_at_the_linear_frequency():
     low = fep.backbone(DUFFING, mode=1, energy=(1e-8, 1e-7), n_points=3)
     assert low["frequency"].values[0] == pytest.approx(1.0, rel=1e-6)
@@ -44,6 +45,7 @@ def test_each_branch_starts_at_the_linear_frequency():
         assert b["frequency"].values[0] == pytest.approx(fep.frequencies(paper)[mode - 1], rel=1e-6)
 
 
+@pytest.mark.slow
 def test_two_dof_backbones_start_at_1_and_sqrt3_harden_and_pass_the_3_to_1_tongue():
     """x1'' + (2 x1 - x2) + 0.5 x1^3 = 0, x2'' + (2 x2 - x1) = 0. The in-phase branch
     runs into the 3:1 internal resonance with the out-of-phase mode (3 x 1.405 = its
@@ -64,6 +66,7 @@ def test_two_dof_backbones_start_at_1_and_sqrt3_harden_and_pass_the_3_to_1_tongu
 
 @pytest.mark.parametrize("system, mode, energy", [(DUFFING, 1, (0.1, 2.0)), (TWO_DOF, 1, (0.1, 5.0)),
                                                   (TWO_DOF, 2, (0.1, 5.0))])  # fmt: skip
+@pytest.mark.slow
 def test_every_orbit_closes_under_dop853_and_keeps_its_energy(system, mode, energy):
     b = fep.backbone(system, mode=mode, energy=energy, n_points=6)
     cons = system.undamped()
@@ -82,6 +85,7 @@ def test_every_orbit_closes_under_dop853_and_keeps_its_energy(system, mode, ener
         assert np.mean(e) == pytest.approx(float(b["energy"].values[i]), rel=1e-9)
 
 
+@pytest.mark.slow
 def test_autodiff_monodromy_equals_finite_differences_and_multipliers_pair_up():
     b = fep.backbone(TWO_DOF, mode=1, energy=(0.5, 1.0), n_points=3)
     c = fep.conservative(TWO_DOF)

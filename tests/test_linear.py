@@ -17,6 +17,7 @@ def test_table1_two_decimals():
     np.testing.assert_array_equal(got[2:], TABLE1[2:])
 
 
+@pytest.mark.slow
 def test_convergence_in_n():
     """Rayleigh-Ritz: frequencies decrease with N and converge (about as N^-2 to N^-3).
 

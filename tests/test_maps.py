@@ -50,6 +50,7 @@ def test_chunk_size_does_not_change_the_map():
     np.testing.assert_array_equal(a.n_steps, b.n_steps)
 
 
+@pytest.mark.slow
 def test_one_and_two_cpu_devices_give_identical_maps(tmp_path):
     one = efficiency_map(axes=SMALL, t_end=T_END, chunk_size=8, progress=False)
     out = tmp_path / "two.nc"
@@ -73,6 +74,7 @@ def test_one_and_two_cpu_devices_give_identical_maps(tmp_path):
     np.testing.assert_array_equal(two.status, one.status)
 
 
+@pytest.mark.slow
 def test_batched_gradients_and_two_device_maps_do_not_deadlock():
     """jaxlib 0.10's batched LAPACK kernels wait on the thread pool that runs the
     program's other kernels; two at once hung a 2-core machine on the second 54-design
@@ -99,6 +101,7 @@ def test_batched_gradients_and_two_device_maps_do_not_deadlock():
         pytest.fail("hung for 240 s (it takes about 15 s): the batched-LAPACK deadlock is back")
     assert r.returncode == 0 and "done" in r.stdout, r.stderr[-2000:]
 
+@pytest.mark.slow
 def test_two_worker_processes_give_the_same_map(tmp_path):
     one = efficiency_map(axes=SMALL, t_end=T_END, chunk_size=4, progress=False)
     two = efficiency_map(axes=SMALL, t_end=T_END, chunk_size=4, progress=False, workers=2, store=tmp_path / "s")
@@ -106,6 +109,7 @@ def test_two_worker_processes_give_the_same_map(tmp_path):
     assert two.attrs["n_processes"] == 2
 
 
+@pytest.mark.slow
 def test_resume_after_sigkill_gives_identical_dataset(tmp_path):
     store = tmp_path / "store"
     axes = {"alpha": np.geomspace(100, 2000, 4), "xs": np.array([-0.5, 0.0, 0.3])}

@@ -17,6 +17,7 @@ from nesjax.reproduce import PAPER_TABLE1, run
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_tables_and_fig3_report(tmp_path):
     done = run(tmp_path, quick=True, only=["table1", "table2", "fig3"], progress=False)
     assert [a.name for a in done] == ["table1", "table2", "fig3"]
@@ -32,6 +33,7 @@ def test_tables_and_fig3_report(tmp_path):
     assert len(rows) == 1 + 15
 
 
+@pytest.mark.slow
 def test_fig6_rows_are_measured(tmp_path):
     (art,) = run(tmp_path, only=["fig6"], progress=False)
     text = " ".join(o for _, _, o, _ in art.rows)
@@ -46,6 +48,7 @@ def test_unknown_artefact_is_an_error(tmp_path):
     assert main(["reproduce", "--only", "fig10", "--out", str(tmp_path), "--quiet"]) == 2
 
 
+@pytest.mark.slow
 def test_cli_and_experiment_script(tmp_path):
     assert main(["reproduce", "--only", "table1", "--out", str(tmp_path / "a"), "--quiet"]) == 0
     assert (tmp_path / "a" / "report.md").exists()

@@ -69,6 +69,7 @@ def test_linear_case_matches_exact_modal_solution():
 
 
 @pytest.mark.parametrize("scheme, dts, order", [("newmark", [1e-3, 5e-4, 2.5e-4], 2), ("yoshida4", [2e-3, 1e-3, 5e-4], 4)])
+@pytest.mark.slow
 def test_fixed_step_convergence_order(scheme, dts, order):
     """Regress log error on log dt (as diffrax's order tests do) on the nonlinear
     system; the pulse end t = 0.035 is not on the grid, so the slope also shows the
@@ -88,6 +89,7 @@ REFERENCE_POINTS = [
 
 
 @pytest.mark.parametrize("name, p", REFERENCE_POINTS, ids=[n for n, _ in REFERENCE_POINTS])
+@pytest.mark.slow
 def test_e_nes_against_scipy_reference(name, p):
     ref = reference_solution(p, t_end=20.0, rtol=1e-10, atol=1e-13)
     default = simulate(p)
@@ -185,6 +187,7 @@ def test_argument_validation(kwargs, needle):
         simulate(Params(), **kwargs)
 
 
+@pytest.mark.slow
 def test_free_free_beam_without_supports_runs_its_rigid_motions_exactly():
     """k = c = 0: the rigid rotation and translation are free (a defective generator
     before they are split off). The run matches DOP853 on the same equations, and
