@@ -7,7 +7,6 @@ against scipy DOP853 of equal accuracy, compile time (fresh and cached process).
 
 from __future__ import annotations
 
-import os
 import pathlib
 import statistics
 import subprocess
@@ -101,12 +100,11 @@ def speed():
 
 
 def compile_times():
-    code = ("import time; t=time.perf_counter(); import nesjax; t1=time.perf_counter(); "
-            "s=nesjax.simulate(); float(s.e_nes); print(f'{t1-t:.2f} {time.perf_counter()-t1:.2f}')")
     with tempfile.TemporaryDirectory() as cache:
-        env = {**os.environ, "NESJAX_CACHE_DIR": cache}
-        pre = "from nesjax.cli import _enable_compilation_cache; _enable_compilation_cache(); "
-        out = [subprocess.run([sys.executable, "-c", pre + code], env=env, capture_output=True, text=True).stdout.split()
+        code = ("import time; t=time.perf_counter(); import nesjax; "
+                f"nesjax.configure(compilation_cache={cache!r}); t1=time.perf_counter(); "
+                "s=nesjax.simulate(); float(s.e_nes); print(f'{t1-t:.2f} {time.perf_counter()-t1:.2f}')")
+        out = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
                for _ in range(2)]
     print("## Compile\n")
     print(f"first process: import {out[0][0]} s, first simulate (compile + run) {out[0][1]} s")

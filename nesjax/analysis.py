@@ -120,10 +120,17 @@ class WaveletTransform:
     """Stitched band-wise CWT: ``amplitude[i, k]`` at ``omega[i]``, time ``t[k]``.
 
     Normalisation: ``amplitude`` = 2 |W| / sqrt(scale), so that a sinusoid of amplitude
-    A shows A on its ridge (PyWavelets' W is L2-normalised). ``coi[k]`` is the lowest
-    frequency outside the cone of influence at time t[k] (below it, edge effects); a
-    band's wavelet e-folding half-width at frequency omega is sqrt(B) C 2 pi / omega.
-    ``bands`` and ``centre`` give each band's edges and Morlet centre frequency C.
+    A shows A on its ridge (PyWavelets' W is L2-normalised). A band's wavelet e-folding
+    half-width at frequency omega is sqrt(B) C 2 pi / omega.
+
+    Attributes:
+        t: sample times ``(n_t,)``.
+        omega: angular frequencies ``(n_omega,)``, ascending over all bands.
+        amplitude: ``(n_omega, n_t)`` amplitudes.
+        coi: ``(n_t,)`` lowest frequency outside the cone of influence at each time
+            (below it, edge effects).
+        bands: each band's ``(omega_lo, omega_hi)``.
+        centre: each band's Morlet centre frequency C.
     """
 
     t: np.ndarray
@@ -134,8 +141,15 @@ class WaveletTransform:
     centre: list[float]
 
     def ridge(self, band: int | None = None) -> np.ndarray:
-        """Frequency of the largest amplitude at each time (in one band, or all),
-        refined by a parabola through the three grid points around the maximum."""
+        """Frequency of the largest amplitude at each time, refined by a parabola
+        through the three grid points around the maximum.
+
+        Args:
+            band: index into ``bands`` (None: all frequencies).
+
+        Returns:
+            ``(n_t,)`` angular frequencies.
+        """
         sel = np.arange(self.omega.size)
         if band is not None:
             lo, hi = self.bands[band]
@@ -170,13 +184,28 @@ def cwt(
 ) -> WaveletTransform:
     """Band-split complex-Morlet wavelet transform through ``pywt.cwt(method="fft")``.
 
-    ``bands``: list of (omega_lo, omega_hi); default ``split_bands(signal, dt)``. Each
-    band gets its own centre frequency (``centre`` or automatic). ``omegas``: the
-    frequency grid (default ``n_per_band`` geometric points per band). Scales follow
+    Each band gets its own Morlet centre frequency, because one centre frequency
+    cannot resolve components as far apart as the paper's 8.7 and 200. Scales follow
     from frequencies analytically, scale = C / (f dt) with f = omega / 2 pi (not from
     PyWavelets' ``central_frequency``, which is estimated on a coarse grid).
-    ``mirror`` extends the signal by its mirror images before transforming (less edge
-    effect) and trims back. Returns a ``WaveletTransform``.
+
+    Args:
+        signal: 1-D real samples.
+        dt: sampling interval (> 0).
+        omegas: the angular-frequency grid (default: ``n_per_band`` geometric points
+            per band).
+        bands: ``[(omega_lo, omega_hi), ...]`` (default ``split_bands(signal, dt)``,
+            bands around the dominant spectral peaks).
+        n_per_band: grid points per band when ``omegas`` is not given.
+        mirror: extend the signal by its mirror images before transforming (less edge
+            effect) and trim back.
+        centre: one Morlet centre frequency per band (default: from each band's width).
+
+    Returns:
+        A ``WaveletTransform``.
+
+    Raises:
+        ValueError: for a bad signal, dt, band or grid.
     """
     x, dt = _check_signal(signal, dt)
     bands = split_bands(x, dt) if bands is None else _check_pairs(bands, "bands", allow_none=False)
@@ -282,16 +311,31 @@ def masked_emd(
 ) -> EMDResult:
     """Masked sift with a different masking signal x_m sin(v_m t) for each IMF.
 
-    ``masks``: ``[(x_m, v_m), ...]`` as in the paper's Table 3 (v_m angular,
-    non-dimensional; converted to cycles per sample, v_m dt / 2 pi, for
-    ``emd.sift.mask_sift``). ``mask_amp_mode="abs"`` (default) takes x_m in the signal's
-    own units; the paper's values (0.075 to 0.42 for responses of peak ~0.1 to 0.4) only
-    make sense that way, so that is what we assume. Without ``masks`` the masks come
-    from ``emd.sift.iterated_mask_sift`` (automatic). ``mirror`` appends the mirror
-    images of the signal on both sides before sifting and trims afterwards (emd itself
-    pads only the extrema). ``nphases`` masks of spread phases are averaged per IMF
-    and ``imf_opts`` (e.g. ``{"stop_method": "fixed", "max_iters": 5}``) is passed to
-    emd's sifting.
+    The paper's mask amplitudes (0.075 to 0.42 for responses of peak ~0.1 to 0.4) only
+    make sense in the signal's own units, so that is the default (``mask_amp_mode=
+    "abs"``).
+
+    Args:
+        signal: 1-D real samples.
+        dt: sampling interval (> 0).
+        masks: ``[(x_m, v_m), ...]`` as in the paper's Table 3 (v_m angular,
+            non-dimensional; converted to cycles per sample, v_m dt / 2 pi, for
+            ``emd.sift.mask_sift``); None: automatic masks from
+            ``emd.sift.iterated_mask_sift``.
+        mirror: append the signal's mirror images on both sides before sifting and
+            trim afterwards (emd itself pads only the extrema).
+        mask_amp_mode: ``"abs"`` (x_m in signal units) or emd's ``"ratio_imf"`` /
+            ``"ratio_sig"``.
+        max_imfs: IMFs in automatic mode.
+        nphases: masks of spread phases averaged per IMF.
+        imf_opts: passed to emd's sifting (e.g. ``{"stop_method": "fixed",
+            "max_iters": 5}``).
+
+    Returns:
+        An ``EMDResult``.
+
+    Raises:
+        ValueError: for a constant signal, a bad dt or bad masks.
     """
     import emd
 
@@ -340,9 +384,22 @@ class HilbertResult:
 
 
 def hilbert(imfs, dt, *, threshold: float = 0.05, trim: int = 0) -> HilbertResult:
-    """Instantaneous amplitude/frequency through ``emd.spectra.frequency_transform``
-    (Hilbert method), frequencies converted to angular units. ``trim`` samples at each
-    end are masked (Hilbert end effects)."""
+    """Instantaneous amplitude and frequency of each IMF through
+    ``emd.spectra.frequency_transform`` (Hilbert method), in angular units.
+
+    Args:
+        imfs: ``[samples, imfs]`` (e.g. ``EMDResult.imfs``).
+        dt: sampling interval (> 0).
+        threshold: frequencies where the amplitude is below this share of the IMF's
+            largest are masked (NaN).
+        trim: samples masked at each end (Hilbert end effects).
+
+    Returns:
+        A ``HilbertResult``.
+
+    Raises:
+        ValueError: for bad IMFs, dt, threshold or trim.
+    """
     import emd
 
     imfs = _check_imfs(imfs)
@@ -365,7 +422,22 @@ def hilbert(imfs, dt, *, threshold: float = 0.05, trim: int = 0) -> HilbertResul
 
 def hilbert_huang(imfs, dt, *, omega_edges=None, n_bins: int = 200, threshold: float = 0.05):
     """Hilbert-Huang spectrum (time x frequency, summed over IMFs) through
-    ``emd.spectra.hilberthuang``: returns (omega bin centres, t, power[omega, t])."""
+    ``emd.spectra.hilberthuang``.
+
+    Args:
+        imfs: ``[samples, imfs]``.
+        dt: sampling interval (> 0).
+        omega_edges: angular-frequency bin edges (default ``n_bins`` bins up to the
+            99.5th percentile of the instantaneous frequencies).
+        n_bins: bins when ``omega_edges`` is not given.
+        threshold: amplitudes below this share of each IMF's largest are dropped.
+
+    Returns:
+        ``(omega, t, power)``: bin centres, sample times, ``power[omega, t]``.
+
+    Raises:
+        ValueError: for bad IMFs, dt, bins or edges.
+    """
     import emd
 
     imfs = _check_imfs(imfs)
@@ -406,12 +478,25 @@ def response_signal(samples, which: str = "relative") -> np.ndarray:
 
 def analyze_response(samples, omega_linear=None, *, signal: str = "relative",
                      masks_beam=TABLE3_BEAM, masks_nes=TABLE3_NES, n_per_band: int = 60) -> dict:
-    """The paper's Fig. 7-9 analysis of a sampled response (``Solution.samples``):
-    band-split WT of ``signal``, masked EMD of the beam edge and of the NES with the
-    Table 3 masks (``None``: automatic), their instantaneous frequencies and WTs.
-    Returns a dict of results plus the scalar checks (dominant frequencies, IO,
-    reconstruction errors). The WTs of the edge and NES signals (Fig. 9) are left to
-    ``nesjax.plots.plot_fig9``, which computes them."""
+    """The paper's Fig. 7-9 analysis of a sampled response: band-split WT of
+    ``signal``, masked EMD of the beam edge and of the NES, their instantaneous
+    frequencies. The WTs of the edge and NES signals (Fig. 9) are left to
+    ``nesjax.plots.plot_fig9``, which computes them.
+
+    Args:
+        samples: ``Solution.samples`` of the paper's beam.
+        omega_linear: the linear frequencies, drawn as references in the figures.
+        signal: ``"relative"`` (the NES stretch, Fig. 7), ``"edge"`` (the beam at
+            x = -1/2) or ``"nes"`` (the NES displacement).
+        masks_beam: masks for the edge signal (Table 3a; None: automatic).
+        masks_nes: masks for the NES signal (Table 3b; None: automatic).
+        n_per_band: wavelet grid points per band.
+
+    Returns:
+        A dict: ``wt``, ``emd_beam``, ``emd_nes``, ``hilbert_beam``, ``hilbert_nes``,
+        ``dominant_frequencies``, ``orthogonality_index`` and ``residual_energy`` (per
+        signal), ``dt``, ``signal``, ``omega_linear``.
+    """
     t = np.asarray(samples.t)
     dt = float(t[1] - t[0])
     x = response_signal(samples, signal)

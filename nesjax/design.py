@@ -321,13 +321,21 @@ def default_optimizer(steps: int) -> optax.GradientTransformation:
 class OptimizeResult:
     """What ``optimize`` found.
 
-    params: the best design evaluated (all starts, all iterations), a ``Params`` or a
-    ``System`` like the one optimised.
-    e_nes: its E_NES at the nominal shock; objective: its objective value (the
-    robust objective when ``objective="robust"``, else equal to e_nes).
-    history: ``xarray.Dataset`` over (iteration, start[, amplitude]): the design
-    variables, e_nes, objective, the gradient of the objective in the unit box, status.
-    n_simulations: runs made (each with its gradient); wall_seconds.
+    Attributes:
+        params: the best design evaluated (all starts, all iterations), a ``Params``
+            or a ``System`` like the one optimised.
+        e_nes: its E_NES at the nominal shock.
+        objective: its objective value (the robust objective when
+            ``objective="robust"``, else equal to e_nes).
+        history: ``xarray.Dataset`` over (iteration, start[, amplitude]): the design
+            variables, e_nes, objective, the gradient of the objective in the unit
+            box, status.
+        best_start: the start the best design came from.
+        best_iteration: the iteration it was found at.
+        n_simulations: runs made (each with its gradient).
+        wall_seconds: the optimisation's wall time.
+        design: the names of the design variables.
+        box: the bounds and their log/linear scaling.
     """
 
     params: Params
@@ -342,7 +350,11 @@ class OptimizeResult:
     box: Box
 
     def summary(self) -> dict[str, Any]:
-        """Host-side dict (for JSON): the optimum, its design, counts, bounds."""
+        """Host-side dict (for JSON): the optimum, its design, counts, bounds.
+
+        Returns:
+            A dict of plain Python values.
+        """
         best = _floats(self.params)
         return {
             "design": {n: float(np.asarray(self.params.get(n) if isinstance(self.params, System)

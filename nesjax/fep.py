@@ -406,7 +406,17 @@ def backbone(
 
 def frequencies(system: System | Params) -> np.ndarray:
     """Linear natural frequencies of the structure (NES detached), ascending: the
-    low-energy limits of the backbones."""
+    low-energy limits of the backbones.
+
+    Args:
+        system: a ``System`` or the paper's ``Params``.
+
+    Returns:
+        A NumPy array of angular frequencies, one per structure coordinate.
+
+    Raises:
+        ValueError: for a structure with free rigid-body modes, or no NES or cubic spring.
+    """
     return conservative(system).omega
 
 
@@ -425,6 +435,10 @@ def response_ridge(system: System | Params, *, t_end: float = 20.0, n_samples: i
         signal: "delta" (the first NES's stretch, default) or a point name of the
             structure (its deflection).
         bands: the WT's bands (default: split around the spectral peaks).
+
+    Returns:
+        ``(t, omega, energy)``: sample times, the ridge's angular frequency and the
+        conservative energy at each time (NumPy arrays).
     """
     from nesjax.analysis import cwt
     from nesjax.simulate import simulate

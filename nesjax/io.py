@@ -62,6 +62,9 @@ def samples_dataset(solution, model=None):
         solution: a ``Solution`` with samples (one run).
         model: the ``Params`` (written as ``param_*`` attributes) or ``System`` run.
 
+    Returns:
+        An ``xarray.Dataset``.
+
     Raises:
         ValueError: the solution has no time series.
     """

@@ -40,6 +40,17 @@ def natural_frequencies(params: Params | None = None, n_modes: int = 7, with_nes
     ``cs`` and mass ``ms`` only; paper Table 2). The NES's own non-oscillatory roots (a
     zero root and a real decaying one) are left out. Support damping c1, c2 enters only
     this second form.
+
+    Args:
+        params: the paper's parameters (default ``Params()``); scalars only.
+        n_modes: elastic free-free modes N of the Galerkin model.
+        with_nes: include the NES's mass and damper (damped frequencies).
+
+    Returns:
+        A JAX array of ``n_modes + 2`` angular frequencies, ascending.
+
+    Raises:
+        ValueError: for a bad ``n_modes``.
     """
     params = Params() if params is None else params
     n_modes = _check_n_modes(n_modes)
@@ -65,6 +76,18 @@ def mode_shapes(params: Params | None = None, n_modes: int = 7, x=None, n_shapes
     201 points on [-1/2, 1/2]) and the deflections ``shapes[j, i]`` of mode j at x_i,
     each scaled to a maximum absolute deflection of 1 with a positive largest value at
     the left edge side (a sign convention only).
+
+    Args:
+        params: the paper's parameters (default ``Params()``).
+        n_modes: elastic free-free modes N of the Galerkin model.
+        x: positions on [-1/2, 1/2] (default 201 evenly spaced points).
+        n_shapes: how many of the lowest modes to return, at most ``n_modes + 2``.
+
+    Returns:
+        ``(omega, x, shapes)`` with shapes ``(n_shapes,)``, ``(n_x,)``, ``(n_shapes, n_x)``.
+
+    Raises:
+        ValueError: for a bad ``n_modes`` or ``n_shapes``, or x off the beam.
     """
     params = Params() if params is None else params
     n_modes = _check_n_modes(n_modes)

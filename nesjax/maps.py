@@ -61,7 +61,17 @@ RESULT_FIELDS = ("e_nes", "e_nes_upper", "status", "n_steps", "n_rejected", "inp
 
 def fig5_rule(params: Params) -> Params:
     """The paper's Fig. 5 scaling, per point: k1 = k2 = k, A1 = A2 = 0.5 k and
-    T1 = T2 = 0.1 * 2 pi / omega_1(k), with k taken from k1."""
+    T1 = T2 = 0.1 * 2 pi / omega_1(k), with k taken from k1.
+
+    Args:
+        params: a batch of points (``k1 == k2``).
+
+    Returns:
+        The points with k, A and T set by the rule.
+
+    Raises:
+        ValueError: if k1 and k2 differ.
+    """
     from nesjax.linear import natural_frequencies
 
     k1 = np.asarray(params.k1, float)

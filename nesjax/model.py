@@ -1,4 +1,4 @@
-"""Galerkin model of the beam on spring-dampers with an NES (MODEL_NOTES).
+"""Galerkin model of the beam on spring-dampers with an NES (docs/model.md).
 
 Generalised coordinates ``q = [theta, w_r, w_s, eta_1 .. eta_N]``: rigid rotation, rigid
 translation of the mass centre, absolute NES displacement and the N elastic free-free
@@ -43,11 +43,20 @@ def half_sine(t, amplitude, period):
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Model:
-    """Assembled Galerkin model: matrices and point vectors (all JAX arrays).
+    """Assembled Galerkin model of the paper's beam: matrices and point vectors.
 
-    ``M, C, K``: (n, n) mass, support damping, stiffness with n = n_modes + 3 (the NES
-    damper and cubic spring act along ``s`` and are not in C, K). ``b1, b2``: b at the
-    edges x = -1/2, +1/2; ``bs``: b at the attachment point; ``s``: the NES direction.
+    Coordinates q = (rotation, translation, NES displacement, elastic modes), n =
+    n_modes + 3. The NES damper and cubic spring act along ``s`` and are not in C, K.
+
+    Attributes:
+        params: the parameters it was assembled from.
+        M: (n, n) mass matrix.
+        C: (n, n) support damping.
+        K: (n, n) stiffness (modes and supports).
+        b1: b(x) at the left edge x = -1/2 (where F1 acts).
+        b2: b(x) at the right edge x = +1/2 (where F2 acts).
+        bs: b(x) at the attachment point xs.
+        s: the NES direction (s @ q = NES displacement minus the beam's at xs).
     """
 
     params: Params
@@ -68,16 +77,39 @@ class Model:
         return self.M.shape[-1] - N_RIGID
 
     def force(self, t):
-        """Load vector f(t) = F1(t) b(x1) + F2(t) b(x2)."""
+        """Load vector f(t) = F1(t) b(x1) + F2(t) b(x2).
+
+        Args:
+            t: time (scalar).
+
+        Returns:
+            The (n,) generalised force.
+        """
         p = self.params
         return half_sine(t, p.A1, p.T1) * self.b1 + half_sine(t, p.A2, p.T2) * self.b2
 
     def nes_force(self, delta, ddelta):
-        """Scalar NES force alpha delta^3 + cs delta' (acts along s)."""
+        """Scalar NES force alpha delta^3 + cs delta' (acts along s).
+
+        Args:
+            delta: relative NES displacement s @ q.
+            ddelta: its rate s @ v.
+
+        Returns:
+            The force, shaped like ``delta``.
+        """
         return self.params.alpha * delta**3 + self.params.cs * ddelta
 
     def energies(self, q, v):
-        """Kinetic, linear elastic (beam + supports) and NES spring energies."""
+        """Kinetic, linear elastic (beam + supports) and NES spring energies.
+
+        Args:
+            q: (n,) generalised coordinates.
+            v: (n,) generalised velocities.
+
+        Returns:
+            ``(kinetic, elastic, nes)`` scalars.
+        """
         kinetic = 0.5 * v @ self.M @ v
         elastic = 0.5 * q @ self.K @ q
         nes = 0.25 * self.params.alpha * (self.s @ q) ** 4
@@ -85,7 +117,18 @@ class Model:
 
 
 def assemble(params: Params, n_modes: int = 7) -> Model:
-    """M, C, K, b(x1), b(x2), b(xs) and s for ``n_modes`` elastic modes."""
+    """The paper's Galerkin model: M, C, K, b(x1), b(x2), b(xs) and s.
+
+    Args:
+        params: the paper's parameters (scalars).
+        n_modes: elastic free-free modes N.
+
+    Returns:
+        A ``Model``.
+
+    Raises:
+        ValueError: for ``n_modes`` not an integer >= 1.
+    """
     if int(n_modes) != n_modes or n_modes < 1:
         raise ValueError(f"n_modes must be an integer >= 1, got {n_modes!r}")
     p = params

@@ -23,7 +23,17 @@ import numpy as np
 
 @functools.cache
 def free_free_roots(n: int) -> np.ndarray:
-    """The first ``n`` positive roots b_j of cos(b) cosh(b) = 1 (b_1 = 4.7300...)."""
+    """The first ``n`` positive roots b_j of cos(b) cosh(b) = 1 (b_1 = 4.7300...).
+
+    Args:
+        n: how many roots.
+
+    Returns:
+        A NumPy array of shape ``(n,)``, ascending.
+
+    Raises:
+        ValueError: for a negative ``n``.
+    """
     from scipy.optimize import brentq  # here: scipy.optimize costs 0.4 s to import
 
     if n < 0:
@@ -56,7 +66,15 @@ def _parts(x, n: int):
 
 
 def phi(x, n: int):
-    """Mode shapes phi_1..phi_n at points ``x`` (any shape); result shape ``x.shape + (n,)``."""
+    """Free-free mode shapes phi_1..phi_n (unit mean square on the beam).
+
+    Args:
+        x: positions on [-1/2, 1/2], any shape.
+        n: how many elastic modes.
+
+    Returns:
+        A JAX array of shape ``x.shape + (n,)``.
+    """
     b, sigma, bs, decay, grow = _parts(x, n)
     return jnp.cos(bs) - sigma * jnp.sin(bs) + decay + grow
 
@@ -70,13 +88,29 @@ def phi_numpy(x, n: int) -> np.ndarray:
 
 
 def dphi(x, n: int):
-    """First derivatives d phi_j / dx."""
+    """First derivatives d phi_j / dx of the free-free modes.
+
+    Args:
+        x: positions on [-1/2, 1/2], any shape.
+        n: how many elastic modes.
+
+    Returns:
+        A JAX array of shape ``x.shape + (n,)``.
+    """
     b, sigma, bs, decay, grow = _parts(x, n)
     return b * (-jnp.sin(bs) - sigma * jnp.cos(bs) - decay + grow)
 
 
 def ddphi(x, n: int):
-    """Second derivatives d^2 phi_j / dx^2 (curvatures)."""
+    """Second derivatives d^2 phi_j / dx^2 (curvatures) of the free-free modes.
+
+    Args:
+        x: positions on [-1/2, 1/2], any shape.
+        n: how many elastic modes.
+
+    Returns:
+        A JAX array of shape ``x.shape + (n,)``.
+    """
     b, sigma, bs, decay, grow = _parts(x, n)
     return b**2 * (-jnp.cos(bs) + sigma * jnp.sin(bs) + decay + grow)
 

@@ -1,4 +1,4 @@
-"""Non-dimensional parameters of the beam-NES system (MODEL_NOTES, paper eq. 14).
+"""Non-dimensional parameters of the beam-NES system (docs/model.md, paper eq. 14).
 
 Scales: length L, time t0 = sqrt(m L^4 / EI), force EI / L^2, so that in
 non-dimensional form the beam has unit mass per length, unit rigidity and unit length.
@@ -94,11 +94,30 @@ def check_params(values: dict[str, Any]) -> None:
 @jax.tree_util.register_pytree_node_class
 @dataclasses.dataclass(frozen=True)
 class Params:
-    """Non-dimensional parameters (see the module docstring); an immutable JAX pytree.
+    """The paper's non-dimensional parameters; an immutable JAX pytree.
 
     Every field is a leaf, so ``Params`` flows through ``jit``, ``vmap`` (a field may
     hold a batch), ``grad`` and ``jvp``. Values are validated when built from concrete
-    numbers; inside a transformation (tracers) the check is skipped.
+    numbers; inside a transformation (tracers) the check is skipped. Scales: length L,
+    time t0 = sqrt(m L^4 / EI), force EI / L^2.
+
+    Attributes:
+        k1: support stiffness at x = -1/2 (k L^3 / EI).
+        k2: support stiffness at x = +1/2.
+        c1: support damping at x = -1/2 (c L / sqrt(EI m)).
+        c2: support damping at x = +1/2.
+        cs: NES damping (c_s L / sqrt(EI m)).
+        alpha: NES cubic stiffness (alpha L^5 / EI).
+        ms: NES mass (M_s / (m L)).
+        xs: attachment point x_s / L, in [-1/2, 1/2].
+        A1: shock amplitude at x = -1/2 (A L^2 / EI).
+        A2: shock amplitude at x = +1/2.
+        T1: shock period at x = -1/2 (T / t0; the pulse lasts T/2).
+        T2: shock period at x = +1/2.
+
+    Raises:
+        ValueError: naming the field, for NaN, negative masses, stiffnesses or dampings,
+            non-positive periods or xs off the beam.
     """
 
     k1: Any = 150.0
@@ -130,10 +149,23 @@ class Params:
 
     # -- conveniences
     def as_dict(self) -> dict[str, Any]:
+        """The fields by name.
+
+        Returns:
+            ``{name: value}`` in ``PARAM_NAMES`` order (values as stored: floats or arrays).
+        """
         return {n: getattr(self, n) for n in PARAM_NAMES}
 
     def replace(self, **changes: Any) -> Params:
-        """A copy with some fields changed; ``k``, ``c``, ``A``, ``T`` set both edges."""
+        """A copy with some fields changed.
+
+        Args:
+            **changes: new values by field name; the shorthands ``k``, ``c``, ``A``,
+                ``T`` set both edges (k1 and k2, ...).
+
+        Returns:
+            A new ``Params`` (validated).
+        """
         return Params(**{**self.as_dict(), **expand_shorthands(changes)})
 
     def to_system(self, n_modes: int = 7):
@@ -144,6 +176,9 @@ class Params:
 
         Args:
             n_modes: number of elastic free-free modes N.
+
+        Returns:
+            A ``System`` (batched where the fields are).
         """
         from nesjax.physics import NES, FreeFreeBeam, HalfSine, System
 
@@ -155,12 +190,26 @@ class Params:
         )  # fmt: skip
 
     def to_floats(self) -> dict[str, float]:
-        """Host-side plain floats (for JSON, attributes, reports)."""
+        """Host-side plain floats (for JSON, attributes, reports).
+
+        Returns:
+            ``{name: float}``; fields must be scalars.
+        """
         return {n: float(np.asarray(v)) for n, v in self.as_dict().items()}
 
     @staticmethod
     def time_scale(E: float, I: float, m: float, L: float) -> float:
-        """t0 = sqrt(m L^4 / (E I)) in seconds: one non-dimensional time unit."""
+        """One non-dimensional time unit, t0 = sqrt(m L^4 / (E I)).
+
+        Args:
+            E: Young's modulus (Pa).
+            I: second moment of area (m^4).
+            m: mass per length (kg/m).
+            L: beam length (m).
+
+        Returns:
+            t0 in seconds.
+        """
         return math.sqrt(m * L**4 / (E * I))
 
     @classmethod
@@ -257,7 +306,18 @@ class Params:
         m: float = PAPER_PHYSICAL["m"],
         L: float = PAPER_PHYSICAL["L"],
     ) -> dict[str, float]:
-        """SI values (same names as ``from_physical``) for a beam of given E, I, m, L."""
+        """SI values of these parameters for a beam of given E, I, m, L.
+
+        Args:
+            E: Young's modulus (Pa).
+            I: second moment of area (m^4).
+            m: mass per length (kg/m).
+            L: beam length (m).
+
+        Returns:
+            ``{name: float}`` with the names ``from_physical`` takes (N/m, N s/m, kg, m,
+            N, s).
+        """
         p = self.to_floats()
         EI = E * I
         t0 = self.time_scale(E, I, m, L)

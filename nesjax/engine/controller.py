@@ -89,11 +89,32 @@ class EnesController:
     def coarse(self, factor: float) -> EnesController:
         """The companion of an error estimate: rtol x factor and dt_max x the step
         growth that allows (a run pinned at dt_max is still compared with a coarser
-        one)."""
+        one).
+
+        Args:
+            factor: how much looser (> 1).
+
+        Returns:
+            The coarser controller.
+        """
         return dataclasses.replace(self, rtol=self.rtol * factor, dt_max=self.dt_max * factor ** (1.0 / self.order))
 
     def error_ratio(self, system: StepSystem, drive, layout, high: StepState, low: StepState, h, w_ref):
-        """(error / allowed, local error per unit energy); accept when the ratio <= 1."""
+        """The step's error against what is allowed; accept when the ratio <= 1.
+
+        Args:
+            system: the run's ``StepSystem``.
+            drive: the run's ``Drive``.
+            layout: the run's ``Layout``.
+            high: the step's result.
+            low: the embedded lower-order result.
+            h: step sizes, one per lane.
+            w_ref: the run's energy scale, per lane.
+
+        Returns:
+            ``(ratio, local)``: error / allowed (inf where not finite) and the local
+            error per unit energy, per lane.
+        """
         norm2 = msum(system.weight * (high.zb - low.zb) ** 2)
         if layout.n_rigid:
             norm2 = norm2 + 0.5 * msum((high.va - low.va) ** 2)
@@ -116,7 +137,16 @@ class EnesController:
         return jnp.where(jnp.isfinite(ratio), ratio, jnp.inf), local
 
     def next_step(self, ratio, accept, h):
-        """The next step size after a step of size h with this error ratio."""
+        """The next step size.
+
+        Args:
+            ratio: the step's error ratio.
+            accept: whether the step was accepted (a rejected one at least halves h).
+            h: the step's size.
+
+        Returns:
+            The next step size, clipped to [dt_min, dt_max].
+        """
         factor = jnp.clip(self.safety * ratio ** (-1.0 / self.order), self.shrink_min, self.grow_max)
         factor = jnp.where(accept, factor, jnp.minimum(factor, 0.5))
         return jnp.clip(h * factor, self.dt_min, self.dt_max)
@@ -126,17 +156,33 @@ class EnesController:
 @dataclasses.dataclass(frozen=True)
 class FixedStep:
     """Constant steps of size ``dt`` (pulse ends and other load breaks are still step
-    boundaries: a step before one is shortened to land on it)."""
+    boundaries: a step before one is shortened to land on it).
+
+    Args:
+        dt: the step, > 0.
+    """
 
     dt: Any = 1e-3
 
     adaptive = False
 
     def checked(self) -> FixedStep:
+        """Validated on the host (before any compile).
+
+        Raises:
+            ValueError: for a step that is not finite and > 0.
+        """
         return dataclasses.replace(self, dt=_positive("dt", self.dt))
 
     def coarse(self, factor: float) -> FixedStep:
-        """Twice the step (the companion run of an error estimate)."""
+        """Twice the step (the companion run of an error estimate).
+
+        Args:
+            factor: unused (a fixed-step run's companion always doubles dt).
+
+        Returns:
+            The coarser controller.
+        """
         return dataclasses.replace(self, dt=self.dt * 2.0)
 
     @property

@@ -33,6 +33,10 @@ class SaveAt:
     """Uniform samples on [0, t_end]: ``n`` of them, or one every ``every`` (which
     must divide t_end); neither: no time series.
 
+    Args:
+        n: number of samples (>= 2), or None.
+        every: sampling interval, or None.
+
     Raises:
         ValueError: both given, n < 2, or ``every`` not dividing t_end.
     """
@@ -41,7 +45,17 @@ class SaveAt:
     every: float | None = None
 
     def count(self, t_end: float) -> int:
-        """The number of samples for this t_end (0: none)."""
+        """The number of samples for a run to t_end.
+
+        Args:
+            t_end: the run's end time.
+
+        Returns:
+            The count (0: no time series).
+
+        Raises:
+            ValueError: both ``n`` and ``every`` given, n < 2, or ``every`` not dividing t_end.
+        """
         if self.n is not None and self.every is not None:
             raise ValueError("give n_samples or save_every, not both")
         if self.every is not None:
@@ -61,7 +75,17 @@ class SaveAt:
 
     @staticmethod
     def check_memory(n_samples: int, n_lanes: int, n_dof: int, n_rows: int) -> None:
-        """Refuse a time series that would not fit in memory (before any compile)."""
+        """Refuse a time series that would not fit in memory (before any compile).
+
+        Args:
+            n_samples: samples per run.
+            n_lanes: runs in the batch.
+            n_dof: coordinates per run.
+            n_rows: point rows saved per run.
+
+        Raises:
+            ValueError: when the series would need more than a share of the memory.
+        """
         per_sample = (2 * n_dof + n_rows + 13) * 8.0  # q, v, the point rows and the scalar series
         need = n_samples * n_lanes * per_sample * 2  # buffers plus the result copy
         limit = MEMORY_SHARE * physical_memory()

@@ -24,7 +24,15 @@ YOSHIDA_G0 = 1.0 - 2.0 * YOSHIDA_G1
 
 @dataclasses.dataclass(frozen=True)
 class Scheme:
-    """Base of the schemes: ``fractions`` of h of the substeps, the cubic form."""
+    """Base of the schemes: ``fractions`` of h of the trapezoidal substeps.
+
+    Args:
+        cubic: the cubic force's average over a substep, ``"discrete_gradient"`` (exact
+            energy balance) or ``"textbook"`` (the mean of the end-point forces).
+
+    Raises:
+        ValueError: for an unknown ``cubic``.
+    """
 
     cubic: str = "discrete_gradient"
     name = "scheme"
@@ -35,7 +43,19 @@ class Scheme:
             raise ValueError(f"cubic must be one of {CUBIC_FORMS}, got {self.cubic!r}")
 
     def step(self, system, drive, layout, pieces, state: StepState, h):
-        """(state after a step of size h, all Newton solves converged)."""
+        """One step of size h (no embedded estimate: fixed-step runs).
+
+        Args:
+            system: the run's ``StepSystem``.
+            drive: the run's ``Drive``.
+            layout: the run's ``Layout``.
+            pieces: the loads' active pieces, or None after the loads.
+            state: the state at the step's start.
+            h: step sizes, one per lane.
+
+        Returns:
+            ``(state after the step, every Newton solve converged)``.
+        """
         ok = jnp.array(True)
         for f in self.fractions:
             state, conv = substep(system, drive, layout, pieces, state, f * h, self.cubic)
@@ -46,12 +66,32 @@ class Scheme:
 @dataclasses.dataclass(frozen=True)
 class Newmark(Scheme):
     """Plain trapezoidal (Newmark average-acceleration) steps, 2nd order; adaptive
-    runs estimate the error by step doubling (two half steps against one)."""
+    runs estimate the error by step doubling (two half steps against one).
+
+    Args:
+        cubic: ``"discrete_gradient"`` (default) or ``"textbook"``.
+    """
 
     name = "newmark"
     fractions: tuple = (1.0,)
 
     def step_and_embedded(self, system, drive, system2, drive2, layout, pieces, state, h):
+        """Two half steps and, for the error estimate, one full step.
+
+        Args:
+            system: the run's ``StepSystem`` (eigenbasis, point rows, lanes last).
+            drive: the run's ``Drive`` (cubic stiffnesses, NES masses, loads).
+            system2: ``system`` with a stacked pair axis (``with_pair_axis``).
+            drive2: ``drive`` with the same pair axis.
+            layout: the run's ``Layout`` (static row bookkeeping).
+            pieces: the loads' active pieces on this step, or None after the loads.
+            state: the state at the step's start.
+            h: step sizes, one per lane.
+
+        Returns:
+            ``(high, low, converged)``: the step's result, the embedded lower-order
+            result, and whether every Newton solve converged (per lane).
+        """
         half, ok1 = substep(system, drive, layout, pieces, state, 0.5 * h, self.cubic)
         high, ok2 = substep(system, drive, layout, pieces, half, 0.5 * h, self.cubic)
         low, ok3 = substep(system, drive, layout, pieces, state, h, self.cubic)
@@ -61,7 +101,11 @@ class Newmark(Scheme):
 @dataclasses.dataclass(frozen=True)
 class Yoshida4(Scheme):
     """The 4th-order composition of three trapezoidal substeps (default), with the
-    plain trapezoidal step over the same h as its embedded 2nd-order estimate."""
+    plain trapezoidal step over the same h as its embedded 2nd-order estimate.
+
+    Args:
+        cubic: ``"discrete_gradient"`` (default) or ``"textbook"``.
+    """
 
     name = "yoshida4"
     fractions: tuple = (YOSHIDA_G1, YOSHIDA_G0, YOSHIDA_G1)
@@ -70,7 +114,22 @@ class Yoshida4(Scheme):
         """The composition's first substep (g1 h) and the embedded step (h) start from
         the same state, so they run as one substep on a stacked pair axis: one set of
         kernels instead of two (``system2``, ``drive2``: ``with_pair_axis`` of the
-        others, made once per run)."""
+        others, made once per run).
+
+        Args:
+            system: the run's ``StepSystem`` (eigenbasis, point rows, lanes last).
+            drive: the run's ``Drive`` (cubic stiffnesses, NES masses, loads).
+            system2: ``system`` with a stacked pair axis (``with_pair_axis``).
+            drive2: ``drive`` with the same pair axis.
+            layout: the run's ``Layout`` (static row bookkeeping).
+            pieces: the loads' active pieces on this step, or None after the loads.
+            state: the state at the step's start.
+            h: step sizes, one per lane.
+
+        Returns:
+            ``(high, low, converged)``: the step's result, the embedded lower-order
+            result, and whether every Newton solve converged (per lane).
+        """
         pair = lambda y: jnp.broadcast_to(y[:, None], (y.shape[0], 2, *y.shape[1:]))  # noqa: E731
         h2 = jnp.stack([YOSHIDA_G1 * h, h])
         pieces2 = None if pieces is None else jax.tree_util.tree_map(lambda p: jnp.expand_dims(p, -2), pieces)

@@ -36,7 +36,14 @@ FAILED = MAX_STEPS | DT_MIN | NEWTON_FAILED | NONFINITE | NO_INPUT | BAD_BASIS
 
 
 def describe_status(status: int) -> str:
-    """Human-readable list of the bits set in a status word ("ok" for 0)."""
+    """The names of the bits set in a status word.
+
+    Args:
+        status: a run's ``status`` (an integer).
+
+    Returns:
+        ``"ok"`` for 0, else the bit names joined by commas (``"INACCURATE, DT_MIN"``).
+    """
     status = int(status)
     if status == OK:
         return "ok"
@@ -90,6 +97,12 @@ class Samples:
 
     def at(self, name: str):
         """The deflection series at a named point of the structure.
+
+        Args:
+            name: a point name of the run's structure (``"x1"``, ``"tip"``, ...).
+
+        Returns:
+            The series, shape ``(..., n_samples)``.
 
         Raises:
             ValueError: no row of this run is at that point.

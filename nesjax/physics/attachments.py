@@ -42,6 +42,14 @@ class NES:
         self.check()
 
     def check(self, label: str = "NES") -> None:
+        """Validate the fields (run at construction on concrete values).
+
+        Args:
+            label: the name used in messages (``"nes[0]"``).
+
+        Raises:
+            ValueError: naming the field at fault.
+        """
         check_real(label, "mass", self.mass, positive=True)
         check_real(label, "alpha", self.alpha, nonnegative=True)
         check_real(label, "damping", self.damping, nonnegative=True)
@@ -68,6 +76,14 @@ class CubicSpring:
         self.check()
 
     def check(self, label: str = "CubicSpring") -> None:
+        """Validate the fields (run at construction on concrete values).
+
+        Args:
+            label: the name used in messages (``"nes[0]"``).
+
+        Raises:
+            ValueError: naming the field at fault.
+        """
         check_real(label, "alpha", self.alpha, nonnegative=True)
         if self.at is None:
             raise ValueError(f"{label}.at must name a point or give a position, got None")

@@ -54,15 +54,87 @@ def _expdiff(x, y, d):
 
 
 class Load:
-    """A point force (see the module docstring)."""
+    """The interface of a point force F(t) acting along a structure point's row: what
+    the engine asks of one (a new kind subclasses it as a ``physics_dataclass``)."""
 
     is_initial = False
 
     def breaks(self):
+        """Times where F or its derivative jumps; the integrator makes them step
+        boundaries, so no step straddles a kink.
+
+        Returns:
+            A 1-D JAX array of times (sorted).
+        """
         raise NotImplementedError
 
     def end(self):
+        """The time after which F is zero for good.
+
+        Returns:
+            A scalar (``inf``: never).
+        """
         raise NotImplementedError
+
+    def piece(self, t):
+        """Which smooth piece of F holds at t (the piece of a step's midpoint is used
+        for the whole step, so the substeps of a composition, which reach outside the
+        step, see a smooth force).
+
+        Args:
+            t: time, per lane.
+
+        Returns:
+            The piece (an array, or a tuple of arrays), passed back to ``force``.
+        """
+        raise NotImplementedError
+
+    def force(self, t, piece, sin=jnp.sin):
+        """F(t) on a piece.
+
+        Args:
+            t: time, per lane.
+            piece: what ``piece`` returned for the step.
+            sin: the sine to use (the integrator passes a cheaper one of equal accuracy).
+
+        Returns:
+            F(t), per lane.
+        """
+        raise NotImplementedError
+
+    def end_time(self, t_end):
+        """The time at which ``response`` is taken (the load's end, within the run).
+
+        Args:
+            t_end: the run's end time.
+
+        Returns:
+            A scalar time.
+        """
+        raise NotImplementedError
+
+    def response(self, mu, t_end):
+        """The response of a mode z' = mu z + F(t), z(0) = 0, at ``end_time``:
+        int F(tau) e^(mu (t_e - tau)) dtau, written so that no exponential grows.
+
+        Args:
+            mu: complex modal eigenvalues (Re mu <= 0), any shape.
+            t_end: the run's end time.
+
+        Returns:
+            A complex array shaped like ``mu`` (the error scale's input energy follows).
+        """
+        raise NotImplementedError
+
+    def check(self, label: str = "Load") -> None:
+        """Validate the fields (run at construction on concrete values).
+
+        Args:
+            label: the name used in messages (``"loads[0]"``).
+
+        Raises:
+            ValueError: naming the load and the field at fault.
+        """
 
 
 @physics_dataclass

@@ -37,48 +37,95 @@ from nesjax.physics._tree import check_real, concrete, physics_dataclass, static
 
 
 class Structure:
-    """Interface of a linear structure (see the module docstring)."""
+    """The interface of a linear structure: what the engine asks of one.
+
+    A new kind of structure subclasses ``Structure`` as a ``physics_dataclass`` (its
+    physical parameters are pytree leaves, shape-setting integers static) and gives
+    ``n_dof``, ``matrices``, ``point_row``, ``undamped`` and, where it has named
+    points or discrete dampers, ``point_names``, ``dampers`` and ``damper_names``.
+    For a structure given as matrices, ``MatrixStructure`` needs no subclass.
+    """
 
     name = "structure"
 
     @property
     def n_dof(self) -> int:
+        """The number of coordinates n (static)."""
         raise NotImplementedError
 
     @property
     def dof_names(self) -> tuple[str, ...]:
+        """One name per coordinate (for saved series); ``q1, q2, ...`` by default."""
         return tuple(f"q{i + 1}" for i in range(self.n_dof))
 
     @property
     def point_names(self) -> tuple[str, ...]:
+        """The named points loads and attachments may act at."""
         return ()
 
     def matrices(self):
+        """The structure's linear matrices.
+
+        Returns:
+            ``(M, C, K)``: (n, n) mass, damping and stiffness (JAX arrays; M symmetric
+            positive definite, C and K symmetric positive semi-definite).
+        """
         raise NotImplementedError
 
     def point_row(self, at):
+        """The influence row of a point: its deflection is w(at) = b @ q.
+
+        Args:
+            at: a point name or (beams) a position.
+
+        Returns:
+            A ``(n,)`` JAX array.
+        """
         raise NotImplementedError
 
     def dampers(self):
-        """(coefficients (d,), rows (d, n)); d may be 0."""
+        """The discrete dampers, C = sum_i c_i r_i r_i^T plus any distributed part, so
+        that the energy each one dissipates is booked on its own.
+
+        Returns:
+            ``(coefficients (d,), rows (d, n))``; d may be 0.
+        """
         return jnp.zeros((0,)), jnp.zeros((0, self.n_dof))
 
     def damper_names(self) -> tuple[str, ...]:
+        """One name per discrete damper (keys of ``Solution.e_damp``)."""
         return tuple(f"damper{i + 1}" for i in range(self.dampers()[0].shape[-1]))
 
     def damper_points(self) -> tuple:
-        """Per damper, the point name whose row it acts along, or None (for sharing rows
-        with loads and attachments at the same named point)."""
+        """Per damper, the point name whose row it acts along, or None (rows shared with
+        loads and attachments at the same named point)."""
         return (None,) * len(self.damper_names())
 
     def check(self) -> None:
-        pass
+        """Validate the fields (run at construction on concrete values).
+
+        Raises:
+            ValueError: naming the structure and the field at fault.
+        """
 
     def undamped(self) -> Structure:
-        """The same structure without damping."""
+        """The same structure without damping (frequency-energy plots).
+
+        Returns:
+            A copy with every damping coefficient zero.
+        """
         raise NotImplementedError
 
     def check_point(self, at, what: str) -> None:
+        """Validate a point given by a load or attachment.
+
+        Args:
+            at: a point name or (beams) a position.
+            what: who asks, for the message (``"nes[0].at"``).
+
+        Raises:
+            ValueError: for an unknown name or a position off the structure.
+        """
         if isinstance(at, str):
             if at not in self.point_names:
                 raise ValueError(f"{what}: unknown point {at!r} on {type(self).__name__}; its points are "

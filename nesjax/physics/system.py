@@ -68,6 +68,11 @@ class System:
 
     # -- validation -----------------------------------------------------------------
     def check(self) -> None:
+        """Validate the parts (run by the constructor and by ``replace``).
+
+        Raises:
+            ValueError: naming the part and the parameter at fault.
+        """
         if not isinstance(self.structure, Structure):
             raise ValueError(f"System.structure must be a nesjax structure, got {type(self.structure).__name__}")
         for name, items, kinds in (("nes", self.nes, (NES,)), ("springs", self.springs, (CubicSpring,)),
@@ -129,17 +134,38 @@ class System:
         return M, C, K
 
     def point_row(self, at):
-        """The row over all coordinates of a structure point (NES columns zero)."""
+        """The row b of a structure point over all coordinates: w(at) = b @ q.
+
+        Args:
+            at: a point name or (beams) a position.
+
+        Returns:
+            A ``(n_dof,)`` JAX array (zero in the NES columns).
+        """
         return jnp.concatenate([self.structure.point_row(at), jnp.zeros(len(self.nes))])
 
     def nes_direction(self, j: int):
-        """s_j: delta_j = s_j . q, the stretch of NES j."""
+        """The direction s_j of NES j: its stretch is delta_j = s_j @ q.
+
+        Args:
+            j: index into ``nes``.
+
+        Returns:
+            A ``(n_dof,)`` JAX array.
+        """
         s = self.point_row(self.nes[j].at)
         return s.at[self.structure.n_dof + j].add(-1.0)
 
     def nonlinear_force(self, q):
-        """Vector of the cubic forces alpha delta^3 on all coordinates (the NES's and
-        springs' cubic parts), for a state q (reference integrators, FEP)."""
+        """The cubic forces alpha delta^3 of every NES and cubic spring, on all
+        coordinates (for reference integrators and the FEP).
+
+        Args:
+            q: ``(n_dof,)`` coordinates.
+
+        Returns:
+            A ``(n_dof,)`` JAX array.
+        """
         f = jnp.zeros(self.n_dof)
         for j, nes in enumerate(self.nes):
             s = self.nes_direction(j)
@@ -150,7 +176,14 @@ class System:
         return f
 
     def potential(self, q):
-        """Elastic energy: 1/2 q^T K q plus the cubic springs' alpha delta^4 / 4."""
+        """Elastic energy: 1/2 q^T K q plus alpha delta^4 / 4 of every cubic element.
+
+        Args:
+            q: ``(n_dof,)`` coordinates.
+
+        Returns:
+            A scalar.
+        """
         _, _, K = self.matrices()
         e = 0.5 * q @ K @ q
         for j, nes in enumerate(self.nes):
@@ -191,13 +224,34 @@ class System:
         return tuple(named_leaves(self))
 
     def get(self, name: str):
-        """The leaf at a path (or a paper alias of a system made by ``Params``)."""
+        """The leaf at a path.
+
+        Args:
+            name: a leaf path (``"nes[0].alpha"``) or, for a system made by
+                ``Params.to_system``, a paper alias (``"alpha"``).
+
+        Returns:
+            The leaf's value.
+
+        Raises:
+            ValueError: for an unknown path, listing the known ones.
+        """
         paths = resolve(self, name)
         return named_leaves(self)[paths[0]]
 
     def replace(self, **changes) -> System:
-        """A copy with leaves changed, by path: ``system.replace(**{"nes[0].alpha": 900})``
-        or paper aliases (``alpha=900``); the new values are validated."""
+        """A copy with leaves changed.
+
+        Args:
+            **changes: new values by leaf path (``system.replace(**{"nes[0].alpha": 900})``)
+                or paper alias (``alpha=900``).
+
+        Returns:
+            A new, validated ``System``.
+
+        Raises:
+            ValueError: for an unknown path or an invalid value.
+        """
         out = with_leaves(self, changes)
         out.check()
         return out
