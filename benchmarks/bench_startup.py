@@ -46,14 +46,21 @@ def first_call(what: str, cache: str) -> dict:
     return json.loads([ln for ln in r.stdout.splitlines() if ln.startswith("RESULT")][0][6:])
 
 
-def suite(tree: pathlib.Path) -> float:
+def test_functions(tree: pathlib.Path) -> set[str]:
+    """The test functions of a tree (parametrisations folded)."""
+    r = subprocess.run([sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", "no:cacheprovider"], cwd=tree,
+                       capture_output=True, text=True)  # fmt: skip
+    return {ln.split("[")[0] for ln in r.stdout.splitlines() if "::" in ln}
+
+
+def suite(tree: pathlib.Path, ids: list[str] | None = None) -> tuple[float, str]:
     env = {**os.environ}
     env.pop("NESJAX_CACHE_DIR", None)
     with tempfile.TemporaryDirectory() as home:  # an empty user cache, like a fresh machine
         env["HOME"] = home
         subprocess.run(["rm", "-rf", str(tree / ".pytest_cache")], check=False)
         t = time.perf_counter()
-        r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider"], cwd=tree, env=env,
+        r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *(ids or [])], cwd=tree, env=env,
                            capture_output=True, text=True)  # fmt: skip
         seconds = time.perf_counter() - t
     tail = r.stdout.strip().splitlines()[-1] if r.stdout.strip() else r.stderr[-200:]
@@ -76,8 +83,12 @@ def main(argv) -> None:
     if "--suite" in argv:
         old = pathlib.Path(argv[argv.index("--suite") + 1]).resolve()
         lines += ["", "| test suite (empty caches) | wall time | result |", "|---|---|---|"]
-        for name, tree in (("before (old tree)", old), ("now", ROOT)):
-            seconds, tail = suite(tree)
+        old_ids, new_ids = test_functions(old), test_functions(ROOT)
+        common = sorted(old_ids & new_ids)
+        runs = (("before (old tree)", old, None), ("now, whole suite", ROOT, None),
+                (f"now, the {len(common)} of the old tree's {len(old_ids)} test functions it still has", ROOT, common))
+        for name, tree, ids in runs:
+            seconds, tail = suite(tree, ids)
             lines.append(f"| {name} | {seconds:.0f} s | {tail} |")
             print(lines[-1], flush=True)
     text = "\n".join(lines) + "\n"

@@ -138,10 +138,24 @@ class Params:
 
     # -- pytree protocol: unflattening bypasses __init__ (leaves may be placeholders)
     def tree_flatten(self):
+        """JAX pytree protocol: every field is a leaf (batchable, differentiable).
+
+        Returns:
+            (the field values in ``PARAM_NAMES`` order, None).
+        """
         return tuple(getattr(self, n) for n in PARAM_NAMES), None
 
     @classmethod
     def tree_unflatten(cls, aux, children):
+        """JAX pytree protocol (no validation: leaves may be tracers).
+
+        Args:
+            aux: unused (None).
+            children: the field values in ``PARAM_NAMES`` order.
+
+        Returns:
+            A ``Params``.
+        """
         obj = object.__new__(cls)
         for n, v in zip(PARAM_NAMES, children):
             object.__setattr__(obj, n, v)

@@ -50,3 +50,44 @@ def test_readme_is_a_front_page():
     assert len(commands) == 2
     ci = (ROOT / ".ci" / "run").read_text()
     assert commands[1].split("#")[0].strip() in ci  # CI runs the README's test command verbatim
+
+
+def _public_callables():
+    """(name, object) for every public function, class and public method of a public
+    class in ``nesjax.__all__``."""
+    import inspect
+
+    import nesjax
+
+    for name in nesjax.__all__:
+        obj = getattr(nesjax, name)
+        if inspect.isclass(obj):
+            yield name, obj
+            for m, f in vars(obj).items():
+                f = f.__func__ if isinstance(f, staticmethod | classmethod) else f
+                if not m.startswith("_") and inspect.isfunction(f):
+                    yield f"{name}.{m}", f
+        elif callable(obj):
+            yield name, obj
+
+
+def test_public_api_docstrings_have_args_and_returns():
+    """Every public callable is documented; one that takes arguments has an Args
+    section, one annotated to return something has a Returns section."""
+    import inspect
+
+    problems = []
+    for name, obj in _public_callables():
+        doc = inspect.getdoc(obj) or ""
+        if not doc:
+            problems.append(f"{name}: no docstring")
+            continue
+        if not inspect.isfunction(obj):
+            continue
+        sig = inspect.signature(obj)
+        if any(p not in ("self", "cls") for p in sig.parameters) and "Args:" not in doc:
+            problems.append(f"{name}: no Args section")
+        if sig.return_annotation not in (None, "None", inspect.Signature.empty) and "Returns:" not in doc:
+            problems.append(f"{name}: no Returns section")
+    assert not problems, "\n".join(problems)
+    assert len(list(_public_callables())) > 100  # the walk reaches the methods

@@ -74,6 +74,9 @@ class EnesController:
     def checked(self) -> EnesController:
         """Validated on the host (before any compile).
 
+        Returns:
+            The controller with its fields as floats.
+
         Raises:
             ValueError: naming the bad tolerance or step size.
         """
@@ -168,6 +171,9 @@ class FixedStep:
 
     def checked(self) -> FixedStep:
         """Validated on the host (before any compile).
+
+        Returns:
+            The controller with ``dt`` as a float.
 
         Raises:
             ValueError: for a step that is not finite and > 0.

@@ -222,7 +222,12 @@ class Solution:
         return self
 
     def summary(self) -> dict[str, Any]:
-        """Host-side dict of the results (for JSON), with ``status_text``."""
+        """Host-side dict of the results (for JSON), with ``status_text``.
+
+        Returns:
+            ``{field: float, int or list}`` for every field but the samples, plus
+            ``status_text`` (``describe_status`` of each status).
+        """
         out = {}
         for f in dataclasses.fields(self):
             if f.name == "samples" or getattr(self, f.name) is None:

@@ -159,7 +159,7 @@ class HalfSine(Load):
     def __post_init__(self):
         self.check()
 
-    def check(self, label="HalfSine"):
+    def check(self, label: str = "HalfSine") -> None:
         check_real(label, "amplitude", self.amplitude)
         check_real(label, "period", self.period, positive=True)
         check_real(label, "start", self.start, nonnegative=True)
@@ -206,7 +206,7 @@ class Rectangular(Load):
     def __post_init__(self):
         self.check()
 
-    def check(self, label="Rectangular"):
+    def check(self, label: str = "Rectangular") -> None:
         check_real(label, "amplitude", self.amplitude)
         check_real(label, "duration", self.duration, positive=True)
         check_real(label, "start", self.start, nonnegative=True)
@@ -257,7 +257,7 @@ class Harmonic(Load):
     def __post_init__(self):
         self.check()
 
-    def check(self, label="Harmonic"):
+    def check(self, label: str = "Harmonic") -> None:
         check_real(label, "amplitude", self.amplitude)
         check_real(label, "omega", self.omega, positive=True)
         check_real(label, "start", self.start, nonnegative=True)
@@ -317,7 +317,7 @@ class Sampled(Load):
                 object.__setattr__(self, name, np.asarray(v, dtype=float))
         self.check()
 
-    def check(self, label="Sampled"):
+    def check(self, label: str = "Sampled") -> None:
         check_real(label, "t", self.t, core=1)
         check_real(label, "f", self.f, core=1)
         if np.shape(self.t)[-1] != np.shape(self.f)[-1]:
@@ -391,7 +391,7 @@ class Impulse(Load):
     def __post_init__(self):
         self.check()
 
-    def check(self, label="Impulse"):
+    def check(self, label: str = "Impulse") -> None:
         check_real(label, "impulse", self.impulse)
 
     def breaks(self):
@@ -427,7 +427,7 @@ class InitialConditions(Load):
                 object.__setattr__(self, name, np.asarray(v, dtype=float))
         self.check()
 
-    def check(self, label="InitialConditions"):
+    def check(self, label: str = "InitialConditions") -> None:
         if self.displacement is None and self.velocity is None:
             raise ValueError(f"{label}: give a displacement or a velocity (or both)")
         for name in ("displacement", "velocity"):

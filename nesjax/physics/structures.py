@@ -93,12 +93,20 @@ class Structure:
         return jnp.zeros((0,)), jnp.zeros((0, self.n_dof))
 
     def damper_names(self) -> tuple[str, ...]:
-        """One name per discrete damper (keys of ``Solution.e_damp``)."""
+        """Names of the discrete dampers.
+
+        Returns:
+            One name per damper, in the order of ``Solution.damper_dissipation``.
+        """
         return tuple(f"damper{i + 1}" for i in range(self.dampers()[0].shape[-1]))
 
     def damper_points(self) -> tuple:
-        """Per damper, the point name whose row it acts along, or None (rows shared with
-        loads and attachments at the same named point)."""
+        """Where each damper acts.
+
+        Returns:
+            Per damper, the point name whose row it acts along (rows are shared with
+            loads and attachments at the same named point), or None.
+        """
         return (None,) * len(self.damper_names())
 
     def check(self) -> None:
@@ -222,13 +230,13 @@ class FreeFreeBeam(_Beam):
             [self.point_row("x1"), self.point_row("x2")]
         )
 
-    def damper_names(self):
+    def damper_names(self) -> tuple[str, ...]:
         return ("support x1", "support x2")
 
     def undamped(self):
         return dataclasses.replace(self, c1=0.0, c2=0.0)
 
-    def damper_points(self):
+    def damper_points(self) -> tuple:
         return ("x1", "x2")
 
 
@@ -285,7 +293,7 @@ class PinnedBeam(_Beam):
         omega = jnp.asarray(pinned_roots(self.n_modes) ** 2)
         return 2.0 * self.damping * omega, jnp.eye(self.n_modes)
 
-    def damper_names(self):
+    def damper_names(self) -> tuple[str, ...]:
         return tuple(f"mode {j}" for j in range(1, self.n_modes + 1))
 
     def undamped(self):
@@ -338,7 +346,7 @@ class CantileverBeam(_Beam):
         omega = jnp.asarray(cantilever_roots(self.n_modes) ** 2)
         return 2.0 * self.damping * omega, jnp.eye(self.n_modes)
 
-    def damper_names(self):
+    def damper_names(self) -> tuple[str, ...]:
         return tuple(f"mode {j}" for j in range(1, self.n_modes + 1))
 
     def undamped(self):
@@ -393,13 +401,13 @@ class Oscillator(Structure):
     def dampers(self):
         return jnp.reshape(jnp.asarray(self.damping, jnp.float64), (1,)), jnp.ones((1, 1))
 
-    def damper_names(self):
+    def damper_names(self) -> tuple[str, ...]:
         return ("damper",)
 
     def undamped(self):
         return dataclasses.replace(self, damping=0.0)
 
-    def damper_points(self):
+    def damper_points(self) -> tuple:
         return ("x",)
 
 
@@ -477,11 +485,11 @@ class Chain(Structure):
     def dampers(self):
         return jnp.asarray(self.dampings, jnp.float64), self._spring_rows()
 
-    def damper_names(self):
+    def damper_names(self) -> tuple[str, ...]:
         names = ["ground-x1"] if self.grounded else []
         return tuple(names + [f"x{i}-x{i + 1}" for i in range(1, self.n_dof)])
 
-    def damper_points(self):
+    def damper_points(self) -> tuple:
         return (("x1",) if self.grounded else ()) + (None,) * (self.n_dof - 1)
 
     def undamped(self):
@@ -570,7 +578,7 @@ class MatrixStructure(Structure):
         lam, vec = jnp.linalg.eigh(jnp.asarray(self.C, jnp.float64))
         return jnp.clip(lam, 0.0, None), vec.T
 
-    def damper_names(self):
+    def damper_names(self) -> tuple[str, ...]:
         return tuple(f"C mode {i + 1}" for i in range(self.n_dof))
 
     def undamped(self):

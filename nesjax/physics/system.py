@@ -119,7 +119,12 @@ class System:
 
     def matrices(self):
         """Full (M, C, K) over all coordinates, the NES's linear spring and damper
-        included (the cubic springs are the nonlinear part)."""
+        included (the cubic springs are the nonlinear part).
+
+        Returns:
+            (M, C, K), each ``(n_dof, n_dof)``: the structure's coordinates first,
+            then one per NES.
+        """
         Ms, Cs, Ks = self.structure.matrices()
         ns, k = self.structure.n_dof, len(self.nes)
         n = ns + k
@@ -193,8 +198,12 @@ class System:
         return e
 
     def initial_state(self):
-        """(q0, v0) over all coordinates from the initial-condition loads (zeros
-        without any): impulses give v0 = M^-1 b I."""
+        """The initial state from the initial-condition loads: impulses give
+        v0 = M^-1 b I.
+
+        Returns:
+            (q0, v0), each ``(n_dof,)``; zeros without initial-condition loads.
+        """
         M, _, _ = self.matrices()
         q0, v0 = jnp.zeros(self.n_dof), jnp.zeros(self.n_dof)
         for ld in self.initial_loads:
@@ -208,8 +217,11 @@ class System:
         return q0, v0
 
     def undamped(self) -> System:
-        """The conservative system: every damper (structure and NES) removed, no loads
-        (what a frequency-energy plot is drawn for)."""
+        """The conservative system (what a frequency-energy plot is drawn for).
+
+        Returns:
+            A ``System`` with every damper (structure and NES) removed and no loads.
+        """
         out = object.__new__(System)
         object.__setattr__(out, "structure", self.structure.undamped())
         object.__setattr__(out, "nes", tuple(dataclasses.replace(n, damping=0.0) for n in self.nes))
@@ -220,7 +232,12 @@ class System:
 
     # -- leaves by name -------------------------------------------------------------
     def leaf_names(self) -> tuple[str, ...]:
-        """Paths of every leaf: ``structure.k1``, ``nes[0].alpha``, ..."""
+        """Paths of every leaf.
+
+        Returns:
+            Names such as ``structure.k1``, ``nes[0].alpha``, ``loads[1].amplitude``,
+            in leaf order (what ``get``, ``replace`` and map axes accept).
+        """
         return tuple(named_leaves(self))
 
     def get(self, name: str):
