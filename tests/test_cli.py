@@ -74,6 +74,7 @@ def test_analyze_json_and_figures(tmp_path, capsys):
         assert (tmp_path / name).stat().st_size > 20_000
 
 
+@pytest.mark.slow
 def test_analyze_bad_masks(capsys):
     assert main(["analyze", "--t-end", "1", "--n-samples", "1001", "--masks", "0.1-60"]) == 2
     assert "--masks" in capsys.readouterr().err

@@ -187,6 +187,7 @@ def test_cli_optimize_bad_flags(capsys):
     assert "A_MIN:A_MAX:N" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_interrupted_optimisation_resumes_from_its_checkpoint(tmp_path, monkeypatch):
     import nesjax.design as design
 

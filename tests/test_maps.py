@@ -43,6 +43,7 @@ def test_map_lane_equals_single_simulate():
     assert np.all(ds.e_nes_upper >= ds.e_nes)
 
 
+@pytest.mark.slow
 def test_chunk_size_does_not_change_the_map():
     a = efficiency_map(axes=SMALL, t_end=T_END, chunk_size=3, progress=False)
     b = efficiency_map(axes=SMALL, t_end=T_END, chunk_size=64, progress=False)
@@ -137,6 +138,7 @@ def test_resume_after_sigkill_gives_identical_dataset(tmp_path):
     xr.testing.assert_identical(again.drop_attrs(), fresh.drop_attrs())
 
 
+@pytest.mark.slow
 def test_store_with_other_parameters_is_refused(tmp_path):
     store = tmp_path / "store"
     efficiency_map(axes={"alpha": [300.0, 600.0]}, t_end=1.0, store=store, progress=False)
@@ -236,6 +238,7 @@ def test_list_of_designs_and_writers(tmp_path):
         save_map(ds, tmp_path / "m.csv")
 
 
+@pytest.mark.slow
 def test_plot_map_2d(tmp_path):
     from nesjax.plots import plot_map
 

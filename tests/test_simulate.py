@@ -11,6 +11,7 @@ from nesjax.reference import reference_solution
 from nesjax.simulate import DT_MIN, MAX_STEPS, NONFINITE, OK
 
 
+@pytest.mark.slow
 def test_undamped_energy_conserved_to_roundoff():
     """No damping anywhere: after the pulse the stored energy must equal the input
     work exactly with the discrete-gradient form, linear or cubic NES."""
@@ -46,6 +47,7 @@ def _exact_linear(p: Params, t_out, n_modes=7):
     return np.array([scipy.linalg.expm(A * (t - tp)) @ y_end for t in t_out])
 
 
+@pytest.mark.slow
 def test_linear_case_matches_exact_modal_solution():
     p = Params(alpha=0.0)
     sol = simulate(p, t_end=4.0, rtol=1e-5, n_samples=9)
@@ -112,6 +114,7 @@ def test_energy_balance_closes():
     assert res[0] > 1e-6 * float(dg.input_work)  # the textbook form does not close it
 
 
+@pytest.mark.slow
 def test_samples_are_consistent():
     p = Params()
     sol = simulate(p, n_samples=2001)
@@ -201,6 +204,7 @@ def test_free_free_beam_without_supports_runs_its_rigid_motions_exactly():
     assert abs(float(sol.energy_residual)) <= 1e-11 * float(sol.input_work)
 
 
+@pytest.mark.slow
 def test_save_every_and_saving(tmp_path):
     from nesjax.io import save_samples
 
