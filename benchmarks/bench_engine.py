@@ -23,6 +23,8 @@ import subprocess
 import sys
 import textwrap
 
+from nesjax.io import atomic_write_text
+
 HERE = pathlib.Path(__file__).resolve().parent
 NEW = HERE.parent
 
@@ -97,9 +99,7 @@ def main(argv) -> None:
         lines.append(f"| {k} | {o:.3g} | {n:.3g} | {n / o:.2f} |")
     text = "\n".join(lines) + "\n"
     print(text)
-    tmp = HERE / "results_engine.md.tmp"
-    tmp.write_text(text)
-    tmp.replace(HERE / "results_engine.md")
+    atomic_write_text(HERE / "results_engine.md", text)
 
 
 if __name__ == "__main__":

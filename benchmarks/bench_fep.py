@@ -14,6 +14,8 @@ import subprocess
 import sys
 import textwrap
 
+from nesjax.io import atomic_write_text
+
 HERE = pathlib.Path(__file__).resolve().parent
 
 CODE = """
@@ -65,9 +67,7 @@ def main() -> None:
               f"{np.max(np.abs(w / exact - 1)):.1e} against pi sqrt(1 + A^2) / (2 K(m))"]  # fmt: skip
     text = "\n".join(lines) + "\n"
     print(text)
-    tmp = HERE / "results_fep.md.tmp"
-    tmp.write_text(text)
-    tmp.replace(HERE / "results_fep.md")
+    atomic_write_text(HERE / "results_fep.md", text)
 
 
 if __name__ == "__main__":

@@ -17,6 +17,8 @@ import subprocess
 import sys
 import textwrap
 
+from nesjax.io import atomic_write_text
+
 HERE = pathlib.Path(__file__).resolve().parent
 
 CODE = """
@@ -46,9 +48,7 @@ def main(sizes: list[int]) -> None:
         size, wall, rss, bad = r.stdout.split()
         lines.append(f"| {size} | {float(wall):.0f} | {int(size) / float(wall):.1f} | {float(rss):.0f} | {bad} |")
         print(lines[-1], flush=True)
-    tmp = HERE / "results_map_memory.md.tmp"
-    tmp.write_text("\n".join(lines) + "\n")
-    tmp.replace(HERE / "results_map_memory.md")
+    atomic_write_text(HERE / "results_map_memory.md", "\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":

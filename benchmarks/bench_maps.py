@@ -23,6 +23,7 @@ import numpy as np
 
 import nesjax
 from nesjax import Params, efficiency_map
+from nesjax.io import atomic_write_text
 from nesjax.model import assemble
 
 HERE = pathlib.Path(__file__).parent
@@ -192,9 +193,7 @@ def main() -> None:
         r = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True, check=True)
         size, wall, rss = r.stdout.split()
         say(f"| {size} | {float(wall):.1f} | {int(size) / float(wall):.1f} | {float(rss):.0f} |")
-    tmp = OUT.with_suffix(".tmp")
-    tmp.write_text("\n".join(LINES) + "\n")
-    tmp.replace(OUT)
+    atomic_write_text(OUT, "\n".join(LINES) + "\n")
 
 
 if __name__ == "__main__":

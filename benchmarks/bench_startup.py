@@ -18,6 +18,8 @@ import tempfile
 import textwrap
 import time
 
+from nesjax.io import atomic_write_text
+
 HERE = pathlib.Path(__file__).resolve().parent
 ROOT = HERE.parent
 
@@ -93,9 +95,7 @@ def main(argv) -> None:
             print(lines[-1], flush=True)
     text = "\n".join(lines) + "\n"
     print(text)
-    tmp = HERE / "results_startup.md.tmp"
-    tmp.write_text(text)
-    tmp.replace(HERE / "results_startup.md")
+    atomic_write_text(HERE / "results_startup.md", text)
 
 
 if __name__ == "__main__":

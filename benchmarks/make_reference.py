@@ -15,6 +15,7 @@ import sys
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
 from points import check_points, map_points, support_points  # noqa: E402
 
+from nesjax.io import atomic_write_text  # noqa: E402
 from nesjax.reference import reference_solution  # noqa: E402
 
 SETS = {  # file, points, t_end
@@ -40,9 +41,7 @@ def main(which: str = "check", workers: int = 1) -> None:
             key = json.dumps(p.to_floats(), sort_keys=True)
             cache[key] = {"name": name, "params": p.to_floats(), "t_end": t_end, "e_nes": r["e_nes"],
                           "input_work": r["input_work"], "seconds": r["seconds"], "nfev": r["nfev"]}
-            tmp = out.with_suffix(".tmp")
-            tmp.write_text(json.dumps(cache, indent=1))
-            tmp.replace(out)  # atomic: an interrupted run keeps every finished point
+            atomic_write_text(out, json.dumps(cache, indent=1))  # an interrupted run keeps every finished point
             print(f"{name:35s} E_NES {r['e_nes']:.10f}  ({r['seconds']:.1f} s)", flush=True)
 
 
