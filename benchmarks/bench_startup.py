@@ -1,7 +1,9 @@
 """Start-up: the first simulate, map chunk and gradient of a fresh Python process,
 with an empty compilation cache (cold) and with the cache the cold run filled (warm),
 each in its own process; optionally the test suite's time for this tree and an older
-one, in the same run.
+one, in the same run: each suite run twice with one fresh $HOME (the second run finds
+what the first left in the user's compilation cache, as every later run on a machine,
+from any clone, does).
 
     python benchmarks/bench_startup.py [--suite OLD_TREE]   # writes results_startup.md
 """
@@ -48,23 +50,16 @@ def first_call(what: str, cache: str) -> dict:
     return json.loads([ln for ln in r.stdout.splitlines() if ln.startswith("RESULT")][0][6:])
 
 
-def test_functions(tree: pathlib.Path) -> set[str]:
-    """The test functions of a tree (parametrisations folded)."""
-    r = subprocess.run([sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", "no:cacheprovider"], cwd=tree,
-                       capture_output=True, text=True)  # fmt: skip
-    return {ln.split("[")[0] for ln in r.stdout.splitlines() if "::" in ln}
-
-
-def suite(tree: pathlib.Path, ids: list[str] | None = None) -> tuple[float, str]:
-    env = {**os.environ}
+def suite(tree: pathlib.Path, home: str) -> tuple[float, str]:
+    """One run of a tree's whole test suite with ``home`` as $HOME (the user cache)."""
+    env = {**os.environ, "HOME": home, "PYTHONPATH": str(tree)}  # subprocesses (CLI, kernels) import this tree
     env.pop("NESJAX_CACHE_DIR", None)
-    with tempfile.TemporaryDirectory() as home:  # an empty user cache, like a fresh machine
-        env["HOME"] = home
-        subprocess.run(["rm", "-rf", str(tree / ".pytest_cache")], check=False)
-        t = time.perf_counter()
-        r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *(ids or [])], cwd=tree, env=env,
-                           capture_output=True, text=True)  # fmt: skip
-        seconds = time.perf_counter() - t
+    env.pop("XDG_CACHE_HOME", None)
+    subprocess.run(["rm", "-rf", str(tree / ".pytest_cache")], check=False)
+    t = time.perf_counter()
+    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider"], cwd=tree, env=env,
+                       capture_output=True, text=True)  # fmt: skip
+    seconds = time.perf_counter() - t
     tail = r.stdout.strip().splitlines()[-1] if r.stdout.strip() else r.stderr[-200:]
     return seconds, tail
 
@@ -84,14 +79,13 @@ def main(argv) -> None:
         print(lines[-1], flush=True)
     if "--suite" in argv:
         old = pathlib.Path(argv[argv.index("--suite") + 1]).resolve()
-        lines += ["", "| test suite (empty caches) | wall time | result |", "|---|---|---|"]
-        old_ids, new_ids = test_functions(old), test_functions(ROOT)
-        common = sorted(old_ids & new_ids)
-        runs = (("before (old tree)", old, None), ("now, whole suite", ROOT, None),
-                (f"now, the {len(common)} of the old tree's {len(old_ids)} test functions it still has", ROOT, common))
-        for name, tree, ids in runs:
-            seconds, tail = suite(tree, ids)
-            lines.append(f"| {name} | {seconds:.0f} s | {tail} |")
+        lines += ["", "| test suite | first run (empty user cache, a fresh machine) | second run | result |",
+                  "|---|---|---|---|"]  # fmt: skip
+        for name, tree in (("before (old tree)", old), ("now", ROOT)):
+            with tempfile.TemporaryDirectory() as home:  # a fresh user cache, kept for the rerun
+                first, tail = suite(tree, home)
+                second, tail2 = suite(tree, home)
+            lines.append(f"| {name} | {first:.0f} s | {second:.0f} s | {tail} / {tail2} |")
             print(lines[-1], flush=True)
     text = "\n".join(lines) + "\n"
     print(text)

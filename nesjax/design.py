@@ -383,7 +383,10 @@ def _starts(box: Box, starts, seed: int) -> np.ndarray:
             raise ValueError(f"starts must be >= 1, got {starts}")
         from scipy.stats import qmc
 
-        u = qmc.Sobol(len(box.names), scramble=True, seed=seed).random(int(starts))
+        # The first n points of the next power-of-two set: the same points as
+        # random(n), without scipy's warning that n is not a power of two.
+        m = max(0, math.ceil(math.log2(int(starts))))
+        u = qmc.Sobol(len(box.names), scramble=True, seed=seed).random_base2(m)[: int(starts)]
         return np.clip(u, 0.0, 1.0)
     x = np.atleast_2d(np.asarray(starts, float))
     if x.ndim != 2 or x.shape[1] != len(box.names):

@@ -1,18 +1,20 @@
 """Test-session setup: x64 (as nesjax's import does) and one persistent compilation
-cache for the whole run, shared with the subprocesses the tests start (CLI runs,
-worker processes, notebook kernels): a program compiled once is loaded after that."""
+cache, shared with the subprocesses the tests start (CLI runs, worker processes,
+notebook kernels) and with every earlier run on this machine: nesjax's own user cache
+(``nesjax.config.default_cache_dir()``, or ``$NESJAX_CACHE_DIR``). A program is
+compiled once per machine, whichever clone or worktree runs the tests; entries are
+keyed by the program and the JAX/XLA versions, so a changed program compiles anew."""
 
 import os
-import pathlib
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
 
-_CACHE = pathlib.Path(__file__).resolve().parents[1] / ".pytest_cache" / "nesjax-jax"
-os.environ.setdefault("NESJAX_CACHE_DIR", str(_CACHE))
-
 import nesjax  # noqa: E402
+from nesjax.config import CACHE_ENV, default_cache_dir  # noqa: E402
+
+os.environ[CACHE_ENV] = str(default_cache_dir())  # subprocesses use the same one
 
 nesjax.configure()
 

@@ -126,6 +126,23 @@ def test_bad_optimizer_arguments():
         optimize(Params(), t_end=0.0, steps=1, starts=1)
 
 
+def test_sobol_starts_of_any_count_are_the_sequence_prefix_without_a_warning():
+    import warnings
+
+    from scipy.stats import qmc
+
+    from nesjax.design import _starts
+
+    box = make_box(("alpha", "xs"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # scipy warns when n is not a power of two
+        u = _starts(box, 3, seed=7)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        expected = qmc.Sobol(2, scramble=True, seed=7).random(3)
+    np.testing.assert_array_equal(u, np.clip(expected, 0.0, 1.0))
+
+
 def test_box_maps_alpha_in_log_space_and_round_trips():
     box = make_box(DESIGN)
     x = np.array([[0.05, 300.0, 0.2, 0.1]])
@@ -217,13 +234,25 @@ def test_interrupted_optimisation_resumes_from_its_checkpoint(tmp_path, monkeypa
         optimize(Params(), checkpoint=ckpt, **{**kw, "steps": 4})
 
 
-@pytest.mark.parametrize("options", [dict(dt=1e-3, t_end=5.0), dict(t_end=5.0)], ids=["fixed", "adaptive"])
+REVERSE_WRT = ("ms", "alpha", "cs", "xs", "k1", "A2")
+REVERSE_FIXED = dict(dt=1e-3, t_end=5.0)
+
+
+@pytest.mark.parametrize("options", [REVERSE_FIXED, dict(t_end=5.0)], ids=["fixed", "adaptive"])
 @pytest.mark.slow
-def test_reverse_mode_equals_forward_mode(options):
+def test_reverse_mode_equals_forward_mode(options, monkeypatch):
+    import nesjax.engine.sensitivities as sens
+
     batch = _batch(SMOOTH[:3])
-    wrt = ("ms", "alpha", "cs", "xs", "k1", "A2")
+    wrt = REVERSE_WRT
+    tapes = []
+    real = sens.reverse_gradients
+    monkeypatch.setattr(sens, "_tape_sizes", {})
+    monkeypatch.setattr(sens, "reverse_gradients", lambda *a: (tapes.append(a[-1]), real(*a))[1])
     sol_f, g_f = solve_and_grad(batch, wrt, mode="forward", **options)
     sol_r, g_r = solve_and_grad(batch, wrt, mode="reverse", **options)
+    assert len(tapes) == 1, tapes  # the first tape length held every step: one reverse program
+    assert tapes[0] >= int(np.max(np.asarray(sol_f.n_steps)))
     np.testing.assert_allclose(np.asarray(sol_r.e_nes), np.asarray(sol_f.e_nes), rtol=1e-12)
     for name in wrt:
         np.testing.assert_allclose(np.asarray(g_r[name]), np.asarray(g_f[name]), rtol=1e-9, atol=1e-14)
@@ -231,10 +260,12 @@ def test_reverse_mode_equals_forward_mode(options):
 
 @pytest.mark.slow
 def test_reverse_mode_grows_a_short_tape(monkeypatch):
+    """The batch, leaves and options of test_reverse_mode_equals_forward_mode[fixed]:
+    the same compiled programs, bar the short tape's."""
     import nesjax.engine.sensitivities as sens
 
-    p = Params().replace(alpha=100.0)
-    _, g_f = solve_and_grad(p, mode="forward", dt=1e-3, t_end=3.0)
+    batch = _batch(SMOOTH[:3])
+    _, g_f = solve_and_grad(batch, REVERSE_WRT, mode="forward", **REVERSE_FIXED)
     monkeypatch.setattr(sens, "_tape_sizes", {})
     sizes = []
     real = sens.reverse_gradients
@@ -244,13 +275,13 @@ def test_reverse_mode_grows_a_short_tape(monkeypatch):
         return real(flat, wrt, controller, opts, static, n_tape)
 
     monkeypatch.setattr(sens, "reverse_gradients", spy)
-    monkeypatch.setattr(sens, "_initial_tape", lambda *a: 1024)  # too short for 3000 steps
-    _, g_r = solve_and_grad(p, mode="reverse", dt=1e-3, t_end=3.0)
-    assert sizes == [1024, 4096]
-    for name in DESIGN:
-        np.testing.assert_allclose(float(g_r[name]), float(g_f[name]), rtol=1e-9)
+    monkeypatch.setattr(sens, "_initial_tape", lambda *a: 1024)  # too short for 5000 steps
+    _, g_r = solve_and_grad(batch, REVERSE_WRT, mode="reverse", **REVERSE_FIXED)
+    assert sizes == [1024, 8192]
+    for name in REVERSE_WRT:
+        np.testing.assert_allclose(np.asarray(g_r[name]), np.asarray(g_f[name]), rtol=1e-9, atol=1e-14)
     with pytest.raises(ValueError, match="mode"):
-        solve_and_grad(p, mode="sideways")
+        solve_and_grad(batch, mode="sideways")
 
 
 @pytest.mark.parametrize(

@@ -572,7 +572,11 @@ def reverse(flat: System, wrt, controller, opts: Options, static: Static, max_by
     n_lanes = int(jax.tree_util.tree_leaves(flat)[0].shape[0])
     key = (static, float(opts.t_end), repr(jax.tree_util.tree_leaves(controller)))
     if static.adaptive:
-        guess = 800 * float(opts.t_end) * (1.1e-3 / float(controller.rtol)) ** 0.4
+        # Steps crowd where the energy is high, early in a run: at the default rtol the
+        # paper's beam took up to 3600, 6800, 12 500, 16 300, 18 000 steps to t_end 1, 2,
+        # 5, 10, 20 over designs from alpha 50 to 2000 and A 20 to 200; this guess's
+        # power of two holds each, so the reverse program is compiled once.
+        guess = 4000 * float(opts.t_end) ** 0.55 * (1.1e-3 / float(controller.rtol)) ** 0.4
     else:
         guess = float(opts.max_steps)
     n_tape = _tape_sizes.get(key) or _initial_tape(guess)
