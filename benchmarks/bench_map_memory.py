@@ -36,6 +36,15 @@ print(ds.e_nes.size, wall, rss, int((ds.status != 0).sum()))
 """
 
 
+def measure(npts: int) -> tuple[int, float, float, int]:
+    """One fresh process maps about ``npts`` points: (points, wall s, peak RSS MiB,
+    runs with a status bit)."""
+    r = subprocess.run([sys.executable, "-c", textwrap.dedent(CODE), str(npts)], capture_output=True, text=True,
+                       check=True)  # fmt: skip
+    size, wall, rss, bad = r.stdout.split()
+    return int(size), float(wall), float(rss), int(bad)
+
+
 def main(sizes: list[int]) -> None:
     lines = ["# Memory of large maps", "",
              f"machine: {platform.machine()}, {os.cpu_count()} cores; command: `python benchmarks/bench_map_memory.py"
@@ -43,10 +52,8 @@ def main(sizes: list[int]) -> None:
              "chunk size 256, no error estimate", "",
              "| points | wall s | points/s | peak RSS MiB | runs with a status bit |", "|---|---|---|---|---|"]  # fmt: skip
     for n in sizes:
-        r = subprocess.run([sys.executable, "-c", textwrap.dedent(CODE), str(n)], capture_output=True, text=True,
-                           check=True)  # fmt: skip
-        size, wall, rss, bad = r.stdout.split()
-        lines.append(f"| {size} | {float(wall):.0f} | {int(size) / float(wall):.1f} | {float(rss):.0f} | {bad} |")
+        size, wall, rss, bad = measure(n)
+        lines.append(f"| {size} | {wall:.0f} | {size / wall:.1f} | {rss:.0f} | {bad} |")
         print(lines[-1], flush=True)
     atomic_write_text(HERE / "results_map_memory.md", "\n".join(lines) + "\n")
 

@@ -12,9 +12,7 @@ from __future__ import annotations
 import json
 import os
 import pathlib
-import subprocess
 import sys
-import textwrap
 import time
 
 import jax
@@ -25,6 +23,9 @@ import nesjax
 from nesjax import Params, efficiency_map
 from nesjax.io import atomic_write_text
 from nesjax.model import assemble
+
+sys.path.insert(0, str(pathlib.Path(__file__).parent))
+import bench_map_memory  # noqa: E402  (the large-map measurement, one fresh process per size)
 
 HERE = pathlib.Path(__file__).parent
 OUT = HERE / "results_maps.md"
@@ -182,17 +183,8 @@ def main() -> None:
     say("| points | wall s | points/s | peak RSS MiB |")
     say("|---|---|---|---|")
     for npts in ((1000,) if QUICK else (1000, 10000)):
-        code = f"""
-            import resource, time, numpy as np, nesjax
-            n_a = {int(np.sqrt(npts))}; n_x = {npts} // n_a
-            t = time.perf_counter()
-            ds = nesjax.efficiency_map(axes={{"alpha": np.geomspace(50, 2000, n_a), "xs": np.linspace(-0.5, 0.5, n_x)}},
-                                       progress=False, chunk_size=256, estimate=False)
-            print(ds.e_nes.size, time.perf_counter() - t, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
-        """
-        r = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True, check=True)
-        size, wall, rss = r.stdout.split()
-        say(f"| {size} | {float(wall):.1f} | {int(size) / float(wall):.1f} | {float(rss):.0f} |")
+        size, wall, rss, _ = bench_map_memory.measure(npts)
+        say(f"| {size} | {wall:.1f} | {size / wall:.1f} | {rss:.0f} |")
     atomic_write_text(OUT, "\n".join(LINES) + "\n")
 
 

@@ -55,7 +55,6 @@ def suite(tree: pathlib.Path, home: str) -> tuple[float, str]:
     env = {**os.environ, "HOME": home, "PYTHONPATH": str(tree)}  # subprocesses (CLI, kernels) import this tree
     env.pop("NESJAX_CACHE_DIR", None)
     env.pop("XDG_CACHE_HOME", None)
-    subprocess.run(["rm", "-rf", str(tree / ".pytest_cache")], check=False)
     t = time.perf_counter()
     r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider"], cwd=tree, env=env,
                        capture_output=True, text=True)  # fmt: skip

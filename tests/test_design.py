@@ -238,17 +238,28 @@ REVERSE_WRT = ("ms", "alpha", "cs", "xs", "k1", "A2")
 REVERSE_FIXED = dict(dt=1e-3, t_end=5.0)
 
 
+def _record_tapes(monkeypatch) -> list[int]:
+    """The tape lengths reverse mode runs with, from here on (no remembered lengths)."""
+    import nesjax.engine.sensitivities as sens
+
+    tapes = []
+    real = sens.reverse_gradients
+
+    def spy(flat, wrt, controller, opts, static, n_tape):
+        tapes.append(n_tape)
+        return real(flat, wrt, controller, opts, static, n_tape)
+
+    monkeypatch.setattr(sens, "_tape_sizes", {})
+    monkeypatch.setattr(sens, "reverse_gradients", spy)
+    return tapes
+
+
 @pytest.mark.parametrize("options", [REVERSE_FIXED, dict(t_end=5.0)], ids=["fixed", "adaptive"])
 @pytest.mark.slow
 def test_reverse_mode_equals_forward_mode(options, monkeypatch):
-    import nesjax.engine.sensitivities as sens
-
     batch = _batch(SMOOTH[:3])
     wrt = REVERSE_WRT
-    tapes = []
-    real = sens.reverse_gradients
-    monkeypatch.setattr(sens, "_tape_sizes", {})
-    monkeypatch.setattr(sens, "reverse_gradients", lambda *a: (tapes.append(a[-1]), real(*a))[1])
+    tapes = _record_tapes(monkeypatch)
     sol_f, g_f = solve_and_grad(batch, wrt, mode="forward", **options)
     sol_r, g_r = solve_and_grad(batch, wrt, mode="reverse", **options)
     assert len(tapes) == 1, tapes  # the first tape length held every step: one reverse program
@@ -266,15 +277,7 @@ def test_reverse_mode_grows_a_short_tape(monkeypatch):
 
     batch = _batch(SMOOTH[:3])
     _, g_f = solve_and_grad(batch, REVERSE_WRT, mode="forward", **REVERSE_FIXED)
-    monkeypatch.setattr(sens, "_tape_sizes", {})
-    sizes = []
-    real = sens.reverse_gradients
-
-    def spy(flat, wrt, controller, opts, static, n_tape):
-        sizes.append(n_tape)
-        return real(flat, wrt, controller, opts, static, n_tape)
-
-    monkeypatch.setattr(sens, "reverse_gradients", spy)
+    sizes = _record_tapes(monkeypatch)
     monkeypatch.setattr(sens, "_initial_tape", lambda *a: 1024)  # too short for 5000 steps
     _, g_r = solve_and_grad(batch, REVERSE_WRT, mode="reverse", **REVERSE_FIXED)
     assert sizes == [1024, 8192]
