@@ -26,6 +26,7 @@ and all of them meet at the store (a shared directory) before assembling the res
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -41,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nesjax.engine import COARSE_FACTOR, DEFAULT_ACCURACY, FAILED, INACCURATE
+from nesjax.engine.lockstep import structure_shared
 from nesjax.engine.schemes import make_scheme
 from nesjax.engine.solve import Options, Static, make_options, make_static, solve_lanes
 from nesjax.io import atomic_path, atomic_write_bytes, commit
@@ -53,7 +55,11 @@ from nesjax.simulate import check_input, make_controller
 DEFAULT_CHUNK = 256
 AXIS_ALIASES = ("k", "c", "A", "T")
 RESULT_FIELDS = ("e_nes", "e_nes_upper", "status", "n_steps", "n_rejected", "input_work",
-                 "stored_energy", "energy_residual")  # fmt: skip
+                 "stored_energy", "energy_residual", "n_wanted")  # fmt: skip
+LOCKSTEP_RTOL = 3e-3  # lockstep maps: E_NES error <= 7.3e-4 at the 64 reference points, estimate honest at all
+LOCKSTEP_BLOCK = 16  # lockstep free phase: steps per controller decision
+REFINE_CHUNK = 32  # lanes per chunk of a refinement pass (few points: not a full chunk of padding)
+MAX_REFINE = 3  # refinement rounds of a point whose estimate exceeds the accuracy (rtol / 4 each)
 
 
 # ----------------------------------------------------------------------------- rules
@@ -161,7 +167,7 @@ class StoreWarning(UserWarning):
     """A chunk file of a map store could not be trusted and is being recomputed."""
 
 
-CHUNK_FORMAT = "nesjax-map-chunk/2"
+CHUNK_FORMAT = "nesjax-map-chunk/3"
 
 
 def _digest(data: Mapping[str, np.ndarray]) -> str:
@@ -280,6 +286,8 @@ def _run_chunk(points: System, idx: np.ndarray, controller, opts: Options, stati
     pad = np.concatenate([idx, np.full(chunk - idx.size, idx[-1])])  # repeat the last point
     sub = jax.tree_util.tree_map(lambda v: jax.device_put(jnp.asarray(np.asarray(v)[pad]), sharding), points)
     sol = fn(sub, controller, opts)
+    if sol.n_wanted is None:  # per-lane clocks: every lane took what it wanted
+        sol = dataclasses.replace(sol, n_wanted=sol.n_steps.astype(np.float64))
     out = {name: np.asarray(getattr(sol, name))[: idx.size] for name in RESULT_FIELDS}
     out["index"] = idx
     return out
@@ -301,7 +309,7 @@ def _wait_for(store: _Store, name: str, n_chunks: int, timeout: float, tick=None
 
 def _sweep(name, points, order, controller, opts, static, chunk, store, progress, timeout, share) -> tuple[dict, float]:
     """Run the points ``order`` (indices into ``points``) in chunks; returns the results
-    in point order and the wall time spent computing."""
+    aligned with ``order`` and the wall time spent computing."""
     n = order.size
     n_chunks = math.ceil(n / chunk)
     pieces = [None] * n_chunks
@@ -356,16 +364,12 @@ def _sweep(name, points, order, controller, opts, static, chunk, store, progress
                 if pieces[i] is None:  # another process's chunk failed its check: redo it here
                     pieces[i] = _run_chunk(points, idx, controller, opts, static, chunk)
                     store.save(name, i, pieces[i])
-    index = np.concatenate([p["index"] for p in pieces])
-    results = {}
-    for f in RESULT_FIELDS:  # back from run order to point order
-        results[f] = np.empty(n, dtype=pieces[0][f].dtype)
-        results[f][index] = np.concatenate([p[f] for p in pieces])
-    return results, seconds
+    return {f: np.concatenate([p[f] for p in pieces]) for f in RESULT_FIELDS}, seconds
 
 
-def _lane_efficiency(steps_in_order: np.ndarray, chunk: int, n_dev: int) -> float:
-    """Useful lane-steps / lane-steps paid when every device's lanes run to the slowest."""
+def _lane_efficiency(wanted_in_order: np.ndarray, steps_in_order: np.ndarray, chunk: int, n_dev: int) -> float:
+    """Useful lane-steps (what each point wanted) / lane-steps paid (every device's
+    lanes run as long as its slowest, or in lockstep as its finest-stepping lane)."""
     paid = 0.0
     per_dev = math.ceil(chunk / n_dev)
     for i in range(0, steps_in_order.size, chunk):
@@ -373,7 +377,15 @@ def _lane_efficiency(steps_in_order: np.ndarray, chunk: int, n_dev: int) -> floa
         padded = np.concatenate([block, np.full(chunk - block.size, block[-1])])
         for d in range(0, chunk, per_dev):
             paid += padded[d : d + per_dev].max() * per_dev
-    return float(steps_in_order.sum() / paid)
+    return float(wanted_in_order.sum() / paid)
+
+
+def _in_point_order(results: dict, order: np.ndarray, n: int) -> dict:
+    out = {}
+    for f, v in results.items():
+        out[f] = np.empty(n, dtype=v.dtype)
+        out[f][order] = v
+    return out
 
 
 # ------------------------------------------------------------------------------- API
@@ -434,6 +446,8 @@ def efficiency_map(
     max_steps: int | None = None,
     scheme: str = "yoshida4",
     cubic: str = "discrete_gradient",
+    lockstep: bool = True,
+    refine: int = MAX_REFINE,
 ):
     """E_NES over a grid of parameters (or a list of designs), as an ``xarray.Dataset``.
 
@@ -453,16 +467,28 @@ def efficiency_map(
         store: a directory where every finished chunk is kept, verified on load
             (resume by calling again with the same arguments).
         progress: a progress bar per pass (the whole map's, across processes).
-        accuracy: points whose error estimate exceeds it are flagged INACCURATE.
+        accuracy: points whose error estimate exceeds it are refined (``refine``)
+            and, if the answer still does not settle, flagged INACCURATE.
         estimate: run the coarse pass that gives the per-point error estimate (and
             the cost used to sort points into chunks).
         sort: run the fine pass in chunks of similar cost (needs ``estimate``).
+        lockstep: the lanes of a chunk share one step-size sequence, set by the
+            lane that needs the finest steps (``nesjax.engine.lockstep``: several
+            times faster per point); False gives every point its own steps, the same
+            as ``simulate`` of that point.
+        refine: rounds of refinement: a point whose estimate exceeds ``accuracy``
+            is rerun at rtol / 4 (all such points batched), then rtol / 16, ..., until
+            two successive refinements agree within ``accuracy``; the finest run is
+            kept, its ``error_estimate`` is that last difference, ``refinements``
+            counts the rounds, and a point that never settles keeps INACCURATE (its
+            estimate is then at least ``accuracy``). 0: no refinement.
         workers: worker processes sharing the chunks through the store (on CPU,
             in-process devices, ``nesjax.configure(cpu_devices=...)``, are faster).
         share: (i, n): this process's share under ``jax.distributed``.
         timeout: seconds to wait for other processes' chunks.
         n_modes: as for ``simulate`` (``Params`` only).
-        rtol: as for ``simulate``.
+        rtol: as for ``simulate`` (default: 3e-3 in lockstep, where every lane is
+            stepped at least as finely as its own error asks; 1.1e-3 otherwise).
         dt: as for ``simulate``.
         dt0: as for ``simulate``.
         dt_min: as for ``simulate``.
@@ -474,7 +500,8 @@ def efficiency_map(
     Returns:
         A Dataset with one dimension per axis and the variables ``e_nes``,
         ``e_nes_upper``, ``status``, ``n_steps``, ``n_rejected``, ``error_estimate``
-        (NaN when ``estimate=False``), ``e_nes_coarse``, ``input_work``,
+        (NaN when ``estimate=False``), ``e_nes_coarse``, ``refinements``,
+        ``n_wanted`` (the steps a point alone would have taken), ``input_work``,
         ``stored_energy``, ``energy_residual``, the per-point values of parameters a
         rule changed, and the base parameters and run settings as attributes.
 
@@ -503,8 +530,15 @@ def efficiency_map(
         raise ValueError(f"share must be (i, n) with 0 <= i < n, got {share!r}")
     if n_share > 1 and store is None:
         raise ValueError("several processes (workers, jax.distributed) need a shared store= directory")
-    controller = make_controller(rtol=nesjax.engine.DEFAULT_RTOL if rtol is None else rtol, dt=dt, dt0=dt0,
-                                 dt_min=dt_min, dt_max=dt_max)  # fmt: skip
+    if not isinstance(lockstep, bool):
+        raise ValueError(f"lockstep must be True or False, got {lockstep!r}")
+    if isinstance(refine, bool) or not isinstance(refine, int | np.integer) or not 0 <= refine <= 8:
+        raise ValueError(f"refine must be an integer in 0..8, got {refine!r}")
+    if not isinstance(estimate, bool):
+        raise ValueError(f"estimate must be True or False, got {estimate!r}")
+    if rtol is None:
+        rtol = LOCKSTEP_RTOL if lockstep else nesjax.engine.DEFAULT_RTOL
+    controller = make_controller(rtol=rtol, dt=dt, dt0=dt0, dt_min=dt_min, dt_max=dt_max)
     scheme_obj = make_scheme(scheme, cubic)
     derived, base_attrs = {}, {}
     if isinstance(params, Params):
@@ -543,12 +577,14 @@ def efficiency_map(
     chunk = n_dev * math.ceil(chunk / n_dev)  # every device gets the same number of lanes
     chunk = min(chunk, n_dev * math.ceil(n / n_dev))
     static = make_static(points, n, _template(points), scheme_obj, controller)
+    if lockstep:
+        static = static._replace(lockstep=True, shared_structure=structure_shared(points), block=LOCKSTEP_BLOCK)
     record = {
         "axes": {k: v.tolist() for k, v in axes.items()}, "rule": getattr(rule, "__name__", rule),
         **description, "options": {**{k: float(v) for k, v in opts._asdict().items()},
                                    **{k: float(v) for k, v in named_leaves(controller).items()}},
         "static": repr(static), "chunk": chunk, "estimate": bool(estimate), "sort": bool(sort),
-        "coarse_factor": COARSE_FACTOR,
+        "coarse_factor": COARSE_FACTOR, "refine": int(refine), "accuracy": float(accuracy),
     }  # fmt: skip
     tmp_store = None
     if workers > 1 and n_share == 1:
@@ -566,25 +602,34 @@ def efficiency_map(
             dict(params=call_params, axes=call_axes, t_end=t_end, rule=rule, chunk_size=chunk_size, store=store,
                  progress=False, accuracy=accuracy, estimate=estimate, sort=sort, timeout=timeout, n_modes=n_modes,
                  rtol=rtol, dt=dt, dt0=dt0, dt_min=dt_min, dt_max=dt_max, max_steps=max_steps, scheme=scheme,
-                 cubic=cubic),
+                 cubic=cubic, lockstep=lockstep, refine=refine),
             workers, store,
         )  # fmt: skip
 
     natural = np.arange(n)
     timings = {}
     coarse = None
+    refine_chunk = min(chunk, n_dev * math.ceil(REFINE_CHUNK / n_dev))
+
+    def sweep(name, order, ctl):
+        size = refine_chunk if name.startswith("refine") else chunk  # a few points: one small program
+        return _sweep(name, points, order, ctl, opts, static, size, st, progress, timeout, (me, n_share))
+
     try:
         if estimate:
-            coarse, timings["coarse_seconds"] = _sweep(
-                "coarse", points, natural, controller.coarse(COARSE_FACTOR), opts, static, chunk, st, progress,
-                timeout, (me, n_share),
-            )  # fmt: skip
+            res, timings["coarse_seconds"] = sweep("coarse", natural, controller.coarse(COARSE_FACTOR))
+            coarse = _in_point_order(res, natural, n)
         order = natural
         if coarse is not None and sort:
-            order = np.argsort(coarse["n_steps"], kind="stable")
-        fine, timings["fine_seconds"] = _sweep(
-            "fine", points, order, controller, opts, static, chunk, st, progress, timeout, (me, n_share)
-        )
+            order = np.argsort(coarse["n_wanted"], kind="stable")
+        res, timings["fine_seconds"] = sweep("fine", order, controller)
+        fine = _in_point_order(res, order, n)
+        efficiency = _lane_efficiency(res["n_wanted"], res["n_steps"], chunk, n_dev)
+        err = np.abs(fine["e_nes"] - coarse["e_nes"]) if coarse is not None else np.full(n, np.nan)
+        refinements = np.zeros(n, np.int32)
+        if coarse is not None and controller.adaptive and refine:
+            fine, err, refinements, timings["refine_seconds"] = _refine(fine, err, refinements, sweep, controller,
+                                                                        accuracy, refine)  # fmt: skip
     except BaseException:
         _stop_workers(procs, kill=True)
         raise
@@ -597,13 +642,13 @@ def efficiency_map(
 
     shape = tuple(v.size for v in axes.values())
     dims = tuple(axes)
-    err = np.abs(fine["e_nes"] - coarse["e_nes"]) if coarse is not None else np.full(n, np.nan)
     unverified = (err > accuracy) | (~np.isfinite(err) if coarse is not None else False)
     unverified &= (fine["status"] & FAILED) == 0  # a failed point says so already
     status = fine["status"] | np.where(unverified, INACCURATE, 0).astype(fine["status"].dtype)
     data = {name: (dims, fine[name].reshape(shape)) for name in RESULT_FIELDS}
     data["status"] = (dims, status.reshape(shape))
     data["error_estimate"] = (dims, err.reshape(shape))
+    data["refinements"] = (dims, refinements.reshape(shape))
     if coarse is not None:
         data["e_nes_coarse"] = (dims, coarse["e_nes"].reshape(shape))
     for name, v in derived.items():
@@ -619,14 +664,47 @@ def efficiency_map(
         accuracy=float(accuracy), coarse_factor=COARSE_FACTOR if estimate else 0.0,
         chunk_size=chunk, n_devices=n_dev, n_processes=n_share,
         n_points=n, n_flagged=int(np.count_nonzero(status)),
-        lane_efficiency=_lane_efficiency(fine["n_steps"][order], chunk, n_dev),
-        lane_efficiency_unsorted=_lane_efficiency(fine["n_steps"], chunk, n_dev),
+        lane_efficiency=efficiency,
+        lockstep=int(lockstep), n_refined=int(np.count_nonzero(refinements)),
+        n_unsettled=int(np.count_nonzero((refinements > 0) & (status & INACCURATE != 0))),
         **{k: float(v) for k, v in timings.items()}, wall_seconds=time.perf_counter() - wall0,
     )  # fmt: skip
     coords = {name: (name, v) for name, v in axes.items()}
     ds = xr.Dataset(data, coords=coords, attrs=attrs)
     _annotate(ds)
     return ds
+
+
+def _refine(fine: dict, err: np.ndarray, refinements: np.ndarray, sweep, controller, accuracy: float,
+            rounds: int):
+    """Rerun the points whose estimate exceeds ``accuracy`` at rtol / 4, rtol / 16, ...
+    (all of them in one batched sweep per round); a point is settled when two
+    successive refinements agree within ``accuracy`` (its first refinement only says
+    the original run was off, never that the refined one is right). Returns the
+    results with the finest run of every refined point, its estimate (the last
+    difference), the rounds per point and the seconds spent."""
+    fine = {f: v.copy() for f, v in fine.items()}
+    err, refinements = err.copy(), refinements.copy()
+    seconds = 0.0
+    ctl = controller
+    todo = np.flatnonzero(((err > accuracy) | ~np.isfinite(err)) & ((fine["status"] & FAILED) == 0))
+    for k in range(1, rounds + 1):
+        if not todo.size:
+            break
+        ctl = dataclasses.replace(ctl, rtol=ctl.rtol / COARSE_FACTOR)
+        todo = todo[np.argsort(fine["n_wanted"][todo], kind="stable")]
+        res, sec = sweep(f"refine{k}", todo, ctl)
+        seconds += sec
+        diff = np.abs(res["e_nes"] - fine["e_nes"][todo])
+        err[todo] = diff
+        for f, v in res.items():
+            fine[f][todo] = v
+        refinements[todo] = k
+        settled = (k >= 2) & (diff <= accuracy)
+        if k == rounds:  # never settled: keep the finest run, flagged
+            err[todo[~settled]] = np.maximum(diff[~settled], np.nextafter(accuracy, np.inf))
+        todo = todo[~settled & ((res["status"] & FAILED) == 0)]
+    return fine, err, refinements, seconds
 
 
 def _template(flat: System) -> System:
@@ -640,6 +718,8 @@ def _annotate(ds) -> None:
         "e_nes": ("NES efficiency E_d / W_in at t_end", "1"),
         "e_nes_upper": ("(E_d + stored) / W_in at t_end: upper end of E_NES(infinity)", "1"),
         "e_nes_coarse": (f"E_NES of the coarse companion run (rtol x {COARSE_FACTOR:g})", "1"),
+        "refinements": ("refinement rounds (rtol / 4 each) until two successive runs agreed; 0: none needed", "1"),
+        "n_wanted": ("steps the point alone would have taken (lockstep chunks step as their finest lane)", "1"),
         "error_estimate": (f"|E_NES(rtol) - E_NES({COARSE_FACTOR:g} rtol)|, the E_NES error estimate", "1"),
         "status": ("status bits (0 ok; 16: error estimate above accuracy; see nesjax.describe_status)", "1"),
         "n_steps": ("accepted steps", "1"), "n_rejected": ("rejected steps", "1"),

@@ -31,8 +31,10 @@ def _run_python(code: str, timeout: float = 300, **env):
 
 
 def test_map_lane_equals_single_simulate():
-    ds = efficiency_map(axes=SMALL, t_end=T_END, chunk_size=5, progress=False)
+    """Per-lane clocks (lockstep=False): a map point is exactly the simulate run."""
+    ds = efficiency_map(axes=SMALL, t_end=T_END, chunk_size=5, progress=False, lockstep=False)
     assert ds["e_nes"].dims == ("alpha", "xs") and ds["e_nes"].shape == (3, 4)
+    assert ds.attrs["lockstep"] == 0
     for a, x in [(200.0, -0.5), (900.0, 0.1), (1800.0, 0.4)]:
         single = simulate(Params(alpha=a, xs=x), t_end=T_END)
         lane = ds.sel(alpha=a, xs=x)
@@ -43,30 +45,55 @@ def test_map_lane_equals_single_simulate():
     assert np.all(ds.e_nes_upper >= ds.e_nes)
 
 
+def test_lockstep_map_agrees_with_tight_single_runs():
+    """Lockstep chunks (the default) step every lane at least as finely as its own error
+    asks: each point agrees with a tight per-lane run within its error estimate, no
+    point is flagged, and a chunk takes one step sequence (n_steps equal within it)."""
+    ds = efficiency_map(axes=SMALL, t_end=T_END, chunk_size=16, progress=False)
+    assert ds.attrs["lockstep"] == 1 and np.all(ds.status == 0)
+    assert np.unique(ds.n_steps).size == 1  # one chunk: one clock
+    assert np.all(ds.n_wanted <= ds.n_steps)  # no lane wanted finer steps than it got
+    for a, x in [(200.0, -0.5), (900.0, 0.1), (1800.0, 0.4)]:
+        tight = float(simulate(Params(alpha=a, xs=x), t_end=T_END, rtol=1e-5).e_nes)
+        lane = ds.sel(alpha=a, xs=x)
+        assert abs(float(lane.e_nes) - tight) <= max(2 * float(lane.error_estimate), 1e-6)
+
+
 @pytest.mark.slow
 def test_chunk_size_does_not_change_the_map():
-    a = efficiency_map(axes=SMALL, t_end=T_END, chunk_size=3, progress=False)
-    b = efficiency_map(axes=SMALL, t_end=T_END, chunk_size=64, progress=False)
+    a = efficiency_map(axes=SMALL, t_end=T_END, chunk_size=3, progress=False, lockstep=False)
+    b = efficiency_map(axes=SMALL, t_end=T_END, chunk_size=64, progress=False, lockstep=False)
     np.testing.assert_allclose(a.e_nes, b.e_nes, rtol=1e-12)
     np.testing.assert_array_equal(a.n_steps, b.n_steps)
+    # lockstep: other chunk mates give other step sequences, within the estimates
+    c = efficiency_map(axes=SMALL, t_end=T_END, chunk_size=3, progress=False)
+    d = efficiency_map(axes=SMALL, t_end=T_END, chunk_size=64, progress=False)
+    assert np.all(np.abs(c.e_nes - d.e_nes) <= 2 * np.maximum(c.error_estimate, d.error_estimate) + 1e-9)
 
 
 @pytest.mark.slow
 def test_one_and_two_cpu_devices_give_identical_maps(tmp_path):
-    one = efficiency_map(axes=SMALL, t_end=T_END, chunk_size=8, progress=False)
-    out = tmp_path / "two.nc"
+    one = efficiency_map(axes=SMALL, t_end=T_END, chunk_size=8, progress=False, lockstep=False)
+    one_lock = efficiency_map(axes=SMALL, t_end=T_END, chunk_size=8, progress=False)
+    out, out_lock = tmp_path / "two.nc", tmp_path / "two_lock.nc"
     r = _run_python(f"""
         import jax
         jax.config.update("jax_num_cpu_devices", 2)
         import numpy as np, nesjax
         assert len(jax.local_devices()) == 2
-        ds = nesjax.efficiency_map(axes={{"alpha": np.array([200.0, 900.0, 1800.0]),
-                                        "xs": np.array([-0.5, -0.2, 0.1, 0.4])}},
-                                  t_end={T_END}, chunk_size=8, progress=False)
+        axes = {{"alpha": np.array([200.0, 900.0, 1800.0]), "xs": np.array([-0.5, -0.2, 0.1, 0.4])}}
+        ds = nesjax.efficiency_map(axes=axes, t_end={T_END}, chunk_size=8, progress=False, lockstep=False)
         assert ds.attrs["n_devices"] == 2
         nesjax.save_map(ds, {str(out)!r})
+        nesjax.save_map(nesjax.efficiency_map(axes=axes, t_end={T_END}, chunk_size=8, progress=False),
+                        {str(out_lock)!r})
     """)
     assert r.returncode == 0, r.stderr[-2000:]
+    # lockstep: each device's lanes share a clock of their own, so the step sequences
+    # differ from one device's; the values agree within the estimates
+    two_lock = xr.open_dataset(out_lock, engine="scipy")
+    assert np.all(np.abs(two_lock.e_nes - one_lock.e_nes)
+                  <= 2 * np.maximum(two_lock.error_estimate, one_lock.error_estimate) + 1e-9)
     two = xr.open_dataset(out, engine="scipy")
     # Not bitwise: each device's kernels see another lane count, so XLA's vectorised
     # arithmetic may round differently (seen: up to 8.8e-12 relative). Documented bound:
@@ -212,14 +239,35 @@ def test_error_estimate_is_honest_against_scipy_reference():
 
 
 def test_flags_catch_every_point_off_by_more_than_the_accuracy():
-    """At a looser rtol (5e-3) a quarter of the 64 reference points are off by more than
-    1e-3 (measured: 14): every one of them must carry INACCURATE."""
+    """At a looser rtol (5e-3, per-lane clocks, no refinement) a quarter of the 64
+    reference points are off by more than 1e-3 (measured: 14): every one of them must
+    carry INACCURATE."""
     params, ref = _reference_points()
-    ds = efficiency_map(params, progress=False, chunk_size=64, rtol=5e-3)
+    ds = efficiency_map(params, progress=False, chunk_size=64, rtol=5e-3, lockstep=False, refine=0)
     err = np.abs(ds.e_nes.values - ref)
     flagged = (ds.status.values & INACCURATE) != 0
     assert np.count_nonzero(err > 1e-3) >= 5  # the check has something to catch
     assert np.all(flagged[err > 1e-3])
+
+
+def test_refinement_settles_loose_maps_and_says_what_it_refined():
+    """At rtol 1e-2 (lockstep) some of the 64 reference points have estimates above the
+    accuracy; refinement reruns exactly those at rtol / 4, / 16, ... until two
+    successive refinements agree, after which every refined point is within 1e-3 of
+    the DOP853 reference or still flagged."""
+    params, ref = _reference_points()
+    raw = efficiency_map(params, progress=False, chunk_size=64, rtol=1e-2, refine=0)
+    ds = efficiency_map(params, progress=False, chunk_size=64, rtol=1e-2)
+    asked = (raw.error_estimate.values > 1e-3) & ((raw.status.values & ~INACCURATE) == 0)
+    assert asked.sum() >= 3  # there is something to refine
+    refined = ds.refinements.values > 0
+    np.testing.assert_array_equal(refined, asked)
+    assert np.all(ds.refinements.values[refined] >= 2)  # acceptance needs two refinements
+    assert ds.attrs["n_refined"] == asked.sum()
+    err = np.abs(ds.e_nes.values - ref)
+    bad = refined & (err > 1e-3)
+    assert np.all((ds.status.values[bad] & INACCURATE) != 0)
+    assert np.max(err[refined & (ds.status.values == 0)], initial=0.0) <= 1e-3
 
 
 def test_list_of_designs_and_writers(tmp_path):

@@ -38,6 +38,12 @@ class Scheme:
     name = "scheme"
     fractions: tuple = ()
 
+    @property
+    def adaptive_fractions(self) -> tuple:
+        """The substeps of an adaptive step, whose error the plain step of the same h
+        (the embedded lower-order result) estimates."""
+        return self.fractions
+
     def __post_init__(self):
         if self.cubic not in CUBIC_FORMS:
             raise ValueError(f"cubic must be one of {CUBIC_FORMS}, got {self.cubic!r}")
@@ -74,6 +80,10 @@ class Newmark(Scheme):
 
     name = "newmark"
     fractions: tuple = (1.0,)
+
+    @property
+    def adaptive_fractions(self) -> tuple:
+        return (0.5, 0.5)
 
     def step_and_embedded(self, system, drive, system2, drive2, layout, pieces, state, h):
         """Two half steps and, for the error estimate, one full step.

@@ -173,6 +173,8 @@ class Solution:
             any, is the last entry).
         damper_dissipation: per structure damper (trailing axis).
         samples: ``Samples`` or None.
+        n_wanted: lockstep runs (maps): the steps this lane's own error would have
+            asked for (its cost had it run alone); None otherwise.
     """
 
     e_nes: Any
@@ -193,6 +195,7 @@ class Solution:
     input_work_each: Any = None
     damper_dissipation: Any = None
     samples: Samples | None = None
+    n_wanted: Any = None
 
     @property
     def ok(self):

@@ -29,6 +29,7 @@ import numpy as np
 
 from nesjax.engine.controller import EnesController, FixedStep
 from nesjax.engine.layout import Layout, make_layout
+from nesjax.engine.lockstep import run_lockstep
 from nesjax.engine.modal import ModalSystem, analyse_structures, modal_lanes
 from nesjax.engine.saving import (
     SaveAt,
@@ -73,6 +74,9 @@ class Static(NamedTuple):
     scheme: Scheme
     adaptive: bool
     n_samples: int = 0  # 0: no time series
+    lockstep: bool = False  # one shared step-size sequence per chunk (``nesjax.engine.lockstep``)
+    shared_structure: bool = False  # every lane has the same structure: propagators once per mode
+    block: int = 1  # lockstep, free phase: steps per controller decision
 
 
 def _lanes_last(tree):
@@ -151,6 +155,8 @@ def prepare_run(flat: System, controller, opts: Options, static: Static, modal: 
     one = jnp.asarray(opts.t_end, jnp.float64) / opts.t_end  # a run-time 1.0
     modal = modal_lanes(flat, layout, opts.t_end) if modal is None else modal
     sys_ = split(modal)
+    if static.shared_structure:  # one eigenvalue set for all lanes: R(h), D(h) once per mode
+        sys_ = sys_._replace(mr=sys_.mr[:, :1], mi=sys_.mi[:, :1])
     drive = make_drive(flat, layout, modal, one)
     sys2, drive2 = with_pair_axis((sys_, drive))
     breaks, t_forced = _breaks(drive, opts.t_end, modal.mu.shape[1:])
@@ -311,7 +317,14 @@ def _final_bits(e_nes, modal: ModalSystem, n_steps):
 
 @functools.partial(jax.jit, static_argnames=("static",))
 def solve_lanes(flat: System, controller, opts: Options, static: Static) -> Solution:
-    """Integrate a flat (lanes-first) batch of designs."""
+    """Integrate a flat (lanes-first) batch of designs (per-lane clocks, or one
+    shared clock with ``static.lockstep``)."""
+    if static.lockstep:
+        run = prepare_run(flat, controller, opts, static)
+        lock = run_lockstep(flat, controller, opts, static, run)
+        out = Loop(state=lock.state, h=lock.h, n_steps=lock.n_steps, n_rejected=lock.n_rejected, status=lock.status,
+                   err_sum=lock.err_sum, k_sample=None, buffers={})  # fmt: skip
+        return dataclasses.replace(finish(out, run, flat, static), n_wanted=lock.n_wanted)
     out, run = run_loops(flat, controller, opts, static)
     return finish(out, run, flat, static)
 

@@ -313,8 +313,53 @@ def _solve_small(J, g):
     return b
 
 
+class Propagator(NamedTuple):
+    """What a trapezoidal substep of size h needs that depends on h and the system
+    only, not on the state: R(h), D(h) per mode and, per element, the change of z
+    and of every point row per unit element force, and the compliance matrix.
+
+    The per-lane loop makes it inside every substep (XLA fuses it into the step's
+    kernels); a lockstep block makes it once per step size and applies it to many
+    substeps (``nesjax.engine.lockstep``)."""
+
+    h: Any
+    Rr: Any
+    Ri: Any
+    Dr: Any
+    Di: Any
+    dz_n: Any  # per element: (2nz, lanes) change of z per unit force, -D P_j
+    chi_n: Any  # per element: (n_rows, lanes) change of every point row per unit force
+    Cm: Any  # (k x k) lists: compliance of the stretches to the element forces
+
+
+def propagator(system: StepSystem, drive: Drive, layout: Layout, h, store: bool = False) -> Propagator:
+    """The ``Propagator`` of substeps of size h (``store``: each array computed once
+    and kept, not re-fused into every consumer: for data shared by many substeps or
+    many lanes)."""
+    s = system
+    keep = (lambda x: materialize(x, drive.one)) if store else (lambda x: x)  # noqa: E731
+    # R = (1 + h mu / 2) / (1 - h mu / 2) = 2 / (1 - h mu / 2) - 1, D = h / (1 - h mu / 2)
+    ar, ai = 1.0 - 0.5 * h * s.mr, -0.5 * h * s.mi
+    inv = 1.0 / (ar * ar + ai * ai)
+    Rr, Ri, Dr, Di = (keep(x) for x in (2.0 * ar * inv - 1.0, -2.0 * ai * inv, h * ar * inv, -h * ai * inv))
+    el_rows = layout.element_rows
+    # change of z (and of every point row) per unit force of each element: -D P_j
+    dz_n = [keep(-(Dr * s.Pb[row] + Di * s.Pbs[row])) for row in el_rows]
+    chi_n = [re_dot(s.Ub, d) for d in dz_n]
+    if layout.n_rigid:
+        chi_n = [c - 0.5 * h**2 * re_dot(s.B, s.B[row]) for c, row in zip(chi_n, el_rows)]
+    chi_n = [keep(c) for c in chi_n]
+    k_el, k_nes = layout.n_elements, layout.n_nes
+    Cm = [[-chi_n[m][row] for m in range(k_el)] for row in el_rows]
+    for j in range(k_nes):
+        Cm[j][j] = Cm[j][j] + 0.5 * h**2 / drive.ms[j]
+    if store:
+        Cm = [[keep(c) for c in row] for row in Cm]
+    return Propagator(h, Rr, Ri, Dr, Di, dz_n, chi_n, Cm)
+
+
 def substep(system: StepSystem, drive: Drive, layout: Layout, pieces, state: StepState, h, cubic: str,
-            keep: bool = False):  # fmt: skip
+            keep: bool = False, prop: Propagator | None = None):  # fmt: skip
     """One trapezoidal step of size h (may be negative inside a composition).
 
     Layout: modes first, lanes (independent runs) last; every per-run quantity (h,
@@ -326,19 +371,19 @@ def substep(system: StepSystem, drive: Drive, layout: Layout, pieces, state: Ste
     ``pieces``: per force load, the smooth piece of its force used for the whole step
     (``Load.piece`` at the step's midpoint), so that the substeps of a composition,
     which reach outside [t, t + h], see a smooth force; None in the free phase after
-    every load has ended (no load terms are built at all).
+    every load has ended (no load terms are built at all). ``prop``: the step size's
+    ``Propagator`` when the caller has it (made here otherwise).
 
     Returns (new state, Newton converged) and, with ``keep``, the ``Intermediates``
     the written-out tangents need (single-element systems).
     """
     s, rows = system, state.rows
+    if prop is None:
+        prop = propagator(system, drive, layout, h, store=jnp.shape(s.mr)[-1] < state.y.shape[-1])
+    h = prop.h
     t0 = state.t
     t1 = t0 + h
-    # R = (1 + h mu / 2) / (1 - h mu / 2) = 2 / (1 - h mu / 2) - 1, D = h / (1 - h mu / 2)
-    ar, ai = 1.0 - 0.5 * h * s.mr, -0.5 * h * s.mi
-    inv = 1.0 / (ar * ar + ai * ai)
-    Rr, Ri = 2.0 * ar * inv - 1.0, -2.0 * ai * inv
-    Dr, Di = h * ar * inv, -h * ai * inv
+    Rr, Ri, Dr, Di = prop.Rr, prop.Ri, prop.Dr, prop.Di
     z = state.zb
     z_lin = Rr * z + Ri * swap(z)
     r = rows.r
@@ -363,21 +408,14 @@ def substep(system: StepSystem, drive: Drive, layout: Layout, pieces, state: Ste
         chi_lin = chi_lin + re_dot(s.B, a_lin)
     k_el, k_nes = layout.n_elements, layout.n_nes
     el_rows = layout.element_rows
-    # change of z (and of every point row) per unit force of each element: -D P_j
-    dz_n = [-(Dr * s.Pb[row] + Di * s.Pbs[row]) for row in el_rows]
-    chi_n = [re_dot(s.Ub, d) for d in dz_n]
-    if r:
-        chi_n = [c - 0.5 * h**2 * re_dot(s.B, s.B[row]) for c, row in zip(chi_n, el_rows)]
+    dz_n, chi_n = prop.dz_n, prop.chi_n
     chi = state.chi
     ws, vs = state.ws, state.vs
     # per element, (lanes,) arrays in Python lists: no stacking inside the step
     d0 = [chi[row] - (ws[j] if j < k_nes else 0.0) for j, row in enumerate(el_rows)]
     if k_el:
         a = [chi_lin[row] - ((ws[j] + h * vs[j]) if j < k_nes else 0.0) for j, row in enumerate(el_rows)]
-        # compliance of the stretches to the element forces (k x k)
-        Cm = [[-chi_n[m][row] for m in range(k_el)] for row in el_rows]
-        for j in range(k_nes):
-            Cm[j][j] = Cm[j][j] + 0.5 * h**2 / drive.ms[j]
+        Cm = prop.Cm
         n_bar, d1, step_size = _newton(d0, a, Cm, drive, layout, h, cubic)
         n_bar = [materialize(nb, drive.one) for nb in n_bar]
         converged = functools.reduce(operator.and_, [
