@@ -1,10 +1,16 @@
-"""Map throughput, side by side: nesjax.efficiency_map against (a) a Python loop of
-scipy DOP853 runs and (b) a plain fixed-step Newmark ``lax.scan`` vmapped over the same
-points, each at the setting that reaches |E_NES error| <= 1e-3 on the check points;
-then cost growth (1e3 and 1e4 points: time and peak memory).
+"""Map throughput, side by side in one process: nesjax.efficiency_map at its defaults
+against the two measuring anchors of ``benchmarks/anchors`` (a careful plain
+fixed-step Newmark scan, and a fixed-schedule modal kernel with no control and no
+estimate), on the 16 x 16 grid alpha = geomspace(100, 2000, 16) x xs = linspace(-0.5,
+0.5, 16), t_end 20, N 7; then accuracy and estimate honesty at the 64 DOP853 reference
+points, a 32 x 32 map, the kernels of the loop bodies, and cost growth.
 
-    python benchmarks/bench_maps.py            # writes benchmarks/results_maps.md
-    python benchmarks/bench_maps.py --quick    # smaller grids, no 1e4-point run
+    python benchmarks/bench_maps.py            # writes benchmarks/results_maps.md (~10 min)
+    python benchmarks/bench_maps.py --quick    # 8 x 8 grid, no growth runs
+    python benchmarks/bench_maps.py --no-growth   # the full tables without the cost-growth runs
+
+Every timed row is the median of 3 calls after a compile, the rows interleaved round by
+round (this machine's speed drifts; ratios measured in one round hold better).
 """
 
 from __future__ import annotations
@@ -12,25 +18,32 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import platform
+import re
 import sys
 import time
 
 import jax
-import jax.numpy as jnp
-import numpy as np
 
-import nesjax
-from nesjax import Params, efficiency_map
-from nesjax.io import atomic_write_text
-from nesjax.model import assemble
+jax.config.update("jax_enable_x64", True)
+import numpy as np  # noqa: E402
 
-sys.path.insert(0, str(pathlib.Path(__file__).parent))
-import bench_map_memory  # noqa: E402  (the large-map measurement, one fresh process per size)
+import nesjax  # noqa: E402
+from nesjax import Params, efficiency_map  # noqa: E402
+from nesjax.io import atomic_write_text  # noqa: E402
 
 HERE = pathlib.Path(__file__).parent
+sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(HERE / "anchors"))
+import bench_map_memory  # noqa: E402  (the large-map measurement, one fresh process per size)
+import fixed_schedule  # noqa: E402
+import plain_scan  # noqa: E402
+
 OUT = HERE / "results_maps.md"
 QUICK = "--quick" in sys.argv
+GROWTH = not QUICK and "--no-growth" not in sys.argv
 LINES: list[str] = []
+ROUNDS = 3
 
 
 def say(line: str = "") -> None:
@@ -47,144 +60,160 @@ def reference_points():
     return Params(**{k: np.array([p[k] for p in pts]) for k in pts[0]}), np.array(ref)
 
 
-# ---- (b) the plain baseline: fixed-step Newmark (average acceleration), dense, scan ----
-def plain_newmark_e_nes(p: Params, dt: float, n_steps: int):
-    m = assemble(p, 7)
-    M, K, s, b1, b2 = m.M, m.K, m.s, m.b1, m.b2
-    C = m.C + p.cs * jnp.outer(s, s)
-    Sinv = jnp.linalg.inv(M + 0.5 * dt * C + 0.25 * dt**2 * K)
-    Ss = Sinv @ s
-    f = lambda t: nesjax.model.half_sine(t, p.A1, p.T1) * b1 + nesjax.model.half_sine(t, p.A2, p.T2) * b2  # noqa: E731
-
-    def step(carry, k):
-        q, v, a, work, e_d = carry
-        t1 = (k + 1) * dt
-        qp, vp = q + dt * v + 0.25 * dt**2 * a, v + 0.5 * dt * a
-        rhs = f(t1) - C @ vp - K @ qp
-        a1 = Sinv @ rhs
-        for _ in range(3):  # Newton on the cubic, rank-one (Sherman-Morrison) update
-            d = s @ (qp + 0.25 * dt**2 * a1)
-            g = p.alpha * d**3
-            kk = 0.25 * dt**2 * 3 * p.alpha * d**2
-            r = Sinv @ (rhs - g * s) - a1
-            a1 = a1 + r - Ss * (kk * (s @ r)) / (1 + kk * (s @ Ss))
-        q1, v1 = qp + 0.25 * dt**2 * a1, vp + 0.5 * dt * a1
-        work = work + 0.5 * (f(k * dt) + f(t1)) @ (q1 - q)
-        e_d = e_d + p.cs * (0.5 * (s @ v + s @ v1)) ** 2 * dt
-        return (q1, v1, a1, work, e_d), None
-
-    z = jnp.zeros(M.shape[0])
-    (q, v, a, work, e_d), _ = jax.lax.scan(step, (z, z, z, 0.0, 0.0), jnp.arange(n_steps))
-    return e_d / work
+def grid_axes(n_alpha: int, n_xs: int) -> dict:
+    return {"alpha": np.geomspace(100, 2000, n_alpha), "xs": np.linspace(-0.5, 0.5, n_xs)}
 
 
-def plain_map(points: Params, dt: float) -> np.ndarray:
-    n = int(round(20.0 / dt))
-    fn = jax.jit(jax.vmap(lambda p: plain_newmark_e_nes(p, dt, n)))
-    return np.asarray(fn(points))
+def interleaved(methods: dict, rounds: int = ROUNDS) -> dict:
+    """{name: median seconds}: every method called once to compile, then ``rounds``
+    rounds of one call each."""
+    for fn in methods.values():
+        jax.block_until_ready(fn())
+    times = {name: [] for name in methods}
+    for _ in range(rounds):
+        for name, fn in methods.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn())
+            times[name].append(time.perf_counter() - t0)
+    return {name: float(np.median(t)) for name, t in times.items()}
 
 
-def grid(n_alpha: int, n_xs: int) -> Params:
+def loop_kernels(static_kwargs: dict, n_alpha: int = 4, n_xs: int = 4) -> tuple[int, int]:
+    """(kernels of the free-phase loop body, kernels of a lockstep block's plain steps)
+    of the compiled map program (XLA:CPU fusions and other non-trivial instructions)."""
+    from nesjax.engine.schemes import Yoshida4
+    from nesjax.engine.solve import make_options, make_static, solve_lanes
     from nesjax.maps import grid_points
+    from nesjax.physics.system import flatten_batch
+    from nesjax.simulate import make_controller
 
-    axes = {"alpha": np.geomspace(50, 2000, n_alpha), "xs": np.linspace(-0.5, 0.5, n_xs)}
-    return grid_points(Params(), axes)[1]
+    _, pts = grid_points(Params(), grid_axes(n_alpha, n_xs))
+    flat, _ = flatten_batch(pts.to_system(n_modes=7))
+    ctl = make_controller(rtol=3e-3)
+    opts = make_options(20.0, ctl, None)
+    n = n_alpha * n_xs
+    static = make_static(flat, n, jax.tree_util.tree_map(lambda a: np.asarray(a)[0], flat), Yoshida4(), ctl)
+    static = static._replace(**static_kwargs)
+    txt = jax.jit(lambda f, c, o: solve_lanes(f, c, o, static)).lower(flat, ctl, opts).compile().as_text()
+    comps = {c.split("\n", 1)[0].split(" ")[0].lstrip("%"): c for c in re.split(r"\n(?=\S.*\{\n)", txt)}
+    trivial = ("get-tuple-element", "constant", "parameter", "tuple", "bitcast", "copy")
 
+    def kernels(name: str) -> int:
+        count = 0
+        for line in comps[name].split("\n")[1:]:
+            m = re.search(r"= \S+ ([\w-]+)\(", line)
+            if m and m.group(1) not in trivial:
+                count += 1
+        return count
 
-def timed(fn, *args, repeat: int = 1):
-    best = np.inf
-    out = None
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        out = fn(*args)
-        best = min(best, time.perf_counter() - t0)
-    return out, best
+    body = re.findall(r"while\(.*?body=%?([\w.\-]+)", txt)[-1]  # the free phase: the last loop
+    branches = re.findall(r"conditional\(.*?branch_computations=\{([^}]*)\}", comps[body])
+    inner = max((kernels(b.strip().lstrip("%")) for b in branches[0].split(",")), default=0) if branches else 0
+    return kernels(body), inner
 
 
 def main() -> None:
-    import platform
-
-    nesjax.configure()  # worker processes reuse the parent's compiled programs
+    nesjax.configure(cpu_devices=1)
     say("# Map throughput (t_end = 20, N = 7)")
     say()
-    say(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; "
-        f"jax {jax.__version__}, nesjax {nesjax.__version__}; command: `python benchmarks/bench_maps.py`")
+    say(f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, 1 CPU device; "
+        f"jax {jax.__version__}, nesjax {nesjax.__version__}. Command: `python benchmarks/bench_maps.py`.")
+    say()
+
+    n_alpha, n_xs = (8, 8) if QUICK else (16, 16)
+    n = n_alpha * n_xs
+    axes = grid_axes(n_alpha, n_xs)
+    f_plain, plain_steps = plain_scan.make(2e-4)
+    ga, gs = plain_scan.grid(n_alpha, n_xs)
+    fa, fx = fixed_schedule.grid(n_alpha, n_xs)
+    f_fixed, _ = fixed_schedule.make_runner(fixed_schedule.BEST, fa, fx, unroll=4)
+    batch = Params(alpha=np.repeat(axes["alpha"], n_xs), xs=np.tile(axes["xs"], n_alpha))
+    last = {}
+
+    def keep(name, fn):
+        def run():
+            out = fn()
+            last[name] = out
+            return jax.tree_util.tree_leaves(out)[0] if not hasattr(out, "e_nes") else np.asarray(out.e_nes)
+        return run
+
+    methods = {
+        "efficiency_map at its defaults (lockstep, estimate, refinement, flags)":
+            keep("map", lambda: efficiency_map(axes=axes, progress=False)),
+        "efficiency_map, lockstep, no estimate": keep("map_fine", lambda: efficiency_map(axes=axes, progress=False,
+                                                                                         estimate=False)),
+        "efficiency_map, per-lane clocks (lockstep=False), estimate and refinement":
+            keep("map_lanes", lambda: efficiency_map(axes=axes, progress=False, lockstep=False)),
+        "simulate of the designs as one batch (per-lane clocks, no estimate)":
+            keep("batch", lambda: nesjax.simulate(batch)),
+        "plain dense vmapped Newmark scan, dt 2e-4 (anchors/plain_scan.py)": lambda: f_plain(ga, gs),
+        "fixed-schedule modal Yoshida kernel, no control, no estimate (anchors/fixed_schedule.py)":
+            lambda: f_fixed(fa),
+    }  # fmt: skip
+    med = interleaved(methods)
+    plain = n / med["plain dense vmapped Newmark scan, dt 2e-4 (anchors/plain_scan.py)"]
+    say(f"## {n_alpha} x {n_xs} grid, side by side (median of {ROUNDS} interleaved calls after compile)")
+    say()
+    say("| method | points/s | vs the plain scan |")
+    say("|---|---|---|")
+    for name, sec in med.items():
+        say(f"| {name} | {n / sec:.1f} | {n / sec / plain:.2f} |")
+    say()
+    ds = last["map"]
+    say(f"The default map: {ds.attrs['n_refined']} of {n} points refined ({100 * ds.attrs['n_refined'] / n:.1f} %), "
+        f"{ds.attrs['n_unsettled']} unsettled, {ds.attrs['n_flagged']} flagged; seconds per pass: coarse "
+        f"{ds.attrs.get('coarse_seconds', 0):.2f}, fine {ds.attrs.get('fine_seconds', 0):.2f}, refinement "
+        f"{ds.attrs.get('refine_seconds', 0):.2f}; lane efficiency {ds.attrs['lane_efficiency']:.2f} "
+        f"(wanted / paid lane-steps); mean steps per point {float(ds.n_steps.mean()):.0f} (wanted "
+        f"{float(ds.n_wanted.mean()):.0f}). Plain scan: {plain_steps} steps; fixed schedule: "
+        f"{fixed_schedule.nsteps(fixed_schedule.BEST)} substeps.")
+    say(f"Largest difference between the default map and the per-lane map: "
+        f"{float(np.max(np.abs(ds.e_nes - last['map_lanes'].e_nes))):.1e}.")
+    say()
+
+    say("## Accuracy at the 64 reference points (DOP853 rtol 1e-12)")
     say()
     refp, ref = reference_points()
-    say(f"## Accuracy at the {ref.size} reference points (DOP853 rtol 1e-12)")
-    say()
-    ds = efficiency_map(refp, progress=False, chunk_size=64)
-    err = np.abs(ds.e_nes.values - ref)
-    est = ds.error_estimate.values
-    say(f"nesjax default (rtol {ds.attrs['rtol']}): max |error| {err.max():.2e}, median {np.median(err):.1e}; "
-        f"error estimate honest (true <= 2 x estimate) at {100 * np.mean(err <= 2 * est):.0f} % "
-        f"of points, flagged above 1e-3: {int(np.sum(est > 1e-3))}")
-    for dt in (2e-4, 1e-4, 5e-5):
-        sub = jax.tree_util.tree_map(lambda a: a[:16], refp)
-        e_plain = plain_map(sub, dt)
-        say(f"plain scan dt {dt:g}: max |error| {np.max(np.abs(e_plain - ref[:16])):.2e} on the 16 check points")
+    for label, kwargs in (("defaults", {}), ("per-lane clocks", {"lockstep": False})):
+        d = efficiency_map(refp, progress=False, **kwargs)
+        err = np.abs(d.e_nes.values - ref)
+        est = d.error_estimate.values
+        say(f"- {label} (rtol {d.attrs['rtol']:g}): max |error| {err.max():.2e}, median {np.median(err):.1e}; "
+            f"estimate honest (true <= 2 x estimate) at {100 * np.mean(err <= 2 * est):.0f} %; "
+            f"refined {d.attrs['n_refined']}, flagged {d.attrs['n_flagged']}; points above 1e-3 without a flag: "
+            f"{int(np.sum((err > 1e-3) & (d.status.values == 0)))}")
     say()
 
-    say("## Throughput, side by side")
-    say()
-    n_alpha, n_xs = (8, 8) if QUICK else (32, 32)
-    chunk = 32 if QUICK else 128
-    pts = grid(n_alpha, n_xs)
-    n = n_alpha * n_xs
-    axes = {"alpha": np.geomspace(50, 2000, n_alpha), "xs": np.linspace(-0.5, 0.5, n_xs)}
-    efficiency_map(axes=axes, progress=False, chunk_size=chunk)  # compile (and fill the persistent cache)
-    rows = []
-    for workers in (1, 2):
-        d, sec = timed(lambda w=workers: efficiency_map(axes=axes, progress=False, chunk_size=chunk, workers=w))
-        rows.append((f"nesjax efficiency_map, {workers} process(es), with error estimate", n / sec,
-                     float(np.mean(d.n_steps)), d.attrs["lane_efficiency"], d.attrs["lane_efficiency_unsorted"]))
-    d, sec = timed(lambda: efficiency_map(axes=axes, progress=False, chunk_size=chunk, estimate=False))
-    rows.append(("nesjax efficiency_map, 1 process, no estimate (natural order)", n / sec, float(np.mean(d.n_steps)),
-                 d.attrs["lane_efficiency"], d.attrs["lane_efficiency_unsorted"]))
-    nesjax_steps = float(np.mean(d.n_steps))
-    nesjax_single = n / sec
-    # (b) plain scan at the dt that reaches 1e-3 (see above): time it on a subset
-    m = 32 if QUICK else 64
-    sub = jax.tree_util.tree_map(lambda a: a[:m], pts)
-    for dt in (2e-4, 1e-4, 5e-5):
-        plain_map(sub, dt)  # compile
-        _, sec = timed(plain_map, sub, dt)
-        rows.append((f"plain fixed-step Newmark lax.scan, vmapped, dt {dt:g} ({int(20 / dt)} steps)", m / sec,
-                     20 / dt, 1.0, 1.0))
-    # (a) scipy DOP853 loop at rtol 1e-2 (reaches <= 1e-3, see results_integrator.md)
-    from nesjax.reference import reference_solution
+    if not QUICK:
+        say("## 32 x 32 grid (same axes), per point")
+        say()
+        big = grid_axes(32, 32)
+        efficiency_map(axes=big, progress=False)
+        t0 = time.perf_counter()
+        d = efficiency_map(axes=big, progress=False)
+        sec = time.perf_counter() - t0
+        say(f"efficiency_map at its defaults: {1024 / sec:.1f} points/s ({1024 / sec / plain:.2f} x the plain scan's "
+            f"rate above), {d.attrs['n_refined']} refined, {d.attrs['n_flagged']} flagged")
+        say()
 
-    k = 4 if QUICK else 8
-    t0 = time.perf_counter()
-    for i in range(k):
-        reference_solution(jax.tree_util.tree_map(lambda a, i=i: float(a[i * (n // k)]), pts), t_end=20.0,
-                           rtol=1e-2, atol=1e-8)
-    sec = time.perf_counter() - t0
-    rows.append(("Python loop of scipy DOP853 (rtol 1e-2), one process", k / sec, float("nan"), 1.0, 1.0))
-    say(f"grid {n_alpha} x {n_xs} over alpha 50-2000 (log) x xs -0.5..0.5 for nesjax; subsets for the baselines")
+    say("## Kernels of the loop bodies (compiled map program, 16 lanes)")
     say()
-    say("| method | points/s | steps per point | lane efficiency (sorted / natural) |")
-    say("|---|---|---|---|")
-    for name, pps, steps, eff, eff_u in rows:
-        say(f"| {name} | {pps:.1f} | {steps:.0f} | {eff:.2f} / {eff_u:.2f} |")
-    plain_2e4, plain_1e4, plain_5e5 = rows[3][1], rows[4][1], rows[5][1]
-    say()
-    say(f"ratios, nesjax (2 processes, with estimate) over: plain scan dt 2e-4 {rows[1][1] / plain_2e4:.2f}, "
-        f"dt 1e-4 {rows[1][1] / plain_1e4:.2f}, dt 5e-5 {rows[1][1] / plain_5e5:.2f}; "
-        f"scipy loop {rows[1][1] / rows[-1][1]:.1f}")
-    say(f"nesjax 1 process without estimate / plain dt 2e-4 = {nesjax_single / plain_2e4:.2f}")
-    say(f"cost per point-step: nesjax {1e9 / (nesjax_single * nesjax_steps):.0f} ns "
-        f"(a step is 4 trapezoidal substeps with Newton, lanes-last), plain scan "
-        f"{1e9 / (plain_2e4 * 20 / 2e-4):.0f} ns")
+    lane_body, _ = loop_kernels({})
+    lock_body, lock_inner = loop_kernels({"lockstep": True, "shared_structure": True, "block": 32})
+    say(f"- per-lane clocks: {lane_body} kernels per loop trip = per step (4 trapezoidal substeps, control, "
+        "masks)")
+    say(f"- lockstep, block of 32: {lock_body} kernels per trip (probe step, embedded step, control, "
+        f"propagators) plus {lock_inner} for the 31 plain steps, {lock_inner / 31:.1f} per step")
     say()
 
-    say("## Cost growth at fixed chunk size (256), one process, no estimate")
-    say()
-    say("| points | wall s | points/s | peak RSS MiB |")
-    say("|---|---|---|---|")
-    for npts in ((1000,) if QUICK else (1000, 10000)):
-        size, wall, rss, _ = bench_map_memory.measure(npts)
-        say(f"| {size} | {wall:.1f} | {size / wall:.1f} | {rss:.0f} |")
+    if GROWTH:
+        say("## Cost growth at fixed chunk size (256), one process, no estimate")
+        say()
+        say("| points | wall s | points/s | peak RSS MiB |")
+        say("|---|---|---|---|")
+        for npts in (1000, 10000):
+            size, wall, rss, _ = bench_map_memory.measure(npts)
+            say(f"| {size} | {wall:.1f} | {size / wall:.1f} | {rss:.0f} |")
     atomic_write_text(OUT, "\n".join(LINES) + "\n")
 
 

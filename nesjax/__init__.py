@@ -98,15 +98,23 @@ __version__ = "0.1.0"
 _LAZY = {"e_nes_and_grad": "nesjax.design", "optimize": "nesjax.design", "solve_and_grad": "nesjax.design"}
 
 
-def __getattr__(name: str):
-    if name in _LAZY:
-        import importlib
+# Submodules reachable as attributes after a plain ``import nesjax as nj`` (``nj.fep``).
+_LAZY_MODULES = ("fep",)
 
+
+def __getattr__(name: str):
+    import importlib
+
+    if name in _LAZY:
         value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    if name in _LAZY_MODULES:
+        value = importlib.import_module(f"nesjax.{name}")
         globals()[name] = value
         return value
     raise AttributeError(f"module 'nesjax' has no attribute {name!r}")
 
 
 def __dir__():
-    return sorted(set(globals()) | set(_LAZY))
+    return sorted(set(globals()) | set(_LAZY) | set(_LAZY_MODULES))

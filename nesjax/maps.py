@@ -44,7 +44,7 @@ import numpy as np
 from nesjax.engine import COARSE_FACTOR, DEFAULT_ACCURACY, FAILED, INACCURATE
 from nesjax.engine.lockstep import structure_shared
 from nesjax.engine.schemes import make_scheme
-from nesjax.engine.solve import Options, Static, make_options, make_static, solve_lanes
+from nesjax.engine.solve import Options, Static, lane_bucket, make_options, make_static, solve_lanes
 from nesjax.io import atomic_path, atomic_write_bytes, commit
 from nesjax.params import PARAM_NAMES, Params, check_params, expand_shorthands
 from nesjax.physics import System
@@ -52,13 +52,12 @@ from nesjax.physics._tree import named_leaves
 from nesjax.physics.system import flatten_batch, resolve, with_leaves
 from nesjax.simulate import check_input, make_controller
 
-DEFAULT_CHUNK = 256
+DEFAULT_CHUNK = 64  # lockstep chunks sorted by cost: small enough that chunk mates want similar steps
 AXIS_ALIASES = ("k", "c", "A", "T")
 RESULT_FIELDS = ("e_nes", "e_nes_upper", "status", "n_steps", "n_rejected", "input_work",
                  "stored_energy", "energy_residual", "n_wanted")  # fmt: skip
 LOCKSTEP_RTOL = 3e-3  # lockstep maps: E_NES error <= 7.3e-4 at the 64 reference points, estimate honest at all
-LOCKSTEP_BLOCK = 16  # lockstep free phase: steps per controller decision
-REFINE_CHUNK = 32  # lanes per chunk of a refinement pass (few points: not a full chunk of padding)
+LOCKSTEP_BLOCK = 32  # lockstep free phase: steps per controller decision
 MAX_REFINE = 3  # refinement rounds of a point whose estimate exceeds the accuracy (rtol / 4 each)
 
 
@@ -609,10 +608,10 @@ def efficiency_map(
     natural = np.arange(n)
     timings = {}
     coarse = None
-    refine_chunk = min(chunk, n_dev * math.ceil(REFINE_CHUNK / n_dev))
-
     def sweep(name, order, ctl):
-        size = refine_chunk if name.startswith("refine") else chunk  # a few points: one small program
+        size = chunk
+        if name.startswith("refine"):  # a few points: a small program (one per power of two) of as many lanes
+            size = min(chunk, n_dev * lane_bucket(math.ceil(order.size / n_dev)))
         return _sweep(name, points, order, ctl, opts, static, size, st, progress, timeout, (me, n_share))
 
     try:

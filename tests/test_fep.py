@@ -134,3 +134,12 @@ def test_damping_and_loads_are_dropped():
     a = fep.backbone(damped, mode=1, energy=(0.1, 0.2), n_points=3)
     b = fep.backbone(DUFFING, mode=1, energy=(0.1, 0.2), n_points=3)
     np.testing.assert_allclose(a["frequency"].values, b["frequency"].values, rtol=1e-12)
+
+
+def test_fep_is_reachable_after_a_plain_import():
+    import subprocess
+    import sys
+
+    code = "import nesjax as nj; assert callable(nj.fep.backbone); print('ok')"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-500:]

@@ -42,9 +42,14 @@ def test_stiff_and_soft_supports_match_the_scipy_reference():
 def test_map_estimate_is_never_zero_for_a_run_pinned_at_dt_max():
     """With every step at dt_max, fine and coarse runs used to take the same steps and
     report an estimate of exactly 0; the coarse run now has a coarser dt_max too."""
-    ds = efficiency_map(axes={"alpha": [300.0, 900.0]}, t_end=1.0, dt_max=1e-4, progress=False)
-    assert np.all(ds.n_steps.values == 10_002)  # pinned at dt_max throughout
-    assert np.all(ds.error_estimate.values > 0)
+    for lockstep in (False, True):
+        ds = efficiency_map(axes={"alpha": [300.0, 900.0]}, t_end=1.0, dt_max=1e-4, progress=False,
+                            lockstep=lockstep)  # fmt: skip
+        if lockstep:  # blocks of 32 steps, the last one shrunk to land on t_end
+            assert np.all(ds.n_steps.values >= 10_000)
+        else:
+            assert np.all(ds.n_steps.values == 10_002)  # pinned at dt_max throughout
+        assert np.all(ds.error_estimate.values > 0)
 
 
 def test_very_large_shock_is_flagged():

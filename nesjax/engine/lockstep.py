@@ -151,11 +151,14 @@ def _body(c: LockLoop, run, controller, opts, static, breaks, t_stop, forced: bo
     late = jnp.zeros(live.shape, bool)
     if block > 1:
         def rest(state):
-            ok = jnp.ones(state.t.shape, bool)
-            for _ in range(block - 1):
-                state, conv = _step(run, layout, scheme, None, state, props, fractions)
-                ok = ok & conv
-            return state, ok
+            def one(carry, _):
+                st, ok = carry
+                st, conv = _step(run, layout, scheme, None, st, props, fractions)
+                return (st, ok & conv), None
+
+            # a loop, not unrolled: a small program compiles in seconds, and XLA:CPU
+            # runs the loop's body at the same speed
+            return jax.lax.scan(one, (state, jnp.ones(state.t.shape, bool)), None, length=block - 1)[0]
 
         high, rest_ok = jax.lax.cond(accept, rest, lambda st: (st, jnp.ones(st.t.shape, bool)), high)
         # A Newton failure after the probe rejects the block (the probe said nothing of

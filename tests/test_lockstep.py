@@ -1,0 +1,57 @@
+"""Lockstep chunks (the maps' default): lanes that share one clock against independent
+references: tight per-lane runs, scipy DOP853 on any System, and per-lane status."""
+
+import numpy as np
+import pytest
+
+import nesjax as nj
+from nesjax import Params, efficiency_map, simulate
+from nesjax.engine.lockstep import structure_shared
+from nesjax.physics.system import flatten_batch
+from nesjax.reference import reference_solution
+from nesjax.simulate import MAX_STEPS
+
+
+def test_lanes_with_their_own_pulses_and_supports_share_a_clock():
+    """Designs whose pulses end at different times and whose supports differ (the
+    paper's Fig. 5 rule): every lane's breaks are the chunk's step boundaries and the
+    propagators are per lane; each point agrees with a tight run of its own."""
+    k = np.array([20.0, 60.0, 150.0, 400.0])
+    designs = nj.maps.fig5_rule(Params(k1=k, k2=k, alpha=np.array([300.0, 800.0, 1500.0, 570.0]),
+                                       xs=np.array([-0.5, 0.0, 0.3, -0.2])))  # fmt: skip
+    flat, _ = flatten_batch(designs.to_system())
+    assert not structure_shared(flat)
+    assert np.unique(designs.T1).size == 4  # four pulse ends
+    ds = efficiency_map(designs, t_end=2.0, progress=False)
+    assert ds.attrs["lockstep"] == 1 and np.unique(ds.n_steps).size == 1
+    for i in range(4):
+        one = {f: float(np.broadcast_to(v, (4,))[i]) for f, v in designs.as_dict().items()}
+        tight = simulate(Params(**one), t_end=2.0, rtol=1e-5)
+        assert abs(float(ds.e_nes[i]) - float(tight.e_nes)) <= max(2 * float(ds.error_estimate[i]), 1e-6)
+        assert abs(float(ds.input_work[i]) - float(tight.input_work)) <= 1e-4 * float(tight.input_work)
+
+
+def test_any_system_map_in_lockstep_matches_dop853():
+    """The LO + NES of the targeted-energy-transfer literature over the impulse, through
+    the threshold (E_NES jumps from ~0.16 to ~0.7): lockstep points against scipy
+    DOP853 at rtol 1e-10 on the same System in physical coordinates."""
+    system = nj.System(structure=nj.Oscillator(mass=1.0, stiffness=1.0, damping=0.01),
+                       nes=[nj.NES(mass=0.05, alpha=1.0, damping=0.002, at="x")],
+                       loads=[nj.Impulse(impulse=0.5, at="x")])  # fmt: skip
+    impulses = np.array([0.2, 0.6, 1.0, 1.6])
+    ds = efficiency_map(system, {"loads[0].impulse": impulses}, t_end=100.0, progress=False)
+    assert ds.attrs["lockstep"] == 1
+    ref = [reference_solution(system.replace(**{"loads[0].impulse": float(v)}), t_end=100.0, rtol=1e-10,
+                              atol=1e-13)["e_nes"] for v in impulses]  # fmt: skip
+    err = np.abs(ds.e_nes.values - np.array(ref))
+    assert np.all((err <= 1e-3) | (ds.status.values != 0))
+    assert np.count_nonzero(err <= 1e-3) >= 3
+    assert np.ptp(ref) > 0.3  # the sweep crosses the threshold
+
+
+@pytest.mark.parametrize("scheme", ["yoshida4", "newmark"])
+def test_every_lane_reports_a_status_when_the_chunk_runs_out_of_steps(scheme):
+    ds = efficiency_map(axes={"alpha": np.array([300.0, 1500.0]), "xs": np.array([-0.5, 0.2])}, t_end=1.0,
+                        max_steps=50, progress=False, estimate=False, scheme=scheme)  # fmt: skip
+    assert np.all((ds.status.values & MAX_STEPS) != 0)
+
