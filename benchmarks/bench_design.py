@@ -92,7 +92,7 @@ def main() -> None:
         label = ", ".join(f"{k}={v:g}" for k, v in c.items())
         say(f"| {label} | {float(sol.e_nes[i]):.4f} | " + " | ".join(cells) + " |")
     say()
-    say(f"Worst relative difference: **{worst:.1e}** (required <= 1e-3). Other parameters at the paper's values.")
+    say(f"Worst relative difference: **{worst:.1e}** (the test bound is 1e-3). Other parameters at the paper's values.")
     say()
     paper = batch_of([{}])
     _, g_paper = solve_and_grad(paper, **FIXED)
@@ -155,8 +155,8 @@ def main() -> None:
         f"(1 process) | {res.e_nes:.4f} | {best['alpha']:.1f} | {best['xs']:.3f} | {res.n_simulations} "
         f"(with gradients) | {t_opt:.0f} s |")  # fmt: skip
     say()
-    say(f"Difference {res.e_nes - e[ia, ix]:+.4f} (required: within 0.01); simulations "
-        f"{res.n_simulations / e.size:.3f} of the grid's (required <= 0.1). Counted in forward-run "
+    say(f"Difference {res.e_nes - e[ia, ix]:+.4f} from the grid's best; simulations "
+        f"{res.n_simulations / e.size:.3f} of the grid's. Counted in forward-run "
         f"equivalents (x{ratios[8]:.1f}, the gradient cost of 8 designs per call above) it is "
         f"{res.n_simulations * ratios[8] / e.size:.2f} of the grid.")  # fmt: skip
     plot_optimization(res, ROOT / "docs/figures/optimize_paths.png", map_ds=grid)

@@ -80,7 +80,7 @@ def main(argv) -> None:
         old = pathlib.Path(argv[argv.index("--suite") + 1]).resolve()
         lines += ["", "| test suite | first run (empty user cache, a fresh machine) | second run | result |",
                   "|---|---|---|---|"]  # fmt: skip
-        for name, tree in (("before (old tree)", old), ("now", ROOT)):
+        for name, tree in (("the --suite tree", old), ("this tree", ROOT)):
             with tempfile.TemporaryDirectory() as home:  # a fresh user cache, kept for the rerun
                 first, tail = suite(tree, home)
                 second, tail2 = suite(tree, home)

@@ -665,7 +665,7 @@ def efficiency_map(
         n_points=n, n_flagged=int(np.count_nonzero(status)),
         lane_efficiency=efficiency,
         lockstep=int(lockstep), n_refined=int(np.count_nonzero(refinements)),
-        n_unsettled=int(np.count_nonzero((refinements > 0) & (status & INACCURATE != 0))),
+        n_unsettled=int(np.count_nonzero((refinements > 0) & ((status & INACCURATE) != 0))),
         **{k: float(v) for k, v in timings.items()}, wall_seconds=time.perf_counter() - wall0,
     )  # fmt: skip
     coords = {name: (name, v) for name, v in axes.items()}

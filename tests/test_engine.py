@@ -145,7 +145,7 @@ def test_gradients_of_new_kinds_of_leaves_match_finite_differences(case, name):
 def test_leaf_paths_and_paper_aliases_in_maps_and_gradients():
     system = nj.Params().to_system()
     ds = nj.efficiency_map(system, {"nes[0].alpha": [300.0, 900.0], "structure.k1": [100.0, 200.0]}, t_end=1.0,
-                           progress=False)  # fmt: skip
+                           progress=False, lockstep=False)  # fmt: skip  (per-lane clocks: equal to simulate)
     assert ds["e_nes"].dims == ("nes[0].alpha", "structure.k1")
     single = nj.simulate(nj.Params(alpha=900.0, k1=200.0), t_end=1.0)
     assert float(ds["e_nes"].sel({"nes[0].alpha": 900.0, "structure.k1": 200.0})) == pytest.approx(

@@ -9,10 +9,12 @@ a chunk share t and h:
 * the controller takes the worst lane's error ratio (the E_NES-tied measure of
   ``EnesController.error_ratio``), so every lane is integrated at least as finely as
   it would have been alone;
-* when the lanes share the linear structure (``Static.shared_structure``: maps over
-  NES parameters, placement, load amplitudes), R(h) and D(h) are computed once per
-  mode per substep and broadcast over the lanes; when they do not (maps over the
-  supports), per mode and lane, as before;
+* the propagators of a step size (``stepper.Propagator``) are made once per controller
+  decision and serve every substep of a block of ``Static.block`` steps; when the
+  lanes share the linear structure (``Static.shared_structure``: maps over NES
+  parameters, placement, load amplitudes), R(h) and D(h) are once per mode for all
+  lanes, otherwise (maps over the supports) per mode and lane;
+* the controller's work and the embedded step are paid once per block;
 * the loop's bookkeeping (t, h, break times, acceptance) is scalar.
 
 What sharing costs: a lane is stepped where the chunk's worst lane needs it. Each lane
@@ -22,9 +24,9 @@ lanes of a chunk want similar steps.
 
 Every lane's load break times (pulse starts and ends) are step boundaries of the whole
 chunk, so lanes whose loads differ in timing share a clock too. Lockstep runs keep no
-time series and carry no sensitivities (maps need neither). A point's E_NES then depends (within its error
-estimate) on the other points of its chunk: results are reproducible for the same
-chunks, not bit-identical across chunkings.
+time series and carry no sensitivities (maps need neither). A point's E_NES depends
+(within its error estimate) on the other points of its chunk: results are
+reproducible for the same chunks, not bit-identical across chunkings.
 
 Faults stay per lane: a lane whose step fails at the floor dt_min (non-finite,
 Newton) is retired with its status bit, and the chunk goes on without it.
@@ -39,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nesjax.engine.solution import DT_MIN, MAX_STEPS, NEWTON_FAILED, NONFINITE, OK
-from nesjax.engine.stepper import StepState, initial_state, substep
+from nesjax.engine.stepper import StepState, initial_state, propagator, substep
 
 
 class LockLoop(NamedTuple):
@@ -94,8 +96,6 @@ def run_lockstep(flat, controller, opts, static, run):
 
 def _props(run, layout, h, fractions):
     """One stored ``Propagator`` per distinct substep size of a step of size h."""
-    from nesjax.engine.stepper import propagator
-
     return {f: propagator(run.system, run.drive, layout, f * h, store=True) for f in dict.fromkeys(fractions)}
 
 
