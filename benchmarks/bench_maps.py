@@ -98,18 +98,30 @@ def loop_kernels(static_kwargs: dict, n_alpha: int = 4, n_xs: int = 4) -> tuple[
     comps = {c.split("\n", 1)[0].split(" ")[0].lstrip("%"): c for c in re.split(r"\n(?=\S.*\{\n)", txt)}
     trivial = ("get-tuple-element", "constant", "parameter", "tuple", "bitcast", "copy")
 
+    def op(line: str) -> str | None:
+        m = re.search(r" (while|conditional)\(", line) or re.search(r"= \S+ ([\w-]+)\(", line)
+        return m.group(1) if m and m.group(1) not in trivial else None
+
     def kernels(name: str) -> int:
+        """Kernels of a computation, a loop or branch counted as the kernels inside it."""
         count = 0
         for line in comps[name].split("\n")[1:]:
-            m = re.search(r"= \S+ ([\w-]+)\(", line)
-            if m and m.group(1) not in trivial:
+            kind = op(line)
+            if kind == "while":
+                count += kernels(re.search(r"body=%?([\w.\-]+)", line).group(1))
+            elif kind == "conditional":
+                names = re.search(r"branch_computations=\{([^}]*)\}", line).group(1).split(",")
+                count += max(kernels(b.strip().lstrip("%")) for b in names)
+            elif kind:
                 count += 1
         return count
 
-    body = re.findall(r"while\(.*?body=%?([\w.\-]+)", txt)[-1]  # the free phase: the last loop
-    branches = re.findall(r"conditional\(.*?branch_computations=\{([^}]*)\}", comps[body])
-    inner = max((kernels(b.strip().lstrip("%")) for b in branches[0].split(",")), default=0) if branches else 0
-    return kernels(body), inner
+    def plain(name: str) -> int:  # the trip's own kernels, its loops and branches left out
+        return sum(1 for line in comps[name].split("\n")[1:] if op(line) not in (None, "while", "conditional"))
+
+    body = re.findall(r"while\(.*?body=%?([\w.\-]+)", txt)
+    body = max(body, key=lambda b: kernels(b))  # the free phase: the largest loop body
+    return plain(body), kernels(body) - plain(body)
 
 
 def main() -> None:
@@ -203,7 +215,7 @@ def main() -> None:
     say(f"- per-lane clocks: {lane_body} kernels per loop trip = per step (4 trapezoidal substeps, control, "
         "masks)")
     say(f"- lockstep, block of 32: {lock_body} kernels per trip (probe step, embedded step, control, "
-        f"propagators) plus {lock_inner} for the 31 plain steps, {lock_inner / 31:.1f} per step")
+        f"propagators) plus {lock_inner} in the loop of the 31 plain steps (one step's body)")
     say()
 
     if GROWTH:
