@@ -594,12 +594,25 @@ def main(argv: list[str] | None = None) -> int:
         print(f"nesjax {args.command}: warning: {message}", file=sys.stderr)
 
     try:
+        _prepare_outputs(args)
         with warnings.catch_warnings():
             warnings.showwarning = show
             return args.func(args)
-    except (ValueError, TypeError, FileExistsError) as exc:
+    except (ValueError, TypeError, OSError) as exc:  # bad input or a file that cannot be read or written
         print(f"nesjax {args.command}: error: {exc}", file=sys.stderr)
         return 2
+
+
+def _prepare_outputs(args) -> None:
+    """The folders of every output file exist before any work (a missing folder is
+    made; one that cannot be is an error now, not after the computation)."""
+    for name in ("plot", "save", "out", "mat", "plot_dir", "store"):
+        path = getattr(args, name, None)
+        if not path:
+            continue
+        path = pathlib.Path(path)
+        folder = path if name in ("plot_dir", "store") else path.parent
+        folder.mkdir(parents=True, exist_ok=True)
 
 
 if __name__ == "__main__":

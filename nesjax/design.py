@@ -469,8 +469,32 @@ def _save_checkpoint(path: pathlib.Path, key: str, u, state, rec, elapsed: float
     atomic_write_bytes(path, buf.getvalue())
 
 
+def _check_checkpoint_path(checkpoint) -> pathlib.Path:
+    path = pathlib.Path(checkpoint)
+    if path.is_dir():
+        raise ValueError(f"checkpoint must be a file path (.npz), got the directory {str(path)!r}")
+    if not path.parent.is_dir():
+        raise ValueError(f"checkpoint {str(path)!r}: its folder {str(path.parent)!r} does not exist")
+    return path
+
+
 def _load_checkpoint(path: pathlib.Path, key: str, state_like):
-    with np.load(path) as f:
+    import zipfile
+
+    try:
+        return _read_checkpoint(path, key, state_like)
+    except (OSError, EOFError, KeyError, zipfile.BadZipFile) as e:
+        raise ValueError(f"checkpoint {str(path)!r} is not a readable nesjax optimize checkpoint ({e}); remove it "
+                         "or choose another file") from None  # fmt: skip
+    except ValueError as e:
+        if "other settings" in str(e):
+            raise
+        raise ValueError(f"checkpoint {str(path)!r} is not a readable nesjax optimize checkpoint ({e}); remove it "
+                         "or choose another file") from None  # fmt: skip
+
+
+def _read_checkpoint(path: pathlib.Path, key: str, state_like):
+    with np.load(path, allow_pickle=False) as f:
         if str(f["key"]) != key:
             raise ValueError(f"checkpoint {str(path)!r} was made with other settings (params, design, bounds, "
                              "objective, starts, steps or options); remove it or choose another file")  # fmt: skip
@@ -549,6 +573,8 @@ def optimize(
     amps = _amplitudes(params, objective, amplitudes)
     if softmin is not None and (amps is None or not (math.isfinite(softmin) and softmin > 0)):
         raise ValueError("softmin must be a positive number, and is used only with objective='robust'")
+    if checkpoint is not None:
+        checkpoint = _check_checkpoint_path(checkpoint)
     u = _starts(box, starts, seed)
     n_starts, k = u.shape
     opt = optax.chain(default_optimizer(steps) if optimizer is None else optimizer, project_unit_box())
@@ -578,7 +604,6 @@ def optimize(
     rec = {key: [] for key in ("u", "x", "e", "obj", "grad", "status")}
     elapsed = 0.0
     if checkpoint is not None:
-        checkpoint = pathlib.Path(checkpoint)
         ckpt_key = _checkpoint_key(params, box, objective, amps, softmin, steps, u, t_end, simulate_options)
         if checkpoint.exists():
             u, state, rec, elapsed = _load_checkpoint(checkpoint, ckpt_key, state)

@@ -233,6 +233,9 @@ def _correct(c, u, n_steps, phase, t0, tangent=None, u_pred=None, fixed_lambda=F
     return u, max_iter, res, J
 
 
+ENERGY_LIMITS = (1e-30, 1e30)  # conservative energies a backbone may span
+
+
 def _check_energy_range(energy_range) -> tuple[float, float]:
     try:
         lo, hi = (float(v) for v in energy_range)
@@ -242,6 +245,9 @@ def _check_energy_range(energy_range) -> tuple[float, float]:
         raise ValueError(f"energy range must be positive and finite, got {energy_range!r}")
     if lo >= hi:
         raise ValueError(f"energy range reversed or empty: low ({lo}) must be < high ({hi})")
+    if lo < ENERGY_LIMITS[0] or hi > ENERGY_LIMITS[1]:
+        raise ValueError(f"energy range must lie within {ENERGY_LIMITS} (outside, the cubic terms under- or overflow "
+                         f"float64), got {energy_range!r}")  # fmt: skip
     return lo, hi
 
 
@@ -309,9 +315,15 @@ def backbone(
     q0 = np.concatenate([amp * shape, np.zeros(n - ns)])
     t0 = 2 * math.pi / omega0
     u = np.concatenate([q0 / math.sqrt(lo), np.zeros(n), [1.0], [math.log(lo)]])
+    if isinstance(steps_per_period, bool) or not isinstance(steps_per_period, int | np.integer) \
+            or not 4 <= steps_per_period <= MAX_STEPS_PER_PERIOD:
+        raise ValueError(f"steps_per_period must be an integer in 4..{MAX_STEPS_PER_PERIOD}, got {steps_per_period!r}")
     n_steps = int(steps_per_period)
     while True:  # the first point, with as many steps per period as it needs
         u, it, res, J = _correct(c, u, n_steps, phase, t0, fixed_lambda=True)
+        if not np.isfinite(res):
+            raise ValueError(f"the first orbit (energy {lo:g}, mode {mode}) could not be computed: its shooting "
+                             f"residual is not finite with {n_steps} steps per period")  # fmt: skip
         disc = _periodicity(c, u, 2 * n_steps, t0)
         if disc <= n_tol or n_steps >= MAX_STEPS_PER_PERIOD:
             break

@@ -41,7 +41,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nesjax.engine import COARSE_FACTOR, DEFAULT_ACCURACY, FAILED, INACCURATE
+from nesjax.engine import (
+    COARSE_FACTOR,
+    DEFAULT_ACCURACY,
+    MAX_REFINE,
+    final_status,
+    refine_runs,
+)
 from nesjax.engine.lockstep import structure_shared
 from nesjax.engine.schemes import make_scheme
 from nesjax.engine.solve import Options, Static, lane_bucket, make_options, make_static, solve_lanes
@@ -58,7 +64,6 @@ RESULT_FIELDS = ("e_nes", "e_nes_upper", "status", "n_steps", "n_rejected", "inp
                  "stored_energy", "energy_residual", "n_wanted")  # fmt: skip
 LOCKSTEP_RTOL = 3e-3  # lockstep maps: E_NES error <= 7.3e-4 at the 64 reference points, estimate honest at all
 LOCKSTEP_BLOCK = 32  # lockstep free phase: steps per controller decision
-MAX_REFINE = 3  # refinement rounds of a point whose estimate exceeds the accuracy (rtol / 4 each)
 
 
 # ----------------------------------------------------------------------------- rules
@@ -625,10 +630,10 @@ def efficiency_map(
         fine = _in_point_order(res, order, n)
         efficiency = _lane_efficiency(res["n_wanted"], res["n_steps"], chunk, n_dev)
         err = np.abs(fine["e_nes"] - coarse["e_nes"]) if coarse is not None else np.full(n, np.nan)
-        refinements = np.zeros(n, np.int32)
+        refinements, unsettled = np.zeros(n, np.int32), np.zeros(n, bool)
         if coarse is not None and controller.adaptive and refine:
-            fine, err, refinements, timings["refine_seconds"] = _refine(fine, err, refinements, sweep, controller,
-                                                                        accuracy, refine)  # fmt: skip
+            fine, err, refinements, unsettled, timings["refine_seconds"] = _refine(fine, err, sweep, controller,
+                                                                                   accuracy, refine)  # fmt: skip
     except BaseException:
         _stop_workers(procs, kill=True)
         raise
@@ -641,9 +646,7 @@ def efficiency_map(
 
     shape = tuple(v.size for v in axes.values())
     dims = tuple(axes)
-    unverified = (err > accuracy) | (~np.isfinite(err) if coarse is not None else False)
-    unverified &= (fine["status"] & FAILED) == 0  # a failed point says so already
-    status = fine["status"] | np.where(unverified, INACCURATE, 0).astype(fine["status"].dtype)
+    status = final_status(fine["status"], err, unsettled, accuracy) if coarse is not None else fine["status"]
     data = {name: (dims, fine[name].reshape(shape)) for name in RESULT_FIELDS}
     data["status"] = (dims, status.reshape(shape))
     data["error_estimate"] = (dims, err.reshape(shape))
@@ -665,7 +668,7 @@ def efficiency_map(
         n_points=n, n_flagged=int(np.count_nonzero(status)),
         lane_efficiency=efficiency,
         lockstep=int(lockstep), n_refined=int(np.count_nonzero(refinements)),
-        n_unsettled=int(np.count_nonzero((refinements > 0) & ((status & INACCURATE) != 0))),
+        n_unsettled=int(np.count_nonzero(unsettled)),
         **{k: float(v) for k, v in timings.items()}, wall_seconds=time.perf_counter() - wall0,
     )  # fmt: skip
     coords = {name: (name, v) for name, v in axes.items()}
@@ -674,36 +677,21 @@ def efficiency_map(
     return ds
 
 
-def _refine(fine: dict, err: np.ndarray, refinements: np.ndarray, sweep, controller, accuracy: float,
-            rounds: int):
-    """Rerun the points whose estimate exceeds ``accuracy`` at rtol / 4, rtol / 16, ...
-    (all of them in one batched sweep per round); a point is settled when two
-    successive refinements agree within ``accuracy`` (its first refinement only says
-    the original run was off, never that the refined one is right). Returns the
-    results with the finest run of every refined point, its estimate (the last
-    difference), the rounds per point and the seconds spent."""
-    fine = {f: v.copy() for f, v in fine.items()}
-    err, refinements = err.copy(), refinements.copy()
-    seconds = 0.0
-    ctl = controller
-    todo = np.flatnonzero(((err > accuracy) | ~np.isfinite(err)) & ((fine["status"] & FAILED) == 0))
-    for k in range(1, rounds + 1):
-        if not todo.size:
-            break
-        ctl = dataclasses.replace(ctl, rtol=ctl.rtol / COARSE_FACTOR)
-        todo = todo[np.argsort(fine["n_wanted"][todo], kind="stable")]
-        res, sec = sweep(f"refine{k}", todo, ctl)
-        seconds += sec
-        diff = np.abs(res["e_nes"] - fine["e_nes"][todo])
-        err[todo] = diff
-        for f, v in res.items():
-            fine[f][todo] = v
-        refinements[todo] = k
-        settled = (k >= 2) & (diff <= accuracy)
-        if k == rounds:  # never settled: keep the finest run, flagged
-            err[todo[~settled]] = np.maximum(diff[~settled], np.nextafter(accuracy, np.inf))
-        todo = todo[~settled & ((res["status"] & FAILED) == 0)]
-    return fine, err, refinements, seconds
+def _refine(fine: dict, err: np.ndarray, sweep, controller, accuracy: float, rounds: int):
+    """``nesjax.engine.refine`` over map points: each round's points in one batched
+    sweep, sorted by their wanted steps. Returns the refined results, estimates,
+    rounds per point, unsettled points and the seconds spent."""
+    seconds = [0.0]
+
+    def run(todo, ctl):
+        by_cost = np.argsort(fine["n_wanted"][todo], kind="stable")
+        res, sec = sweep(f"refine{len(seconds)}", todo[by_cost], ctl)
+        seconds.append(sec)
+        back = np.argsort(by_cost)  # the sweep's results are in its order
+        return {f: v[back] for f, v in res.items()}
+
+    done = refine_runs(fine, err, run, controller, accuracy, rounds)
+    return done.results, done.err, done.refinements, done.unsettled, sum(seconds)
 
 
 def _template(flat: System) -> System:

@@ -123,7 +123,9 @@ def pinned_phi(x, n: int):
     stiffness (j pi)^4, unit modal mass."""
     xp = np if isinstance(x, int | float | np.ndarray | np.floating) else jnp
     j = np.arange(1, n + 1)
-    return math.sqrt(2.0) * xp.sin(j * math.pi * (xp.asarray(x)[..., None] + 0.5))
+    s = xp.asarray(x)[..., None] + 0.5
+    at_pin = (s == 0.0) | (s == 1.0)  # exactly 0 there (sin(j pi) leaves round-off)
+    return xp.where(at_pin, 0.0, math.sqrt(2.0) * xp.sin(j * math.pi * s))
 
 
 def pinned_roots(n: int) -> np.ndarray:
@@ -162,4 +164,6 @@ def cantilever_phi(x, n: int):
     bs = b * s
     # cosh(bs) - sigma sinh(bs) = (1 + sigma)/2 e^{-bs} + (1 - sigma)/2 e^{bs}
     hyper = 0.5 * (1.0 + sigma) * xp.exp(-bs) + g * xp.exp(b * (s - 1.0))
-    return hyper - xp.cos(bs) + sigma * xp.sin(bs)
+    # exactly 0 at the clamped end (the sum leaves round-off, which would let a load
+    # there put a little energy in)
+    return xp.where(s == 0.0, 0.0, hyper - xp.cos(bs) + sigma * xp.sin(bs))

@@ -15,6 +15,7 @@ from nesjax.engine import (
     DT_MIN,
     FAILED,
     INACCURATE,
+    MAX_REFINE,
     MAX_STEPS,
     NEWTON_FAILED,
     NO_INPUT,
@@ -80,15 +81,26 @@ def _zero(value) -> np.ndarray | None:
     return np.asarray(value, float) == 0
 
 
+def _motionless(system: System, ld):
+    """True (per design) where a force load's point cannot move (a clamped or pinned
+    point: its influence row is zero), so the load does no work; None if traced."""
+    if not isinstance(ld.at, str) and _zero(ld.at) is None:
+        return None
+    row = np.asarray(system.structure.point_row(ld.at))
+    return ~np.any(row != 0, axis=-1)
+
+
 def check_input(system: System) -> None:
     """ValueError when a design (lane) of ``system`` has no input at all (every force
-    zero and no initial conditions): E_NES = E_d / W_in is then undefined. Traced
-    values are not checked (those lanes report NO_INPUT)."""
+    zero or at a point that cannot move, and no initial conditions): E_NES = E_d /
+    W_in is then undefined. Traced values are not checked (those lanes report
+    NO_INPUT)."""
     from nesjax.physics.system import batch_shape
 
     shape = batch_shape(system)
     none = np.ones(shape, bool)
-    for ld in system.loads:
+    still = []
+    for i, ld in enumerate(system.loads):
         if isinstance(ld, HalfSine | Rectangular | Harmonic):
             z = _zero(ld.amplitude)
         elif isinstance(ld, Sampled):
@@ -99,17 +111,23 @@ def check_input(system: System) -> None:
             parts = [np.all(_zero(v), axis=-1) for v in (ld.displacement, ld.velocity) if v is not None]
             z = None if any(p is None for p in parts) else np.logical_and.reduce(parts)
         else:
-            z = None
+            raise TypeError(f"loads[{i}]: no input check for load type {type(ld).__name__}")
+        if z is not None and not isinstance(ld, InitialConditions):
+            m = _motionless(system, ld)
+            if m is not None and np.any(m):
+                still.append(f"loads[{i}] acts at {ld.at!r}, where {type(system.structure).__name__} cannot move")
+            z = None if m is None else (z | m)
         if z is None:
             return
         none = none & np.broadcast_to(z, shape)
     if np.any(none):
         where = "" if none.ndim == 0 else f" at {int(np.count_nonzero(none))} of {none.size} design(s)"
-        if _is_paper(system):
+        why = f" ({'; '.join(still)})" if still else ""
+        if _is_paper(system) and not still:
             raise ValueError(f"parameters 'A1' and 'A2' are both 0{where}: no load, no input energy, so "
                              "E_NES = E_d / W_in is undefined; give at least one non-zero shock amplitude")
-        raise ValueError(f"the loads put no energy in{where} (every force and initial condition is zero): "
-                         "E_NES = E_d / W_in is undefined")
+        raise ValueError(f"the loads put no energy in{where}{why}: every force is zero or acts where the "
+                         "structure cannot move, and no initial condition: E_NES = E_d / W_in is undefined")
 
 
 def _is_paper(system: System) -> bool:
@@ -145,8 +163,9 @@ def simulate(
     save_every: float | None = None,
     scheme: str = "yoshida4",
     cubic: str = "discrete_gradient",
-    estimate: bool = False,
+    estimate: bool = True,
     accuracy: float = DEFAULT_ACCURACY,
+    refine: int = MAX_REFINE,
 ) -> Solution:
     """Integrate a system from its initial state (rest, unless it has initial
     conditions) under its loads.
@@ -176,10 +195,20 @@ def simulate(
             or "newmark" (plain trapezoidal steps).
         cubic: "discrete_gradient" (exact discrete energy balance, default) or
             "textbook" (the cubic force averaged over the step's ends).
-        estimate: also run a coarser companion (rtol x 4, or dt x 2) and report
-            ``error_estimate`` = |difference of E_NES|, an estimate of the E_NES
-            error in E_NES units; costs about 60 % of another run.
-        accuracy: with ``estimate``, runs whose estimate exceeds it get INACCURATE.
+        estimate: run a coarser companion too (rtol x 4 and dt_max x 1.74, or dt x
+            2) and report ``error_estimate`` = |difference of E_NES|, an estimate of
+            the E_NES error in E_NES units (about 60 % of another run). False: one
+            run, no estimate, no refinement (for inner loops that need speed; such
+            a run cannot vouch for its E_NES).
+        accuracy: the E_NES accuracy wanted: a run whose error bound (twice its
+            estimate) exceeds it is refined, and flagged INACCURATE if refinement
+            does not settle it (or is off).
+        refine: most refinement rounds of such a run: reruns at rtol / 4, / 16, ...
+            (dt_max / 1.74 each), all such runs of a batch together, until two
+            successive refinements agree within accuracy / 2; the finest run is
+            returned and ``refinements`` counts the rounds. 0: flag only. Adaptive
+            runs outside JAX transformations only (under ``jit``/``grad`` the
+            decision needs concrete values; fixed steps are the caller's choice).
 
     Returns:
         A ``Solution``; failures are reported in ``status`` (``raise_if_failed()``
@@ -194,4 +223,4 @@ def simulate(
     controller = make_controller(rtol=rtol, dt=dt, dt0=dt0, dt_min=dt_min, dt_max=dt_max)
     saveat = SaveAt(n=n_samples, every=save_every)
     return solve(system, t_end=t_end, scheme=make_scheme(scheme, cubic), controller=controller, saveat=saveat,
-                 max_steps=max_steps, estimate=estimate, accuracy=accuracy)  # fmt: skip
+                 max_steps=max_steps, estimate=estimate, accuracy=accuracy, refine=refine)  # fmt: skip

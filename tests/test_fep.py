@@ -106,10 +106,10 @@ def test_autodiff_monodromy_equals_finite_differences_and_multipliers_pair_up():
     assert np.max(np.abs(auto - fd)) <= 1e-6 * max(1.0, np.max(np.abs(auto)))
     mult = np.linalg.eigvals(auto)
     # conservative (symplectic): the multipliers come in reciprocal pairs, two at 1
-    prod = np.sort_complex(mult) * np.sort_complex(1.0 / mult)[::-1]
-    np.testing.assert_allclose(np.sort(np.abs(mult)), np.sort(1.0 / np.abs(mult)), rtol=1e-6)
+    # every multiplier's reciprocal is a multiplier too
+    gap = np.abs(mult[:, None] - (1.0 / mult)[None, :]).min(axis=0)
+    assert np.all(gap <= 1e-6 * np.maximum(1.0, np.abs(1.0 / mult))), gap
     assert np.sum(np.abs(mult - 1.0) < 1e-4) == 2
-    assert prod.shape == (2 * n,)
     # the Dataset's multipliers are those of this matrix
     np.testing.assert_allclose(np.sort(b["multiplier_abs"].values[-1]), np.sort(np.abs(mult)), rtol=1e-6)
 

@@ -96,7 +96,9 @@ def test_assembly_matrices():
     M, K, C = map(np.asarray, (m.M, m.K, m.C))
     assert M.shape == (10, 10)
     np.testing.assert_allclose(np.diag(M)[:3], [1 / 12, 1.0, 0.04])
-    np.testing.assert_allclose(K, K.T) and np.testing.assert_allclose(C, C.T)
+    np.testing.assert_allclose(K, K.T)
+    np.testing.assert_allclose(C, C.T)
+    assert np.all(np.linalg.eigvalsh(C) > -1e-9)  # dampers dissipate
     assert np.all(np.linalg.eigvalsh(K) > -1e-9)
     # b(x) . q reproduces chi(x) = w_r - x theta + sum eta phi
     q = np.arange(10) * 0.1

@@ -16,6 +16,7 @@ import xarray as xr
 
 import nesjax
 from nesjax import Params, efficiency_map, simulate
+from nesjax.engine import HONESTY
 from nesjax.maps import fig5_rule, save_map, save_mat
 from nesjax.simulate import INACCURATE
 
@@ -252,13 +253,14 @@ def test_flags_catch_every_point_off_by_more_than_the_accuracy():
 
 def test_refinement_settles_loose_maps_and_says_what_it_refined():
     """At rtol 1e-2 (lockstep) some of the 64 reference points have estimates above the
-    accuracy; refinement reruns exactly those at rtol / 4, / 16, ... until two
-    successive refinements agree, after which every refined point is within 1e-3 of
-    the DOP853 reference or still flagged."""
+    accuracy (their error bound, HONESTY x the estimate, above it); refinement reruns
+    exactly those at rtol / 4, / 16, ... until two successive refinements agree,
+    after which every refined point is within 1e-3 of the DOP853 reference or still
+    flagged."""
     params, ref = _reference_points()
     raw = efficiency_map(params, progress=False, chunk_size=64, rtol=1e-2, refine=0)
     ds = efficiency_map(params, progress=False, chunk_size=64, rtol=1e-2)
-    asked = (raw.error_estimate.values > 1e-3) & ((raw.status.values & ~INACCURATE) == 0)
+    asked = (HONESTY * raw.error_estimate.values > 1e-3) & ((raw.status.values & ~INACCURATE) == 0)
     assert asked.sum() >= 3  # there is something to refine
     refined = ds.refinements.values > 0
     np.testing.assert_array_equal(refined, asked)

@@ -147,10 +147,12 @@ def test_cli_map_with_a_bad_chunk_warns_and_succeeds(tmp_path, capsys):
     assert main(argv) == 0
     capsys.readouterr()
     (store / "fine-00000.npz").write_bytes(b"not a chunk")
-    with warnings.catch_warnings(record=True):
-        warnings.simplefilter("always")
-        assert main(argv) == 0
-    assert json.loads(capsys.readouterr().out)["n_points"] == 3
+    assert main(argv) == 0
+    out = capsys.readouterr()
+    assert json.loads(out.out)["n_points"] == 3
+    # the bad chunk is named in one warning line on stderr, and recomputed
+    lines = [ln for ln in out.err.splitlines() if "warning" in ln]
+    assert len(lines) == 1 and "fine-00000.npz" in lines[0], out.err
 
 
 # -- bad input: each a ValueError naming what is wrong, before any compile --------

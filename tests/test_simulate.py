@@ -226,3 +226,35 @@ def test_summary_and_describe():
     d = s.summary()
     assert d["status_text"] == "ok" and set(d) >= {"e_nes", "input_work", "n_steps", "n_rejected"}
     assert nesjax.describe_status(MAX_STEPS | NONFINITE) == "max_steps reached, non-finite state"
+
+
+@pytest.mark.slow
+def test_defaults_through_the_rough_region_of_the_lo_nes_impulse_sweep():
+    """LO + NES (m 1, k 1, c 0.002; NES 0.05, alpha 1, damping 0.01), impulse 1.9 .. 2.1,
+    t_end 300: E_NES is rough in the impulse there (the response changes branch) and
+    a run at the default rtol was off by up to 4e-3 with status 0. At the defaults
+    (estimate, refinement) every run is within 1e-3 of DOP853 or flagged, and most
+    are within 1e-3. The references are checked against a second tolerance; where
+    the two differ by more than 1e-4 the reference cannot vouch and the point is
+    left out."""
+    impulses = np.linspace(1.9, 2.1, 9)
+    system = nesjax.System(structure=nesjax.Oscillator(mass=1.0, stiffness=1.0, damping=0.002),
+                           nes=[nesjax.NES(mass=0.05, alpha=1.0, damping=0.01, at="x")],
+                           loads=[nesjax.Impulse(impulse=impulses, at="x")])  # fmt: skip
+    sol = simulate(system, t_end=300.0)
+    ok, off, flagged = 0, [], 0
+    for i, imp in enumerate(impulses):
+        one = nesjax.System(structure=system.structure, nes=system.nes, loads=[nesjax.Impulse(impulse=float(imp),
+                            at="x")])  # fmt: skip
+        ref = reference_solution(one, t_end=300.0, rtol=1e-12)["e_nes"]
+        if abs(ref - reference_solution(one, t_end=300.0, rtol=1e-11)["e_nes"]) > 1e-4:
+            continue
+        err = abs(float(sol.e_nes[i]) - ref)
+        is_flagged = int(sol.status[i]) != OK
+        flagged += is_flagged
+        if err > 1e-3 and not is_flagged:
+            off.append((float(imp), err, float(sol.error_estimate[i])))
+        ok += err <= 1e-3 and not is_flagged
+    assert not off, off
+    assert ok >= 6, (ok, flagged)
+    assert np.count_nonzero(np.asarray(sol.refinements)) >= 1  # the region needed refinement

@@ -2,6 +2,14 @@
 controller, the saving and the driver. Knows nothing of grids or designs."""
 
 from nesjax.engine.controller import DEFAULT_RTOL, EnesController, FixedStep
+from nesjax.engine.refine import (
+    COARSE_FACTOR,
+    DEFAULT_ACCURACY,
+    HONESTY,
+    MAX_REFINE,
+    final_status,
+    refine_runs,
+)
 from nesjax.engine.saving import SaveAt
 from nesjax.engine.schemes import Newmark, Scheme, Yoshida4
 from nesjax.engine.solution import (
@@ -19,10 +27,11 @@ from nesjax.engine.solution import (
     Solution,
     describe_status,
 )
-from nesjax.engine.solve import COARSE_FACTOR, DEFAULT_ACCURACY, solve
+from nesjax.engine.solve import solve
 
 __all__ = [
     "DEFAULT_RTOL", "EnesController", "FixedStep", "SaveAt", "Newmark", "Scheme", "Yoshida4", "BAD_BASIS",
     "DT_MIN", "FAILED", "INACCURATE", "MAX_STEPS", "NEWTON_FAILED", "NO_INPUT", "NONFINITE", "OK",
-    "STATUS_NAMES", "Samples", "Solution", "describe_status", "COARSE_FACTOR", "DEFAULT_ACCURACY", "solve",
+    "STATUS_NAMES", "Samples", "Solution", "describe_status", "COARSE_FACTOR", "DEFAULT_ACCURACY", "HONESTY",
+    "MAX_REFINE", "final_status", "refine_runs", "solve",
 ]  # fmt: skip

@@ -233,7 +233,14 @@ def _analyse(key: bytes, n: int, M_bytes: bytes, C_bytes: bytes, K_bytes: bytes)
     Minv = np.linalg.inv(M)
     A = np.block([[np.zeros((m, m)), np.eye(m)], [-Minv @ K, -Minv @ C]])
     mu = np.linalg.eigvals(A)
-    pairs = not np.any(np.abs(mu.imag) <= _HOST_TOL * np.maximum(np.abs(mu), 1e-300))
+    real = np.abs(mu.imag) <= _HOST_TOL * np.maximum(np.abs(mu), 1e-300)
+    pairs = not np.any(real)
+    re = np.sort(mu.real[real])
+    close = np.abs(np.diff(re)) <= 1e-6 * np.maximum(np.abs(re[1:]), 1e-300)
+    if np.any(close):  # a Jordan block: no eigenbasis for the diagonal step
+        raise ValueError(f"the structure has a critically damped mode (a double real eigenvalue "
+                         f"{re[1:][close][0]:.6g}): nesjax's modal step needs distinct eigenvalues; move the damping "
+                         "off critical by a relative 1e-6 (the response changes by about as much)")  # fmt: skip
     return r, bool(pairs)
 
 

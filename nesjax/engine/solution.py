@@ -42,7 +42,8 @@ def describe_status(status: int) -> str:
         status: a run's ``status`` (an integer).
 
     Returns:
-        ``"ok"`` for 0, else the bit names joined by commas (``"INACCURATE, DT_MIN"``).
+        ``"ok"`` for 0, else the descriptions of the bits set (``STATUS_NAMES``),
+        joined by commas (``"dt below dt_min, error estimate above requested accuracy"``).
     """
     status = int(status)
     if status == OK:
@@ -175,6 +176,8 @@ class Solution:
         samples: ``Samples`` or None.
         n_wanted: lockstep runs (maps): the steps this lane's own error would have
             asked for (its cost had it run alone); None otherwise.
+        refinements: with an estimate, the refinement rounds each run took (rtol / 4
+            each; 0: none needed; ``nesjax.engine.refine``); None without.
     """
 
     e_nes: Any
@@ -196,6 +199,7 @@ class Solution:
     damper_dissipation: Any = None
     samples: Samples | None = None
     n_wanted: Any = None
+    refinements: Any = None
 
     @property
     def ok(self):

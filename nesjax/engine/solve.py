@@ -31,6 +31,7 @@ from nesjax.engine.controller import EnesController, FixedStep
 from nesjax.engine.layout import Layout, make_layout
 from nesjax.engine.lockstep import run_lockstep
 from nesjax.engine.modal import ModalSystem, analyse_structures, modal_lanes
+from nesjax.engine.refine import COARSE_FACTOR, DEFAULT_ACCURACY, final_status, flag, refine_runs
 from nesjax.engine.saving import (
     SaveAt,
     empty_buffers,
@@ -43,8 +44,6 @@ from nesjax.engine.schemes import Scheme, Yoshida4, with_pair_axis
 from nesjax.engine.solution import (
     BAD_BASIS,
     DT_MIN,
-    FAILED,
-    INACCURATE,
     MAX_STEPS,
     NEWTON_FAILED,
     NO_INPUT,
@@ -53,10 +52,8 @@ from nesjax.engine.solution import (
     Solution,
 )
 from nesjax.engine.stepper import Drive, StepState, initial_state, materialize, split
-from nesjax.physics.system import System, batch_shape, flatten_batch
+from nesjax.physics.system import System, batch_shape, flatten_batch, lane
 
-COARSE_FACTOR = 4.0  # an estimate's companion run: rtol x 4 (adaptive) or dt x 2 (fixed)
-DEFAULT_ACCURACY = 1e-3  # E_NES error estimates above it set INACCURATE
 BAD_CONDITION = 1e12  # condition number of the eigenvector matrix flagged BAD_BASIS
 
 
@@ -280,7 +277,7 @@ def finish(out: Loop, run: Run, flat: System, static: Static) -> Solution:
     e_d, e_damp = s.e_d, s.e_damp
     e_nes = e_d / work_safe
     samples = final_samples(out.buffers, run, static, flat) if static.n_samples else None
-    status = out.status | _final_bits(e_nes, run.modal, out.n_steps)
+    status = out.status | _final_bits(e_nes, run.modal, out.n_steps, work)
     works_each = s.works
     if layout.n_initial:
         works_each = jnp.concatenate([works_each, run.drive.e0[None]])
@@ -305,11 +302,12 @@ def stored_energy(flat: System, q, v):
     return jax.vmap(one, in_axes=(0, 1, 1))(flat, q, v)
 
 
-def _final_bits(e_nes, modal: ModalSystem, n_steps):
-    """NO_INPUT where the loads put no energy in; NONFINITE where E_NES is not finite
-    although steps were taken and there was input (no step at all: DT_MIN says why);
-    BAD_BASIS where the modal basis is ill-conditioned."""
-    no_input = modal.w_scale == 0
+def _final_bits(e_nes, modal: ModalSystem, n_steps, work):
+    """NO_INPUT where the loads put no energy in (none to give, or none given within
+    the run: a pulse after t_end); NONFINITE where E_NES is not finite although steps
+    were taken and there was input (no step at all: DT_MIN says why); BAD_BASIS where
+    the modal basis is ill-conditioned."""
+    no_input = (modal.w_scale == 0) | (work == 0)
     bad = ~jnp.isfinite(e_nes) & ~no_input & (n_steps > 0)
     ill = ~(modal.cond < BAD_CONDITION)
     return jnp.where(no_input, NO_INPUT, 0) | jnp.where(bad, NONFINITE, 0) | jnp.where(ill, BAD_BASIS, 0)
@@ -390,7 +388,8 @@ def plan(system: System, *, t_end: float, scheme: Scheme, controller, saveat: Sa
     n = int(np.prod(shape))
     n_pad = 0 if (_traced(system) or not pad) else lane_bucket(n) - n
     flat, shape = flatten_batch(system, n_pad)
-    static = make_static(flat, n + n_pad, system, scheme, controller, saveat.count(opts.t_end), opts.t_end)
+    template = lane(flat, 0)  # one design: a batch of positions gives one row each
+    static = make_static(flat, n + n_pad, template, scheme, controller, saveat.count(opts.t_end), opts.t_end)
     return flat, shape, controller, opts, static
 
 
@@ -434,15 +433,45 @@ def squeeze_single(sol: Solution, layout: Layout) -> Solution:
 
 def with_estimate(fine: Solution, coarse: Solution, accuracy: float) -> Solution:
     """``fine`` with its error estimate |E_NES(fine) - E_NES(coarse)| and INACCURATE
-    where that exceeds ``accuracy`` (or cannot be computed)."""
+    where that cannot vouch for ``accuracy`` (``refine.unverified``)."""
     leaves = (fine.e_nes, coarse.e_nes, fine.status)
     xp = jnp if any(isinstance(a, jax.core.Tracer) for a in leaves) else np  # no eager device ops
     e_fine, e_coarse, status = (xp.asarray(a) for a in leaves)
     err = xp.abs(e_fine - e_coarse)
-    failed = (status & FAILED) != 0
-    bad = ~failed & ((err > accuracy) | ~xp.isfinite(err))
-    status = status | xp.where(bad, INACCURATE, 0).astype(status.dtype)
-    return dataclasses.replace(fine, error_estimate=err, status=status)
+    return dataclasses.replace(fine, error_estimate=err, status=flag(err, status, accuracy),
+                               refinements=xp.zeros(err.shape, xp.int32))  # fmt: skip
+
+
+def _take_lanes(tree, lanes: np.ndarray, n_pad: int):
+    """Those lanes of a lanes-first tree, padded with copies of the last one."""
+    idx = np.concatenate([lanes, np.full(n_pad, lanes[-1])])
+    return jax.tree_util.tree_map(lambda a: np.asarray(a)[idx], tree)
+
+
+def refine_lanes(sol: Solution, flat: System, controller, opts: Options, static: Static, accuracy: float,
+                 rounds: int) -> Solution:  # fmt: skip
+    """``refine_runs`` over the lanes of a flat run: the unverified lanes rerun together
+    (padded to a ``lane_bucket``, so a few refined lanes compile a small program)."""
+    paths, treedef = jax.tree_util.tree_flatten_with_path(sol)
+    names = [jax.tree_util.keystr(p) for p, _ in paths]
+    results = {k: np.asarray(v) for k, (_, v) in zip(names, paths, strict=True)}
+    results["e_nes"], results["status"] = results.pop(".e_nes"), results.pop(".status")
+
+    def run(lanes, ctl):
+        sub = _take_lanes(flat, lanes, lane_bucket(lanes.size) - lanes.size)
+        rerun = solve_lanes(sub, ctl, opts, static)
+        rerun = dataclasses.replace(rerun, refinements=np.zeros(np.shape(rerun.e_nes), np.int32))
+        leaves = jax.tree_util.tree_leaves(rerun)
+        out = {k: np.asarray(v)[: lanes.size] for k, v in zip(names, leaves, strict=True)}
+        out["e_nes"], out["status"] = out.pop(".e_nes"), out.pop(".status")
+        return out
+
+    done = refine_runs(results, np.asarray(sol.error_estimate), run, controller, accuracy, rounds)
+    res = dict(done.results)
+    res[".e_nes"], res[".status"] = res.pop("e_nes"), final_status(res.pop("status"), done.err, done.unsettled,
+                                                                    accuracy)  # fmt: skip
+    out = jax.tree_util.tree_unflatten(treedef, [res[k] for k in names])
+    return dataclasses.replace(out, error_estimate=done.err, refinements=done.refinements)
 
 
 def solve(
@@ -455,6 +484,7 @@ def solve(
     max_steps: int | None = None,
     estimate: bool = False,
     accuracy: float = DEFAULT_ACCURACY,
+    refine: int = 0,
 ) -> Solution:
     """Integrate a system (any batch shape) from its initial state under its loads.
 
@@ -466,7 +496,12 @@ def solve(
         saveat: ``SaveAt(n=...)`` for uniform time series (default: none).
         max_steps: limit on accepted + rejected steps.
         estimate: also run a coarser companion and report ``error_estimate``.
-        accuracy: with ``estimate``, runs whose estimate exceeds it get INACCURATE.
+        accuracy: with ``estimate``, runs whose error bound (``HONESTY`` x the
+            estimate) exceeds it are refined or get INACCURATE.
+        refine: with ``estimate`` and an adaptive controller, at most this many
+            refinement rounds for unverified lanes (``nesjax.engine.refine``); not
+            under a JAX transformation (the decision needs concrete values: such
+            lanes keep INACCURATE).
 
     Returns:
         A ``Solution`` with the system's batch shape.
@@ -478,13 +513,20 @@ def solve(
     controller = EnesController() if controller is None else controller
     saveat = SaveAt() if saveat is None else saveat
     accuracy = _positive_float("accuracy", accuracy)
+    if not isinstance(estimate, bool | np.bool_):
+        raise ValueError(f"estimate must be True or False, got {estimate!r}")
+    rounds = _positive_int("refine", refine, minimum=0)
     flat, shape, controller, opts, static = plan(system, t_end=t_end, scheme=scheme, controller=controller,
                                                  saveat=saveat, max_steps=max_steps)  # fmt: skip
     traced = _traced(flat)
     solve_fn = differentiable_solve if traced else solve_lanes
     sol = solve_fn(flat, controller, opts, static)
     if estimate:  # same static options: the compiled program is reused
-        sol = with_estimate(sol, solve_fn(flat, controller.coarse(COARSE_FACTOR), opts, static), accuracy)
+        # the companion carries no tangents: under jax.grad it costs one primal run
+        companion = jax.lax.stop_gradient(flat) if traced else flat
+        sol = with_estimate(sol, solve_fn(companion, controller.coarse(COARSE_FACTOR), opts, static), accuracy)
+        if rounds and controller.adaptive and not traced:
+            sol = refine_lanes(sol, flat, controller, opts, static, accuracy, rounds)
     return squeeze_single(unflatten(sol, shape), static.layout)
 
 

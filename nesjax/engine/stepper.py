@@ -208,11 +208,15 @@ def swap(z):
 def msum(x):
     """Sum over the leading (mode) axis as a chain of adds: elementwise, so XLA fuses
     it into its producers and consumers (a reduce would be a kernel of its own)."""
+    if x.shape[0] == 0:  # no elastic modes (an all-rigid structure)
+        return jnp.zeros(x.shape[1:], x.dtype)
     return functools.reduce(operator.add, [x[k] for k in range(x.shape[0])])
 
 
 def re_dot(Ub, z):
     """Re(U z) for block rows Ub (rows, 2nz, lanes) and z (2nz, lanes)."""
+    if z.shape[0] == 0:
+        return jnp.zeros((Ub.shape[0],) + z.shape[1:], z.dtype)
     return functools.reduce(operator.add, [Ub[:, k] * z[k] for k in range(z.shape[0])])
 
 

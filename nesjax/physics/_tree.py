@@ -69,6 +69,21 @@ def concrete(value) -> np.ndarray | None:
     return np.asarray(value, dtype=float)
 
 
+def lists_to_arrays(obj) -> None:
+    """Fields given as lists or tuples of numbers become float arrays (a list would
+    be a pytree node of its own: a batch of positions must be one leaf)."""
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if f.metadata.get("static") or not isinstance(value, list | tuple) or not len(value):
+            continue
+        try:
+            arr = np.asarray(value)
+        except (TypeError, ValueError):
+            continue
+        if arr.dtype.kind in "iuf":
+            object.__setattr__(obj, f.name, arr.astype(float))
+
+
 def check_real(owner: str, name: str, value, *, positive=False, nonnegative=False, core: int = 0) -> None:
     """ValueError naming ``owner.name`` unless ``value`` is real and finite (and > 0 or
     >= 0 when asked); tracers pass unchecked."""

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from nesjax.physics._tree import check_real, physics_dataclass
+from nesjax.physics._tree import check_real, lists_to_arrays, physics_dataclass
 
 
 @physics_dataclass
@@ -39,6 +39,7 @@ class NES:
     _maybe_static = ("at",)
 
     def __post_init__(self):
+        lists_to_arrays(self)
         self.check()
 
     def check(self, label: str = "NES") -> None:
@@ -73,6 +74,7 @@ class CubicSpring:
     _maybe_static = ("at",)
 
     def __post_init__(self):
+        lists_to_arrays(self)
         self.check()
 
     def check(self, label: str = "CubicSpring") -> None:

@@ -26,7 +26,7 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
-from nesjax.physics._tree import check_real, concrete, physics_dataclass
+from nesjax.physics._tree import check_real, concrete, lists_to_arrays, physics_dataclass
 
 
 def _phi1(x):
@@ -157,6 +157,7 @@ class HalfSine(Load):
     _maybe_static = ("at",)
 
     def __post_init__(self):
+        lists_to_arrays(self)
         self.check()
 
     def check(self, label: str = "HalfSine") -> None:
@@ -204,6 +205,7 @@ class Rectangular(Load):
     _maybe_static = ("at",)
 
     def __post_init__(self):
+        lists_to_arrays(self)
         self.check()
 
     def check(self, label: str = "Rectangular") -> None:
@@ -255,6 +257,7 @@ class Harmonic(Load):
     _maybe_static = ("at", "duration")
 
     def __post_init__(self):
+        lists_to_arrays(self)
         self.check()
 
     def check(self, label: str = "Harmonic") -> None:
@@ -266,7 +269,8 @@ class Harmonic(Load):
             check_real(label, "duration", self.duration, positive=True)
 
     def _stop(self):
-        return jnp.inf if self.duration is None else self.start + self.duration
+        # shaped like start (lanes): a bare inf would not stack with the other breaks
+        return self.start + (jnp.inf if self.duration is None else self.duration)
 
     def breaks(self):
         return jnp.stack([jnp.asarray(self.start, jnp.float64), jnp.asarray(self._stop(), jnp.float64)])
@@ -311,10 +315,7 @@ class Sampled(Load):
     _core = {"t": 1, "f": 1}
 
     def __post_init__(self):
-        for name in ("t", "f"):
-            v = getattr(self, name)
-            if isinstance(v, list | tuple):
-                object.__setattr__(self, name, np.asarray(v, dtype=float))
+        lists_to_arrays(self)
         self.check()
 
     def check(self, label: str = "Sampled") -> None:
@@ -389,6 +390,7 @@ class Impulse(Load):
     is_initial = True
 
     def __post_init__(self):
+        lists_to_arrays(self)
         self.check()
 
     def check(self, label: str = "Impulse") -> None:
@@ -421,6 +423,7 @@ class InitialConditions(Load):
     at = None
 
     def __post_init__(self):
+        lists_to_arrays(self)
         for name in ("displacement", "velocity"):
             v = getattr(self, name)
             if isinstance(v, list | tuple):

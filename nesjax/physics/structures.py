@@ -535,6 +535,9 @@ class MatrixStructure(Structure):
         for name in ("M", "C", "K"):
             check_real("MatrixStructure", name, getattr(self, name), core=2)
         n = np.shape(self.M)[-1]
+        if n < 1:
+            raise ValueError(f"MatrixStructure.M must be at least 1 x 1 (one degree of freedom), got shape "
+                             f"{np.shape(self.M)}")  # fmt: skip
         for name in ("M", "C", "K"):
             if np.shape(getattr(self, name))[-2:] != (n, n):
                 raise ValueError(f"MatrixStructure.{name} must be ({n}, {n}) like M, got {np.shape(getattr(self, name))}")

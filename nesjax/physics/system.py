@@ -60,9 +60,9 @@ class System:
 
     def __init__(self, structure, nes: Sequence = (), springs: Sequence = (), loads: Sequence = ()):
         object.__setattr__(self, "structure", structure)
-        object.__setattr__(self, "nes", tuple(nes))
-        object.__setattr__(self, "springs", tuple(springs))
-        object.__setattr__(self, "loads", tuple(loads))
+        object.__setattr__(self, "nes", _parts("nes", nes, NES))
+        object.__setattr__(self, "springs", _parts("springs", springs, CubicSpring))
+        object.__setattr__(self, "loads", _parts("loads", loads, Load))
         object.__setattr__(self, "labels", ())
         self.check()
 
@@ -300,6 +300,16 @@ def with_leaves(system: System, changes: Mapping[str, Any]) -> System:
         for path in resolve(system, name):
             values[index[path]] = value
     return jax.tree_util.tree_unflatten(treedef, values)
+
+
+def _parts(name: str, value, kind) -> tuple:
+    """A list of parts as a tuple; one part alone is a list of one."""
+    if isinstance(value, kind):
+        return (value,)
+    try:
+        return tuple(value)
+    except TypeError:
+        raise ValueError(f"System.{name} must be a list of {kind.__name__} objects, got {type(value).__name__}") from None
 
 
 def batch_shape(tree) -> tuple[int, ...]:

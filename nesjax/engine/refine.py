@@ -1,0 +1,125 @@
+"""Error estimates and refinement: when a run's E_NES can be vouched for.
+
+A run's estimate is |E_NES(run) - E_NES(companion)|, the companion being coarser by
+``COARSE_FACTOR`` (rtol x 4 and dt_max x 4^(1/order), so that a run pinned at dt_max
+is compared with a coarser one too). Where E_NES is rough in the parameters (the
+response changes branch), two runs can agree by luck, so a run is vouched for only
+when ``HONESTY`` times its estimate is within the accuracy, and a run that is not
+is rerun finer (rtol / 4 and dt_max / 4^(1/order) per round, all such lanes batched)
+until two successive refinements agree; the first refinement only says the original
+run was off, never that the refined one is right.
+
+Host-side and callback-driven: ``simulate`` reruns lanes of a flat system, maps
+rerun chunks of points through their store; both call ``refine_runs``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import numpy as np
+
+from nesjax.engine.solution import FAILED, INACCURATE
+
+COARSE_FACTOR = 4.0  # an estimate's companion run: rtol x 4 (adaptive) or dt x 2 (fixed)
+DEFAULT_ACCURACY = 1e-3  # E_NES error bounds above it set INACCURATE
+HONESTY = 2.0  # a run's error bound: HONESTY x its estimate (true <= 2 x estimate, measured)
+MAX_REFINE = 3  # refinement rounds of a run whose bound exceeds the accuracy
+
+
+def unverified(err, status, accuracy: float):
+    """Where the estimate cannot vouch for E_NES within ``accuracy``: the error bound
+    ``HONESTY * err`` above it, or no finite estimate; failed runs say so already.
+
+    Args:
+        err: error estimates (NaN where not computed counts as unverified).
+        status: the runs' status words.
+        accuracy: the wanted E_NES accuracy.
+
+    Returns:
+        A boolean array of err's shape.
+    """
+    xp = _xp(err, status)
+    bad = (HONESTY * err > accuracy) | ~xp.isfinite(err)
+    return bad & ((status & FAILED) == 0)
+
+
+def flag(err, status, accuracy: float):
+    """``status`` with INACCURATE where ``unverified``."""
+    xp = _xp(err, status)
+    return status | xp.where(unverified(err, status, accuracy), INACCURATE, 0).astype(status.dtype)
+
+
+def _xp(*arrays):
+    import jax
+    import jax.numpy as jnp
+
+    return jnp if any(isinstance(a, jax.core.Tracer) for a in arrays) else np
+
+
+class Refined(NamedTuple):
+    """What refinement did.
+
+    Attributes:
+        results: the runs' results, refined lanes replaced by their finest good run.
+        err: the estimates: for refined lanes the last difference between rounds.
+        refinements: rounds per lane (0: none needed).
+        unsettled: lanes whose successive refinements never agreed (flag them).
+    """
+
+    results: dict
+    err: np.ndarray
+    refinements: np.ndarray
+    unsettled: np.ndarray
+
+
+def refine_runs(results: dict, err: np.ndarray, run: Callable, controller, accuracy: float,
+           rounds: int = MAX_REFINE) -> Refined:  # fmt: skip
+    """Rerun the unverified lanes at ``controller.coarse(1 / 4**k)``, k = 1 .. rounds.
+
+    A lane is settled when two successive refinements (k >= 2) agree within
+    ``accuracy / HONESTY``. A refined run that fails keeps the lane's previous result,
+    unsettled. Lanes left after the last round are unsettled; they keep their finest
+    run.
+
+    Args:
+        results: lanes-first arrays, at least ``e_nes`` and ``status``.
+        err: the lanes' estimates.
+        run: ``run(lanes, controller) -> dict`` of the same arrays for those lanes.
+        controller: the original run's (adaptive) controller.
+        accuracy: the wanted E_NES accuracy.
+        rounds: most refinement rounds.
+
+    Returns:
+        A ``Refined``.
+    """
+    results = {k: np.array(v, copy=True) for k, v in results.items()}
+    err = np.array(err, float, copy=True)
+    n = err.shape[0]
+    refinements = np.zeros(n, np.int32)
+    unsettled = np.zeros(n, bool)
+    todo = np.flatnonzero(unverified(err, results["status"], accuracy))
+    for k in range(1, rounds + 1):
+        if not todo.size:
+            break
+        res = run(todo, controller.coarse(COARSE_FACTOR**-k))
+        good = (np.asarray(res["status"]) & FAILED) == 0
+        unsettled[todo[~good]] = True
+        keep, res = todo[good], {f: np.asarray(v)[good] for f, v in res.items()}
+        diff = np.abs(res["e_nes"] - results["e_nes"][keep])
+        err[keep] = diff
+        for f, v in res.items():
+            results[f][keep] = v
+        refinements[keep] = k
+        settled = (k >= 2) & (HONESTY * diff <= accuracy)
+        todo = keep[~settled]
+    unsettled[todo] = True
+    return Refined(results, err, refinements, unsettled)
+
+
+def final_status(status: np.ndarray, err: np.ndarray, unsettled: np.ndarray, accuracy: float) -> np.ndarray:
+    """Status words after refinement: INACCURATE where unverified or unsettled."""
+    status = np.asarray(status) & ~INACCURATE
+    bad = unverified(err, status, accuracy) | (unsettled & ((status & FAILED) == 0))
+    return status | np.where(bad, INACCURATE, 0).astype(status.dtype)
