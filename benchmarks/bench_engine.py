@@ -18,7 +18,6 @@ from __future__ import annotations
 import json
 import os
 import pathlib
-import platform
 import subprocess
 import sys
 import textwrap
@@ -26,6 +25,9 @@ import textwrap
 from nesjax.io import atomic_write_text
 
 HERE = pathlib.Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from points import machine  # noqa: E402
+
 NEW = HERE.parent
 
 CODE = r"""
@@ -90,7 +92,7 @@ def main(argv) -> None:
     git = lambda t: subprocess.run(["git", "-C", str(t), "log", "-1", "--format=%h %s"], capture_output=True,  # noqa: E731
                                    text=True).stdout.strip()[:90]  # fmt: skip
     lines = ["# The general engine against the paper-only engine (side by side)", "",
-             f"machine: {platform.machine()}, {os.cpu_count()} cores; command: `python benchmarks/bench_engine.py "
+             f"machine: {machine()}; command: `python benchmarks/bench_engine.py "
              f"OLD_TREE --rounds {rounds}`; best of {rounds} interleaved rounds, each in a fresh process after "
              "compile", "", f"old: `{git(old)}`", f"new: `{git(NEW)}`", "",
              "| measurement | old | new | new / old |", "|---|---|---|---|"]  # fmt: skip

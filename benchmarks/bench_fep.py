@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import os
 import pathlib
-import platform
 import subprocess
 import sys
 import textwrap
@@ -17,6 +16,8 @@ import textwrap
 from nesjax.io import atomic_write_text
 
 HERE = pathlib.Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from points import machine  # noqa: E402
 
 CODE = """
 import json, sys, time
@@ -36,7 +37,7 @@ print("RESULT" + json.dumps(dict(mode=mode, import_s=t1 - t0, branch_s=t2 - t1, 
 
 def main() -> None:
     lines = ["# Frequency-energy plots: timings", "",
-             f"machine: {platform.machine()}, {os.cpu_count()} cores; command: `python benchmarks/bench_fep.py`; "
+             f"machine: {machine()}; command: `python benchmarks/bench_fep.py`; "
              "each branch in a fresh process with no compilation cache (compile included)", "",
              "| branch (paper's beam, N = 7) | points | time (compile included) | Newton iterations per point | "
              "steps per period | energy reached | stop |", "|---|---|---|---|---|---|---|"]  # fmt: skip

@@ -10,9 +10,7 @@ Writes benchmarks/results_map_memory.md.
 
 from __future__ import annotations
 
-import os
 import pathlib
-import platform
 import subprocess
 import sys
 import textwrap
@@ -20,6 +18,8 @@ import textwrap
 from nesjax.io import atomic_write_text
 
 HERE = pathlib.Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from points import machine  # noqa: E402
 
 CODE = """
 import resource, sys, time
@@ -47,7 +47,7 @@ def measure(npts: int) -> tuple[int, float, float, int]:
 
 def main(sizes: list[int]) -> None:
     lines = ["# Memory of large maps", "",
-             f"machine: {platform.machine()}, {os.cpu_count()} cores; command: `python benchmarks/bench_map_memory.py"
+             f"machine: {machine()}; command: `python benchmarks/bench_map_memory.py"
              f"{' ' + ' '.join(map(str, sizes)) if sizes != [100000] else ''}`; one process, one CPU device, "
              "chunk size 256, no error estimate", "",
              "| points | wall s | points/s | peak RSS MiB | runs with a status bit |", "|---|---|---|---|---|"]  # fmt: skip

@@ -16,9 +16,7 @@ round (this machine's speed drifts; ratios measured in one round hold better).
 from __future__ import annotations
 
 import json
-import os
 import pathlib
-import platform
 import re
 import sys
 import time
@@ -38,6 +36,7 @@ sys.path.insert(0, str(HERE / "anchors"))
 import bench_map_memory  # noqa: E402  (the large-map measurement, one fresh process per size)
 import fixed_schedule  # noqa: E402
 import plain_scan  # noqa: E402
+from points import machine  # noqa: E402
 
 OUT = HERE / "results_maps.md"
 QUICK = "--quick" in sys.argv
@@ -128,7 +127,7 @@ def main() -> None:
     nesjax.configure(cpu_devices=1)
     say("# Map throughput (t_end = 20, N = 7)")
     say()
-    say(f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, 1 CPU device; "
+    say(f"Machine: {machine()}, 1 CPU device; "
         f"jax {jax.__version__}, nesjax {nesjax.__version__}. Command: `python benchmarks/bench_maps.py`.")
     say()
 

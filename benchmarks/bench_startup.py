@@ -1,11 +1,10 @@
 """Start-up: the first simulate, map chunk and gradient of a fresh Python process,
 with an empty compilation cache (cold) and with the cache the cold run filled (warm),
-each in its own process; optionally the test suite's time for this tree and an older
-one, in the same run: each suite run twice with one fresh $HOME (the second run finds
-what the first left in the user's compilation cache, as every later run on a machine,
-from any clone, does).
+each in its own process; optionally the test suite's time, run twice with one fresh
+$HOME (the second run finds what the first left in the user's compilation cache, as
+every later run on a machine, from any clone, does).
 
-    python benchmarks/bench_startup.py [--suite OLD_TREE]   # writes results_startup.md
+    python benchmarks/bench_startup.py [--suite]   # writes results_startup.md
 """
 
 from __future__ import annotations
@@ -13,7 +12,6 @@ from __future__ import annotations
 import json
 import os
 import pathlib
-import platform
 import subprocess
 import sys
 import tempfile
@@ -23,6 +21,9 @@ import time
 from nesjax.io import atomic_write_text
 
 HERE = pathlib.Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from points import machine  # noqa: E402
+
 ROOT = HERE.parent
 
 CODE = """
@@ -65,8 +66,8 @@ def suite(tree: pathlib.Path, home: str) -> tuple[float, str]:
 
 def main(argv) -> None:
     lines = ["# Start-up and compile", "",
-             f"machine: {platform.machine()}, {os.cpu_count()} cores; command: `python benchmarks/bench_startup.py"
-             f"{' --suite OLD_TREE' if '--suite' in argv else ''}`; each figure a fresh process", "",
+             f"machine: {machine()}; command: `python benchmarks/bench_startup.py"
+             f"{' --suite' if '--suite' in argv else ''}`; each figure a fresh process", "",
              "| first call | import | cold (empty cache) | warm (cache filled) |", "|---|---|---|---|"]  # fmt: skip
     for what in ("simulate", "map", "gradient"):
         with tempfile.TemporaryDirectory() as cache:
@@ -77,15 +78,13 @@ def main(argv) -> None:
         lines.append(f"| {label} | {cold['import']:.2f} s | {cold['first']:.2f} s | {warm['first']:.2f} s |")
         print(lines[-1], flush=True)
     if "--suite" in argv:
-        old = pathlib.Path(argv[argv.index("--suite") + 1]).resolve()
         lines += ["", "| test suite | first run (empty user cache, a fresh machine) | second run | result |",
                   "|---|---|---|---|"]  # fmt: skip
-        for name, tree in (("the --suite tree", old), ("this tree", ROOT)):
-            with tempfile.TemporaryDirectory() as home:  # a fresh user cache, kept for the rerun
-                first, tail = suite(tree, home)
-                second, tail2 = suite(tree, home)
-            lines.append(f"| {name} | {first:.0f} s | {second:.0f} s | {tail} / {tail2} |")
-            print(lines[-1], flush=True)
+        with tempfile.TemporaryDirectory() as home:  # a fresh user cache, kept for the rerun
+            first, tail = suite(ROOT, home)
+            second, tail2 = suite(ROOT, home)
+        lines.append(f"| `python -m pytest` | {first:.0f} s | {second:.0f} s | {tail} / {tail2} |")
+        print(lines[-1], flush=True)
     text = "\n".join(lines) + "\n"
     print(text)
     atomic_write_text(HERE / "results_startup.md", text)

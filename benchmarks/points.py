@@ -48,3 +48,17 @@ def support_points() -> list[tuple[str, nesjax.Params]]:
     where an error scale taken from a rigid beam was wrong by up to 1e6."""
     base = nesjax.Params()
     return [(f"supports k {k:g}", base.replace(k=k)) for k in (1e4, 1e6, 0.1, 1.0, 2.0)]
+
+
+def machine() -> str:
+    """The machine a result was measured on: CPU model, architecture, cores."""
+    import os
+    import platform
+
+    model = platform.processor() or ""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            model = next((ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")), model)
+    except OSError:
+        pass
+    return f"{model or 'CPU'} ({platform.machine()}), {os.cpu_count()} cores"

@@ -73,10 +73,12 @@ def _check_n_modes(n_modes) -> None:
         raise ValueError(f"n_modes must be an integer >= 1, got {n_modes!r}")
 
 
+def _has_tracer(tree) -> bool:
+    return any(isinstance(v, jax.core.Tracer) for v in jax.tree_util.tree_leaves(tree))
+
+
 def _zero(value) -> np.ndarray | None:
-    if value is None:
-        return None
-    if any(isinstance(v, jax.core.Tracer) for v in jax.tree_util.tree_leaves(value)):
+    if value is None or _has_tracer(value):
         return None
     return np.asarray(value, float) == 0
 
@@ -84,9 +86,10 @@ def _zero(value) -> np.ndarray | None:
 def _motionless(system: System, ld):
     """True (per design) where a force load's point cannot move (a clamped or pinned
     point: its influence row is zero), so the load does no work; None if traced."""
-    if not isinstance(ld.at, str) and _zero(ld.at) is None:
-        return None
-    row = np.asarray(system.structure.point_row(ld.at))
+    if _has_tracer((ld.at, system.structure)):
+        return None  # traced: not checkable here
+    with jax.ensure_compile_time_eval():  # concrete values, also inside a caller's jit
+        row = np.asarray(system.structure.point_row(ld.at))
     return ~np.any(row != 0, axis=-1)
 
 

@@ -41,15 +41,40 @@ def test_readme_snippet_runs_as_a_plain_script(index, tmp_path):
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
 
 
+HISTORY_WORDS = ("this round", "last session", "the issue", "goal met", "MODEL_NOTES", "old tree", "this tree",
+                 "OLD_TREE", "this project's", "seed paper")  # fmt: skip
+
+
+def _history_words(text: str) -> list[str]:
+    """Phrases of how the code came to be, and commit hashes, found in a user's page."""
+    found = [p for p in HISTORY_WORDS if p.lower() in text.lower()]
+    for m in re.finditer(r"(?<![\w.])[0-9a-f]{7,40}(?![\w.])", text):
+        if re.search("[a-f]", m.group(0)) and re.search("[0-9]", m.group(0)):
+            found.append(m.group(0))
+    return found
+
+
 def test_readme_is_a_front_page():
     text = (ROOT / "README.md").read_text()
     assert len(text.splitlines()) <= 250
-    for phrase in ("this round", "last session", "the issue", "goal met", "MODEL_NOTES"):
-        assert phrase.lower() not in text.lower(), phrase
+    assert not _history_words(text)
     commands = re.search(r"## Quickstart\n+```bash\n(.*?)```", text, flags=re.S).group(1).strip().splitlines()
     assert len(commands) == 2
     ci = (ROOT / ".ci" / "run").read_text()
     assert commands[1].split("#")[0].strip() in ci  # CI runs the README's test command verbatim
+
+
+def test_docs_pages_state_facts_not_history():
+    """Every documentation page and every result file it includes says what the
+    software does and how it was measured; history stays in CHANGELOG.md."""
+    pages = [p for p in (ROOT / "docs").rglob("*.md") if p.name != "changelog.md"]
+    assert len(pages) >= 10
+    for page in pages:
+        text = page.read_text()
+        included = re.findall(r"<!-- include (\S+) -->", text)
+        for name in included:
+            text += (ROOT / name).read_text()
+        assert not _history_words(text), (page.name, _history_words(text))
 
 
 def _public_callables():

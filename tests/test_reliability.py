@@ -58,7 +58,7 @@ def test_very_large_shock_is_flagged():
     sol = simulate(Params().replace(A=1e4), estimate=True)
     assert int(sol.status) & INACCURATE
     assert float(sol.error_estimate) > 1e-3
-    assert "error estimate above requested accuracy" in nesjax.describe_status(sol.status)
+    assert "error bound (2 x estimate) above requested accuracy" in nesjax.describe_status(sol.status)
 
 
 def test_zero_input_is_a_clear_error_or_its_own_status_bit():

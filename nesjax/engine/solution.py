@@ -19,7 +19,7 @@ MAX_STEPS = 1
 DT_MIN = 2
 NEWTON_FAILED = 4
 NONFINITE = 8
-INACCURATE = 16  # the E_NES error estimate exceeds the requested accuracy
+INACCURATE = 16  # E_NES not vouched for: 2 x its error estimate above the accuracy, or unsettled
 NO_INPUT = 32  # the loads put no energy in: E_NES = E_d / W_in is undefined (NaN)
 BAD_BASIS = 64  # the structure's modal basis is ill-conditioned (undetected rigid-body modes)
 STATUS_NAMES = {
@@ -27,7 +27,7 @@ STATUS_NAMES = {
     DT_MIN: "dt below dt_min",
     NEWTON_FAILED: "Newton not converged",
     NONFINITE: "non-finite state",
-    INACCURATE: "error estimate above requested accuracy",
+    INACCURATE: "error bound (2 x estimate) above requested accuracy, or refinement unsettled",
     NO_INPUT: "no input energy (E_NES undefined)",
     BAD_BASIS: "ill-conditioned modal basis",
 }
@@ -43,7 +43,7 @@ def describe_status(status: int) -> str:
 
     Returns:
         ``"ok"`` for 0, else the descriptions of the bits set (``STATUS_NAMES``),
-        joined by commas (``"dt below dt_min, error estimate above requested accuracy"``).
+        joined by commas (``"max_steps reached, dt below dt_min"``).
     """
     status = int(status)
     if status == OK:

@@ -307,7 +307,7 @@ def _final_bits(e_nes, modal: ModalSystem, n_steps, work):
     the run: a pulse after t_end); NONFINITE where E_NES is not finite although steps
     were taken and there was input (no step at all: DT_MIN says why); BAD_BASIS where
     the modal basis is ill-conditioned."""
-    no_input = (modal.w_scale == 0) | (work == 0)
+    no_input = (modal.w_scale == 0) | ((work == 0) & (n_steps > 0))  # no step at all: DT_MIN says why
     bad = ~jnp.isfinite(e_nes) & ~no_input & (n_steps > 0)
     ill = ~(modal.cond < BAD_CONDITION)
     return jnp.where(no_input, NO_INPUT, 0) | jnp.where(bad, NONFINITE, 0) | jnp.where(ill, BAD_BASIS, 0)
