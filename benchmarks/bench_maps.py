@@ -156,7 +156,7 @@ def main() -> None:
         "efficiency_map, per-lane clocks (lockstep=False), estimate and refinement":
             keep("map_lanes", lambda: efficiency_map(axes=axes, progress=False, lockstep=False)),
         "simulate of the designs as one batch (per-lane clocks, no estimate)":
-            keep("batch", lambda: nesjax.simulate(batch)),
+            keep("batch", lambda: nesjax.simulate(batch, estimate=False)),
         "plain dense vmapped Newmark scan, dt 2e-4 (anchors/plain_scan.py)": lambda: f_plain(ga, gs),
         "fixed-schedule modal Yoshida kernel, no control, no estimate (anchors/fixed_schedule.py)":
             lambda: f_fixed(fa),

@@ -98,8 +98,8 @@ __version__ = "0.1.0"
 _LAZY = {"e_nes_and_grad": "nesjax.design", "optimize": "nesjax.design", "solve_and_grad": "nesjax.design"}
 
 
-# Submodules reachable as attributes after a plain ``import nesjax as nj`` (``nj.fep``).
-_LAZY_MODULES = ("fep",)
+# Submodules reachable as attributes after a plain ``import nesjax as nj`` (``nj.fep``, ``nj.frc``).
+_LAZY_MODULES = ("fep", "frc")
 
 
 def __getattr__(name: str):

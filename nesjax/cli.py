@@ -434,6 +434,73 @@ def _cmd_fep(args) -> int:
     return 0
 
 
+def _parse_range(flag: str, text: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise ValueError(f"{flag} {text!r}: expected LO:HI, e.g. 5:30") from None
+    return lo, hi
+
+
+def _cmd_frc(args) -> int:
+    from nesjax import frc
+    from nesjax.physics import Harmonic, System
+
+    omega = _parse_range("--omega", args.omega)
+    frc._check_omega_range(omega)
+    for path, kinds in ((args.out, (".nc",)), (args.plot, (".png", ".pdf", ".svg"))):
+        if path and pathlib.Path(path).suffix not in kinds:
+            raise ValueError(f"{path!r}: expected a {' or '.join(kinds)} file")
+    if args.sweep is not None and args.sweep < 2:
+        raise ValueError(f"--sweep must be >= 2 frequencies, got {args.sweep}")
+    params = _params_from(args)
+    base = params.to_system(n_modes=args.n_modes)
+    try:
+        at = float(args.at)
+    except ValueError:
+        at = args.at
+    base.structure.check_point(at, "--at")
+    system = System(structure=base.structure, nes=base.nes, springs=base.springs,
+                    loads=[Harmonic(amplitude=args.amplitude, omega=omega[0], at=at)])  # fmt: skip
+    curve = frc.response_curve(system, omega, n_points=args.n_points, progress=not args.quiet)
+    sweeps = []
+    if args.sweep:
+        grid = np.linspace(omega[0], omega[1], args.sweep)
+        sweeps = [frc.sweep(system, grid, direction=d) for d in ("up", "down")]
+    if args.plot:
+        from nesjax.plots import plot_frc
+
+        plot_frc(curve, args.plot, output=args.output, sweeps=sweeps,
+                 title=f"Frequency-response curve, force {args.amplitude:g} at {args.at}")  # fmt: skip
+    if args.out:
+        frc.save_curve(curve, args.out)
+    ev = frc.events(curve)
+    name = args.output or str(curve["output"].values[0])
+    amp = curve["amplitude"].sel(output=name).values
+    summary = {
+        "points": int(curve.point.size), "stop_reason": curve.attrs["stop_reason"],
+        "peak_amplitude": float(amp.max()), "peak_omega": float(curve["omega"].values[int(np.argmax(amp))]),
+        "n_unstable": int(curve.attrs["n_unstable"]),
+        "events": [{"kind": str(k), "omega": float(o)} for k, o in zip(ev["kind"].values, ev["omega"].values)],
+        "sweeps": [{"direction": sw.attrs["direction"], "modulated": int(np.sum(sw["regime"].values == "modulated"))}
+                   for sw in sweeps],
+        "output": name, "out": args.out, "plot": args.plot,
+    }  # fmt: skip
+    if args.json:
+        _print_json(summary)
+    else:
+        print(f"{summary['points']} points, {summary['stop_reason']}; peak amplitude at {name} "
+              f"{summary['peak_amplitude']:.5g} at omega {summary['peak_omega']:.5g}; {summary['n_unstable']} unstable")
+        for e in summary["events"]:
+            print(f"  {e['kind']} at omega {e['omega']:.6g}")
+        for sw in summary["sweeps"]:
+            print(f"  sweep {sw['direction']}: {sw['modulated']} modulated responses")
+        for what in ("out", "plot"):
+            if summary[what]:
+                print(f"wrote {summary[what]}")
+    return 0
+
+
 def _cmd_reproduce(args) -> int:
     from nesjax.reproduce import run
 
@@ -563,6 +630,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the branches as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress lines (results are still printed)")
     p.set_defaults(func=_cmd_fep)
+
+    p = sub.add_parser("frc", help="frequency-response curve: periodic orbits under a harmonic force, with "
+                                   "stability, folds and Neimark-Sacker points",
+                       description="The paper's beam with its NES (or the model the flags give) under a harmonic "
+                                   "force at --at: periodic orbits by shooting, continued in omega through folds, "
+                                   "with Floquet stability and events; --sweep adds up and down sweeps. "
+                                   "Example: nesjax frc --omega 5:12 --amplitude 1 --plot frc.png --out frc.nc")
+    _add_param_flags(p)
+    p.add_argument("--omega", required=True, metavar="LO:HI", help="forcing frequency range (angular)")
+    p.add_argument("--amplitude", type=float, default=1.0, help="force amplitude (default 1)")
+    p.add_argument("--at", default="x1", help="where the force acts: a point name or a position (default x1)")
+    p.add_argument("--n-points", type=int, default=100, help="about how many points (default 100)")
+    p.add_argument("--n-modes", type=int, default=7, help="number of elastic modes N (default 7)")
+    p.add_argument("--output", default=None, help="the output plotted and summarised (default: the first point)")
+    p.add_argument("--sweep", type=int, default=None, metavar="N", help="also sweep N frequencies up and down")
+    p.add_argument("--plot", metavar="FILE", help="the FRC plot (PNG/PDF/SVG)")
+    p.add_argument("--out", metavar="FILE", help="the curve (.nc)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=_cmd_frc)
 
     p = sub.add_parser("reproduce", help="regenerate the paper's tables and figures, and our designs, with a report",
                        description="Run every artefact (Tables 1-2, Fig. 3-9, optimised designs) into --out "

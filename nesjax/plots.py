@@ -316,3 +316,49 @@ def plot_fep(branches, path, *, overlay=None, title: str | None = None, linear=N
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
+
+
+def plot_frc(curve, path, *, output: str | None = None, sweeps=(), title: str | None = None) -> None:
+    """Frequency-response curve (``nesjax.frc.response_curve``): amplitude against
+    omega at one output, stable parts solid, unstable parts dashed, events marked
+    (fold, PD, NS); ``sweeps`` (``nesjax.frc.sweep`` Datasets) overlaid as points,
+    modulated responses drawn as their envelope's min-max range."""
+    names = list(curve["output"].values)
+    name = output or names[0]
+    om = np.asarray(curve["omega"])
+    amp = np.asarray(curve["amplitude"].sel(output=name))
+    st = np.asarray(curve["stable"], bool)
+    fig, ax = plt.subplots(figsize=(7.5, 4.8))
+    start = 0
+    for i in range(1, len(om) + 1):
+        if i == len(om) or st[i] != st[start]:
+            seg = slice(start, min(i + 1, len(om)))
+            ax.plot(om[seg], amp[seg], color="C0", lw=1.8 if st[start] else 1.1, ls="-" if st[start] else "--")
+            start = i
+    markers = {"fold": ("o", "C3"), "PD": ("s", "C2"), "NS": ("D", "C1")}
+    kinds = np.asarray(curve["event_kind"]).astype(str)
+    for kind, (m, c) in markers.items():
+        sel = kinds == kind
+        if np.any(sel):
+            ax.plot(np.asarray(curve["event_omega"])[sel], np.asarray(curve["event_amplitude"].sel(output=name))[sel],
+                    m, color=c, ms=6, label=kind, zorder=4)  # fmt: skip
+    for k, sw in enumerate(sweeps):
+        direction = sw.attrs.get("direction", "")
+        mod = np.asarray(sw["regime"]) == "modulated"
+        ax.plot(np.asarray(sw["omega"])[~mod], np.asarray(sw["amplitude"].sel(output=name))[~mod],
+                "^" if direction == "up" else "v", color=f"C{4 + k}", ms=4, ls="none",
+                label=f"sweep {direction}")  # fmt: skip
+        if np.any(mod) and name == sw.attrs.get("envelope_of"):
+            o = np.asarray(sw["omega"])[mod]
+            lo, hi = np.asarray(sw["envelope_min"])[mod], np.asarray(sw["envelope_max"])[mod]
+            ax.vlines(o, lo, hi, color=f"C{4 + k}", lw=2.5, alpha=0.6, label=f"sweep {direction}: modulated (envelope)")
+    ax.plot([], [], "k-", lw=1.8, label="stable")
+    ax.plot([], [], "k--", lw=1.1, label="unstable")
+    ax.set_xlabel(r"forcing frequency $\omega$")
+    ax.set_ylabel(f"amplitude at {name}")
+    ax.set_title(title or "Frequency-response curve", fontsize=11)
+    ax.legend(fontsize=7, loc="best")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)

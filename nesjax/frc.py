@@ -1,0 +1,806 @@
+"""Forced response: frequency-response curves (FRC) with stability and bifurcations,
+and brute-force frequency sweeps that find strongly modulated responses (SMR).
+
+**The periodic orbits.** A system whose loads are one ``Harmonic`` (force
+``amplitude sin(omega t + phase)`` at a point, acting for the whole run) has, at each
+omega, periodic responses of period T = 2 pi / omega. ``response_curve`` finds them
+by shooting: the state x0 = (q0, v0) at t = 0 such that the flow over one period
+returns to it, phi_T(x0) = x0, and continues the solutions in omega by
+pseudo-arclength through folds. The flow is a classical 4th-order Runge-Kutta
+integration of M q'' + C q' + K q + f_cubic(q) = b F(t) over a fixed number of
+steps per period (doubled until the orbit computed with twice as many steps agrees
+to ``n_tol``); its Jacobian, the monodromy matrix d phi_T / d x0, comes from
+``jax.jacfwd`` through the steps, and its eigenvalues are the Floquet multipliers:
+the orbit is stable when all lie inside the unit circle.
+
+**Events.** Along the branch, a real multiplier crossing +1 is a fold (omega turns
+back), one crossing -1 a period doubling (PD), a complex pair leaving the unit circle
+a Neimark-Sacker (NS) point, where the periodic response loses stability to a
+quasi-periodic or strongly modulated one. Each is located by bisection in arclength
+on its test function (the omega component of the tangent; det(monodromy + I); the
+largest modulus of a complex pair minus 1).
+
+**Sweeps.** ``sweep`` integrates at each omega of a list, each run starting from the
+last one's final state (as a slowly swept experiment), discards the transient
+periods, and classifies the steady response by the modulation depth of its
+amplitude envelope (the analysis layer's Hilbert amplitude): periodic, or modulated
+(a strongly modulated response when the NES works in relaxation cycles).
+
+**Gradients.** ``amplitude`` is differentiable with respect to any leaf of the
+system through the implicit-function theorem on the shooting equations (one Newton
+step with the Jacobian held fixed reproduces the exact derivative), and the peak of
+a branch moves with its amplitude at fixed omega (d amplitude / d omega = 0 there).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from nesjax.physics import System
+from nesjax.physics.loads import Harmonic
+from nesjax.physics.system import batch_shape
+
+__all__ = ["response_curve", "events", "sweep", "amplitude", "peak_amplitude", "save_curve", "output_names",
+           "STEPS_PER_PERIOD"]
+
+STEPS_PER_PERIOD = 128  # RK4 steps per period to start with (doubled where the orbit asks)
+MAX_STEPS_PER_PERIOD = 8192
+EVENT_KINDS = ("fold", "PD", "NS")
+
+
+# -- the forced system ----------------------------------------------------------------------
+
+
+def _harmonic_index(system: System) -> int:
+    """The one Harmonic load of a system (ValueError naming ``loads`` otherwise)."""
+    if not isinstance(system, System):
+        raise TypeError(f"expected a nesjax.System, got {type(system).__name__}")
+    harmonic = [i for i, ld in enumerate(system.loads) if isinstance(ld, Harmonic)]
+    others = [i for i, ld in enumerate(system.loads) if not isinstance(ld, Harmonic)]
+    if len(harmonic) != 1:
+        raise ValueError(f"loads: a forced response needs exactly one Harmonic load, got {len(harmonic)}")
+    if others:
+        raise ValueError(f"loads[{others[0]}]: a forced response has the Harmonic as its only load, got "
+                         f"{type(system.loads[others[0]]).__name__} too")  # fmt: skip
+    ld = system.loads[harmonic[0]]
+    if ld.duration is not None:
+        raise ValueError(f"loads[{harmonic[0]}].duration must be None (forcing for the whole run) for a "
+                         "periodic response")  # fmt: skip
+    if batch_shape(system) != ():
+        raise ValueError("a forced response takes one design (no batch axes)")
+    return harmonic[0]
+
+
+class Forced(NamedTuple):
+    """The first-order form of a system under its harmonic load (a pytree; every field
+    a JAX array, so a traced system gives traced fields).
+
+    minv_k, minv_c: M^-1 K and M^-1 C. minv_b: M^-1 b (b the load's row).
+    force: (F, phase) of the load. c_nes: (k,) NES dampers; s: (k, n) their directions.
+    out: (n_out, n) output rows (structure points, then each NES's stretch).
+    """
+
+    minv_k: Any
+    minv_c: Any
+    minv_b: Any
+    b: Any
+    force: Any
+    c_nes: Any
+    s: Any
+    out: Any
+
+
+def _forced(system: System, index: int) -> Forced:
+    M, C, K = system.matrices()
+    ld = system.loads[index]
+    b = system.point_row(ld.at)
+    n = system.n_dof
+    k = len(system.nes)
+    s = jnp.stack([system.nes_direction(j) for j in range(k)]) if k else jnp.zeros((0, n))
+    c_nes = jnp.stack([jnp.asarray(nes.damping, jnp.float64) for nes in system.nes]) if k else jnp.zeros(0)
+    points = [system.point_row(p) for p in _point_names(system)]
+    out = jnp.stack(points + [s[j] for j in range(k)])
+    # the load starts at ``start``: sin(omega (t - start) + phase) = sin(omega t + phase')
+    phase = jnp.asarray(ld.phase, jnp.float64)
+    return Forced(minv_k=jnp.linalg.solve(M, K), minv_c=jnp.linalg.solve(M, C), minv_b=jnp.linalg.solve(M, b), b=b,
+                  force=(jnp.asarray(ld.amplitude, jnp.float64), phase, jnp.asarray(ld.start, jnp.float64)),
+                  c_nes=c_nes, s=s, out=out)  # fmt: skip
+
+
+def _point_names(system: System) -> tuple[str, ...]:
+    return tuple(system.structure.point_names)
+
+
+def output_names(system: System) -> tuple[str, ...]:
+    """The ``output`` coordinate of a curve: the structure's named points, then each
+    NES's relative displacement (``"nes[0]"``, ...)."""
+    return _point_names(system) + tuple(f"nes[{j}]" for j in range(len(system.nes)))
+
+
+def _minv_nl(system: System):
+    M, _, _ = system.matrices()
+    minv = jnp.linalg.inv(M)
+    return lambda q: minv @ system.nonlinear_force(q)
+
+
+def _flow(system: System, f: Forced, x0, omega, n_steps: int, t0=0.0, record: bool = False):
+    """RK4 over one period from the state x0 = (q, v) at t0: the final (q, v), the NES
+    dissipation and input work over the period, and with ``record`` every step's
+    state (n_steps + 1, 2n)."""
+    n = system.n_dof
+    T = 2.0 * jnp.pi / omega
+    h = T / n_steps
+    F, phase, start = f.force
+    minv_nl = _minv_nl(system)
+
+    def rhs(t, y):
+        q, v = y[:n], y[n : 2 * n]
+        load = F * jnp.sin(omega * (t - start) + phase)
+        a = f.minv_b * load - f.minv_k @ q - f.minv_c @ v - minv_nl(q)
+        return jnp.concatenate([v, a, jnp.stack([jnp.sum(f.c_nes * (f.s @ v) ** 2), load * (f.b @ v)])])
+
+    def step(y, i):
+        t = t0 + i * h
+        k1 = rhs(t, y)
+        k2 = rhs(t + 0.5 * h, y + 0.5 * h * k1)
+        k3 = rhs(t + 0.5 * h, y + 0.5 * h * k2)
+        k4 = rhs(t + h, y + h * k3)
+        y = y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        return y, (y[: 2 * n] if record else None)
+
+    y0 = jnp.concatenate([x0, jnp.zeros(2)])
+    y, states = jax.lax.scan(step, y0, jnp.arange(n_steps, dtype=jnp.float64))
+    if record:
+        states = jnp.concatenate([x0[None], states])
+    return y[: 2 * n], y[2 * n], y[2 * n + 1], states
+
+
+# -- shooting -------------------------------------------------------------------------------
+
+
+def _shooting(system, index, u, scale, n_steps):
+    """Residual (phi_T(x0) - x0) / scale of u = (x0 / scale, omega)."""
+    f = _forced(system, index)
+    x0 = u[:-1] * scale
+    x1, _, _, _ = _flow(system, f, x0, u[-1], n_steps)
+    return (x1 - x0) / scale
+
+
+def _residual_and_jacobian_impl(system, index, u, scale, n_steps):
+    fun = lambda u_: _shooting(system, index, u_, scale, n_steps)  # noqa: E731
+    return fun(u), jax.jacfwd(fun)(u)
+
+
+_residual_and_jacobian = jax.jit(_residual_and_jacobian_impl, static_argnames=("index", "n_steps"))
+
+
+def _orbit_impl(system, index, x0, omega, n_steps):
+    f = _forced(system, index)
+    x1, e_d, w_in, states = _flow(system, f, x0, omega, n_steps, record=True)
+    return x1, e_d, w_in, states, f.out
+
+
+_orbit = jax.jit(_orbit_impl, static_argnames=("index", "n_steps"))
+
+
+def _peak(states, out, n_dof: int, omega, n_steps: int) -> np.ndarray:
+    """max over the period of |out_row . q| per output, refined between samples by the
+    cubic Hermite interpolant of (w, w') (4th-order accurate in the step)."""
+    q, v = states[:, :n_dof], states[:, n_dof:]
+    w, dw = q @ out.T, v @ out.T  # (samples, n_out)
+    h = 2 * np.pi / omega / n_steps
+    k = np.argmax(np.abs(w[:-1]), axis=0)
+    best = np.abs(w[k, np.arange(w.shape[1])])
+    s = np.linspace(0.0, 1.0, 33)[:, None]
+    h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
+    m = w.shape[0] - 1
+    for j in range(w.shape[1]):
+        for a in (k[j] - 1, k[j]):
+            a = a % m
+            b = a + 1
+            seg = h00 * w[a, j] + h10 * h * dw[a, j] + h01 * w[b, j] + h11 * h * dw[b, j]
+            best[j] = max(best[j], float(np.abs(seg).max()))
+    return best
+
+
+def _stable_steps(system: System, omega: float) -> int:
+    """Steps per period (a power of two) that keep h |lambda| <= 1 for every eigenvalue
+    of the linear generator: inside RK4's stability region (|h lambda| <= 2.8 on the
+    negative axis) with room for the cubic terms' stiffening."""
+    M, C, K = (np.asarray(a) for a in system.matrices())
+    n = M.shape[0]
+    A = np.block([[np.zeros((n, n)), np.eye(n)], [-np.linalg.solve(M, K), -np.linalg.solve(M, C)]])
+    lam = float(np.abs(np.linalg.eigvals(A)).max())
+    need = 2 * np.pi / omega * lam
+    return int(2 ** math.ceil(math.log2(max(need, 1.0))))
+
+
+def _linear_start(system: System, index: int, omega: float) -> np.ndarray:
+    """The periodic response of the linear part at omega (the cubic terms off):
+    q(t) = Im(Q e^{i omega (t - start) + i phase}), Q = (K - omega^2 M + i omega C)^-1 b F."""
+    M, C, K = (np.asarray(a) for a in system.matrices())
+    ld = system.loads[index]
+    b = np.asarray(system.point_row(ld.at))
+    Q = np.linalg.solve(K - omega**2 * M + 1j * omega * C, b * float(ld.amplitude))
+    z = Q * np.exp(1j * (float(ld.phase) - omega * float(ld.start)))
+    return np.concatenate([z.imag, (1j * omega * z).imag])
+
+
+def _correct(system, index, u, scale, n_steps, *, tangent=None, u_pred=None, fixed_omega=False, max_iter=12,
+             tol=1e-10):  # fmt: skip
+    """Gauss-Newton on the shooting equations (+ the arclength condition, or omega
+    fixed). Returns (u, iterations, residual norm, Jacobian at u)."""
+    res = np.inf
+    J = None
+    for it in range(1, max_iter + 1):
+        r, J = (np.asarray(a) for a in _residual_and_jacobian(system, index, jnp.asarray(u), scale, n_steps))
+        if not (np.all(np.isfinite(r)) and np.all(np.isfinite(J))):
+            return u, it, np.inf, J
+        arc = 0.0 if fixed_omega else float(tangent @ (u - u_pred))
+        res = float(np.linalg.norm(r))
+        if res <= tol and abs(arc) <= tol:
+            return u, it, res, J
+        if fixed_omega:
+            du = np.concatenate([np.linalg.solve(J[:, :-1], -r), [0.0]])
+        else:
+            du = np.linalg.solve(np.vstack([J, tangent[None]]), -np.concatenate([r, [arc]]))
+        u = u + du
+    return u, max_iter, res, J
+
+
+def _tangent(J, previous=None) -> np.ndarray:
+    """The branch direction: the null vector of the (2n, 2n + 1) Jacobian, oriented
+    along ``previous`` (or towards growing omega)."""
+    A = np.vstack([J, np.ones((1, J.shape[1])) if previous is None else previous[None]])
+    t = np.linalg.solve(A, np.concatenate([np.zeros(J.shape[0]), [1.0]]))
+    t /= np.linalg.norm(t)
+    if previous is None and t[-1] < 0:
+        t = -t
+    return t
+
+
+def _unit(t, m) -> np.ndarray:
+    return t / np.linalg.norm(t * m)
+
+
+def _multipliers(J) -> np.ndarray:
+    n2 = J.shape[0]
+    return np.linalg.eigvals(J[:, :n2] + np.eye(n2))  # d phi / d x0 (the scale cancels)
+
+
+def _test_functions(J, tangent) -> dict[str, float]:
+    """Fold: the tangent's omega component; PD: det(monodromy + I); NS: the largest
+    modulus of a complex pair minus 1 (-1 when there is none)."""
+    mult = _multipliers(J)
+    n2 = J.shape[0]
+    cplx = np.abs(mult.imag) > 1e-8 * np.maximum(np.abs(mult), 1e-300)
+    return {"fold": float(tangent[-1]), "PD": float(np.real(np.linalg.det(J[:, :n2] + 2 * np.eye(n2)))),
+            "NS": float(np.abs(mult[cplx]).max() - 1.0) if np.any(cplx) else -1.0}  # fmt: skip
+
+
+def _check_omega_range(omega) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in omega)
+    except (TypeError, ValueError):
+        raise ValueError(f"omega must be a (low, high) pair of positive numbers, got {omega!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo > 0 and hi > 0):
+        raise ValueError(f"omega range must be positive and finite, got {omega!r}")
+    if lo >= hi:
+        raise ValueError(f"omega range reversed or empty: low ({lo}) must be < high ({hi})")
+    return lo, hi
+
+
+def _positive_int(name: str, value, minimum: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+@dataclasses.dataclass
+class _Point:
+    u: np.ndarray
+    J: np.ndarray
+    tangent: np.ndarray
+    iterations: int
+    residual: float
+    n_steps: int
+    discretization: float
+
+
+def response_curve(
+    system: System,
+    omega=(0.5, 2.0),
+    *,
+    n_points: int = 100,
+    max_points: int | None = None,
+    steps_per_period: int = STEPS_PER_PERIOD,
+    n_tol: float = 1e-8,
+    progress: bool = False,
+):
+    """The frequency-response curve: periodic orbits continued in omega through folds,
+    with their Floquet multipliers, stability and the events on the branch.
+
+    Args:
+        system: a ``System`` whose only load is one ``Harmonic`` (its ``omega`` is the
+            continuation parameter; ``duration`` must be None).
+        omega: (low, high) forcing frequencies (angular); the branch starts at low
+            from the linear response and ends when it passes high.
+        n_points: about how many points from low to high (the step adapts: more
+            points where the branch bends).
+        max_points: most points (default 6 x n_points).
+        steps_per_period: RK4 steps per period to start with; doubled (up to 8192)
+            while an orbit computed with twice as many steps differs by more than
+            ``n_tol`` (relative).
+        n_tol: the discretization tolerance.
+        progress: print a line per point.
+
+    Returns:
+        An ``xarray.Dataset`` along ``point``: ``omega``, ``amplitude`` (point,
+        output: max over the period of |displacement| at each structure point, and
+        of each NES's stretch), ``e_nes`` (NES damper dissipation / input work over
+        one period), ``multiplier_re/_im/_abs`` (point, floquet), ``stable``,
+        ``x0`` (point, state: the orbit's state at t = 0), ``newton_iterations``,
+        ``residual``, ``steps_per_period``, ``discretization``; the events along
+        ``event`` (``event_kind``, ``event_omega``, ``event_amplitude``; see
+        ``events``); attributes ``stop_reason`` and ``n_unstable``.
+
+    Raises:
+        ValueError: no Harmonic load, two of them, another load, a Harmonic with a
+            duration, a reversed or non-positive omega range, bad counts.
+    """
+    import xarray as xr
+
+    index = _harmonic_index(system)
+    lo, hi = _check_omega_range(omega)
+    n_points = _positive_int("n_points", n_points, 2)
+    max_points = 6 * n_points if max_points is None else _positive_int("max_points", max_points, 2)
+    n_steps = _positive_int("steps_per_period", steps_per_period, 16)
+    if not (isinstance(n_tol, int | float) and math.isfinite(n_tol) and n_tol > 0):
+        raise ValueError(f"n_tol must be finite and > 0, got {n_tol!r}")
+    n = system.n_dof
+    n_steps = max(n_steps, _stable_steps(system, lo))
+    x_lin = _linear_start(system, index, lo)
+    scale = float(max(np.linalg.norm(x_lin), 1e-300))
+    u = np.concatenate([x_lin / scale, [lo]])
+
+    while True:  # the first orbit, with as many steps per period as it needs
+        u, it, res, J = _correct(system, index, u, scale, n_steps, fixed_omega=True)
+        if not np.isfinite(res) or res > 1e-8:
+            raise ValueError(f"the first orbit (omega {lo:g}) did not converge from the linear response "
+                             f"(residual {res:.2g}); start the range where the response is nearly linear")
+        disc = _discretization(system, index, u, scale, n_steps)
+        if disc <= n_tol or n_steps >= MAX_STEPS_PER_PERIOD:
+            break
+        n_steps *= 2
+    # arclength in (x0 / max(|x0|, scale), omega / span): relative changes of the orbit
+    # and of omega weigh alike wherever the amplitude is
+    span = hi - lo
+
+    def metric(u):
+        return np.concatenate([np.full(2 * n, 1.0 / max(np.linalg.norm(u[:-1]), 1.0)), [1.0 / span]])
+
+    tangent = _unit(_tangent(J), metric(u))
+    ds0 = 2.0 / n_points
+    ds, ds_max = ds0, 4 * ds0
+    points = [_Point(u, J, tangent, it, res, n_steps, disc)]
+    stop_reason = f"max_points ({max_points}) reached"
+    while len(points) < max_points:
+        last = points[-1]
+        m = metric(last.u)
+        u_pred = last.u + ds * last.tangent
+        u_new, it, res, J = _correct(system, index, u_pred, scale, n_steps, tangent=last.tangent * m * m,
+                                     u_pred=u_pred)  # fmt: skip
+        if not (np.isfinite(res) and res <= 1e-10) or u_new[-1] <= 0:
+            ds *= 0.5
+            if ds < 1e-6 * ds0:
+                stop_reason = "the corrector failed at the smallest step"
+                break
+            continue
+        disc = _discretization(system, index, u_new, scale, n_steps)
+        if disc > n_tol and n_steps < MAX_STEPS_PER_PERIOD:
+            n_steps *= 2  # the orbit asks for finer steps: redo this point with them
+            continue
+        t_new = _unit(_tangent(J, last.tangent * m * m), metric(u_new))
+        points.append(_Point(u_new, J, t_new, it, res, n_steps, disc))
+        if progress:
+            print(f"point {len(points):4d}: omega {u_new[-1]:.6g}, {it} iterations, {n_steps} steps/period",
+                  flush=True)  # fmt: skip
+        ds = min(ds * (1.5 if it <= 3 else 0.7 if it >= 6 else 1.0), ds_max)
+        if u_new[-1] >= hi:
+            stop_reason = "reached the top omega"
+            break
+        if u_new[-1] < lo - 1e-12 * span:
+            stop_reason = "turned back below the low omega"
+            break
+    found = _locate_events(system, index, points, scale, metric)
+    return _dataset(xr, system, index, points, scale, found, stop_reason, (lo, hi))
+
+
+def _discretization(system, index, u, scale, n_steps) -> float:
+    """Relative difference of the period map with 2 n_steps against the periodic x0."""
+    x0 = u[:-1] * scale
+    x1, _, _, _, _ = _orbit(system, index, jnp.asarray(x0), float(u[-1]), 2 * n_steps)
+    return float(np.linalg.norm(np.asarray(x1) - x0) / max(np.linalg.norm(x0), 1e-300))
+
+
+def _locate_events(system, index, points, scale, metric, iterations: int = 12) -> list[dict]:
+    """Bisection in arclength between consecutive points whose test function changes
+    sign: (kind, u, J) at each event."""
+    found = []
+    for i in range(len(points) - 1):
+        a, b = points[i], points[i + 1]
+        ga, gb = _test_functions(a.J, a.tangent), _test_functions(b.J, b.tangent)
+        for kind in EVENT_KINDS:
+            if np.sign(ga[kind]) == np.sign(gb[kind]):
+                continue
+            if kind == "NS" and (ga["NS"] == -1.0 or gb["NS"] == -1.0):
+                continue  # no complex pair at one end: a pair became real, not NS
+            m = metric(a.u)
+            w = a.tangent * m * m
+            s_lo, s_hi, g_lo = 0.0, float(w @ (b.u - a.u)), ga[kind]
+            best = (b.u, b.J)
+            for _ in range(iterations):
+                s = 0.5 * (s_lo + s_hi)
+                u_pred = a.u + s * a.tangent
+                u, _, res, J = _correct(system, index, u_pred, scale, b.n_steps, tangent=w, u_pred=u_pred)
+                if not (np.isfinite(res) and res <= 1e-9):
+                    break
+                g = _test_functions(J, _tangent(J, w))[kind]
+                best = (u, J)
+                if np.sign(g) == np.sign(g_lo):
+                    s_lo, g_lo = s, g
+                else:
+                    s_hi = s
+            found.append(dict(kind=kind, u=best[0], J=best[1], n_steps=b.n_steps))
+    return found
+
+
+def _dataset(xr, system, index, points, scale, found, stop_reason, omega_range):
+    n = system.n_dof
+    names = output_names(system)
+    amp, e_nes, mult = [], [], []
+    for p in points:
+        a, e = _orbit_measures(system, index, p.u, scale, p.n_steps)
+        amp.append(a)
+        e_nes.append(e)
+        mult.append(_multipliers(p.J))
+    mult = np.array(mult)
+    stable = np.all(np.abs(mult) < 1.0 + 1e-9, axis=1)
+    ev_amp = [_orbit_measures(system, index, ev["u"], scale, ev["n_steps"])[0] for ev in found]
+    state_names = [f"q:{d}" for d in system.dof_names] + [f"v:{d}" for d in system.dof_names]
+    data = {
+        "omega": ("point", np.array([p.u[-1] for p in points])),
+        "amplitude": (("point", "output"), np.array(amp)),
+        "e_nes": ("point", np.array(e_nes)),
+        "multiplier_re": (("point", "floquet"), mult.real), "multiplier_im": (("point", "floquet"), mult.imag),
+        "multiplier_abs": (("point", "floquet"), np.abs(mult)),
+        "stable": ("point", stable),
+        "x0": (("point", "state"), np.array([p.u[:-1] * scale for p in points])),
+        "newton_iterations": ("point", np.array([p.iterations for p in points], np.int32)),
+        "residual": ("point", np.array([p.residual for p in points])),
+        "steps_per_period": ("point", np.array([p.n_steps for p in points], np.int32)),
+        "discretization": ("point", np.array([p.discretization for p in points])),
+        "event_kind": ("event", np.array([ev["kind"] for ev in found], dtype=object).astype(str)
+                       if found else np.array([], dtype="<U4")),
+        "event_omega": ("event", np.array([ev["u"][-1] for ev in found], float)),
+        "event_amplitude": (("event", "output"), np.array(ev_amp).reshape(len(found), len(names))),
+    }  # fmt: skip
+    ds = xr.Dataset(data, coords={"point": np.arange(len(points)), "output": list(names), "state": state_names,
+                                  "event": np.arange(len(found))})  # fmt: skip
+    ds = ds.set_coords("omega")
+    ds.attrs.update(stop_reason=stop_reason, n_unstable=int(np.count_nonzero(~stable)), omega_low=omega_range[0],
+                    omega_high=omega_range[1], n_dof=n, method="shooting (RK4), pseudo-arclength")  # fmt: skip
+    meta = {"amplitude": "max over the period of |displacement| (structure points) or |stretch| (NES)",
+            "e_nes": "NES damper dissipation / input work over one period",
+            "stable": "all Floquet multipliers inside the unit circle",
+            "discretization": "relative change of the period map with twice the steps"}  # fmt: skip
+    for k, v in meta.items():
+        ds[k].attrs["long_name"] = v
+    return ds
+
+
+def _orbit_measures(system, index, u, scale, n_steps):
+    x0 = u[:-1] * scale
+    _, e_d, w_in, states, out = _orbit(system, index, jnp.asarray(x0), float(u[-1]), n_steps)
+    amp = _peak(np.asarray(states), np.asarray(out), system.n_dof, float(u[-1]), n_steps)
+    w = float(w_in)
+    return amp, (float(e_d) / w if w > 0 else np.nan)
+
+
+def events(curve):
+    """The events of a response curve: a Dataset along ``event`` with ``kind``
+    ("fold", "PD", "NS"), ``omega`` and ``amplitude`` (event, output).
+
+    Args:
+        curve: a ``response_curve`` result.
+
+    Returns:
+        An ``xarray.Dataset``.
+    """
+    import xarray as xr
+
+    return xr.Dataset({"kind": curve["event_kind"], "omega": curve["event_omega"],
+                       "amplitude": curve["event_amplitude"]}).drop_vars([], errors="ignore")  # fmt: skip
+
+
+def save_curve(curve, path):
+    """Write a response curve to NetCDF (``.nc``), atomically; event kinds become a
+    char variable and ``stable`` 0/1 (NetCDF3 has no strings or booleans).
+
+    Args:
+        curve: a ``response_curve`` result.
+        path: the ``.nc`` file.
+
+    Returns:
+        The path written.
+    """
+    from nesjax.maps import save_map
+
+    out = curve.assign(stable=curve["stable"].astype("i1"),
+                       event_kind=curve["event_kind"].astype("S4"))  # fmt: skip
+    return save_map(out, path)
+
+
+# -- sweeps -----------------------------------------------------------------------------------
+
+
+def _sweep_impl(system, index, omegas, x_start, n_transient: int, n_measure: int, n_steps: int):
+    """One compiled program for a whole sweep: at each omega, n_transient periods from
+    the last state, then n_measure periods sampled at every step."""
+    f = _forced(system, index)
+
+    def one(x, omega):
+        def period(x, _):
+            x1, _, _, states = _flow(system, f, x, omega, n_steps, record=True)
+            return x1, states[:-1]
+
+        x, _ = jax.lax.scan(lambda x, _: (_flow(system, f, x, omega, n_steps)[0], None), x, None, length=n_transient)
+        x, states = jax.lax.scan(period, x, None, length=n_measure)
+        states = states.reshape(-1, states.shape[-1])
+        n = system.n_dof
+        return x, (states[:, :n] @ f.out.T, states[:, n:] @ f.out.T)
+
+    _, (w, dw) = jax.lax.scan(one, x_start, omegas)
+    return w, dw  # (n_omega, samples, n_out) each
+
+
+_sweep_program = jax.jit(_sweep_impl, static_argnames=("index", "n_transient", "n_measure", "n_steps"))
+
+
+def sweep(
+    system: System,
+    omega,
+    *,
+    direction: str = "up",
+    n_transient: int = 200,
+    n_measure: int = 100,
+    steps_per_period: int = 64,
+    modulation_threshold: float = 0.05,
+):
+    """A brute-force frequency sweep: at each omega the response after transients,
+    each run starting from the last one's final state.
+
+    Args:
+        system: a ``System`` whose only load is one ``Harmonic``.
+        omega: the forcing frequencies (1-D, increasing); the sweep runs through them
+            upwards, or downwards with ``direction="down"``.
+        direction: "up" or "down".
+        n_transient: periods discarded at each omega.
+        n_measure: periods measured after them.
+        steps_per_period: RK4 steps per period (at least what keeps RK4 stable on
+            the structure's fastest mode).
+        modulation_threshold: the envelope's relative modulation depth above which a
+            response is "modulated".
+
+    Returns:
+        An ``xarray.Dataset`` along ``omega`` (in the order run): ``amplitude``
+        (omega, output: max |displacement| over the measured periods),
+        ``envelope_min``, ``envelope_max`` (of the first output's Hilbert
+        amplitude), ``modulation_depth`` ((max - min) / (max + min)),
+        ``slow_period`` (the envelope's dominant period; NaN when periodic) and
+        ``regime`` ("periodic" or "modulated").
+
+    Raises:
+        ValueError: bad system, omega list, direction or counts.
+    """
+    import xarray as xr
+
+    from nesjax.analysis import hilbert
+
+    index = _harmonic_index(system)
+    om = np.asarray(omega, float)
+    if om.ndim != 1 or om.size < 1 or not np.all(np.isfinite(om)) or np.any(om <= 0):
+        raise ValueError("omega must be a 1-D array of positive, finite frequencies")
+    if om.size > 1 and np.any(np.diff(om) <= 0):
+        raise ValueError("omega must be increasing (give direction='down' to sweep downwards)")
+    if direction not in ("up", "down"):
+        raise ValueError(f"direction must be 'up' or 'down', got {direction!r}")
+    n_transient = _positive_int("n_transient", n_transient, 1)
+    n_measure = _positive_int("n_measure", n_measure, 4)
+    n_steps = max(_positive_int("steps_per_period", steps_per_period, 16), _stable_steps(system, float(om.min())))
+    run = om if direction == "up" else om[::-1]
+    x_start = _linear_start(system, index, float(run[0]))
+    w, dw = (np.asarray(a) for a in _sweep_program(system, index, jnp.asarray(run), jnp.asarray(x_start),
+                                                    n_transient, n_measure, n_steps))  # fmt: skip
+    names = output_names(system)
+    amp = np.empty((run.size, len(names)))
+    for i, om_i in enumerate(run):  # the sampled maximum, refined by the cubic through (w, w')
+        h = 2 * np.pi / om_i / n_steps
+        for j in range(len(names)):
+            k = int(np.argmax(np.abs(w[i, 1:-1, j]))) + 1
+            amp[i, j] = float(_refined_peak(w[i, :, j], dw[i, :, j], k, h))
+    env_min, env_max, depth, slow = (np.empty(run.size) for _ in range(4))
+    for i, om_i in enumerate(run):
+        dt = 2 * np.pi / om_i / n_steps
+        env = hilbert(w[i, :, :1], dt).amplitude[:, 0]
+        trim = max(2 * n_steps, env.size // 20)  # Hilbert end effects
+        env = env[trim:-trim]
+        env_min[i], env_max[i] = env.min(), env.max()
+        depth[i] = (env_max[i] - env_min[i]) / max(env_max[i] + env_min[i], 1e-300)
+        slow[i] = _dominant_period(env, dt) if depth[i] > modulation_threshold else np.nan
+    regime = np.where(depth > modulation_threshold, "modulated", "periodic")
+    ds = xr.Dataset({"amplitude": (("omega", "output"), amp), "envelope_min": ("omega", env_min),
+                     "envelope_max": ("omega", env_max), "modulation_depth": ("omega", depth),
+                     "slow_period": ("omega", slow), "regime": ("omega", regime)},
+                    coords={"omega": run, "output": list(names)})  # fmt: skip
+    ds.attrs.update(direction=direction, n_transient=n_transient, n_measure=n_measure, steps_per_period=n_steps,
+                    modulation_threshold=modulation_threshold, envelope_of=names[0])  # fmt: skip
+    return ds
+
+
+def _dominant_period(env: np.ndarray, dt: float) -> float:
+    x = env - env.mean()
+    spec = np.abs(np.fft.rfft(x * np.hanning(x.size)))
+    spec[0] = 0.0
+    k = int(np.argmax(spec))
+    return float(x.size * dt / k) if k > 0 else np.nan
+
+
+# -- differentiable amplitudes ----------------------------------------------------------------
+
+
+def _solve_orbit(system, index, omega, x_guess, n_steps):
+    """Newton at fixed omega on the host: the periodic x0 (concrete)."""
+    scale = float(max(np.linalg.norm(x_guess), 1e-300))
+    u = np.concatenate([np.asarray(x_guess) / scale, [omega]])
+    u, it, res, J = _correct(system, index, u, scale, n_steps, fixed_omega=True, max_iter=30)
+    if not (np.isfinite(res) and res <= 1e-9):
+        raise RuntimeError(f"the periodic orbit at omega {omega:g} did not converge (residual {res:.2g})")
+    return u[:-1] * scale, J[:, :-1]  # d(phi - x)/d(x / scale) / scale = d phi / dx - I
+
+
+def amplitude(system: System, omega: float, output: str | None = None, *, x0=None,
+              steps_per_period: int = 512):  # fmt: skip
+    """The periodic response's amplitude (max over the period of |displacement|) at
+    one output and forcing frequency, differentiable with respect to the system's
+    leaves: ``jax.grad(lambda c: amplitude(make_system(c), omega))``.
+
+    The orbit is found by Newton from ``x0`` (default: the linear response) on the
+    host (a callback with the leaves' values); its dependence on the leaves enters
+    through one Newton step with the Jacobian held fixed, which carries the
+    implicit-function derivative exactly.
+
+    Args:
+        system: a ``System`` with one ``Harmonic`` load (its leaves may be traced).
+        omega: the forcing frequency (a number).
+        output: an output name (default: the first, the structure's first point).
+        x0: a starting guess of the orbit's state at t = 0 (e.g. a curve's ``x0``).
+        steps_per_period: RK4 steps per period.
+
+    Returns:
+        A scalar (a JAX value).
+
+    Raises:
+        ValueError: bad system or output name.
+        RuntimeError: the orbit did not converge from ``x0``.
+    """
+    index = _harmonic_index(system)
+    j = _output_index(system, output)
+    n_steps = _positive_int("steps_per_period", steps_per_period, 16)
+    return _amplitude(system, index, jnp.asarray(float(omega)), j, None if x0 is None else np.asarray(x0, float),
+                      n_steps)  # fmt: skip
+
+
+def _output_index(system: System, output) -> int:
+    names = output_names(system)
+    if output is not None and output not in names:
+        raise ValueError(f"output must be one of {names}, got {output!r}")
+    return 0 if output is None else names.index(output)
+
+
+def _amplitude(system, index, omega, j, guess, n_steps):
+    """``amplitude`` with omega a (constant) JAX scalar."""
+    leaves, treedef = jax.tree_util.tree_flatten(system)
+    n2 = 2 * system.n_dof
+
+    def host(om, *values):
+        concrete = jax.tree_util.tree_unflatten(treedef, [np.asarray(v) for v in values])
+        om = float(om)
+        start = _linear_start(concrete, index, om) if guess is None else guess
+        x, A = _solve_orbit(concrete, index, om, start, n_steps)
+        return np.asarray(x, np.float64), np.asarray(A, np.float64)
+
+    shapes = (jax.ShapeDtypeStruct((n2,), jnp.float64), jax.ShapeDtypeStruct((n2, n2), jnp.float64))
+    omega = jax.lax.stop_gradient(omega)
+    x_star, A = jax.pure_callback(host, shapes, omega, *[jax.lax.stop_gradient(jnp.asarray(v)) for v in leaves])
+    f = _forced(system, index)
+    x1, _, _, _ = _flow(system, f, x_star, omega, n_steps)
+    # one Newton step of phi(x) - x = 0 with A = d phi / dx - I held fixed
+    x = x_star - jnp.linalg.solve(A, x1 - x_star)
+    _, _, _, states = _flow(system, f, x, omega, n_steps, record=True)
+    n = system.n_dof
+    w, dw = states[:, :n] @ f.out[j], states[:, n:] @ f.out[j]
+    return _refined_peak(w, dw, jnp.argmax(jnp.abs(jax.lax.stop_gradient(w[:-1]))), 2 * jnp.pi / omega / n_steps)
+
+
+def _refined_peak(w, dw, k: int, h: float):
+    """|w| at its sampled maximum k, refined by the cubic through (w, w') of the two
+    neighbouring intervals, at the point where the cubic's slope vanishes."""
+    m = w.shape[0] - 1
+    best = jnp.abs(w[k])
+    for a in ((k - 1) % m, k % m):
+        b = a + 1
+        w0, w1, d0, d1 = w[a], w[b], h * dw[a], h * dw[b]
+        # p(s) = w0 + d0 s + c2 s^2 + c3 s^3 on [0, 1]
+        c2 = 3 * (w1 - w0) - 2 * d0 - d1
+        c3 = 2 * (w0 - w1) + d0 + d1
+        # p'(s) = d0 + 2 c2 s + 3 c3 s^2 = 0
+        disc = jnp.maximum(c2**2 - 3 * c3 * d0, 0.0)
+        for sign in (1.0, -1.0):
+            s = jnp.where(jnp.abs(c3) > 1e-300, (-c2 + sign * jnp.sqrt(disc)) / (3 * jnp.where(c3 == 0, 1.0, c3)),
+                          -d0 / jnp.where(c2 == 0, 1.0, 2 * c2))  # fmt: skip
+            ok = (s > 0) & (s < 1)
+            s = jnp.clip(s, 0.0, 1.0)
+            val = jnp.abs(w0 + d0 * s + c2 * s**2 + c3 * s**3)
+            best = jnp.where(ok & (val > best), val, best)
+    return best
+
+
+def peak_amplitude(system: System, curve, output: str | None = None, *, steps_per_period: int = 512):
+    """The largest amplitude of a response curve at one output, differentiable with
+    respect to the system's leaves. The peak's omega is refined between the curve's
+    points (Brent's method on the amplitude at fixed omega); there d amplitude /
+    d omega = 0, so the peak moves with the amplitude at that omega (the envelope
+    theorem). A peak at a fold (the branch turns there) is not a smooth maximum of
+    the amplitude in omega: the derivative holds on the curve's own branch only.
+
+    Args:
+        system: the curve's system (its leaves may be traced).
+        curve: its ``response_curve``.
+        output: an output name (default: the first).
+        steps_per_period: RK4 steps per period.
+
+    Returns:
+        A scalar (a JAX value).
+    """
+    from scipy.optimize import minimize_scalar
+
+    index = _harmonic_index(system)
+    j = _output_index(system, output)
+    n_steps = _positive_int("steps_per_period", steps_per_period, 16)
+    amp = curve["amplitude"].values[:, j]
+    i = int(np.argmax(amp))
+    om = curve["omega"].values
+    lo, hi = om[max(i - 1, 0)], om[min(i + 1, om.size - 1)]
+    x_guess = curve["x0"].values[i]
+    leaves, treedef = jax.tree_util.tree_flatten(system)
+
+    def host(*values):
+        concrete = jax.tree_util.tree_unflatten(treedef, [np.asarray(v) for v in values])
+
+        def neg(w):
+            x, _ = _solve_orbit(concrete, index, float(w), x_guess, n_steps)
+            return -float(_amplitude(concrete, index, jnp.asarray(w), j, x, n_steps))
+
+        r = minimize_scalar(neg, bounds=(min(lo, hi), max(lo, hi)), method="bounded", options={"xatol": 1e-10})
+        return np.asarray(r.x, np.float64)
+
+    omega = jax.pure_callback(host, jax.ShapeDtypeStruct((), jnp.float64),
+                              *[jax.lax.stop_gradient(jnp.asarray(v)) for v in leaves])  # fmt: skip
+    return _amplitude(system, index, omega, j, x_guess, n_steps)
