@@ -44,6 +44,7 @@ nav:
   - Design and gradients: design.md
   - Time-frequency analysis: analysis.md
   - Frequency-energy plots: fep.md
+  - Forced response (FRC): frc.md
   - Reproducing the paper: reproduce.md
   - Reproduction report: reproduce/report.md
   - Performance: performance.md
@@ -53,5 +54,6 @@ nav:
       - Maps and design: notebooks/02_maps_and_design.ipynb
       - Time-frequency analysis: notebooks/03_time_frequency.ipynb
       - Any structure: notebooks/04_any_structure.ipynb
+      - Forced response: notebooks/05_forced_response.ipynb
   - API reference: api.md
   - Changelog: changelog.md

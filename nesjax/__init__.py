@@ -44,6 +44,7 @@ from nesjax.physics import (  # noqa: E402
     Sampled,
     System,
 )
+from nesjax.physics.serialize import load_system, save_system  # noqa: E402
 from nesjax.simulate import simulate  # noqa: E402
 
 __all__ = [
@@ -63,6 +64,8 @@ __all__ = [
     "simulate",
     "solve",
     "System",
+    "load_system",
+    "save_system",
     "FreeFreeBeam",
     "PinnedBeam",
     "CantileverBeam",

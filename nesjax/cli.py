@@ -41,6 +41,12 @@ def _configure() -> None:
         configure()
 
 
+def _add_system_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--system", metavar="FILE", default=None,
+                   help="a system file (.json, nesjax.save_system / System.to_dict) instead of the paper's model "
+                        "and its flags")  # fmt: skip
+
+
 def _add_param_flags(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("model parameters (non-dimensional; defaults: the paper's design)")
     defaults = Params()
@@ -75,6 +81,32 @@ def _params_from(args: argparse.Namespace) -> Params:
     return Params().replace(**expand_shorthands(changes))
 
 
+def _model_from(args: argparse.Namespace):
+    """The ``System`` of ``--system FILE``, else the paper's ``Params`` from the flags
+    (giving both is an error)."""
+    path = getattr(args, "system", None)
+    if not path:
+        return _params_from(args)
+    given = [n for n in (*PARAM_NAMES, "k", "c", "A", "T") if getattr(args, n, None) is not None]
+    if given:
+        raise ValueError(f"--system {path!r} describes the whole model: drop --{given[0]} (edit the file instead)")
+    from nesjax.physics.serialize import load_system
+
+    return load_system(path)
+
+
+def _without_nes(model):
+    """The model with every NES's cubic spring and damper removed (the bare structure's response)."""
+    if isinstance(model, Params):
+        return model.replace(alpha=0.0, cs=0.0)
+    changes = {f"nes[{j}].{f}": 0.0 for j in range(len(model.nes)) for f in ("alpha", "damping")}
+    return model.replace(**changes) if changes else model
+
+
+def _describe(model):
+    return model.to_floats() if isinstance(model, Params) else model.to_dict()
+
+
 def _print_json(obj: Any) -> None:
     print(json.dumps(obj, indent=2, default=lambda o: np.asarray(o).tolist()))
 
@@ -106,7 +138,7 @@ def _cmd_modes(args) -> int:
 def _cmd_simulate(args) -> int:
     from nesjax.simulate import simulate
 
-    params = _params_from(args)
+    params = _model_from(args)
     opts = dict(t_end=args.t_end, n_modes=args.n_modes, scheme=args.scheme, cubic=args.cubic)
     if args.dt is not None:
         opts["dt"] = args.dt
@@ -117,14 +149,14 @@ def _cmd_simulate(args) -> int:
         opts["n_samples"] = args.n_samples
     sol = simulate(params, estimate=args.estimate, accuracy=args.accuracy, **opts)
     summary = sol.summary()
-    summary["params"] = params.to_floats()
+    summary["params" if isinstance(params, Params) else "system"] = _describe(params)
     if args.plot:
         from nesjax.plots import plot_response
 
-        bare = simulate(params.replace(alpha=0.0, cs=0.0), **opts)
-        plot_response(sol.samples, bare.samples, args.plot,
-                      title=f"alpha {params.to_floats()['alpha']:g}, xs {params.to_floats()['xs']:g}, "
-                            f"E_NES = {float(sol.e_nes):.3f}")
+        bare = simulate(_without_nes(params), estimate=False, **opts)
+        label = (f"alpha {params.to_floats()['alpha']:g}, xs {params.to_floats()['xs']:g}, "
+                 if isinstance(params, Params) else f"{type(params.structure).__name__}, ")  # fmt: skip
+        plot_response(sol.samples, bare.samples, args.plot, title=f"{label}E_NES = {float(sol.e_nes):.3f}")
     if args.save:
         from nesjax.io import save_samples
 
@@ -453,15 +485,21 @@ def _cmd_frc(args) -> int:
             raise ValueError(f"{path!r}: expected a {' or '.join(kinds)} file")
     if args.sweep is not None and args.sweep < 2:
         raise ValueError(f"--sweep must be >= 2 frequencies, got {args.sweep}")
-    params = _params_from(args)
-    base = params.to_system(n_modes=args.n_modes)
-    try:
-        at = float(args.at)
-    except ValueError:
-        at = args.at
-    base.structure.check_point(at, "--at")
-    system = System(structure=base.structure, nes=base.nes, springs=base.springs,
-                    loads=[Harmonic(amplitude=args.amplitude, omega=omega[0], at=at)])  # fmt: skip
+    params = _model_from(args)
+    base = params.to_system(n_modes=args.n_modes) if isinstance(params, Params) else params
+    own = [ld for ld in base.loads if isinstance(ld, Harmonic)] if not isinstance(params, Params) else []
+    if len(own) == 1 and args.amplitude is None and args.at is None:
+        system = base  # the file's own harmonic load
+    else:
+        at = args.at if args.at is not None else (own[0].at if own else base.structure.point_names[0])
+        try:
+            at = float(at)
+        except (TypeError, ValueError):
+            pass
+        base.structure.check_point(at, "--at")
+        amplitude = args.amplitude if args.amplitude is not None else (float(own[0].amplitude) if own else 1.0)
+        system = System(structure=base.structure, nes=base.nes, springs=base.springs,
+                        loads=[Harmonic(amplitude=amplitude, omega=omega[0], at=at)])  # fmt: skip
     curve = frc.response_curve(system, omega, n_points=args.n_points, progress=not args.quiet)
     sweeps = []
     if args.sweep:
@@ -471,7 +509,8 @@ def _cmd_frc(args) -> int:
         from nesjax.plots import plot_frc
 
         plot_frc(curve, args.plot, output=args.output, sweeps=sweeps,
-                 title=f"Frequency-response curve, force {args.amplitude:g} at {args.at}")  # fmt: skip
+                 title=f"Frequency-response curve, force {float(system.loads[0].amplitude):g} at "
+                       f"{system.loads[0].at}")  # fmt: skip
     if args.out:
         frc.save_curve(curve, args.out)
     ev = frc.events(curve)
@@ -528,8 +567,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_modes)
 
     p = sub.add_parser("simulate", help="one shock response: E_NES, energies, D(t) (Fig. 6)",
-                       description="Integrate the beam-NES system under the half-sine shocks.")
+                       description="Integrate the beam-NES system under the half-sine shocks, or any system "
+                                   "(--system FILE) under its loads.")
     _add_param_flags(p)
+    _add_system_flag(p)
     _add_run_flags(p)
     p.add_argument("--dt", type=float, default=None, help="fixed step instead of adaptive")
     p.add_argument("--scheme", choices=["yoshida4", "newmark"], default="yoshida4",
@@ -638,9 +679,12 @@ def build_parser() -> argparse.ArgumentParser:
                                    "with Floquet stability and events; --sweep adds up and down sweeps. "
                                    "Example: nesjax frc --omega 5:12 --amplitude 1 --plot frc.png --out frc.nc")
     _add_param_flags(p)
+    _add_system_flag(p)
     p.add_argument("--omega", required=True, metavar="LO:HI", help="forcing frequency range (angular)")
-    p.add_argument("--amplitude", type=float, default=1.0, help="force amplitude (default 1)")
-    p.add_argument("--at", default="x1", help="where the force acts: a point name or a position (default x1)")
+    p.add_argument("--amplitude", type=float, default=None,
+                   help="force amplitude (default 1, or the --system file's Harmonic load)")
+    p.add_argument("--at", default=None,
+                   help="where the force acts: a point name or a position (default x1, or the file's load)")
     p.add_argument("--n-points", type=int, default=100, help="about how many points (default 100)")
     p.add_argument("--n-modes", type=int, default=7, help="number of elastic modes N (default 7)")
     p.add_argument("--output", default=None, help="the output plotted and summarised (default: the first point)")

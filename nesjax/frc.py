@@ -155,10 +155,12 @@ def _flow(system: System, f: Forced, x0, omega, n_steps: int, t0=0.0, record: bo
         return y, (y[: 2 * n] if record else None)
 
     y0 = jnp.concatenate([x0, jnp.zeros(2)])
-    y, states = jax.lax.scan(step, y0, jnp.arange(n_steps, dtype=jnp.float64))
-    if record:
-        states = jnp.concatenate([x0[None], states])
-    return y[: 2 * n], y[2 * n], y[2 * n + 1], states
+    if record:  # a static number of steps (the samples have a shape)
+        y, states = jax.lax.scan(step, y0, jnp.arange(n_steps, dtype=jnp.float64))
+        return y[: 2 * n], y[2 * n], y[2 * n + 1], jnp.concatenate([x0[None], states])
+    # a traced number of steps: one compiled program whatever the steps per period
+    y = jax.lax.fori_loop(0, n_steps, lambda i, y: step(y, i)[0], y0)
+    return y[: 2 * n], y[2 * n], y[2 * n + 1], None
 
 
 # -- shooting -------------------------------------------------------------------------------
@@ -177,7 +179,7 @@ def _residual_and_jacobian_impl(system, index, u, scale, n_steps):
     return fun(u), jax.jacfwd(fun)(u)
 
 
-_residual_and_jacobian = jax.jit(_residual_and_jacobian_impl, static_argnames=("index", "n_steps"))
+_residual_and_jacobian = jax.jit(_residual_and_jacobian_impl, static_argnames=("index",))
 
 
 def _orbit_impl(system, index, x0, omega, n_steps):
@@ -331,8 +333,10 @@ def response_curve(
             continuation parameter; ``duration`` must be None).
         omega: (low, high) forcing frequencies (angular); the branch starts at low
             from the linear response and ends when it passes high.
-        n_points: about how many points from low to high (the step adapts: more
-            points where the branch bends).
+        n_points: the resolution: arclength steps start at 2 / n_points (omega
+            relative to the range, x0 relative to its size) and adapt to the Newton
+            iterations between half and 8 times that; straight stretches get few
+            points, resonances and folds more.
         max_points: most points (default 6 x n_points).
         steps_per_period: RK4 steps per period to start with; doubled (up to 8192)
             while an orbit computed with twice as many steps differs by more than
@@ -387,7 +391,7 @@ def response_curve(
 
     tangent = _unit(_tangent(J), metric(u))
     ds0 = 2.0 / n_points
-    ds, ds_max = ds0, 4 * ds0
+    ds, ds_max = ds0, 8 * ds0
     points = [_Point(u, J, tangent, it, res, n_steps, disc)]
     stop_reason = f"max_points ({max_points}) reached"
     while len(points) < max_points:
@@ -422,10 +426,17 @@ def response_curve(
     return _dataset(xr, system, index, points, scale, found, stop_reason, (lo, hi))
 
 
+def _period_map_impl(system, index, x0, omega, n_steps):
+    return _flow(system, _forced(system, index), x0, omega, n_steps)[0]
+
+
+_period_map = jax.jit(_period_map_impl, static_argnames=("index",))
+
+
 def _discretization(system, index, u, scale, n_steps) -> float:
     """Relative difference of the period map with 2 n_steps against the periodic x0."""
     x0 = u[:-1] * scale
-    x1, _, _, _, _ = _orbit(system, index, jnp.asarray(x0), float(u[-1]), 2 * n_steps)
+    x1 = _period_map(system, index, jnp.asarray(x0), float(u[-1]), 2 * n_steps)
     return float(np.linalg.norm(np.asarray(x1) - x0) / max(np.linalg.norm(x0), 1e-300))
 
 

@@ -319,10 +319,17 @@ def plot_fep(branches, path, *, overlay=None, title: str | None = None, linear=N
 
 
 def plot_frc(curve, path, *, output: str | None = None, sweeps=(), title: str | None = None) -> None:
-    """Frequency-response curve (``nesjax.frc.response_curve``): amplitude against
-    omega at one output, stable parts solid, unstable parts dashed, events marked
-    (fold, PD, NS); ``sweeps`` (``nesjax.frc.sweep`` Datasets) overlaid as points,
-    modulated responses drawn as their envelope's min-max range."""
+    """Frequency-response curve: amplitude against omega at one output, stable parts
+    solid, unstable parts dashed, events marked (fold, PD, NS), sweeps overlaid as
+    points and their modulated responses as the envelope's min-max range.
+
+    Args:
+        curve: a ``nesjax.frc.response_curve`` Dataset.
+        path: the image file (PNG, PDF, SVG).
+        output: the output drawn (default: the curve's first).
+        sweeps: ``nesjax.frc.sweep`` Datasets to overlay.
+        title: the title.
+    """
     names = list(curve["output"].values)
     name = output or names[0]
     om = np.asarray(curve["omega"])

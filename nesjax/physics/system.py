@@ -100,6 +100,35 @@ class System:
                 self.structure.check_point(item.at, f"loads[{i}].at")
         batch_shape(self)  # raises when the batch shapes do not broadcast
 
+    # -- plain data -----------------------------------------------------------------
+    def to_dict(self) -> dict:
+        """The system as plain data (the ``nesjax-system/1`` format of
+        ``nesjax.physics.serialize``; JSON-ready).
+
+        Returns:
+            ``{"format", "structure", "nes", "springs", "loads"}``.
+        """
+        from nesjax.physics.serialize import system_to_dict
+
+        return system_to_dict(self)
+
+    @staticmethod
+    def from_dict(data: dict) -> System:
+        """The system a ``to_dict`` dict (or a hand-written one) describes.
+
+        Args:
+            data: the dict.
+
+        Returns:
+            A ``System``.
+
+        Raises:
+            ValueError: another format, unknown parts or fields, bad values (named).
+        """
+        from nesjax.physics.serialize import system_from_dict
+
+        return system_from_dict(data)
+
     # -- coordinates ----------------------------------------------------------------
     @property
     def n_dof(self) -> int:
