@@ -40,18 +40,19 @@ def timed(fn, repeat=5):
 
 def accuracy_table():
     print("## E_NES error against DOP853 rtol 1e-12 (t_end 20, N 7)\n")
-    print(f"| point | reference | default (rtol {DEFAULT_RTOL:g}) | steps | textbook cubic | tight (rtol {TIGHT:g}) | steps | balance residual / W_in |")
-    print("|---|---|---|---|---|---|---|---|")
-    worst = np.zeros(3)
+    print(f"| point | reference | one run (rtol {DEFAULT_RTOL:g}) | steps | textbook cubic | tight (rtol {TIGHT:g}) | steps | balance residual / W_in | default (estimate, refinement) | its estimate | rounds |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    worst = np.zeros(4)
     for name, p, ref in load_references():
-        d = nesjax.simulate(p)
-        tb = nesjax.simulate(p, cubic="textbook")
-        t = nesjax.simulate(p, rtol=TIGHT)
-        errs = np.array([abs(float(x.e_nes) - ref) for x in (d, tb, t)])
+        d = nesjax.simulate(p, estimate=False)
+        tb = nesjax.simulate(p, cubic="textbook", estimate=False)
+        t = nesjax.simulate(p, rtol=TIGHT, estimate=False)
+        full = nesjax.simulate(p)
+        errs = np.array([abs(float(x.e_nes) - ref) for x in (d, tb, t, full)])
         worst = np.maximum(worst, errs)
         bal = abs(float(d.energy_residual)) / float(d.input_work)
-        print(f"| {name} | {ref:.8f} | {errs[0]:.1e} | {int(d.n_steps)} | {errs[1]:.1e} | {errs[2]:.1e} | {int(t.n_steps)} | {bal:.1e} |", flush=True)
-    print(f"\nworst: default {worst[0]:.2e}, textbook {worst[1]:.2e}, tight {worst[2]:.2e}\n")
+        print(f"| {name} | {ref:.8f} | {errs[0]:.1e} | {int(d.n_steps)} | {errs[1]:.1e} | {errs[2]:.1e} | {int(t.n_steps)} | {bal:.1e} | {errs[3]:.1e} | {float(full.error_estimate):.1e} | {int(full.refinements)} |", flush=True)
+    print(f"\nworst: one run {worst[0]:.2e}, textbook {worst[1]:.2e}, tight {worst[2]:.2e}, default {worst[3]:.2e}\n")
 
 
 def balance_textbook():
@@ -69,12 +70,15 @@ def balance_textbook():
 def speed():
     p = nesjax.Params()
     ref = reference_solution(p)["e_nes"]
-    s = nesjax.simulate(p)
+    s = nesjax.simulate(p, estimate=False)
     err_nj = abs(float(s.e_nes) - ref)
-    run_nj = lambda: float(nesjax.simulate(p).e_nes)  # noqa: E731
+    run_nj = lambda: float(nesjax.simulate(p, estimate=False).e_nes)  # noqa: E731
     t_nj, med_nj = timed(run_nj, repeat=15)
+    full = nesjax.simulate(p)
+    t_full, med_full = timed(lambda: float(nesjax.simulate(p).e_nes), repeat=15)
     print("## Speed, paper point (after compile)\n")
-    print(f"nesjax default: best {t_nj * 1e3:.1f} ms (median {med_nj * 1e3:.1f}) of 15, {int(s.n_steps)} steps, |error| {err_nj:.1e}")
+    print(f"nesjax one run (estimate=False): best {t_nj * 1e3:.1f} ms (median {med_nj * 1e3:.1f}) of 15, {int(s.n_steps)} steps, |error| {err_nj:.1e}")
+    print(f"nesjax default (estimate and refinement where needed): best {t_full * 1e3:.1f} ms (median {med_full * 1e3:.1f}) of 15 = {t_full / t_nj:.2f} x one run, |error| {abs(float(full.e_nes) - ref):.1e}, estimate {float(full.error_estimate):.1e}, {int(full.refinements)} refinement rounds")
     chosen = matched = None
     for rtol in (1e-2, 1e-3, 1e-4, 1e-5, 1e-6):
         r = reference_solution(p, rtol=rtol, atol=rtol * 1e-3)
@@ -103,16 +107,39 @@ def compile_times():
     with tempfile.TemporaryDirectory() as cache:
         code = ("import time; t=time.perf_counter(); import nesjax; "
                 f"nesjax.configure(compilation_cache={cache!r}); t1=time.perf_counter(); "
-                "s=nesjax.simulate(); float(s.e_nes); print(f'{t1-t:.2f} {time.perf_counter()-t1:.2f}')")
+                "s=nesjax.simulate(estimate=False); float(s.e_nes); print(f'{t1-t:.2f} {time.perf_counter()-t1:.2f}')")
         out = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
                for _ in range(2)]
     print("## Compile\n")
-    print(f"first process: import {out[0][0]} s, first simulate (compile + run) {out[0][1]} s")
-    print(f"second process, persistent cache: import {out[1][0]} s, first simulate {out[1][1]} s\n")
+    print(f"first process: import {out[0][0]} s, first simulate(estimate=False) (compile + run) {out[0][1]} s")
+    print(f"second process, persistent cache: import {out[1][0]} s, first simulate(estimate=False) {out[1][1]} s\n")
+
+
+class _Tee:
+    """stdout that is also kept, for the results file."""
+
+    def __init__(self, out):
+        self.out, self.parts = out, []
+
+    def write(self, text):
+        self.parts.append(text)
+        return self.out.write(text)
+
+    def flush(self):
+        self.out.flush()
 
 
 if __name__ == "__main__":
+    from points import machine
+
+    from nesjax.io import atomic_write_text
+
+    tee = _Tee(sys.stdout)
+    sys.stdout = tee
+    print(f"# Integrator\n\nmachine: {machine()}; command: `python benchmarks/bench_integrator.py`\n")
     compile_times()
     speed()
     balance_textbook()
     accuracy_table()
+    sys.stdout = tee.out
+    atomic_write_text(pathlib.Path(__file__).parent / "results_integrator.md", "".join(tee.parts))

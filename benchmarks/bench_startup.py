@@ -67,7 +67,8 @@ def suite(tree: pathlib.Path, home: str) -> tuple[float, str]:
 def main(argv) -> None:
     lines = ["# Start-up and compile", "",
              f"machine: {machine()}; command: `python benchmarks/bench_startup.py"
-             f"{' --suite' if '--suite' in argv else ''}`; each figure a fresh process", "",
+             f"{' --suite' if '--suite' in argv else ''}` (the test-suite table: with `--suite`); each figure a "
+             "fresh process", "",
              "| first call | import | cold (empty cache) | warm (cache filled) |", "|---|---|---|---|"]  # fmt: skip
     for what in ("simulate", "map", "gradient"):
         with tempfile.TemporaryDirectory() as cache:
@@ -77,6 +78,9 @@ def main(argv) -> None:
                  "gradient": "`e_nes_and_grad(Params())` (4 derivatives)"}[what]  # fmt: skip
         lines.append(f"| {label} | {cold['import']:.2f} s | {cold['first']:.2f} s | {warm['first']:.2f} s |")
         print(lines[-1], flush=True)
+    old = (HERE / "results_startup.md").read_text() if (HERE / "results_startup.md").exists() else ""
+    if "--suite" not in argv and "| test suite |" in old:  # keep the last measured suite table
+        lines += ["", *old[old.index("| test suite |"):].strip().splitlines()]
     if "--suite" in argv:
         lines += ["", "| test suite | first run (empty user cache, a fresh machine) | second run | result |",
                   "|---|---|---|---|"]  # fmt: skip
