@@ -295,3 +295,15 @@ def test_plot_map_2d(tmp_path):
     ds = efficiency_map(axes=SMALL, t_end=T_END, progress=False)
     plot_map(ds, tmp_path / "map.png")
     assert (tmp_path / "map.png").stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_two_jax_distributed_processes_share_a_map_through_one_store():
+    """``benchmarks/distributed_map.py``: two local processes joined by
+    ``jax.distributed`` (loopback) build one map through a shared store; the result
+    must be identical to a single-process map (the script asserts it)."""
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "distributed_map.py")], capture_output=True,
+                       text=True, timeout=900)  # fmt: skip
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    assert "map identical to the single-process one" in r.stdout
+    assert r.stdout.count("2 processes shared") == 2
