@@ -234,26 +234,60 @@ def _linear_start(system: System, index: int, omega: float) -> np.ndarray:
     return np.concatenate([z.imag, (1j * omega * z).imag])
 
 
+def _residual_impl(system, index, u, scale, n_steps):
+    return _shooting(system, index, u, scale, n_steps)
+
+
+_residual = jax.jit(_residual_impl, static_argnames=("index",))
+
+
+def _chord(system, index, u, scale, n_steps, J0, tangent, u_pred, fixed_omega, tol, max_iter=8):
+    """Newton's iteration with a fixed Jacobian J0: residuals only, each a primal flow
+    (a Jacobian costs ~14 of them on the beam). Returns u when the
+    residual and the arclength condition are below tol (and the iterations taken),
+    else None."""
+    A = J0[:, :-1] if fixed_omega else np.vstack([J0, tangent[None]])
+    for k in range(max_iter):
+        r = np.asarray(_residual(system, index, jnp.asarray(u), scale, n_steps))
+        if not np.all(np.isfinite(r)):
+            return None
+        arc = 0.0 if fixed_omega else float(tangent @ (u - u_pred))
+        if np.linalg.norm(r) <= tol and abs(arc) <= tol:
+            return u, k
+        rhs = -r if fixed_omega else -np.concatenate([r, [arc]])
+        du = np.linalg.solve(A, rhs)
+        u = u + (np.concatenate([du, [0.0]]) if fixed_omega else du)
+    return None
+
+
 def _correct(system, index, u, scale, n_steps, *, tangent=None, u_pred=None, fixed_omega=False, max_iter=12,
-             tol=1e-10):  # fmt: skip
+             tol=1e-10, chord: bool = False):  # fmt: skip
     """Gauss-Newton on the shooting equations (+ the arclength condition, or omega
-    fixed). Returns (u, iterations, residual norm, Jacobian at u)."""
+    fixed). With ``chord``, after the first Newton step the iteration goes on with that
+    step's Jacobian (``_chord``: residuals only) and the next Newton iteration confirms
+    the result with the Jacobian there. Returns (u, iterations, residual norm,
+    Jacobian at u); chord steps count as half iterations."""
     res = np.inf
     J = None
+    extra = 0
     for it in range(1, max_iter + 1):
         r, J = (np.asarray(a) for a in _residual_and_jacobian(system, index, jnp.asarray(u), scale, n_steps))
         if not (np.all(np.isfinite(r)) and np.all(np.isfinite(J))):
-            return u, it, np.inf, J
+            return u, it + extra, np.inf, J
         arc = 0.0 if fixed_omega else float(tangent @ (u - u_pred))
         res = float(np.linalg.norm(r))
         if res <= tol and abs(arc) <= tol:
-            return u, it, res, J
+            return u, it + extra, res, J
         if fixed_omega:
             du = np.concatenate([np.linalg.solve(J[:, :-1], -r), [0.0]])
         else:
             du = np.linalg.solve(np.vstack([J, tangent[None]]), -np.concatenate([r, [arc]]))
         u = u + du
-    return u, max_iter, res, J
+        if chord and it == 1:
+            done = _chord(system, index, u, scale, n_steps, J, tangent, u_pred, fixed_omega, tol)
+            if done is not None:
+                u, extra = done[0], done[1] // 2
+    return u, max_iter + extra, res, J
 
 
 def _tangent(J, previous=None) -> np.ndarray:
@@ -399,7 +433,7 @@ def response_curve(
         m = metric(last.u)
         u_pred = last.u + ds * last.tangent
         u_new, it, res, J = _correct(system, index, u_pred, scale, n_steps, tangent=last.tangent * m * m,
-                                     u_pred=u_pred)  # fmt: skip
+                                     u_pred=u_pred, chord=True)  # fmt: skip
         if not (np.isfinite(res) and res <= 1e-10) or u_new[-1] <= 0:
             ds *= 0.5
             if ds < 1e-6 * ds0:
@@ -459,7 +493,7 @@ def _locate_events(system, index, points, scale, metric, iterations: int = 12) -
             for _ in range(iterations):
                 s = 0.5 * (s_lo + s_hi)
                 u_pred = a.u + s * a.tangent
-                u, _, res, J = _correct(system, index, u_pred, scale, b.n_steps, tangent=w, u_pred=u_pred)
+                u, _, res, J = _correct(system, index, u_pred, scale, b.n_steps, tangent=w, u_pred=u_pred, chord=True)
                 if not (np.isfinite(res) and res <= 1e-9):
                     break
                 g = _test_functions(J, _tangent(J, w))[kind]
