@@ -162,22 +162,29 @@ def energy(c: Conservative, q, v):
     return 0.5 * v @ c.M @ v + c.system.potential(q)
 
 
+def _shooting_residual(c: Conservative, u, n_steps, phase: int, t0):
+    """R(u) = [periodicity (2n), phase, energy] for u = (xi, T / t0, log E)."""
+    n = c.n_dof
+    lam = u[-1]
+    scale = jnp.exp(0.5 * lam)
+    xi = u[: 2 * n]
+    period = u[2 * n] * t0
+    q0, v0 = scale * xi[:n], scale * xi[n:]
+    q1, v1 = flow(c, q0, v0, period, n_steps)
+    per = (jnp.concatenate([q1, v1]) - jnp.concatenate([q0, v0])) / scale
+    e = energy(c, q0, v0) / jnp.exp(lam) - 1.0
+    return jnp.concatenate([per, xi[n + phase][None], e[None]])
+
+
+_residual = jax.jit(_shooting_residual, static_argnames=("phase",))
+
+
 @functools.partial(jax.jit, static_argnames=("phase",))
 def _residual_and_jacobian(c: Conservative, u, n_steps, phase: int, t0):
-    """Residual R(u) = [periodicity (2n), phase, energy] and its Jacobian, for
-    u = (xi, T / t0, log E)."""
+    """The residual and its Jacobian (``jax.jacfwd``)."""
 
     def residual(u):
-        n = c.n_dof
-        lam = u[-1]
-        scale = jnp.exp(0.5 * lam)
-        xi = u[: 2 * n]
-        period = u[2 * n] * t0
-        q0, v0 = scale * xi[:n], scale * xi[n:]
-        q1, v1 = flow(c, q0, v0, period, n_steps)
-        per = (jnp.concatenate([q1, v1]) - jnp.concatenate([q0, v0])) / scale
-        e = energy(c, q0, v0) / jnp.exp(lam) - 1.0
-        return jnp.concatenate([per, xi[n + phase][None], e[None]])
+        return _shooting_residual(c, u, n_steps, phase, t0)
 
     return residual(u), jax.jacfwd(residual)(u)
 
@@ -230,7 +237,29 @@ def _correct(c, u, n_steps, phase, t0, tangent=None, u_pred=None, fixed_lambda=F
         else:
             du = _lstsq(np.vstack([J, tangent[None]]), -np.concatenate([r, [arc]]))
         u = u + du
+        if it == 1 and not fixed_lambda:
+            # go on with this Jacobian (residuals only: a Jacobian costs ~20 flows);
+            # the next iteration confirms the result with the Jacobian there
+            u = _chord(c, u, n_steps, phase, t0, J, tangent, u_pred, tol)
     return u, max_iter, res, J
+
+
+def _chord(c, u, n_steps, phase, t0, J, tangent, u_pred, tol, max_iter=6):
+    """Newton steps with a fixed Jacobian; returns the last iterate whose residual
+    fell (the Newton iteration that follows checks and finishes it)."""
+    A = np.vstack([J, tangent[None]])
+    best, best_res = u, np.inf
+    for _ in range(max_iter):
+        r = np.asarray(_residual(c, jnp.asarray(u), n_steps, phase, t0))
+        arc = float(tangent @ (u - u_pred))
+        res = float(np.linalg.norm(r)) + abs(arc)
+        if not np.isfinite(res) or res >= best_res:
+            break
+        best, best_res = u, res
+        if res <= tol:
+            break
+        u = u + _lstsq(A, -np.concatenate([r, [arc]]))
+    return best
 
 
 ENERGY_LIMITS = (1e-30, 1e30)  # conservative energies a backbone may span
