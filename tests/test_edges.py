@@ -34,6 +34,7 @@ def test_a_load_at_a_point_that_cannot_move_is_an_error_naming_it(structure, at)
         nj.simulate(system, t_end=1.0)
 
 
+@pytest.mark.slow
 def test_a_pulse_after_t_end_is_no_input_not_a_nonfinite_state():
     system = _lo_nes(loads=[nj.HalfSine(1.0, 1.0, "x", start=30.0)])
     sol = nj.simulate(system, t_end=20.0, estimate=False)
@@ -44,6 +45,7 @@ def test_a_pulse_after_t_end_is_no_input_not_a_nonfinite_state():
 # -- structures at the edges -------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_an_all_rigid_structure_runs_and_gives_the_closed_form():
     """A free mass (no spring, no damper) with an NES, hit by an impulse: momentum is
     conserved, so the two masses end moving together and the NES damper has taken
@@ -62,6 +64,7 @@ def test_a_zero_by_zero_matrix_structure_is_an_error_naming_m():
         nj.MatrixStructure(z, z, z)
 
 
+@pytest.mark.slow
 def test_critical_damping_is_an_error_saying_why_and_near_critical_runs():
     """Exactly critical damping is a double real eigenvalue (no eigenbasis for the
     modal step): a clear error; 2 (1 + 1e-5) runs and matches the reference."""
@@ -77,6 +80,7 @@ def test_critical_damping_is_an_error_saying_why_and_near_critical_runs():
     assert abs(float(sol.e_nes) - reference_solution(near, t_end=20.0)["e_nes"]) <= 1e-5
 
 
+@pytest.mark.slow
 def test_a_list_of_positions_is_a_batch_of_designs():
     """``NES(at=[0.1, 0.2])`` is two designs (a list became a pytree of its own and
     failed deep in the engine)."""
@@ -121,6 +125,7 @@ def test_fep_extremes_are_named(kw, needle):
         nj.fep.backbone(system, **kw)
 
 
+@pytest.mark.slow
 def test_optimize_checkpoint_paths_are_checked(tmp_path):
     with pytest.raises(ValueError, match="checkpoint must be a file path"):
         nj.optimize(steps=1, starts=1, checkpoint=tmp_path)
@@ -135,6 +140,7 @@ def test_optimize_checkpoint_paths_are_checked(tmp_path):
 # -- loads and initial conditions against the reference -----------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("loads", [
     [nj.Harmonic(amplitude=0.1, omega=1.0, at="x")],  # no duration: to the end of the run
     [nj.Rectangular(amplitude=0.5, duration=2.0, at="x", start=1.0)],
@@ -150,6 +156,7 @@ def test_loads_and_initial_conditions_match_the_reference(loads):
     assert float(sol.input_work) == pytest.approx(ref["input_work"], rel=1e-6)
 
 
+@pytest.mark.slow
 def test_jax_grad_through_simulate_matches_central_differences():
     def e_nes(c):
         system = nj.System(structure=nj.Oscillator(damping=0.05), nes=[nj.NES(mass=0.05, alpha=1.0, damping=c,
@@ -162,6 +169,7 @@ def test_jax_grad_through_simulate_matches_central_differences():
     assert g == pytest.approx(fd, rel=1e-5)
 
 
+@pytest.mark.slow
 def test_the_estimate_under_grad_is_reported_and_the_gradient_is_that_of_e_nes():
     """Under ``jax.grad`` the estimate's companion carries no tangents; the primal
     still has its estimate and flag (refinement needs concrete values)."""
@@ -184,6 +192,7 @@ def test_the_estimate_under_grad_is_reported_and_the_gradient_is_that_of_e_nes()
 # -- command line --------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_cli_os_errors_are_one_line_and_missing_folders_are_made(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("x")
@@ -197,6 +206,7 @@ def test_cli_os_errors_are_one_line_and_missing_folders_are_made(tmp_path):
     assert png.stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_cli_simulate_exits_1_on_a_flagged_run_and_fep_runs(tmp_path):
     # max_steps is not a CLI flag: a huge rtol is not either, so a flagged run is one
     # with no estimate possible at a fixed step too coarse for the accuracy
@@ -225,6 +235,7 @@ def test_configure_reports_its_settings_and_refuses_late_devices():
         configure(cpu_devices="many")
 
 
+@pytest.mark.slow
 def test_workers_without_a_store_give_the_single_process_map():
     axes = {"alpha": np.array([300.0, 900.0]), "xs": np.array([-0.3, 0.2])}
     two = nj.efficiency_map(axes=axes, t_end=1.0, chunk_size=2, progress=False, workers=2)

@@ -35,6 +35,7 @@ SYSTEMS = {
 
 
 @pytest.mark.parametrize("name", list(SYSTEMS))
+@pytest.mark.slow
 def test_round_trip_through_json_gives_the_same_system(name, tmp_path):
     system = SYSTEMS[name]
     data = system.to_dict()
