@@ -580,9 +580,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="discrete_gradient: the cubic force averaged so that the energy balance closes to "
                         "round-off (default); textbook: the force at the step's ends, balance O(dt^2)")
     p.add_argument("--no-estimate", dest="estimate", action="store_false",
-                   help="skip the error estimate (a coarser companion run, ~60%% of the cost)")
+                   help="one run: no error estimate (a coarser companion, ~60%% of a run) and no refinement")
     p.add_argument("--accuracy", type=float, default=1e-3,
-                   help="flag the result (status 16, exit 1) when its error estimate exceeds this (default 1e-3)")
+                   help="refine, then flag the result (status 16, exit 1), when twice its error estimate exceeds this "
+                        "(default 1e-3)")
     p.add_argument("--n-samples", type=int, default=20001, help="time-series samples for --plot/--save")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.add_argument("--plot", metavar="FILE", help="draw paper Fig. 6 (response with/without NES, D(t))")

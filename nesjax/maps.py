@@ -10,7 +10,8 @@ Per-point error estimate: every point is run twice, at the requested ``rtol`` an
 ``COARSE_FACTOR`` times it. The estimate is |E_NES(rtol) - E_NES(coarse)|: with the
 controller's error roughly proportional to rtol, this exceeds the fine run's own error
 by a wide margin where the error is regular, and it flags the hypersensitive points
-where it is not. Points whose estimate exceeds ``accuracy`` get the INACCURATE bit.
+where it is not. Points whose error bound (twice the estimate, ``HONESTY``) exceeds
+``accuracy`` are refined, and flagged INACCURATE if refinement does not settle them.
 
 Lanes of a vmapped or batched ``while_loop`` all run until the slowest one finishes.
 The coarse pass tells us each point's cost (its step count), so the fine pass runs the
@@ -471,8 +472,9 @@ def efficiency_map(
         store: a directory where every finished chunk is kept, verified on load
             (resume by calling again with the same arguments).
         progress: a progress bar per pass (the whole map's, across processes).
-        accuracy: points whose error estimate exceeds it are refined (``refine``)
-            and, if the answer still does not settle, flagged INACCURATE.
+        accuracy: points whose error bound (twice the estimate) exceeds it are
+            refined (``refine``) and, if the answer still does not settle, flagged
+            INACCURATE.
         estimate: run the coarse pass that gives the per-point error estimate (and
             the cost used to sort points into chunks).
         sort: run the fine pass in chunks of similar cost (needs ``estimate``).
@@ -480,12 +482,12 @@ def efficiency_map(
             lane that needs the finest steps (``nesjax.engine.lockstep``: several
             times faster per point); False gives every point its own steps, the same
             as ``simulate`` of that point.
-        refine: rounds of refinement: a point whose estimate exceeds ``accuracy``
-            is rerun at rtol / 4 (all such points batched), then rtol / 16, ..., until
-            two successive refinements agree within ``accuracy``; the finest run is
-            kept, its ``error_estimate`` is that last difference, ``refinements``
-            counts the rounds, and a point that never settles keeps INACCURATE (its
-            estimate is then at least ``accuracy``). 0: no refinement.
+        refine: rounds of refinement (``nesjax.engine.refine``): a point whose
+            error bound exceeds ``accuracy`` is rerun at rtol / 4 and dt_max /
+            4^(1/2.5) (all such points batched), then / 16, ..., until two successive
+            refinements agree within ``accuracy / 2``; the finest run is kept, its
+            ``error_estimate`` is that last difference, ``refinements`` counts the
+            rounds, and a point that never settles keeps INACCURATE. 0: none.
         workers: worker processes sharing the chunks through the store (on CPU,
             in-process devices, ``nesjax.configure(cpu_devices=...)``, are faster).
         share: (i, n): this process's share under ``jax.distributed``.
