@@ -287,16 +287,7 @@ def plot_fep(branches, path, *, overlay=None, title: str | None = None, linear=N
     fig, ax = plt.subplots(figsize=(7.5, 5))
     for k, b in enumerate(branches):
         e, w, st = np.asarray(b["energy"]), np.asarray(b["frequency"]), np.asarray(b["stable"], bool)
-        color = f"C{k}"
-        x = np.log10(e)
-        # consecutive points of one stability: a line each
-        start = 0
-        for i in range(1, len(x) + 1):
-            if i == len(x) or st[i] != st[start]:
-                seg = slice(start, min(i + 1, len(x)))
-                ax.plot(x[seg], w[seg], color=color, lw=1.6 if st[start] else 1.0, ls="-" if st[start] else "--",
-                        label=f"mode {b.attrs['mode']} backbone" if start == 0 else None)  # fmt: skip
-                start = i
+        _stability_lines(ax, np.log10(e), w, st, f"C{k}", (1.6, 1.0), label=f"mode {b.attrs['mode']} backbone")
     if linear is not None:
         for w in np.asarray(linear):
             ax.axhline(w, color="0.85", lw=0.6, zorder=0)
@@ -306,16 +297,8 @@ def plot_fep(branches, path, *, overlay=None, title: str | None = None, linear=N
         sc = ax.scatter(np.log10(energy[keep])[::20], ridge[keep][::20], c=t[keep][::20], s=3, cmap="viridis",
                         zorder=3, label="WT ridge of the damped response")  # fmt: skip
         fig.colorbar(sc, ax=ax, label="time of the damped response")
-    ax.plot([], [], "k-", lw=1.6, label="stable")
-    ax.plot([], [], "k--", lw=1.0, label="unstable")
-    ax.set_xlabel("log10 (conservative energy)")
-    ax.set_ylabel(r"$\bar\omega$ (angular frequency)")
-    ax.set_title(title or "Frequency-energy plot", fontsize=11)
-    ax.legend(fontsize=7, loc="best")
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    _finish_stability_plot(fig, ax, path, "log10 (conservative energy)", r"$\bar\omega$ (angular frequency)",
+                           title or "Frequency-energy plot", (1.6, 1.0))  # fmt: skip
 
 
 def plot_frc(curve, path, *, output: str | None = None, sweeps=(), title: str | None = None) -> None:
@@ -336,12 +319,7 @@ def plot_frc(curve, path, *, output: str | None = None, sweeps=(), title: str | 
     amp = np.asarray(curve["amplitude"].sel(output=name))
     st = np.asarray(curve["stable"], bool)
     fig, ax = plt.subplots(figsize=(7.5, 4.8))
-    start = 0
-    for i in range(1, len(om) + 1):
-        if i == len(om) or st[i] != st[start]:
-            seg = slice(start, min(i + 1, len(om)))
-            ax.plot(om[seg], amp[seg], color="C0", lw=1.8 if st[start] else 1.1, ls="-" if st[start] else "--")
-            start = i
+    _stability_lines(ax, om, amp, st, "C0", (1.8, 1.1))
     markers = {"fold": ("o", "C3"), "PD": ("s", "C2"), "NS": ("D", "C1")}
     kinds = np.asarray(curve["event_kind"]).astype(str)
     for kind, (m, c) in markers.items():
@@ -359,11 +337,29 @@ def plot_frc(curve, path, *, output: str | None = None, sweeps=(), title: str | 
             o = np.asarray(sw["omega"])[mod]
             lo, hi = np.asarray(sw["envelope_min"])[mod], np.asarray(sw["envelope_max"])[mod]
             ax.vlines(o, lo, hi, color=f"C{4 + k}", lw=2.5, alpha=0.6, label=f"sweep {direction}: modulated (envelope)")
-    ax.plot([], [], "k-", lw=1.8, label="stable")
-    ax.plot([], [], "k--", lw=1.1, label="unstable")
-    ax.set_xlabel(r"forcing frequency $\omega$")
-    ax.set_ylabel(f"amplitude at {name}")
-    ax.set_title(title or "Frequency-response curve", fontsize=11)
+    _finish_stability_plot(fig, ax, path, r"forcing frequency $\omega$", f"amplitude at {name}",
+                           title or "Frequency-response curve", (1.8, 1.1))  # fmt: skip
+
+
+def _stability_lines(ax, x, y, stable, color, widths, label=None) -> None:
+    """Consecutive points of one stability as one line each: stable solid (widths[0]),
+    unstable dashed (widths[1])."""
+    start = 0
+    for i in range(1, len(x) + 1):
+        if i == len(x) or stable[i] != stable[start]:
+            seg = slice(start, min(i + 1, len(x)))
+            ax.plot(x[seg], y[seg], color=color, lw=widths[0] if stable[start] else widths[1],
+                    ls="-" if stable[start] else "--", label=label if start == 0 else None)  # fmt: skip
+            start = i
+
+
+def _finish_stability_plot(fig, ax, path, xlabel, ylabel, title, widths) -> None:
+    """Legend entries for the line styles, labels, grid; save and close."""
+    ax.plot([], [], "k-", lw=widths[0], label="stable")
+    ax.plot([], [], "k--", lw=widths[1], label="unstable")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=11)
     ax.legend(fontsize=7, loc="best")
     ax.grid(alpha=0.3)
     fig.tight_layout()
