@@ -427,7 +427,7 @@ def _cmd_fep(args) -> int:
             raise ValueError(f"{path!r}: expected a {' or '.join(kinds)} file")
     params = _params_from(args)
     system = params.to_system(n_modes=args.n_modes)
-    fep._check_energy_range(energy)
+    fep.check_energy_range(energy)
     branches = []
     for m in modes:
         if not args.quiet:
@@ -476,10 +476,10 @@ def _parse_range(flag: str, text: str) -> tuple[float, float]:
 
 def _cmd_frc(args) -> int:
     from nesjax import frc
-    from nesjax.physics import Harmonic, System
+    from nesjax.physics import Harmonic, System, check_range
 
     omega = _parse_range("--omega", args.omega)
-    frc._check_omega_range(omega)
+    check_range("omega", omega)
     for path, kinds in ((args.out, (".nc",)), (args.plot, (".png", ".pdf", ".svg"))):
         if path and pathlib.Path(path).suffix not in kinds:
             raise ValueError(f"{path!r}: expected a {' or '.join(kinds)} file")

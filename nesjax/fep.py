@@ -57,6 +57,7 @@ from nesjax.engine.schemes import Yoshida4
 from nesjax.engine.solve import make_drive
 from nesjax.engine.stepper import StepState, rows_of, split
 from nesjax.params import Params
+from nesjax.physics import check_range
 from nesjax.physics.system import System, batch_shape, flatten_batch
 
 STABILITY_TOL = 1e-5  # |multiplier| above 1 + this: unstable
@@ -265,15 +266,14 @@ def _chord(c, u, n_steps, phase, t0, J, tangent, u_pred, tol, max_iter=6):
 ENERGY_LIMITS = (1e-30, 1e30)  # conservative energies a backbone may span
 
 
-def _check_energy_range(energy_range) -> tuple[float, float]:
-    try:
-        lo, hi = (float(v) for v in energy_range)
-    except (TypeError, ValueError):
-        raise ValueError(f"energy must be a (low, high) pair of positive numbers, got {energy_range!r}") from None
-    if not (math.isfinite(lo) and math.isfinite(hi) and lo > 0 and hi > 0):
-        raise ValueError(f"energy range must be positive and finite, got {energy_range!r}")
-    if lo >= hi:
-        raise ValueError(f"energy range reversed or empty: low ({lo}) must be < high ({hi})")
+def check_energy_range(energy_range) -> tuple[float, float]:
+    """A backbone's (low, high) energy range, validated (``check_range`` and
+    ``ENERGY_LIMITS``).
+
+    Raises:
+        ValueError: naming ``energy``.
+    """
+    lo, hi = check_range("energy", energy_range)
     if lo < ENERGY_LIMITS[0] or hi > ENERGY_LIMITS[1]:
         raise ValueError(f"energy range must lie within {ENERGY_LIMITS} (outside, the cubic terms under- or overflow "
                          f"float64), got {energy_range!r}")  # fmt: skip
@@ -324,7 +324,7 @@ def backbone(
     """
     import xarray as xr
 
-    lo, hi = _check_energy_range(energy)
+    lo, hi = check_energy_range(energy)
     c = conservative(system)
     n_modes = c.omega.size
     if isinstance(mode, bool) or not isinstance(mode, int | np.integer) or not 1 <= mode <= n_modes:

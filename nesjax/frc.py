@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nesjax.physics import System
+from nesjax.physics import System, check_range
 from nesjax.physics.loads import Harmonic
 from nesjax.physics.system import batch_shape
 
@@ -320,18 +320,6 @@ def _test_functions(J, tangent) -> dict[str, float]:
             "NS": float(np.abs(mult[cplx]).max() - 1.0) if np.any(cplx) else -1.0}  # fmt: skip
 
 
-def _check_omega_range(omega) -> tuple[float, float]:
-    try:
-        lo, hi = (float(v) for v in omega)
-    except (TypeError, ValueError):
-        raise ValueError(f"omega must be a (low, high) pair of positive numbers, got {omega!r}") from None
-    if not (math.isfinite(lo) and math.isfinite(hi) and lo > 0 and hi > 0):
-        raise ValueError(f"omega range must be positive and finite, got {omega!r}")
-    if lo >= hi:
-        raise ValueError(f"omega range reversed or empty: low ({lo}) must be < high ({hi})")
-    return lo, hi
-
-
 def _positive_int(name: str, value, minimum: int = 1) -> int:
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
@@ -395,7 +383,7 @@ def response_curve(
     import xarray as xr
 
     index = _harmonic_index(system)
-    lo, hi = _check_omega_range(omega)
+    lo, hi = check_range("omega", omega)
     n_points = _positive_int("n_points", n_points, 2)
     max_points = 6 * n_points if max_points is None else _positive_int("max_points", max_points, 2)
     n_steps = _positive_int("steps_per_period", steps_per_period, 16)

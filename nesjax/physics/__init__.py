@@ -1,6 +1,7 @@
 """What a system IS: structures, nonlinear attachments, loads and the ``System`` that
 holds them, as pure functions and pytrees (no solver: see ``nesjax.engine``)."""
 
+from nesjax.physics._tree import check_range
 from nesjax.physics.attachments import NES, CubicSpring
 from nesjax.physics.loads import (
     HalfSine,
@@ -25,5 +26,5 @@ from nesjax.physics.system import ALIASES, System, batch_shape, flatten_batch, r
 __all__ = [
     "NES", "CubicSpring", "HalfSine", "Harmonic", "Impulse", "InitialConditions", "Load", "Rectangular",
     "Sampled", "CantileverBeam", "Chain", "FreeFreeBeam", "MatrixStructure", "Oscillator", "PinnedBeam",
-    "Structure", "ALIASES", "System", "batch_shape", "flatten_batch", "resolve", "with_leaves",
+    "Structure", "ALIASES", "System", "batch_shape", "flatten_batch", "resolve", "with_leaves", "check_range",
 ]  # fmt: skip

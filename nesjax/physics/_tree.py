@@ -15,6 +15,7 @@ them are batch axes.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
 import jax
@@ -82,6 +83,24 @@ def lists_to_arrays(obj) -> None:
             continue
         if arr.dtype.kind in "iuf":
             object.__setattr__(obj, f.name, arr.astype(float))
+
+
+def check_range(name: str, value) -> tuple[float, float]:
+    """A (low, high) pair of positive, finite, increasing numbers, as floats.
+
+    Raises:
+        ValueError: naming ``name`` (not a pair, not positive and finite, reversed or
+            empty).
+    """
+    try:
+        lo, hi = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a (low, high) pair of positive numbers, got {value!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo > 0 and hi > 0):
+        raise ValueError(f"{name} range must be positive and finite, got {value!r}")
+    if lo >= hi:
+        raise ValueError(f"{name} range reversed or empty: low ({lo}) must be < high ({hi})")
+    return lo, hi
 
 
 def check_real(owner: str, name: str, value, *, positive=False, nonnegative=False, core: int = 0) -> None:
