@@ -159,10 +159,11 @@ def solve_and_grad(
     if mode not in GRAD_MODES:
         raise ValueError(f"mode must be one of {GRAD_MODES}, got {mode!r}")
     controller = make_controller(rtol=rtol, dt=dt, dt0=dt0, dt_min=dt_min, dt_max=dt_max)
-    flat, shape, controller, opts, static = plan(system, t_end=t_end, scheme=make_scheme(scheme, cubic),
-                                                 controller=controller, saveat=SaveAt(), max_steps=max_steps)  # fmt: skip
     paths = {name: resolve(system, name) for name in wrt}
     leaves = tuple(dict.fromkeys(p for ps in paths.values() for p in ps))  # distinct leaf paths
+    flat, shape, controller, opts, static = plan(system, t_end=t_end, scheme=make_scheme(scheme, cubic),
+                                                 controller=controller, saveat=SaveAt(), max_steps=max_steps,
+                                                 keep=leaves)  # fmt: skip
     traced = any(isinstance(v, jax.core.Tracer) for v in jax.tree_util.tree_leaves(flat))
     out = None if (mode == "forward" or traced) else reverse(flat, leaves, controller, opts, static, 1.5 * 2**30)
     if out is None:  # forward mode: under jit/vmap, or when the tape would not fit

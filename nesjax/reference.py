@@ -49,20 +49,35 @@ def _load_function(ld):
     raise TypeError(f"no reference for load {type(ld).__name__}")
 
 
+def _on_host(element):
+    """An element with plain-float leaves (its law then runs as NumPy scalars)."""
+    return jax.tree_util.tree_map(lambda v: float(np.asarray(v)), element)
+
+
 def _host(system: System):
-    """Matrices, rows and the load functions of one concrete design, in NumPy."""
+    """Matrices, element rows and laws, and the load functions of one concrete design,
+    in NumPy. K holds the laws' linear terms (``System.matrices``); the rest of each
+    law comes from the element's ``nonlinear_force`` / ``nonlinear_potential``."""
     M, C, K = (np.asarray(a) for a in jax.jit(lambda s: s.matrices())(system))
     n = system.n_dof
     S = np.array([np.asarray(system.nes_direction(j)) for j in range(len(system.nes))]).reshape(-1, n)
-    alpha_nes = np.array([float(nes.alpha) for nes in system.nes])
-    c_nes = np.array([float(nes.damping) for nes in system.nes])
-    k_nes = np.array([float(nes.linear_stiffness) for nes in system.nes])
     R = np.array([np.asarray(system.point_row(sp.at)) for sp in system.springs]).reshape(-1, n)
-    alpha_sp = np.array([float(sp.alpha) for sp in system.springs])
+    rows = np.concatenate([S, R])  # every element's stretch: rows @ q
+    elements = [_on_host(el) for el in system.nes + system.springs]
+    c_nes = np.array([float(nes.damping) for nes in system.nes])
     loads = [(_load_function(ld), np.asarray(system.point_row(ld.at))) for ld in system.force_loads]
     # the structure's own damping, without the NES dampers (booked apart)
     C_struct = C - (S.T * c_nes) @ S if len(system.nes) else C
-    return M, C, C_struct, K, S, alpha_nes, c_nes, k_nes, R, alpha_sp, loads
+    return M, C, C_struct, K, S, c_nes, rows, elements, loads
+
+
+def _element_force(rows, elements, q):
+    d = rows @ q
+    return rows.T @ np.array([el.nonlinear_force(x) for el, x in zip(elements, d)]) if elements else 0.0
+
+
+def _energy(M, K, rows, elements, q, v):
+    return 0.5 * v @ M @ v + 0.5 * q @ K @ q + sum(el.nonlinear_potential(x) for el, x in zip(elements, rows @ q))
 
 
 def reference_solution(
@@ -95,7 +110,7 @@ def reference_solution(
     """
     model = Params() if model is None else model
     system = model.to_system(n_modes=n_modes) if isinstance(model, Params) else model
-    M, C, C_struct, K, S, alpha_nes, c_nes, k_nes, R, alpha_sp, loads = _host(system)
+    M, C, C_struct, K, S, c_nes, rows, elements, loads = _host(system)
     n = M.shape[0]
     k = S.shape[0]
     Minv = np.linalg.inv(M)
@@ -109,9 +124,8 @@ def reference_solution(
     def rhs(t, y, pieces):
         q, v = y[:n], y[n : 2 * n]
         f = forces(t, pieces)
-        d, dd = S @ q, S @ v
-        fn = S.T @ (alpha_nes * d**3) + R.T @ (alpha_sp * (R @ q) ** 3) if (k or R.size) else 0.0
-        acc = Minv @ (f - C @ v - K @ q - fn)
+        dd = S @ v
+        acc = Minv @ (f - C @ v - K @ q - _element_force(rows, elements, q))
         return np.concatenate([v, acc, [f @ v], c_nes * dd**2, [v @ C_struct @ v]])
 
     breaks = {0.0, float(t_end)}
@@ -121,8 +135,7 @@ def reference_solution(
                 breaks.add(float(b))
     cuts = sorted(breaks)
     q0, v0 = (np.asarray(a) for a in jax.jit(lambda s: s.initial_state())(system))
-    e0 = 0.5 * v0 @ M @ v0 + 0.5 * q0 @ K @ q0 + np.sum(0.25 * alpha_nes * (S @ q0) ** 4) \
-        + np.sum(0.25 * alpha_sp * (R @ q0) ** 4)  # fmt: skip
+    e0 = _energy(M, K, rows, elements, q0, v0)
     if not any(isinstance(ld, Impulse | InitialConditions) for ld in system.loads):
         e0 = 0.0
     y = np.concatenate([q0, v0, [0.0], np.zeros(k), [0.0]])
@@ -146,8 +159,7 @@ def reference_solution(
             ys.append(sol.y.T)
     seconds = time.perf_counter() - start
     q, v = y[:n], y[n : 2 * n]
-    stored = 0.5 * v @ M @ v + 0.5 * q @ K @ q + np.sum(0.25 * alpha_nes * (S @ q) ** 4) \
-        + np.sum(0.25 * alpha_sp * (R @ q) ** 4)  # fmt: skip
+    stored = _energy(M, K, rows, elements, q, v)
     work = y[2 * n] + e0
     e_d_each = y[2 * n + 1 : 2 * n + 1 + k]
     e_sup = y[2 * n + 1 + k]

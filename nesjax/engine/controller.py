@@ -133,7 +133,7 @@ class EnesController:
         for j, row in enumerate(layout.element_rows):
             d_high = high.chi[row] - (high.ws[j] if j < layout.n_nes else 0.0)
             d_low = low.chi[row] - (low.ws[j] if j < layout.n_nes else 0.0)
-            moved = moved + jnp.abs(drive.alpha[j] * d_high**3 * (d_high - d_low))
+            moved = moved + jnp.abs(drive.elements[j].force(d_high) * (d_high - d_low))
         # nothing moved (no input yet): no error, whatever the scale
         local = jnp.where(moved > 0, moved / jnp.where(w_ref > 0, w_ref, 1.0), 0.0)
         ratio = local / (self.rtol * jnp.sqrt(jnp.abs(h) / self.t_ref))

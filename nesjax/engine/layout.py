@@ -34,7 +34,9 @@ class Layout(NamedTuple):
     row_points: tuple  # per row: the point name, or None (a position)
     n_initial: int  # initial-condition loads (their energy is booked as input at t = 0)
     row_labels: tuple = ()  # per row: the point name, or what the row belongs to ("nes[0].at")
-    linear_nes: bool = True  # an NES may have a linear spring (False: the terms are not built)
+    element_kinds: tuple[str, ...] = ()  # per element (NES first, then springs): its class name
+    # per element: its optional coefficient fields that are zero in every run (never built)
+    absent_terms: tuple[tuple[str, ...], ...] = ()
 
     @property
     def n_nes(self) -> int:
@@ -67,8 +69,9 @@ def _maybe_nonzero(value) -> bool:
     return bool(np.any(np.asarray(value) != 0))
 
 
-def make_layout(system: System, *, n_rigid: int, pairs: bool) -> Layout:
-    """The rows of ``system`` (see the module docstring)."""
+def make_layout(system: System, *, n_rigid: int, pairs: bool, keep: tuple[str, ...] = ()) -> Layout:
+    """The rows of ``system`` (see the module docstring); ``keep``: leaf paths that are
+    differentiated, whose terms are built even where their value is zero."""
     keys: list = []
     points: list = []
 
@@ -83,6 +86,8 @@ def make_layout(system: System, *, n_rigid: int, pairs: bool) -> Layout:
         return keys.index(key)
 
     force_loads = system.force_loads
+    elements = system.nes + system.springs
+    paths = [f"nes[{j}]" for j in range(len(system.nes))] + [f"springs[{j}]" for j in range(len(system.springs))]
     load_rows = tuple(row(ld.at, ("load", i)) for i, ld in enumerate(force_loads))
     nes_rows = tuple(row(n.at, ("nes", j)) for j, n in enumerate(system.nes))
     spring_rows = tuple(row(sp.at, ("spring", j)) for j, sp in enumerate(system.springs))
@@ -96,7 +101,9 @@ def make_layout(system: System, *, n_rigid: int, pairs: bool) -> Layout:
         load_kinds=tuple(type(ld).__name__ for ld in force_loads), damper_rows=damper_rows,
         nes_rows=nes_rows, spring_rows=spring_rows, row_points=tuple(points), row_labels=tuple(labels),
         n_initial=len(system.initial_loads),
-        linear_nes=any(_maybe_nonzero(n.linear_stiffness) for n in system.nes),
+        element_kinds=tuple(type(el).__name__ for el in elements),
+        absent_terms=tuple(tuple(f for f in el.optional if not _maybe_nonzero(getattr(el, f))
+                                 and f"{path}.{f}" not in keep) for el, path in zip(elements, paths)),
     )  # fmt: skip
 
 

@@ -136,14 +136,18 @@ def sample_matrices(flat, layout: Layout):
     return jax.vmap(one)(flat)
 
 
-def _record(mats, alpha_nes, alpha_springs, lin_nes, ms, q, v, n_s: int):
-    """One lane's sampled values at a state (q, v)."""
+def _record(mats, elements, ms, q, v, n_s: int):
+    """One lane's sampled values at a state (q, v); ``elements`` (NES first, then
+    springs) give the energies through their ``potential``s."""
     delta = mats["S"] @ q
     chi_s = mats["springs"] @ q
-    stored = 0.5 * v @ mats["M"] @ v + 0.5 * q @ mats["K"] @ q
-    stored = stored + jnp.sum(0.25 * alpha_nes * delta**4) + jnp.sum(0.25 * alpha_springs * chi_s**4)
+    k = delta.shape[0]
+    stored = 0.5 * v @ mats["M"] @ v + 0.5 * q @ mats["K"] @ q  # K holds the laws' linear terms
+    stored = stored + sum(el.nonlinear_potential(delta[j]) for j, el in enumerate(elements[:k])) \
+        + sum(el.nonlinear_potential(chi_s[i]) for i, el in enumerate(elements[k:]))  # fmt: skip
     w_s = q[n_s:]
-    nes_energy = jnp.sum(0.5 * ms * v[n_s:] ** 2 + 0.25 * alpha_nes * delta**4 + 0.5 * lin_nes * delta**2)
+    nes_energy = sum((0.5 * ms[j] * v[n_s + j] ** 2 + el.potential(delta[j]) for j, el in enumerate(elements[:k])),
+                     0.0 * stored)  # fmt: skip
     points = mats["rows"] @ q[:n_s]
     return dict(q=q, v=v, w_attach=w_s + delta, w_s=w_s, delta=delta, points=points, stored_energy=stored,
                 nes_energy=nes_energy,
@@ -172,13 +176,8 @@ def write_samples(run, layout: Layout, s0: StepState, s1: StepState, accept, k, 
     lanes = jnp.arange(k.shape[0])
     e0 = (s0.work + drive.e0, s0.e_d, s0.e_damp)
     e1 = (s1.work + drive.e0, s1.e_d, s1.e_damp)
-    k_nes = layout.n_nes
-    alpha_nes = jnp.moveaxis(drive.alpha[:k_nes], 0, -1)
-    alpha_springs = jnp.moveaxis(drive.alpha[k_nes:], 0, -1)
-    lin_nes = jnp.moveaxis(drive.lin[:k_nes], 0, -1)
     ms = jnp.moveaxis(drive.ms, 0, -1)
-    record = jax.vmap(lambda m, an, asp, ln, mass, q, v: _record(m, an, asp, ln, mass, q, v, layout.n_s),
-                      in_axes=(0, 0, 0, 0, 0, 1, 1))  # fmt: skip
+    record = jax.vmap(lambda m, els, mass, q, v: _record(m, els, mass, q, v, layout.n_s), in_axes=(0, 0, 0, 1, 1))
 
     def pending(k):
         return accept & (k < n) & (ts[jnp.minimum(k, n - 1)] <= s1.t)
@@ -192,7 +191,7 @@ def write_samples(run, layout: Layout, s0: StepState, s1: StepState, accept, k, 
         d00, d10, d01, d11 = (6 * u**2 - 6 * u) / h, 3 * u**2 - 4 * u + 1, (-6 * u**2 + 6 * u) / h, 3 * u**2 - 2 * u
         q = h00 * q0 + h10 * h * v0 + h01 * q1 + h11 * h * v1
         v = d00 * q0 + d10 * v0 + d01 * q1 + d11 * v1
-        rec = record(run.mats, alpha_nes, alpha_springs, lin_nes, ms, q, v)
+        rec = record(run.mats, drive.elements, ms, q, v)
         lin = lambda i: (1 - u) * e0[i] + u * e1[i]  # noqa: E731  energies: linear inside the step
         rec |= dict(input_work=lin(0), nes_dissipation=lin(1), support_dissipation=lin(2))
         idx = jnp.where(write, k, n)  # out of range: dropped

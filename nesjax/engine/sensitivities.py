@@ -43,8 +43,6 @@ from nesjax.engine.solve import (
 from nesjax.engine.stepper import (
     StepState,
     StepSystem,
-    cubic_average,
-    cubic_d0,
     materialize,
     msum,
     re_dot,
@@ -127,10 +125,10 @@ TANGENT_GROUP = 2
 
 
 def fast_path_applies(system_layout, wrt: tuple[str, ...], numeric_at: bool) -> bool:
-    """The written-out tangents cover one NES (no springs, no rigid modes, no initial
-    conditions), its mass, alpha, damping and numeric position."""
+    """The written-out tangents cover one ``NES`` (no other element, no springs, no rigid
+    modes, no initial conditions), its mass, alpha, damping and numeric position."""
     lay = system_layout
-    ok = lay.n_nes == 1 and not lay.spring_rows and not lay.n_rigid and not lay.n_initial
+    ok = lay.element_kinds == ("NES",) and not lay.n_rigid and not lay.n_initial
     return ok and set(wrt) <= set(FAST) and ("nes[0].at" not in wrt or numeric_at)
 
 
@@ -186,16 +184,17 @@ def _seed(values: tuple):
 
 
 def _newton_partials(k, drive, layout, cubic: str):
-    """P, dP/d(delta0), dP/d(delta1) at the root and the partials G_d1 > 0, G_d0 of the
-    scalar NES equation G(delta1; delta0, ...) = 0."""
-    alpha, cs = drive.alpha[0], drive.cs[0]
-    p, p1 = cubic_average(k.d0, k.d1, cubic)
-    p0 = cubic_d0(k.d0, k.d1, cubic)
-    g_d1 = 1.0 + k.c * (alpha * p1 + cs / k.h)
-    g_d0 = k.c * (alpha * p0 - cs / k.h)
-    if layout.linear_nes:
-        g_d1, g_d0 = g_d1 + 0.5 * k.c * drive.lin[0], g_d0 + 0.5 * k.c * drive.lin[0]
-    return p, p0, p1, g_d1, g_d0
+    """At the root: the unit cubic term's average P = d fbar / d alpha and dP/d(delta0),
+    dP/d(delta1); the partials G_d1 > 0, G_d0 of the scalar NES equation
+    G(delta1; delta0, ...) = 0; and the element's d fbar / d(delta1), d(delta0)
+    (``Element.mean_force``)."""
+    nes = drive.elements[0]
+    units = {n: u for n, _, *u in nes.unit_means(k.d0, k.d1, cubic)}
+    p, p1, p0 = units[3]  # the cubic term's: d fbar / d alpha and its derivatives
+    _, f1, f0 = nes.mean_force(k.d0, k.d1, cubic)
+    g_d1 = 1.0 + k.c * (f1 + nes.damping / k.h)
+    g_d0 = k.c * (f0 - nes.damping / k.h)
+    return p, p0, p1, g_d1, g_d0, f1, f0
 
 
 def tangent_step(tan: Tangent, s: StepSystem, drive, layout, fbar, k, partials, rows):
@@ -206,14 +205,14 @@ def tangent_step(tan: Tangent, s: StepSystem, drive, layout, fbar, k, partials, 
     and dissipation not at all, and in the load-free phase the modal rows hold d zeta
     (``to_nes_coordinates``), whose NES-point deflection is a plain sum."""
     s, fbar, k, partials = jax.tree_util.tree_map(_trailing, (s, fbar, k, partials))
-    alpha, cs, ms = _trailing(drive.alpha[0]), _trailing(drive.cs[0]), _trailing(drive.ms[0])
-    lin = _trailing(drive.lin[0]) if layout.linear_nes else None
+    nes_el = jax.tree_util.tree_map(_trailing, drive.elements[0])
+    cs, ms = nes_el.damping, _trailing(drive.ms[0])
     one = drive.one
     nes = jax.tree_util.tree_map(_trailing, tan.nes)
     ds, dy = tan.system, StepState(y=tan.y, rows=rows)
     d_alpha, d_cs, d_ms = (_seed(v) for v in tan.drive)
     h, d0, d1, c, n_bar = k.h, k.d0, k.d1, k.c, k.n_bar
-    p, p0, p1, g_d1, g_d0 = partials
+    p, p0, p1, g_d1, g_d0, f1, f0 = partials
     nz = rows.nz
     nr = layout.nes_rows[0]
     forced = fbar is not None
@@ -247,9 +246,7 @@ def tangent_step(tan: Tangent, s: StepSystem, drive, layout, fbar, k, partials, 
     if d_cs is not None:
         g_theta = g_theta + d_cs * (c * (d1 - d0) / h)
     dd1 = -g_theta / g_d1
-    dn_bar = alpha * (p0 * dd0 + p1 * dd1) + cs * (dd1 - dd0) / h
-    if lin is not None:
-        dn_bar = dn_bar + lin * 0.5 * (dd0 + dd1)
+    dn_bar = (f0 * dd0 + f1 * dd1) + cs * (dd1 - dd0) / h
     if d_alpha is not None:
         dn_bar = dn_bar + d_alpha * p
     if d_cs is not None:

@@ -82,19 +82,21 @@ def _lanes_last(tree):
 
 def make_drive(flat: System, layout: Layout, modal: ModalSystem, one) -> Drive:
     """The ``Drive`` of a flat (lanes-first) system, lanes last."""
-    nes, springs = flat.nes, flat.springs
     lanes = jax.tree_util.tree_leaves(flat)[0].shape[0]
 
     def stack(values):
         return jnp.stack([jnp.broadcast_to(jnp.asarray(v, jnp.float64), (lanes,)) for v in values]) if values \
             else jnp.zeros((0, lanes))  # fmt: skip
 
-    zeros = [0.0] * len(springs)
+    def lanes_of(el, absent):
+        el = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(jnp.asarray(v, jnp.float64), (lanes,)), el)
+        return el.without(absent) if absent else el
+
+    elements = tuple(lanes_of(el, absent) for el, absent in zip(flat.nes + flat.springs, layout.absent_terms))
     coeffs = jax.vmap(lambda st: st.dampers()[0])(flat.structure)  # (lanes, D)
     return Drive(
-        alpha=stack([n.alpha for n in nes] + [sp.alpha for sp in springs]),
-        lin=stack([n.linear_stiffness for n in nes] + zeros), cs=stack([n.damping for n in nes] + zeros),
-        ms=stack([n.mass for n in nes]), loads=tuple(_lanes_last(ld) for ld in flat.force_loads),
+        elements=elements, ms=stack([n.mass for n in flat.nes]),
+        loads=tuple(_lanes_last(ld) for ld in flat.force_loads),
         c=jnp.moveaxis(coeffs, 0, -1), e0=modal.e0 if layout.n_initial else 0.0, one=one,
     )  # fmt: skip
 
@@ -355,14 +357,15 @@ def _traced(tree) -> bool:
 
 
 def make_static(flat: System, n_lanes: int, template: System, scheme: Scheme, controller, n_samples: int = 0,
-                t_end: float = 20.0) -> Static:  # fmt: skip
+                t_end: float = 20.0, keep: tuple[str, ...] = ()) -> Static:  # fmt: skip
     """The static part of a run over a flat (lanes-first) batch of designs:
-    rigid-body modes and damping regime from the concrete structures, the layout."""
+    rigid-body modes and damping regime from the concrete structures, the layout
+    (``keep``: the differentiated leaf paths)."""
     if _traced(flat.structure):
         n_rigid, pairs = 0, False  # not checkable: a defective basis is flagged BAD_BASIS
     else:
         n_rigid, pairs = analyse_structures(flat.structure, n_lanes)
-    layout = make_layout(template, n_rigid=n_rigid, pairs=pairs)
+    layout = make_layout(template, n_rigid=n_rigid, pairs=pairs, keep=keep)
     if n_samples:
         SaveAt.check_memory(n_samples, n_lanes, template.n_dof, layout.n_rows)
     return Static(layout=layout, scheme=scheme, adaptive=controller.adaptive, n_samples=n_samples)
@@ -377,9 +380,10 @@ def make_options(t_end: float, controller, max_steps: int | None) -> Options:
 
 
 def plan(system: System, *, t_end: float, scheme: Scheme, controller, saveat: SaveAt,
-         max_steps: int | None, pad: bool = True):  # fmt: skip
+         max_steps: int | None, pad: bool = True, keep: tuple[str, ...] = ()):  # fmt: skip
     """Validate on the host and prepare a run: (flat system, batch shape, controller,
-    options, static). Raises ``ValueError`` naming what is wrong, before any compile."""
+    options, static); ``keep``: leaf paths to be differentiated. Raises ``ValueError``
+    naming what is wrong, before any compile."""
     if not isinstance(system, System):
         raise TypeError(f"expected a nesjax.System, got {type(system).__name__}")
     controller = controller.checked()
@@ -389,7 +393,7 @@ def plan(system: System, *, t_end: float, scheme: Scheme, controller, saveat: Sa
     n_pad = 0 if (_traced(system) or not pad) else lane_bucket(n) - n
     flat, shape = flatten_batch(system, n_pad)
     template = lane(flat, 0)  # one design: a batch of positions gives one row each
-    static = make_static(flat, n + n_pad, template, scheme, controller, saveat.count(opts.t_end), opts.t_end)
+    static = make_static(flat, n + n_pad, template, scheme, controller, saveat.count(opts.t_end), opts.t_end, keep)
     return flat, shape, controller, opts, static
 
 

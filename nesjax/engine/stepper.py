@@ -41,8 +41,9 @@ import jax.numpy as jnp
 
 from nesjax.engine.layout import Layout
 from nesjax.engine.modal import ModalSystem
+from nesjax.physics.elements import MEAN_FORMS
 
-CUBIC_FORMS = ("discrete_gradient", "textbook")
+CUBIC_FORMS = MEAN_FORMS
 N_NEWTON = 3
 
 
@@ -183,15 +184,15 @@ def split(system: ModalSystem) -> StepSystem:
 class Drive(NamedTuple):
     """What the step needs of the attachments, loads and dampers (lanes last).
 
-    Per element (NES first, then springs): alpha, lin (linear stiffness), cs
-    (damping; 0 for springs); per NES: ms. loads: the force loads (pytrees, lanes
-    last). c: per structure damper, its coefficient. one: a run-time 1.0 for
+    elements: the nonlinear elements (NES first, then springs), ``Element`` pytrees
+    with (lanes,) leaves and the optional terms that are zero in every run left out
+    (``Layout.absent_terms``); the step asks them for their law only through the
+    ``Element`` interface. ms: per NES, its mass. loads: the force loads (pytrees,
+    lanes last). c: per structure damper, its coefficient. one: a run-time 1.0 for
     ``materialize`` (a constant would be folded away).
     """
 
-    alpha: Any  # (k_el, lanes)
-    lin: Any  # (k_el, lanes)
-    cs: Any  # (k_el, lanes)
+    elements: tuple
     ms: Any  # (k_nes, lanes)
     loads: tuple
     c: Any  # (n_dampers, lanes)
@@ -259,20 +260,6 @@ def initial_state(system: ModalSystem, layout: Layout) -> StepState:
              jnp.zeros((layout.n_loads, *lanes)), jnp.zeros((layout.n_nes, *lanes)),
              jnp.zeros((layout.n_dampers, *lanes)), jnp.zeros((1, *lanes))]  # fmt: skip
     return StepState(y=jnp.concatenate([jnp.asarray(p, jnp.float64) for p in parts]), rows=rows)
-
-
-def cubic_average(d0, d1, cubic: str):
-    """P and dP/d(delta1) of the cubic average."""
-    if cubic == "discrete_gradient":
-        return 0.25 * (d0**3 + d0**2 * d1 + d0 * d1**2 + d1**3), 0.25 * (d0**2 + 2 * d0 * d1 + 3 * d1**2)
-    return 0.5 * (d0**3 + d1**3), 1.5 * d1**2
-
-
-def cubic_d0(d0, d1, cubic: str):
-    """dP/d(delta0) of the cubic average."""
-    if cubic == "discrete_gradient":
-        return 0.25 * (3 * d0**2 + 2 * d0 * d1 + d1**2)
-    return 1.5 * d0**2
 
 
 class Intermediates(NamedTuple):
@@ -449,7 +436,7 @@ def substep(system: StepSystem, drive: Drive, layout: Layout, pieces, state: Ste
         parts += [jnp.stack(ws1), jnp.stack(vs1)]
     parts += [chi1, works]
     if k_nes:
-        parts.append(jnp.stack([state.e_ds[j] + drive.cs[j] * d_delta[j] ** 2 / h for j in range(k_nes)]))
+        parts.append(jnp.stack([state.e_ds[j] + drive.elements[j].viscous * d_delta[j] ** 2 / h for j in range(k_nes)]))
     if layout.n_dampers:
         parts.append(state.e_damps + jnp.stack([drive.c[d] * dchi[row] ** 2 for d, row in
                                                 enumerate(layout.damper_rows)]) / h)  # fmt: skip
@@ -472,22 +459,20 @@ def _newton(d0, a, Cm, drive: Drive, layout: Layout, h, cubic: str):
     -G_p / G' (exact once converged), at a third of the cost of differentiating every
     iteration. Returns (Nbar at the root, the root, the last Newton step)."""
     k = len(d0)
-    alpha = [drive.alpha[j] for j in range(k)]
-    cs = [drive.cs[j] for j in range(k)]
-    lin = [drive.lin[j] for j in range(k)] if layout.linear_nes else None
+    elements = drive.elements
 
     def force(j, d1):
-        p, dp = cubic_average(d0[j], d1, cubic)
-        n_bar = alpha[j] * p + cs[j] * (d1 - d0[j]) / h
-        dn = alpha[j] * dp + cs[j] / h
-        if lin is not None:
-            n_bar, dn = n_bar + lin[j] * 0.5 * (d0[j] + d1), dn + 0.5 * lin[j]
+        n_bar, dn, _ = elements[j].mean_force(d0[j], d1, cubic)
+        cs = elements[j].viscous
+        if cs is not None:
+            n_bar, dn = n_bar + cs * (d1 - d0[j]) / h, dn + cs / h
         return n_bar, dn
 
     def linear_start(j):
-        n0, slope = alpha[j] * d0[j] ** 3, 1.5 * alpha[j] * d0[j] ** 2 + cs[j] / h
-        if lin is not None:
-            n0, slope = n0 + lin[j] * d0[j], slope + lin[j]
+        n0, slope = elements[j].force(d0[j]), 0.5 * elements[j].stiffness(d0[j])
+        cs = elements[j].viscous
+        if cs is not None:
+            slope = slope + cs / h
         return n0, slope
 
     if k == 1:  # the scalar path of one element

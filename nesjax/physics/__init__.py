@@ -2,7 +2,7 @@
 holds them, as pure functions and pytrees (no solver: see ``nesjax.engine``)."""
 
 from nesjax.physics._tree import check_range
-from nesjax.physics.attachments import NES, CubicSpring
+from nesjax.physics.elements import NES, CubicSpring, Element, PolynomialNES
 from nesjax.physics.loads import (
     HalfSine,
     Harmonic,
@@ -24,7 +24,7 @@ from nesjax.physics.structures import (
 from nesjax.physics.system import ALIASES, System, batch_shape, flatten_batch, resolve, with_leaves
 
 __all__ = [
-    "NES", "CubicSpring", "HalfSine", "Harmonic", "Impulse", "InitialConditions", "Load", "Rectangular",
+    "NES", "CubicSpring", "Element", "PolynomialNES", "HalfSine", "Harmonic", "Impulse", "InitialConditions", "Load", "Rectangular",
     "Sampled", "CantileverBeam", "Chain", "FreeFreeBeam", "MatrixStructure", "Oscillator", "PinnedBeam",
     "Structure", "ALIASES", "System", "batch_shape", "flatten_batch", "resolve", "with_leaves", "check_range",
 ]  # fmt: skip

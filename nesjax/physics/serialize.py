@@ -25,12 +25,12 @@ from typing import Any
 
 import numpy as np
 
-from nesjax.physics import attachments, loads, structures
+from nesjax.physics import elements, loads, structures
 from nesjax.physics.system import System
 
 FORMAT = "nesjax-system/1"
 
-_TYPES = {cls.__name__: cls for cls in (*structures.STRUCTURES, attachments.NES, attachments.CubicSpring,
+_TYPES = {cls.__name__: cls for cls in (*structures.STRUCTURES, *elements.ELEMENTS,
                                         loads.HalfSine, loads.Rectangular, loads.Harmonic, loads.Sampled,
                                         loads.Impulse, loads.InitialConditions)}  # fmt: skip
 

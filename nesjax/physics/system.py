@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nesjax.physics._tree import leaf_core_ndims, named_leaves, path_name, physics_dataclass, static
-from nesjax.physics.attachments import NES, CubicSpring
+from nesjax.physics.elements import Element
 from nesjax.physics.loads import Impulse, InitialConditions, Load
 from nesjax.physics.structures import Structure
 
@@ -42,8 +42,10 @@ class System:
     Args:
         structure: a ``Structure`` (``FreeFreeBeam``, ``Oscillator``, ``Chain``,
             ``PinnedBeam``, ``CantileverBeam``, ``MatrixStructure``).
-        nes: ``NES`` attachments (a list; one or several, or none).
-        springs: ``CubicSpring`` attachments to the ground.
+        nes: absorbers, elements with a mass of their own (``NES``, ``PolynomialNES``;
+            a list: one or several, or none).
+        springs: grounded elements (``CubicSpring``); ``nesjax.physics.elements``
+            describes the ``Element`` interface.
         loads: force loads (``HalfSine``, ``Rectangular``, ``Harmonic``, ``Sampled``)
             and initial conditions (``Impulse``, ``InitialConditions``).
 
@@ -60,8 +62,8 @@ class System:
 
     def __init__(self, structure, nes: Sequence = (), springs: Sequence = (), loads: Sequence = ()):
         object.__setattr__(self, "structure", structure)
-        object.__setattr__(self, "nes", _parts("nes", nes, NES))
-        object.__setattr__(self, "springs", _parts("springs", springs, CubicSpring))
+        object.__setattr__(self, "nes", _parts("nes", nes, Element))
+        object.__setattr__(self, "springs", _parts("springs", springs, Element))
         object.__setattr__(self, "loads", _parts("loads", loads, Load))
         object.__setattr__(self, "labels", ())
         self.check()
@@ -75,12 +77,14 @@ class System:
         """
         if not isinstance(self.structure, Structure):
             raise ValueError(f"System.structure must be a nesjax structure, got {type(self.structure).__name__}")
-        for name, items, kinds in (("nes", self.nes, (NES,)), ("springs", self.springs, (CubicSpring,)),
-                                   ("loads", self.loads, (Load,))):  # fmt: skip
+        for name, items, kind in (("nes", self.nes, "an absorber element (NES, PolynomialNES)"),
+                                  ("springs", self.springs, "a grounded element (CubicSpring)"),
+                                  ("loads", self.loads, "a Load")):  # fmt: skip
             for i, item in enumerate(items):
-                if not isinstance(item, kinds):
-                    raise ValueError(f"System.{name}[{i}] must be a {' or '.join(k.__name__ for k in kinds)}, "
-                                     f"got {type(item).__name__}")  # fmt: skip
+                ok = isinstance(item, Load) if name == "loads" else \
+                    isinstance(item, Element) and item.grounded == (name == "springs")  # fmt: skip
+                if not ok:
+                    raise ValueError(f"System.{name}[{i}] must be {kind}, got {type(item).__name__}")
         self.structure.check()
         for i, item in enumerate(self.nes):
             item.check(f"nes[{i}]")
@@ -147,8 +151,9 @@ class System:
         return tuple(ld for ld in self.loads if ld.is_initial)
 
     def matrices(self):
-        """Full (M, C, K) over all coordinates, the NES's linear spring and damper
-        included (the cubic springs are the nonlinear part).
+        """Full (M, C, K) over all coordinates, the linear terms of every element's law
+        and the NES dampers included (``Element.linear_coefficient``; the rest of the
+        laws is ``nonlinear_force``).
 
         Returns:
             (M, C, K), each ``(n_dof, n_dof)``: the structure's coordinates first,
@@ -164,7 +169,10 @@ class System:
             s = self.nes_direction(j)
             M = M.at[ns + j, ns + j].set(nes.mass)
             C = C + nes.damping * jnp.outer(s, s)
-            K = K + nes.linear_stiffness * jnp.outer(s, s)
+            K = K + nes.linear_coefficient() * jnp.outer(s, s)
+        for sp in self.springs:
+            b = self.point_row(sp.at)
+            K = K + sp.linear_coefficient() * jnp.outer(b, b)
         return M, C, K
 
     def point_row(self, at):
@@ -191,8 +199,8 @@ class System:
         return s.at[self.structure.n_dof + j].add(-1.0)
 
     def nonlinear_force(self, q):
-        """The cubic forces alpha delta^3 of every NES and cubic spring, on all
-        coordinates (for reference integrators and the FEP).
+        """The forces of every element beside K (``Element.nonlinear_force``, e.g.
+        alpha delta^3), on all coordinates (for the reference integrator, FEP, FRC).
 
         Args:
             q: ``(n_dof,)`` coordinates.
@@ -203,14 +211,15 @@ class System:
         f = jnp.zeros(self.n_dof)
         for j, nes in enumerate(self.nes):
             s = self.nes_direction(j)
-            f = f + nes.alpha * (s @ q) ** 3 * s
+            f = f + nes.nonlinear_force(s @ q) * s
         for sp in self.springs:
             b = self.point_row(sp.at)
-            f = f + sp.alpha * (b @ q) ** 3 * b
+            f = f + sp.nonlinear_force(b @ q) * b
         return f
 
     def potential(self, q):
-        """Elastic energy: 1/2 q^T K q plus alpha delta^4 / 4 of every cubic element.
+        """Elastic energy: 1/2 q^T K q plus every element's nonlinear potential
+        (alpha delta^4 / 4 for a cubic one).
 
         Args:
             q: ``(n_dof,)`` coordinates.
@@ -221,9 +230,9 @@ class System:
         _, _, K = self.matrices()
         e = 0.5 * q @ K @ q
         for j, nes in enumerate(self.nes):
-            e = e + 0.25 * nes.alpha * (self.nes_direction(j) @ q) ** 4
+            e = e + nes.nonlinear_potential(self.nes_direction(j) @ q)
         for sp in self.springs:
-            e = e + 0.25 * sp.alpha * (self.point_row(sp.at) @ q) ** 4
+            e = e + sp.nonlinear_potential(self.point_row(sp.at) @ q)
         return e
 
     def initial_state(self):
