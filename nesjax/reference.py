@@ -18,35 +18,6 @@ from scipy.integrate import solve_ivp
 
 from nesjax.params import Params
 from nesjax.physics import System
-from nesjax.physics.loads import (
-    HalfSine,
-    Harmonic,
-    Impulse,
-    InitialConditions,
-    Rectangular,
-    Sampled,
-)
-
-
-def _load_function(ld):
-    """(force(t, on), break times) of a force load, written here in NumPy on its own
-    (independent of the integrator's load code). ``on``: whether the piece of the
-    current integration interval is inside the load's support."""
-    f = lambda name: float(np.asarray(getattr(ld, name)))  # noqa: E731
-    if isinstance(ld, HalfSine):
-        A, T, s = f("amplitude"), f("period"), f("start")
-        return (lambda t, on: on * A * np.sin(2 * np.pi * (t - s) / T)), [s, s + 0.5 * T], (s, s + 0.5 * T)
-    if isinstance(ld, Rectangular):
-        A, d, s = f("amplitude"), f("duration"), f("start")
-        return (lambda t, on: on * A), [s, s + d], (s, s + d)
-    if isinstance(ld, Harmonic):
-        A, w, s, ph = f("amplitude"), f("omega"), f("start"), f("phase")
-        stop = np.inf if ld.duration is None else s + f("duration")
-        return (lambda t, on: on * A * np.sin(w * (t - s) + ph)), [s, stop], (s, stop)
-    if isinstance(ld, Sampled):
-        ts, fs = np.asarray(ld.t, float), np.asarray(ld.f, float)
-        return (lambda t, on: on * np.interp(t, ts, fs)), list(ts), (ts[0], ts[-1])
-    raise TypeError(f"no reference for load {type(ld).__name__}")
 
 
 def _on_host(element):
@@ -65,7 +36,7 @@ def _host(system: System):
     rows = np.concatenate([S, R])  # every element's stretch: rows @ q
     elements = [_on_host(el) for el in system.nes + system.springs]
     c_nes = np.array([float(nes.damping) for nes in system.nes])
-    loads = [(_load_function(ld), np.asarray(system.point_row(ld.at))) for ld in system.force_loads]
+    loads = [(ld.numpy_force(), np.asarray(system.point_row(ld.at))) for ld in system.force_loads]  # Load interface
     # the structure's own damping, without the NES dampers (booked apart)
     C_struct = C - (S.T * c_nes) @ S if len(system.nes) else C
     return M, C, C_struct, K, S, c_nes, rows, elements, loads
@@ -136,7 +107,7 @@ def reference_solution(
     cuts = sorted(breaks)
     q0, v0 = (np.asarray(a) for a in jax.jit(lambda s: s.initial_state())(system))
     e0 = _energy(M, K, rows, elements, q0, v0)
-    if not any(isinstance(ld, Impulse | InitialConditions) for ld in system.loads):
+    if not system.initial_loads:
         e0 = 0.0
     y = np.concatenate([q0, v0, [0.0], np.zeros(k), [0.0]])
     nfev = 0

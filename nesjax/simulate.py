@@ -36,11 +36,6 @@ from nesjax.params import Params, check_params
 from nesjax.physics import System
 from nesjax.physics.loads import (
     HalfSine,
-    Harmonic,
-    Impulse,
-    InitialConditions,
-    Rectangular,
-    Sampled,
 )
 
 __all__ = [
@@ -77,12 +72,6 @@ def _has_tracer(tree) -> bool:
     return any(isinstance(v, jax.core.Tracer) for v in jax.tree_util.tree_leaves(tree))
 
 
-def _zero(value) -> np.ndarray | None:
-    if value is None or _has_tracer(value):
-        return None
-    return np.asarray(value, float) == 0
-
-
 def _motionless(system: System, ld):
     """True (per design) where a force load's point cannot move (a clamped or pinned
     point: its influence row is zero), so the load does no work; None if traced."""
@@ -104,18 +93,11 @@ def check_input(system: System) -> None:
     none = np.ones(shape, bool)
     still = []
     for i, ld in enumerate(system.loads):
-        if isinstance(ld, HalfSine | Rectangular | Harmonic):
-            z = _zero(ld.amplitude)
-        elif isinstance(ld, Sampled):
-            z = None if _zero(ld.f) is None else np.all(_zero(ld.f), axis=-1)
-        elif isinstance(ld, Impulse):
-            z = _zero(ld.impulse)
-        elif isinstance(ld, InitialConditions):
-            parts = [np.all(_zero(v), axis=-1) for v in (ld.displacement, ld.velocity) if v is not None]
-            z = None if any(p is None for p in parts) else np.logical_and.reduce(parts)
-        else:
-            raise TypeError(f"loads[{i}]: no input check for load type {type(ld).__name__}")
-        if z is not None and not isinstance(ld, InitialConditions):
+        try:
+            z = ld.silent()
+        except TypeError as e:
+            raise TypeError(f"loads[{i}]: {e}") from None
+        if z is not None and not ld.is_initial:
             m = _motionless(system, ld)
             if m is not None and np.any(m):
                 still.append(f"loads[{i}] acts at {ld.at!r}, where {type(system.structure).__name__} cannot move")

@@ -53,6 +53,19 @@ def _expdiff(x, y, d):
                      (jnp.exp(x * d) - jnp.exp(y * d)) / safe)  # fmt: skip
 
 
+def _silent(value) -> np.ndarray | None:
+    """value == 0 as a bool array, or None when traced."""
+    arr = concrete(value) if not isinstance(value, list | tuple) else np.asarray(value, float)
+    return None if arr is None else arr == 0
+
+
+def _f(value) -> float:
+    return float(np.asarray(value))
+
+
+QUADRATURE_POINTS = 16
+
+
 class Load:
     """The interface of a point force F(t) acting along a structure point's row: what
     the engine asks of one (a new kind subclasses it as a ``physics_dataclass``)."""
@@ -117,6 +130,11 @@ class Load:
         """The response of a mode z' = mu z + F(t), z(0) = 0, at ``end_time``:
         int F(tau) e^(mu (t_e - tau)) dtau, written so that no exponential grows.
 
+        The default integrates ``force`` by Gauss-Legendre quadrature
+        (``QUADRATURE_POINTS`` per smooth piece between the breaks): a new load needs
+        no closed form, only pieces that are smooth and hold few oscillations (the
+        built-in loads override it with their closed forms).
+
         Args:
             mu: complex modal eigenvalues (Re mu <= 0), any shape.
             t_end: the run's end time.
@@ -124,7 +142,14 @@ class Load:
         Returns:
             A complex array shaped like ``mu`` (the error scale's input energy follows).
         """
-        raise NotImplementedError
+        t_e = jnp.asarray(self.end_time(t_end), jnp.float64)
+        edges = jnp.sort(jnp.clip(jnp.concatenate([jnp.zeros(1), jnp.ravel(self.breaks()), t_e[None]]), 0.0, t_e))
+        x, w = np.polynomial.legendre.leggauss(QUADRATURE_POINTS)
+        mid, half = 0.5 * (edges[1:] + edges[:-1]), 0.5 * (edges[1:] - edges[:-1])
+        tau = mid[:, None] + half[:, None] * x  # (pieces, points)
+        f = self.force(tau, self.piece(mid[:, None]))
+        kernel = jnp.exp(jnp.asarray(mu)[..., None, None] * (t_e - tau))  # bounded: Re mu <= 0, tau <= t_e
+        return jnp.sum(half[:, None] * w * f * kernel, axis=(-2, -1))
 
     def check(self, label: str = "Load") -> None:
         """Validate the fields (run at construction on concrete values).
@@ -135,6 +160,26 @@ class Load:
         Raises:
             ValueError: naming the load and the field at fault.
         """
+
+    def silent(self):
+        """Where this load puts no energy in (the input check before a run).
+
+        Returns:
+            A bool array over the load's batch shape (True: zero force, or zero
+            initial conditions), or None when its values are traced (not checkable).
+        """
+        raise TypeError(f"{type(self).__name__} does not implement Load.silent(), so its input cannot be checked")
+
+    def numpy_force(self):
+        """A NumPy twin of the force for the reference integrator (one design, written
+        apart from the JAX ``force``, so the reference does not share its code).
+
+        Returns:
+            ``(f, breaks, support)``: f(t, on) in NumPy (``on``: whether the
+            integration piece lies in the support), the break times, and the support
+            (start, stop).
+        """
+        raise TypeError(f"{type(self).__name__} does not implement Load.numpy_force(): no reference for it")
 
 
 @physics_dataclass
@@ -164,6 +209,13 @@ class HalfSine(Load):
         check_real(label, "amplitude", self.amplitude)
         check_real(label, "period", self.period, positive=True)
         check_real(label, "start", self.start, nonnegative=True)
+
+    def silent(self):
+        return _silent(self.amplitude)
+
+    def numpy_force(self):
+        A, T, s = _f(self.amplitude), _f(self.period), _f(self.start)
+        return (lambda t, on: on * A * np.sin(2 * np.pi * (t - s) / T)), [s, s + 0.5 * T], (s, s + 0.5 * T)
 
     def breaks(self):
         return jnp.stack([jnp.asarray(self.start, jnp.float64), self.start + 0.5 * self.period])
@@ -212,6 +264,13 @@ class Rectangular(Load):
         check_real(label, "amplitude", self.amplitude)
         check_real(label, "duration", self.duration, positive=True)
         check_real(label, "start", self.start, nonnegative=True)
+
+    def silent(self):
+        return _silent(self.amplitude)
+
+    def numpy_force(self):
+        A, d, s = _f(self.amplitude), _f(self.duration), _f(self.start)
+        return (lambda t, on: on * A), [s, s + d], (s, s + d)
 
     def breaks(self):
         return jnp.stack([jnp.asarray(self.start, jnp.float64), self.start + self.duration])
@@ -271,6 +330,14 @@ class Harmonic(Load):
     def _stop(self):
         # shaped like start (lanes): a bare inf would not stack with the other breaks
         return self.start + (jnp.inf if self.duration is None else self.duration)
+
+    def silent(self):
+        return _silent(self.amplitude)
+
+    def numpy_force(self):
+        A, w, s, ph = _f(self.amplitude), _f(self.omega), _f(self.start), _f(self.phase)
+        stop = np.inf if self.duration is None else s + _f(self.duration)
+        return (lambda t, on: on * A * np.sin(w * (t - s) + ph)), [s, stop], (s, stop)
 
     def breaks(self):
         return jnp.stack([jnp.asarray(self.start, jnp.float64), jnp.asarray(self._stop(), jnp.float64)])
@@ -332,6 +399,14 @@ class Sampled(Load):
                 raise ValueError(f"{label}.t must be strictly increasing")
             if np.any(t[..., 0] < 0):
                 raise ValueError(f"{label}.t must start at t >= 0, got {np.min(t[..., 0])}")
+
+    def silent(self):
+        z = _silent(self.f)
+        return None if z is None else np.all(z, axis=-1)
+
+    def numpy_force(self):
+        ts, fs = np.asarray(self.t, float), np.asarray(self.f, float)
+        return (lambda t, on: on * np.interp(t, ts, fs)), list(ts), (ts[0], ts[-1])
 
     def breaks(self):
         return jnp.asarray(self.t, jnp.float64)
@@ -396,6 +471,9 @@ class Impulse(Load):
     def check(self, label: str = "Impulse") -> None:
         check_real(label, "impulse", self.impulse)
 
+    def silent(self):
+        return _silent(self.impulse)
+
     def breaks(self):
         return jnp.zeros((0,))
 
@@ -436,6 +514,12 @@ class InitialConditions(Load):
         for name in ("displacement", "velocity"):
             if getattr(self, name) is not None:
                 check_real(label, name, getattr(self, name), core=1)
+
+    def silent(self):
+        parts = [_silent(v) for v in (self.displacement, self.velocity) if v is not None]
+        if any(p is None for p in parts):
+            return None
+        return np.logical_and.reduce([np.all(p, axis=-1) for p in parts])
 
     def breaks(self):
         return jnp.zeros((0,))

@@ -1,0 +1,118 @@
+"""Extending nesjax through its interfaces alone (docs/extending.md): a new load
+written in one class runs in the engine and in the reference; a load that leaves
+out part of the interface is an error, never skipped; the default modal response
+(quadrature of ``force``) equals the built-in loads' closed forms."""
+
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import nesjax as nj
+from nesjax.physics._tree import check_real, physics_dataclass
+from nesjax.physics.loads import Load
+from nesjax.reference import reference_solution
+
+
+@physics_dataclass
+class Triangular(Load):
+    """F rises linearly from 0 to ``amplitude`` over duration / 2, then falls back."""
+
+    amplitude: Any = 1.0
+    duration: Any = 1.0
+    at: Any = "x"
+    start: Any = 0.0
+
+    _maybe_static = ("at",)
+
+    def check(self, label: str = "Triangular") -> None:
+        check_real(label, "amplitude", self.amplitude)
+        check_real(label, "duration", self.duration, positive=True)
+        check_real(label, "start", self.start, nonnegative=True)
+
+    def silent(self):
+        return np.asarray(self.amplitude) == 0
+
+    def numpy_force(self):
+        A, d, s = float(self.amplitude), float(self.duration), float(self.start)
+        return (lambda t, on: on * A * (1 - abs(2 * (t - s) / d - 1))), [s, s + d / 2, s + d], (s, s + d)
+
+    def breaks(self):
+        s, d = jnp.asarray(self.start, jnp.float64), self.duration
+        return jnp.stack([s, s + 0.5 * d, s + d])
+
+    def end(self):
+        return self.start + self.duration
+
+    def piece(self, t):  # 1.0 rising, -1.0 falling, 0.0 outside
+        rising = (t >= self.start) & (t < self.start + 0.5 * self.duration)
+        falling = (t >= self.start + 0.5 * self.duration) & (t < self.start + self.duration)
+        return jnp.where(rising, 1.0, jnp.where(falling, -1.0, 0.0))
+
+    def force(self, t, piece, sin=jnp.sin):
+        u = 2.0 * (t - self.start) / self.duration  # 0 .. 2
+        return self.amplitude * jnp.where(piece > 0, u, jnp.where(piece < 0, 2.0 - u, 0.0))
+
+    def end_time(self, t_end):
+        return jnp.minimum(self.start + self.duration, jnp.maximum(t_end, self.start))
+
+
+def test_a_new_load_runs_in_the_engine_and_matches_the_reference():
+    system = nj.System(nj.Oscillator(), nes=[nj.NES(mass=0.05, alpha=1.0, damping=0.01, at="x")],
+                       loads=[Triangular(amplitude=2.0, duration=3.0, at="x", start=0.5)])  # fmt: skip
+    ref = reference_solution(system, t_end=40.0, rtol=1e-12)
+    sol = nj.simulate(system, t_end=40.0, estimate=False, dt=1e-3)  # fixed steps of 4th order: error ~1e-9
+    assert int(sol.status) == 0
+    assert abs(float(sol.e_nes) - ref["e_nes"]) < 1e-8
+    assert float(sol.input_work) == pytest.approx(ref["input_work"], rel=1e-10)
+    default = nj.simulate(system, t_end=40.0)
+    assert abs(float(default.e_nes) - ref["e_nes"]) < 1e-3
+
+
+def test_a_zero_new_load_is_the_input_error():
+    system = nj.System(nj.Oscillator(), nes=[nj.NES(at="x")], loads=[Triangular(amplitude=0.0)])
+    with pytest.raises(ValueError, match="no energy in"):
+        nj.simulate(system, t_end=5.0)
+
+
+@physics_dataclass
+class HalfDone(Load):
+    """A load that gives the engine what it needs but not the input check nor the
+    reference's NumPy twin."""
+
+    amplitude: Any = 1.0
+    at: Any = "x"
+
+    _maybe_static = ("at",)
+
+    def breaks(self):
+        return jnp.zeros((1,))
+
+    def end(self):
+        return 1.0
+
+    def piece(self, t):
+        return (t < 1.0).astype(jnp.float64)
+
+    def force(self, t, piece, sin=jnp.sin):
+        return self.amplitude * piece
+
+    def end_time(self, t_end):
+        return jnp.minimum(1.0, t_end)
+
+
+def test_a_load_without_the_interface_is_an_error_not_skipped():
+    system = nj.System(nj.Oscillator(), nes=[nj.NES(at="x")], loads=[HalfDone()])
+    with pytest.raises(TypeError, match=r"loads\[0\]: HalfDone does not implement Load.silent"):
+        nj.simulate(system, t_end=5.0)
+    with pytest.raises(TypeError, match="HalfDone does not implement Load.numpy_force"):
+        reference_solution(system, t_end=5.0)
+
+
+@pytest.mark.parametrize("load", [nj.HalfSine(70.0, 0.07, "x1", start=0.1), nj.Rectangular(1.0, 0.5, "x1", start=0.2)],
+                         ids=["half-sine", "rectangular"])  # fmt: skip
+def test_default_modal_response_equals_the_closed_forms(load):
+    mu = jnp.array([-0.01 + 3j, -0.1 + 20j, -0.5 + 1j, 0j])
+    closed = np.asarray(load.response(mu, 20.0))
+    np.testing.assert_allclose(np.asarray(Load.response(load, mu, 20.0)), closed, rtol=1e-12)
