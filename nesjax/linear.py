@@ -1,17 +1,18 @@
-"""Linear (modal) analysis of the beam on springs, with or without the NES."""
+"""Linear (modal) analysis of any ``System``: natural frequencies and mode shapes, of
+the bare structure or of the structure with its absorbers linearised about rest.
+
+The paper's ``Params`` is turned into its ``System`` first (``Params.to_system``), so
+the beam's matrices are built in one place (``FreeFreeBeam.matrices``).
+"""
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nesjax.model import N_RIGID, WS, assemble, point_vector
 from nesjax.params import Params
-
-
-# Beam degrees of freedom: every q index but the NES displacement.
-def beam_index(n_modes: int) -> np.ndarray:
-    return np.array([i for i in range(n_modes + N_RIGID) if i != WS])
+from nesjax.physics import System
 
 
 def _check_n_modes(n_modes) -> int:
@@ -20,86 +21,111 @@ def _check_n_modes(n_modes) -> int:
     return int(n_modes)
 
 
-def _bare_eigh(params: Params, n_modes: int):
-    model = assemble(params, n_modes)
-    idx = beam_index(n_modes)
-    m = jnp.diag(model.M)[idx]
-    k = model.K[jnp.ix_(idx, idx)]
-    scale = 1.0 / jnp.sqrt(m)
-    lam, y = jnp.linalg.eigh(scale[:, None] * k * scale[None, :])
-    return lam, scale[:, None] * y  # M-orthonormal eigenvectors in q_beam
+def _system(model, n_modes) -> System:
+    """The System of a ``Params`` (``n_modes`` elastic modes) or a ``System`` as is."""
+    if model is None:
+        model = Params()
+    if isinstance(model, Params):
+        return model.to_system(n_modes=_check_n_modes(n_modes))
+    if not isinstance(model, System):
+        raise TypeError(f"expected a nesjax.System or Params, got {type(model).__name__}")
+    return model
 
 
-def natural_frequencies(params: Params | None = None, n_modes: int = 7, with_nes: bool = False):
-    """Ascending non-dimensional angular natural frequencies (``n_modes + 2`` values).
+def _bare_eigh(system: System):
+    """Undamped eigenpairs of the structure alone: K y = lam M y, M-orthonormal y."""
+    M, _, K = system.structure.matrices()
+    L = jnp.linalg.cholesky(M)
+    Linv = jax.scipy.linalg.solve_triangular(L, jnp.eye(M.shape[0]), lower=True)
+    lam, y = jnp.linalg.eigh(Linv @ K @ Linv.T)
+    return lam, Linv.T @ y
 
-    Without the NES: the undamped frequencies of the beam on its springs (paper Table 1,
-    with the two rigid-body-dominated modes first); differentiable in every parameter.
-    With the NES (``with_nes=True``): the damped frequencies Im(lambda) of the linearised
-    system (the cubic spring has no linear part, so the NES couples through its damper
-    ``cs`` and mass ``ms`` only; paper Table 2). The NES's own non-oscillatory roots (a
-    zero root and a real decaying one) are left out. Support damping c1, c2 enters only
-    this second form.
+
+def natural_frequencies(model: Params | System | None = None, n_modes: int = 7, with_nes: bool = False):
+    """Ascending non-dimensional angular natural frequencies.
+
+    Without the NES: the undamped frequencies of the bare structure (for the paper's
+    beam, Table 1, with the two rigid-body-dominated modes first; for any ``System``,
+    one per structure coordinate, rigid-body modes at 0); differentiable in every
+    parameter. With the NES (``with_nes=True``): the damped frequencies Im(lambda) of
+    the whole system linearised about rest (each element's linear term in K, the NES
+    dampers in C; a purely cubic NES couples through its damper and mass only: paper
+    Table 2). The absorbers' own non-oscillatory roots are left out; structure damping
+    enters only this second form.
 
     Args:
-        params: the paper's parameters (default ``Params()``); scalars only.
-        n_modes: elastic free-free modes N of the Galerkin model.
-        with_nes: include the NES's mass and damper (damped frequencies).
+        model: the paper's ``Params`` (default ``Params()``) or a ``System`` (one
+            design: scalars only).
+        n_modes: elastic free-free modes N of the Galerkin model (``Params`` only; a
+            beam ``System`` carries its own ``n_modes``).
+        with_nes: include the absorbers (damped frequencies).
 
     Returns:
-        A JAX array of ``n_modes + 2`` angular frequencies, ascending.
+        A JAX array of angular frequencies, ascending: one per structure coordinate
+        (``n_modes + 2`` for the paper's beam); with the NES, one per oscillatory root
+        (an NES with a linear spring adds its own).
 
     Raises:
         ValueError: for a bad ``n_modes``.
+        TypeError: neither ``Params`` nor ``System``.
     """
-    params = Params() if params is None else params
-    n_modes = _check_n_modes(n_modes)
+    system = _system(model, n_modes)
     if not with_nes:
-        lam, _ = _bare_eigh(params, n_modes)
+        lam, _ = _bare_eigh(system)
         return jnp.sqrt(jnp.clip(lam, 0.0, None))
-    model = assemble(params, n_modes)
-    n = model.n_dof
-    M, K = np.asarray(model.M), np.asarray(model.K)
-    C = np.asarray(model.C) + float(params.cs) * np.outer(np.asarray(model.s), np.asarray(model.s))
+    M, C, K = (np.asarray(a) for a in system.matrices())
+    n = M.shape[0]
     Minv = np.linalg.inv(M)
     A = np.block([[np.zeros((n, n)), np.eye(n)], [-Minv @ K, -Minv @ C]])
     lam = np.linalg.eigvals(A)
     tol = 1e-9 * max(1.0, float(np.max(np.abs(lam))))
     omega = np.sort(lam.imag[lam.imag > tol])
-    return jnp.asarray(omega[: n_modes + 2])
+    return jnp.asarray(omega)
 
 
-def mode_shapes(params: Params | None = None, n_modes: int = 7, x=None, n_shapes: int = 6):
-    """Linear mode shapes of the bare beam on its springs (paper Fig. 3).
+def mode_shapes(model: Params | System | None = None, n_modes: int = 7, x=None, n_shapes: int = 6):
+    """Linear mode shapes of the bare structure (paper Fig. 3 for the beam).
 
-    Returns ``(omega, x, shapes)``: the first ``n_shapes`` frequencies, the grid (default
-    201 points on [-1/2, 1/2]) and the deflections ``shapes[j, i]`` of mode j at x_i,
-    each scaled to a maximum absolute deflection of 1 with a positive largest value at
-    the left edge side (a sign convention only).
+    Returns ``(omega, x, shapes)``: the first ``n_shapes`` frequencies, the points and
+    the deflections ``shapes[j, i]`` of mode j at point i, each scaled to a maximum
+    absolute deflection of 1 with a positive largest value (a sign convention only).
+    On a beam the points are positions (default 201 evenly spaced over the beam); on
+    other structures, their named points (default all of them).
 
     Args:
-        params: the paper's parameters (default ``Params()``).
-        n_modes: elastic free-free modes N of the Galerkin model.
-        x: positions on [-1/2, 1/2] (default 201 evenly spaced points).
-        n_shapes: how many of the lowest modes to return, at most ``n_modes + 2``.
+        model: the paper's ``Params`` (default ``Params()``) or a ``System``.
+        n_modes: elastic free-free modes N of the Galerkin model (``Params`` only).
+        x: positions on the beam, or point names of the structure.
+        n_shapes: how many of the lowest modes to return, at most one per coordinate.
 
     Returns:
         ``(omega, x, shapes)`` with shapes ``(n_shapes,)``, ``(n_x,)``, ``(n_shapes, n_x)``.
 
     Raises:
-        ValueError: for a bad ``n_modes`` or ``n_shapes``, or x off the beam.
+        ValueError: for a bad ``n_modes`` or ``n_shapes``, or points off the structure.
     """
-    params = Params() if params is None else params
-    n_modes = _check_n_modes(n_modes)
-    if n_shapes < 1 or n_shapes > n_modes + 2:
-        raise ValueError(f"n_shapes must be in [1, {n_modes + 2}], got {n_shapes}")
-    x = jnp.linspace(-0.5, 0.5, 201) if x is None else jnp.asarray(x, jnp.float64)
-    if jnp.any((x < -0.5) | (x > 0.5)):
-        raise ValueError("mode_shapes: x must lie on the beam, in [-0.5, 0.5]")
-    lam, vecs = _bare_eigh(params, n_modes)
-    idx = beam_index(n_modes)
-    rows = point_vector(x, n_modes)[:, idx]  # (len(x), n_beam)
+    system = _system(model, n_modes)
+    st = system.structure
+    if n_shapes < 1 or n_shapes > st.n_dof:
+        raise ValueError(f"n_shapes must be in [1, {st.n_dof}], got {n_shapes}")
+    if x is None:
+        x = tuple(st.point_names) if st.domain is None else jnp.linspace(*st.domain, 201)
+    if isinstance(x, str) or (isinstance(x, tuple | list) and x and isinstance(x[0], str)):
+        names = (x,) if isinstance(x, str) else tuple(x)
+        for name in names:
+            st.check_point(name, "mode_shapes: x")
+        rows = jnp.stack([st.point_row(name) for name in names])
+        x = names
+    else:
+        x = jnp.asarray(x, jnp.float64)
+        for v in np.atleast_1d(np.asarray(x)):
+            try:
+                st.check_point(float(v), "mode_shapes: x")
+            except ValueError:
+                raise ValueError(f"mode_shapes: x must lie on the {type(st).__name__}, got {float(v)}") from None
+        rows = jax.vmap(st.point_row)(x)
+    lam, vecs = _bare_eigh(system)
     w = (rows @ vecs[:, :n_shapes]).T
     peak = jnp.take_along_axis(w, jnp.argmax(jnp.abs(w), axis=1)[:, None], axis=1)
-    w = w / peak
+    w = w / jnp.where(peak == 0, 1.0, peak)
     return jnp.sqrt(jnp.clip(lam[:n_shapes], 0.0, None)), x, w

@@ -120,3 +120,38 @@ def test_bad_n_modes():
         natural_frequencies(Params(), n_modes=0)
     with pytest.raises(ValueError, match="n_modes"):
         natural_frequencies(Params(), n_modes=2.5)
+
+
+def test_natural_frequencies_of_any_system_against_closed_forms():
+    """A two-mass chain against scipy's generalised eigh of its matrices written out by
+    hand; a pinned beam against (j pi)^2; an oscillator with an NES on a linear spring
+    (undamped) against the 2-dof closed form, the NES adding its own root."""
+    import scipy.linalg as sl
+
+    import nesjax as nj
+
+    chain = nj.System(nj.Chain(masses=[1.0, 2.0], stiffnesses=[1.0, 3.0], dampings=[0.0, 0.0]))
+    hand = np.sqrt(sl.eigh(np.array([[4.0, -3.0], [-3.0, 3.0]]), np.diag([1.0, 2.0]), eigvals_only=True))
+    np.testing.assert_allclose(np.asarray(nj.natural_frequencies(chain)), hand, rtol=1e-12)
+    pinned = nj.System(nj.PinnedBeam(n_modes=4))
+    np.testing.assert_allclose(np.asarray(nj.natural_frequencies(pinned)), (np.arange(1, 5) * np.pi) ** 2, rtol=1e-12)
+    m, kn = 0.05, 0.2
+    lo = nj.System(nj.Oscillator(1.0, 1.0, 0.0), nes=[nj.NES(mass=m, alpha=1.0, damping=0.0, at="x", linear_stiffness=kn)])
+    hand = np.sqrt(sl.eigh(np.array([[1.0 + kn, -kn], [-kn, kn]]), np.diag([1.0, m]), eigvals_only=True))
+    np.testing.assert_allclose(np.asarray(nj.natural_frequencies(lo, with_nes=True)), hand, rtol=1e-9)
+    np.testing.assert_allclose(np.asarray(nj.natural_frequencies(lo)), [1.0], rtol=1e-12)
+
+
+def test_mode_shapes_of_a_system_at_its_named_points():
+    import nesjax as nj
+
+    chain = nj.System(nj.Chain(masses=[1.0, 2.0], stiffnesses=[1.0, 3.0], dampings=[0.0, 0.0]))
+    omega, names, shapes = nj.mode_shapes(chain, n_shapes=2)
+    assert names == ("x1", "x2")
+    K, M = np.array([[4.0, -3.0], [-3.0, 3.0]]), np.diag([1.0, 2.0])
+    for j in range(2):  # K phi = omega^2 M phi
+        phi = np.asarray(shapes[j])
+        np.testing.assert_allclose(K @ phi, float(omega[j]) ** 2 * M @ phi, atol=1e-12)
+        assert np.max(np.abs(phi)) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="mode_shapes: x"):
+        nj.mode_shapes(chain, x=["x9"], n_shapes=1)

@@ -47,6 +47,7 @@ class Structure:
     """
 
     name = "structure"
+    domain: tuple[float, float] | None = None  # beams: the positions a number may give (x)
 
     @property
     def n_dof(self) -> int:
@@ -150,6 +151,7 @@ class _Beam(Structure):
     """Shared parts of the beams: modal coordinates, points by name or position."""
 
     _ends = {"x1": -0.5, "x2": 0.5}
+    domain = (-0.5, 0.5)
 
     def check_point(self, at, what: str) -> None:
         if isinstance(at, str):
