@@ -81,6 +81,14 @@ def _params_from(args: argparse.Namespace) -> Params:
     return Params().replace(**expand_shorthands(changes))
 
 
+DESIGN = ("ms", "alpha", "cs", "xs")
+SYSTEM_DESIGN = ("nes[0].mass", "nes[0].alpha", "nes[0].damping", "nes[0].at")
+
+
+def _numeric_at(system) -> bool:
+    return bool(system.nes) and not isinstance(system.nes[0].at, str)
+
+
 def _model_from(args: argparse.Namespace):
     """The ``System`` of ``--system FILE``, else the paper's ``Params`` from the flags
     (giving both is an error)."""
@@ -114,20 +122,23 @@ def _print_json(obj: Any) -> None:
 def _cmd_modes(args) -> int:
     from nesjax.linear import mode_shapes, natural_frequencies
 
-    params = _params_from(args)
+    params = _model_from(args)
+    paper = isinstance(params, Params)
     omega = np.asarray(natural_frequencies(params, n_modes=args.n_modes, with_nes=args.with_nes))
     if args.plot:
         from nesjax.plots import plot_mode_shapes
 
-        w, x, shapes = mode_shapes(params, n_modes=args.n_modes, n_shapes=min(6, args.n_modes + 2))
+        n_dof = args.n_modes + 2 if paper else params.structure.n_dof
+        w, x, shapes = mode_shapes(params, n_modes=args.n_modes, n_shapes=min(6, n_dof))
         plot_mode_shapes(w, x, shapes, args.plot)
     if args.json:
-        _print_json({"omega": omega.tolist(), "params": params.to_floats(),
-                     "n_modes": args.n_modes, "with_nes": args.with_nes})
+        _print_json({"omega": omega.tolist(), "params" if paper else "system": _describe(params),
+                     "n_modes": args.n_modes if paper else None, "with_nes": args.with_nes})
     else:
         kind = "damped, with the linearised NES" if args.with_nes else "no NES"
-        print(f"{omega.size} natural frequencies ({kind}; 2 rigid-body-dominated modes on the supports "
-              f"+ {args.n_modes} elastic modes):")
+        what = (f"2 rigid-body-dominated modes on the supports + {args.n_modes} elastic modes" if paper
+                else f"{type(params.structure).__name__} from {args.system}")  # fmt: skip
+        print(f"{omega.size} natural frequencies ({kind}; {what}):")
         for j, w in enumerate(omega, 1):
             print(f"  mode {j:2d}: {w:10.4f}")
     if args.plot:
@@ -279,7 +290,7 @@ def _cmd_map(args) -> int:
     axes = dict(parse_axis(a) for a in args.axis)
     if len(axes) != len(args.axis):
         raise ValueError("the same --axis name was given twice")
-    params = _params_from(args)
+    params = _model_from(args)
     opts = dict(t_end=args.t_end, n_modes=args.n_modes)
     if args.rtol is not None:
         opts["rtol"] = args.rtol
@@ -351,9 +362,15 @@ def _parse_robust(text: str) -> np.ndarray:
 def _cmd_optimize(args) -> int:
     from nesjax.design import optimize
 
-    design = tuple(n.strip() for n in args.design.split(",") if n.strip())
+    params = _model_from(args)
+    if args.design is None:  # the first NES's mass, stiffness, damping (and a numeric position)
+        if not isinstance(params, Params) and (not params.nes or type(params.nes[0]).__name__ != "NES"):
+            raise ValueError(f"--design: the default design is an NES's (mass, alpha, damping, at); {args.system} "
+                             "has none first: name the leaves to optimise with --design and their --bounds")
+        design = DESIGN if isinstance(params, Params) else SYSTEM_DESIGN[: 4 if _numeric_at(params) else 3]
+    else:
+        design = tuple(n.strip() for n in args.design.split(",") if n.strip())
     bounds = parse_bounds(args.bounds)
-    params = _params_from(args)
     opts = dict(t_end=args.t_end, n_modes=args.n_modes)
     if args.rtol is not None:
         opts["rtol"] = args.rtol
@@ -372,7 +389,7 @@ def _cmd_optimize(args) -> int:
         from nesjax.plots import plot_optimization
 
         map_ds = None
-        if {"alpha", "xs"} <= set(design):
+        if {"alpha", "xs"} <= set(design) and isinstance(params, Params):
             from nesjax.maps import efficiency_map
 
             na, nx = (int(v) for v in args.map_grid.split(":"))
@@ -425,8 +442,8 @@ def _cmd_fep(args) -> int:
     for path, kinds in ((args.out, (".nc",)), (args.plot, (".png", ".pdf", ".svg"))):
         if path and pathlib.Path(path).suffix not in kinds:
             raise ValueError(f"{path!r}: expected a {' or '.join(kinds)} file")
-    params = _params_from(args)
-    system = params.to_system(n_modes=args.n_modes)
+    params = _model_from(args)
+    system = params.to_system(n_modes=args.n_modes) if isinstance(params, Params) else params
     fep.check_energy_range(energy)
     branches = []
     for m in modes:
@@ -451,7 +468,8 @@ def _cmd_fep(args) -> int:
         "mode": b.attrs["mode"], "linear_frequency": b.attrs["linear_frequency"], "points": int(b.point.size),
         "reached": bool(b.attrs["reached"]), "stop_reason": b.attrs["stop_reason"],
         "energy": b["energy"].values.tolist(), "frequency": b["frequency"].values.tolist(),
-        "stable": b["stable"].values.tolist()} for b in branches], "params": params.to_floats(),
+        "stable": b["stable"].values.tolist()} for b in branches],
+        "params" if isinstance(params, Params) else "system": _describe(params),
         "out": args.out, "plot": args.plot}  # fmt: skip
     if args.json:
         _print_json(summary)
@@ -560,6 +578,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Natural frequencies of the beam on its springs (Table 1), or with "
                                    "the linearised NES (--with-nes, Table 2); --plot draws Fig. 3.")
     _add_param_flags(p)
+    _add_system_flag(p)
     p.add_argument("--n-modes", type=int, default=7, help="number of elastic modes N (default 7)")
     p.add_argument("--with-nes", action="store_true", help="damped frequencies with the linearised NES")
     p.add_argument("--json", action="store_true", help='print {"omega": [...], "params": {...}}')
@@ -612,6 +631,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "nesjax map --axis alpha=50:2000:64:log --axis xs=-0.5:0.5:41 "
                                    "--plot fig4.png")
     _add_param_flags(p)
+    _add_system_flag(p)
     p.add_argument("--axis", action="append", metavar="NAME=LO:HI:N[:log]",
                    help="a grid axis (repeat for a 2-D map); or NAME=V1,V2,...")
     p.add_argument("--rule", choices=["fig5"], default=None,
@@ -636,7 +656,10 @@ def build_parser() -> argparse.ArgumentParser:
                                    "forward-mode gradients. Example: nesjax optimize --design alpha,xs "
                                    "--bounds alpha=50:2000 --plot opt.png")
     _add_param_flags(p)
-    p.add_argument("--design", default="ms,alpha,cs,xs", help="names to optimise (default ms,alpha,cs,xs)")
+    _add_system_flag(p)
+    p.add_argument("--design", default=None,
+                   help="names to optimise (default ms,alpha,cs,xs; with --system: nes[0].mass, nes[0].alpha, "
+                        "nes[0].damping and, for a numeric position, nes[0].at)")
     p.add_argument("--bounds", action="append", metavar="NAME=LO:HI",
                    help="bounds (repeat or comma-separate); defaults ms 0.01:0.1, alpha 10:1e4, cs 0.01:1, xs -0.5:0.5")
     p.add_argument("--starts", type=int, default=8, help="quasi-random starts, run together (default 8)")
@@ -661,6 +684,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "--overlay draws the wavelet ridge of the damped shock response on top. "
                                    "Example: nesjax fep --modes 1,2,3,4 --energy 1e-6:1e2 --plot fep.png")
     _add_param_flags(p)
+    _add_system_flag(p)
     p.add_argument("--modes", default="1,2,3,4", help="linear modes to continue (default 1,2,3,4)")
     p.add_argument("--energy", default="1e-6:1e2", metavar="LO:HI", help="energy range (default 1e-6:1e2)")
     p.add_argument("--n-points", type=int, default=60, help="about how many points per branch (default 60)")

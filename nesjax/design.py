@@ -234,7 +234,7 @@ class Box:
         a, b = self._ends()
         y = a + np.asarray(u) * (b - a)
         # clip: exp/log and the affine map round off just outside the bounds at the ends
-        return np.clip(np.where(self.log, np.exp(y), y), self.lower, self.upper)
+        return np.clip(np.where(self.log, np.exp(np.where(self.log, y, 0.0)), y), self.lower, self.upper)
 
     def to_unit(self, x) -> np.ndarray:
         a, b = self._ends()
@@ -277,7 +277,7 @@ def make_box(design: Sequence[str] = DESIGN, bounds: Mapping[str, Sequence[float
             raise ValueError(f"bounds given for {name!r}, which is not in design {design}")
     lower, upper = [], []
     for name in design:
-        pair = bounds.get(name, DEFAULT_BOUNDS[name])
+        pair = bounds[name] if name in bounds else DEFAULT_BOUNDS[name]
         try:
             lo, hi = (float(v) for v in pair)
         except (TypeError, ValueError):
@@ -590,7 +590,7 @@ def optimize(
 
     n_amp = 1 if amps is None else amps.size
     amp_names, amp_values = _amplitude_leaves(params)
-    a_ratio = amp_values / np.max(np.abs(amp_values))
+    a_ratio = amp_values / np.max(np.abs(amp_values)) if amp_values.size else amp_values
 
     def lanes_for(x: np.ndarray):
         values = {n: np.repeat(x[:, i], n_amp) for i, n in enumerate(box.names)}

@@ -87,3 +87,40 @@ def test_cli_simulate_runs_a_system_file(tmp_path):
     r = subprocess.run([sys.executable, "-m", "nesjax.cli", "simulate", "--system", str(path), "--alpha", "3"],
                        capture_output=True, text=True)  # fmt: skip
     assert r.returncode == 2 and "drop --alpha" in r.stderr
+
+
+def _cli_json(capsys, *argv):
+    from nesjax.cli import main
+
+    assert main(list(argv)) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_cli_modes_map_optimize_fep_take_a_system_file(tmp_path, capsys):
+    """Every command that studies a model takes ``--system FILE``; each result equals
+    the library call on the loaded system."""
+    system = SYSTEMS["oscillator + NES + impulse"]
+    path = str(nj.save_system(system, tmp_path / "lo.json"))
+    out = _cli_json(capsys, "modes", "--system", path, "--with-nes", "--json")
+    np.testing.assert_allclose(out["omega"], np.asarray(nj.natural_frequencies(system, with_nes=True)), rtol=1e-12)
+    assert out["system"] == system.to_dict()
+    out = _cli_json(capsys, "map", "--system", path, "--axis", "nes[0].alpha=0.5:2:3", "--t-end", "30", "--json",
+                    "--quiet")  # fmt: skip
+    ds = nj.efficiency_map(system, {"nes[0].alpha": np.linspace(0.5, 2.0, 3)}, t_end=30.0, progress=False)
+    assert out["n_points"] == 3 and out["e_nes_max"] == pytest.approx(float(ds.e_nes.max()), abs=1e-12)
+    out = _cli_json(capsys, "optimize", "--system", path, "--steps", "1", "--starts", "2", "--t-end", "10",
+                    "--json", "--quiet")  # fmt: skip
+    assert set(out["design"]) == {"nes[0].mass", "nes[0].alpha", "nes[0].damping"}  # a named point: no position
+    out = _cli_json(capsys, "fep", "--system", path, "--modes", "1", "--energy", "1e-4:1e-1", "--n-points", "10",
+                    "--json", "--quiet")  # fmt: skip
+    assert out["branches"][0]["linear_frequency"] == pytest.approx(1.0, rel=1e-9)  # the oscillator's sqrt(k/m)
+
+
+def test_cli_optimize_asks_for_a_design_beyond_an_nes(tmp_path, capsys):
+    from nesjax.cli import main
+
+    system = nj.System(nj.Oscillator(), nes=[nj.PolynomialNES(mass=0.05, k1=-0.02, k3=1.0, at="x")],
+                       loads=[nj.Impulse(impulse=1.0, at="x")])  # fmt: skip
+    path = str(nj.save_system(system, tmp_path / "bistable.json"))
+    assert main(["optimize", "--system", path, "--quiet"]) == 2
+    assert "name the leaves to optimise with --design" in capsys.readouterr().err
