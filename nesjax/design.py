@@ -39,16 +39,17 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from nesjax.engine import DEFAULT_RTOL, INACCURATE, Solution
-from nesjax.engine.schemes import make_scheme
-from nesjax.engine.sensitivities import (
-    FAST,
-    fast_path_applies,
-    jvp_gradients,
-    reverse,
-    written_out_gradients,
+from nesjax.engine import (
+    DEFAULT_RTOL,
+    INACCURATE,
+    Forward,
+    Reverse,
+    SaveAt,
+    Solution,
+    make_scheme,
+    plan,
+    solve,
 )
-from nesjax.engine.solve import SaveAt, plan, squeeze_single, unflatten
 from nesjax.io import atomic_write_bytes
 from nesjax.params import PARAM_NAMES, Params
 from nesjax.physics import System
@@ -161,20 +162,11 @@ def solve_and_grad(
     controller = make_controller(rtol=rtol, dt=dt, dt0=dt0, dt_min=dt_min, dt_max=dt_max)
     paths = {name: resolve(system, name) for name in wrt}
     leaves = tuple(dict.fromkeys(p for ps in paths.values() for p in ps))  # distinct leaf paths
-    flat, shape, controller, opts, static = plan(system, t_end=t_end, scheme=make_scheme(scheme, cubic),
-                                                 controller=controller, saveat=SaveAt(), max_steps=max_steps,
-                                                 keep=leaves)  # fmt: skip
-    traced = any(isinstance(v, jax.core.Tracer) for v in jax.tree_util.tree_leaves(flat))
-    out = None if (mode == "forward" or traced) else reverse(flat, leaves, controller, opts, static, 1.5 * 2**30)
-    if out is None:  # forward mode: under jit/vmap, or when the tape would not fit
-        if fast_path_applies(static.layout, leaves, _numeric_at(system)):
-            order = tuple(p for p in FAST if p in leaves)  # the written-out tangents' own order
-            out = written_out_gradients(flat, order, controller, opts, static, int(group_size))
-        else:
-            out = jvp_gradients(flat, leaves, controller, opts, static)
-    sol, g = out
-    grads = {name: sum(g[p] for p in ps) for name, ps in paths.items()}  # k = both supports: the sum
-    return squeeze_single(unflatten(sol, shape), static.layout), unflatten(grads, shape)
+    adjoint = Forward(leaves, int(group_size)) if mode == "forward" else Reverse(leaves)
+    sol = solve(system, t_end=t_end, scheme=make_scheme(scheme, cubic), controller=controller, max_steps=max_steps,
+                adjoint=adjoint)  # fmt: skip
+    grads = {name: sum(sol.gradients[p] for p in ps) for name, ps in paths.items()}  # k = both supports: the sum
+    return sol, grads
 
 
 def e_nes_and_grad(

@@ -44,21 +44,15 @@ import dataclasses
 import functools
 import math
 from collections.abc import Sequence
-from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nesjax.engine.layout import make_layout
-from nesjax.engine.modal import analyse_structures, modal_lanes
-from nesjax.engine.saving import physical
-from nesjax.engine.schemes import Yoshida4
-from nesjax.engine.solve import make_drive
-from nesjax.engine.stepper import StepState, rows_of, split
+from nesjax.engine import FlowMap, flow_map
 from nesjax.params import Params
 from nesjax.physics import check_range
-from nesjax.physics.system import System, batch_shape, flatten_batch
+from nesjax.physics.system import System, batch_shape
 
 STABILITY_TOL = 1e-5  # |multiplier| above 1 + this: unstable
 MAX_STEPS_PER_PERIOD = 8192  # n stops doubling here (points beyond n_tol are flagged)
@@ -75,11 +69,7 @@ class Conservative:
     (its layout is static)."""
 
     system: System  # undamped, no loads
-    flat: System
-    layout: Any = dataclasses.field(metadata=dict(static=True))
-    modal: Any
-    step_system: Any
-    drive: Any
+    flow: FlowMap
     M: np.ndarray
     K: np.ndarray
     omega: np.ndarray  # linear frequencies of the structure (NES at rest), ascending
@@ -106,21 +96,15 @@ def conservative(system: System) -> Conservative:
         raise ValueError("fep: the system has no nonlinear element (NES or cubic spring): its periodic orbits are "
                          "the linear modes, at every energy")  # fmt: skip
     cons = system.undamped()
-    flat, _ = flatten_batch(cons)
-    n_rigid, _ = analyse_structures(flat.structure, 1)
-    if n_rigid:
-        raise ValueError("fep: structures with free rigid-body modes are not supported (their orbits are not periodic)")
-    layout = make_layout(cons, n_rigid=0, pairs=True)
-    t_end = 1.0
-    modal = modal_lanes(flat, layout, t_end)
-    one = jnp.ones(())
-    drive = make_drive(flat, layout, modal, one)
+    try:
+        flow_ = flow_map(cons)
+    except ValueError as e:
+        raise ValueError(f"fep: {e} (their orbits are not periodic)") from None
     M, _, K = (np.asarray(a) for a in jax.jit(lambda s: s.matrices())(cons))
     ns = cons.structure.n_dof
     Ms, Ks = M[:ns, :ns], K[:ns, :ns]
     lam, vec = _generalized_eigh(Ks, Ms)
-    return Conservative(system=cons, flat=flat, layout=layout, modal=modal, step_system=split(modal), drive=drive,
-                        M=M, K=K, omega=np.sqrt(np.clip(lam, 0.0, None)), shapes=vec)  # fmt: skip
+    return Conservative(system=cons, flow=flow_, M=M, K=K, omega=np.sqrt(np.clip(lam, 0.0, None)), shapes=vec)  # fmt: skip
 
 
 def _generalized_eigh(K, M):
@@ -130,32 +114,9 @@ def _generalized_eigh(K, M):
     return lam, Li.T @ w
 
 
-def _state(c: Conservative, q, v) -> StepState:
-    """The packed step state (one lane) of a physical state (q, v) over all dofs."""
-    lay = c.layout
-    ns = lay.n_s
-    y_f = jnp.concatenate([q[:ns], v[:ns]])
-    z = c.modal.Vinv[..., 0] @ y_f.astype(c.modal.Vinv.dtype)
-    chi = jnp.real(c.modal.U[..., 0] @ z)
-    nz = z.shape[0]
-    rows = rows_of(lay, nz)
-    parts = [jnp.real(z), jnp.imag(z), q[ns:], v[ns:], chi, jnp.zeros(lay.n_loads), jnp.zeros(lay.n_nes),
-             jnp.zeros(lay.n_dampers), jnp.zeros(1)]  # fmt: skip
-    return StepState(y=jnp.concatenate(parts)[:, None], rows=rows)
-
-
 def flow(c: Conservative, q0, v0, period, n_steps):
     """(q, v) after ``n_steps`` steps of size period / n_steps from (q0, v0)."""
-    scheme = Yoshida4()
-    h = jnp.reshape(period / n_steps, (1,))
-    state = _state(c, q0, v0)
-
-    def body(_, st):
-        return scheme.step(c.step_system, c.drive, c.layout, None, st, h)[0]
-
-    state = jax.lax.fori_loop(0, n_steps, body, state)
-    q, v = physical(c.modal, state, c.layout)
-    return q[:, 0], v[:, 0]
+    return c.flow(q0, v0, period, n_steps)
 
 
 def energy(c: Conservative, q, v):

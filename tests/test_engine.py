@@ -203,3 +203,34 @@ BAD = [
 def test_bad_input_is_a_value_error_naming_the_field(what, call, needle):
     with pytest.raises(ValueError, match=needle):
         call()
+
+
+def test_solve_with_forward_and_reverse_adjoints():
+    """``solve(system, adjoint=...)``: Forward and Reverse agree to 1e-9 and match
+    central differences of fixed-step runs; the written-out NES tangents (mass,
+    alpha, damping) and the generic ones (a support stiffness) go through the same
+    entry; bad adjoints are named."""
+    import dataclasses
+
+    from nesjax.engine import FixedStep, Forward, Reverse
+
+    system = nj.Params(A1=70.0, A2=0.0).to_system(n_modes=3)
+    wrt = ("nes[0].alpha", "nes[0].damping", "structure.k1")
+    ctl = FixedStep(2e-3)
+    fwd = nj.solve(system, t_end=3.0, controller=ctl, adjoint=Forward(wrt))
+    rev = nj.solve(system, t_end=3.0, controller=ctl, adjoint=Reverse(wrt))
+    assert set(fwd.gradients) == set(wrt)
+    for name in wrt:
+        assert float(rev.gradients[name]) == pytest.approx(float(fwd.gradients[name]), rel=1e-9)
+        base = float(np.asarray(system.get(name)))
+        h = 1e-6 * max(abs(base), 1.0)
+        f = [float(nj.solve(system.replace(**{name: base + s * h}), t_end=3.0, controller=ctl).e_nes) for s in (1, -1)]
+        assert float(fwd.gradients[name]) == pytest.approx((f[0] - f[1]) / (2 * h), rel=1e-5, abs=1e-9)
+    assert float(fwd.e_nes) == pytest.approx(float(nj.solve(system, t_end=3.0, controller=ctl).e_nes), abs=1e-12)
+    with pytest.raises(ValueError, match="unknown leaf 'nes\\[0\\].colour'"):
+        nj.solve(system, adjoint=Forward(("nes[0].colour",)))
+    with pytest.raises(TypeError, match="adjoint must be"):
+        nj.solve(system, adjoint="forward")
+    with pytest.raises(ValueError, match="no error estimate"):
+        nj.solve(system, adjoint=Forward(wrt), estimate=True)
+    assert dataclasses.replace(Forward(wrt), group_size=1).group_size == 1

@@ -56,7 +56,16 @@ from nesjax.physics.system import System
 
 @dataclasses.dataclass(frozen=True)
 class Forward:
-    """Forward-mode sensitivities (default)."""
+    """Forward-mode sensitivities of E_NES (the ``adjoint`` of ``solve``).
+
+    Args:
+        wrt: leaf paths of the system (``"nes[0].alpha"``, ``"structure.k1"``).
+        group_size: tangents stacked per group in the written-out mode of one NES's
+            design (0: the default, pairs).
+    """
+
+    wrt: tuple[str, ...] = ()
+    group_size: int = 0
 
     name = "forward"
 
@@ -64,10 +73,50 @@ class Forward:
 @dataclasses.dataclass(frozen=True)
 class Reverse:
     """Reverse-mode sensitivities: a tape of the accepted steps walked backwards. On
-    CPU it costs several times the forward mode's; worth it for many leaves."""
+    CPU it costs several times the forward mode's; worth it for many leaves. Forward
+    mode runs instead under a JAX transformation or when the tape would exceed
+    ``max_tape_bytes``.
+
+    Args:
+        wrt: leaf paths of the system.
+        max_tape_bytes: the largest tape allowed.
+    """
+
+    wrt: tuple[str, ...] = ()
+    max_tape_bytes: float = 1.5 * 2**30
 
     name = "reverse"
-    max_tape_bytes: float = 1.5 * 2**30
+
+
+def gradients(adjoint: Forward | Reverse, flat: System, controller, opts: Options, static: Static,
+              numeric_at: bool):  # fmt: skip
+    """(Solution, {leaf path: dE_NES / d leaf per lane}) of a flat run.
+
+    Args:
+        adjoint: ``Forward(wrt)`` or ``Reverse(wrt)``.
+        flat: the lanes-first system.
+        controller: the run's controller.
+        opts: its ``Options``.
+        static: its ``Static`` (made with ``keep=adjoint.wrt``).
+        numeric_at: the single NES's position is a number (the written-out tangents
+            can then follow it).
+
+    Returns:
+        The solution and the derivatives, lanes first.
+    """
+    wrt = tuple(adjoint.wrt)
+    traced = any(isinstance(v, jax.core.Tracer) for v in jax.tree_util.tree_leaves(flat))
+    out = None
+    if isinstance(adjoint, Reverse) and not traced:
+        out = reverse(flat, wrt, controller, opts, static, adjoint.max_tape_bytes)
+    if out is None:  # forward mode (or reverse under jit/vmap, or a tape that would not fit)
+        group = adjoint.group_size if isinstance(adjoint, Forward) else 0
+        if fast_path_applies(static.layout, wrt, numeric_at):
+            order = tuple(p for p in FAST if p in wrt)  # the written-out tangents' own order
+            out = written_out_gradients(flat, order, controller, opts, static, int(group))
+        else:
+            out = jvp_gradients(flat, wrt, controller, opts, static)
+    return out
 
 
 # -- leaves by path ---------------------------------------------------------------

@@ -178,6 +178,8 @@ class Solution:
             asked for (its cost had it run alone); None otherwise.
         refinements: with an estimate, the refinement rounds each run took (rtol / 4
             each; 0: none needed; ``nesjax.engine.refine``); None without.
+        gradients: with an ``adjoint`` (``Forward`` / ``Reverse``), {leaf path:
+            dE_NES / d leaf} with the batch shape; None without.
     """
 
     e_nes: Any
@@ -200,6 +202,7 @@ class Solution:
     samples: Samples | None = None
     n_wanted: Any = None
     refinements: Any = None
+    gradients: Any = None
 
     @property
     def ok(self):
@@ -237,9 +240,13 @@ class Solution:
         """
         out = {}
         for f in dataclasses.fields(self):
-            if f.name == "samples" or getattr(self, f.name) is None:
+            value = getattr(self, f.name)
+            if f.name == "samples" or value is None:
                 continue
-            out[f.name] = np.asarray(getattr(self, f.name)).tolist()
+            if isinstance(value, dict):
+                out[f.name] = {k: np.asarray(v).tolist() for k, v in value.items()}
+                continue
+            out[f.name] = np.asarray(value).tolist()
         out["status_text"] = describe_status(out["status"]) if np.ndim(out["status"]) == 0 else None
         return out
 

@@ -489,8 +489,13 @@ def solve(
     estimate: bool = False,
     accuracy: float = DEFAULT_ACCURACY,
     refine: int = 0,
+    adjoint=None,
 ) -> Solution:
     """Integrate a system (any batch shape) from its initial state under its loads.
+
+    The engine's one entry: ``simulate`` and ``e_nes_and_grad`` / ``optimize`` (with
+    an ``adjoint``) call it; maps run its lanes level (``solve_lanes`` on the
+    ``plan`` of a whole grid, sharded by chunks).
 
     Args:
         system: a ``System``; leaves may carry batch axes (broadcast together).
@@ -506,6 +511,9 @@ def solve(
             refinement rounds for unverified lanes (``nesjax.engine.refine``); not
             under a JAX transformation (the decision needs concrete values: such
             lanes keep INACCURATE).
+        adjoint: ``Forward(wrt)`` or ``Reverse(wrt)`` (``nesjax.engine``): also the
+            derivatives of E_NES along the leaf paths ``wrt``, in
+            ``Solution.gradients`` (no estimate then).
 
     Returns:
         A ``Solution`` with the system's batch shape.
@@ -520,6 +528,8 @@ def solve(
     if not isinstance(estimate, bool | np.bool_):
         raise ValueError(f"estimate must be True or False, got {estimate!r}")
     rounds = _positive_int("refine", refine, minimum=0)
+    if adjoint is not None:
+        return _solve_with_adjoint(system, adjoint, t_end, scheme, controller, saveat, max_steps, estimate)
     flat, shape, controller, opts, static = plan(system, t_end=t_end, scheme=scheme, controller=controller,
                                                  saveat=saveat, max_steps=max_steps)  # fmt: skip
     traced = _traced(flat)
@@ -531,6 +541,30 @@ def solve(
         sol = with_estimate(sol, solve_fn(companion, controller.coarse(COARSE_FACTOR), opts, static), accuracy)
         if rounds and controller.adaptive and not traced:
             sol = refine_lanes(sol, flat, controller, opts, static, accuracy, rounds)
+    return squeeze_single(unflatten(sol, shape), static.layout)
+
+
+def _solve_with_adjoint(system, adjoint, t_end, scheme, controller, saveat, max_steps, estimate) -> Solution:
+    from nesjax.engine.sensitivities import Forward, Reverse, gradients
+
+    if not isinstance(adjoint, Forward | Reverse):
+        raise TypeError(f"adjoint must be Forward(wrt) or Reverse(wrt), got {type(adjoint).__name__}")
+    if estimate:
+        raise ValueError("solve: an adjoint run has no error estimate; give estimate=False")
+    if saveat.count(t_end):
+        raise ValueError("solve: an adjoint run saves no time series; drop saveat")
+    wrt = tuple(adjoint.wrt)
+    if not wrt or any(not isinstance(n, str) for n in wrt):
+        raise ValueError(f"adjoint.wrt must name leaf paths, got {adjoint.wrt!r}")
+    known = set(system.leaf_names())
+    for name in wrt:
+        if name not in known:
+            raise ValueError(f"adjoint.wrt: unknown leaf {name!r}; the system's leaves are {', '.join(sorted(known))}")
+    flat, shape, controller, opts, static = plan(system, t_end=t_end, scheme=scheme, controller=controller,
+                                                 saveat=saveat, max_steps=max_steps, keep=wrt)  # fmt: skip
+    numeric_at = len(system.nes) == 1 and not isinstance(system.nes[0].at, str)
+    sol, grads = gradients(dataclasses.replace(adjoint, wrt=wrt), flat, controller, opts, static, numeric_at)
+    sol = dataclasses.replace(sol, gradients=grads)
     return squeeze_single(unflatten(sol, shape), static.layout)
 
 
