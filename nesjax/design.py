@@ -393,7 +393,7 @@ def _floats(model) -> dict[str, float]:
     """Host-side floats of a ``Params`` or of a ``System``'s leaves (by path)."""
     if isinstance(model, Params):
         return model.to_floats()
-    from nesjax.physics._tree import named_leaves
+    from nesjax.physics.tree import named_leaves
 
     return {k: np.asarray(v).tolist() for k, v in named_leaves(model).items()}
 

@@ -70,7 +70,7 @@ def samples_dataset(solution, model=None):
     """
     import xarray as xr
 
-    from nesjax.engine.solution import SAMPLE_META
+    from nesjax.engine import SAMPLE_META
     from nesjax.params import Params
 
     s = solution.samples

@@ -46,17 +46,21 @@ from nesjax.engine import (
     COARSE_FACTOR,
     DEFAULT_ACCURACY,
     MAX_REFINE,
+    Options,
+    Static,
     final_status,
+    lane_bucket,
+    make_options,
+    make_scheme,
+    make_static,
     refine_runs,
+    solve_lanes,
 )
-from nesjax.engine.lockstep import structure_shared
-from nesjax.engine.schemes import make_scheme
-from nesjax.engine.solve import Options, Static, lane_bucket, make_options, make_static, solve_lanes
 from nesjax.io import atomic_path, atomic_write_bytes, commit
 from nesjax.params import PARAM_NAMES, Params, check_params, expand_shorthands
 from nesjax.physics import System
-from nesjax.physics._tree import named_leaves
 from nesjax.physics.system import flatten_batch, resolve, with_leaves
+from nesjax.physics.tree import named_leaves
 from nesjax.simulate import check_input, make_controller
 
 DEFAULT_CHUNK = 64  # lockstep chunks sorted by cost: small enough that chunk mates want similar steps
@@ -582,9 +586,8 @@ def efficiency_map(
     n_dev = len(jax.local_devices())
     chunk = n_dev * math.ceil(chunk / n_dev)  # every device gets the same number of lanes
     chunk = min(chunk, n_dev * math.ceil(n / n_dev))
-    static = make_static(points, n, _template(points), scheme_obj, controller)
-    if lockstep:
-        static = static._replace(lockstep=True, shared_structure=structure_shared(points), block=LOCKSTEP_BLOCK)
+    static = make_static(points, n, _template(points), scheme_obj, controller,
+                         lockstep_block=LOCKSTEP_BLOCK if lockstep else 0)  # fmt: skip
     record = {
         "axes": {k: v.tolist() for k, v in axes.items()}, "rule": getattr(rule, "__name__", rule),
         **description, "options": {**{k: float(v) for k, v in opts._asdict().items()},

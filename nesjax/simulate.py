@@ -21,6 +21,7 @@ from nesjax.engine import (
     NO_INPUT,
     NONFINITE,
     OK,
+    SAMPLE_META,
     STATUS_NAMES,
     EnesController,
     FixedStep,
@@ -28,10 +29,9 @@ from nesjax.engine import (
     SaveAt,
     Solution,
     describe_status,
+    make_scheme,
     solve,
 )
-from nesjax.engine.schemes import make_scheme
-from nesjax.engine.solution import SAMPLE_META
 from nesjax.params import Params, check_params
 from nesjax.physics import System
 from nesjax.physics.loads import (

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 import nesjax as nj
-from nesjax.physics._tree import check_real, physics_dataclass
 from nesjax.physics.loads import Load
+from nesjax.physics.tree import check_real, physics_dataclass
 from nesjax.reference import reference_solution
 
 

@@ -1,5 +1,13 @@
 """How a ``System`` is integrated: the modal basis, the step, the schemes, the
-controller, the saving and the driver. Knows nothing of grids or designs."""
+controller, the saving and the driver. Knows nothing of grids or designs.
+
+Two levels, both public: ``solve(system, scheme=, controller=, saveat=, adjoint=)``,
+the one entry for a batch of any shape (simulate, the gradients of design); and its
+lanes level for callers that shard lanes themselves (maps): ``plan`` / ``make_static``
+and ``make_options`` prepare a flat batch once, ``solve_lanes(flat, controller, opts,
+static)`` runs any chunk of it (``lane_bucket``: the padded chunk sizes). ``flow_map``
+is the fixed-step flow of shooting methods (fep). Nothing outside the engine imports
+a name this module does not export."""
 
 from nesjax.engine.controller import DEFAULT_RTOL, EnesController, FixedStep
 from nesjax.engine.flow import FlowMap, flow_map
@@ -24,16 +32,27 @@ from nesjax.engine.solution import (
     NO_INPUT,
     NONFINITE,
     OK,
+    SAMPLE_META,
     STATUS_NAMES,
     Samples,
     Solution,
     describe_status,
 )
-from nesjax.engine.solve import plan, solve
+from nesjax.engine.solve import (
+    Options,
+    Static,
+    lane_bucket,
+    make_options,
+    make_static,
+    plan,
+    solve,
+    solve_lanes,
+)
 
 __all__ = [
     "DEFAULT_RTOL", "EnesController", "FixedStep", "SaveAt", "Newmark", "Scheme", "Yoshida4", "BAD_BASIS",
     "DT_MIN", "FAILED", "INACCURATE", "MAX_STEPS", "NEWTON_FAILED", "NO_INPUT", "NONFINITE", "OK",
     "STATUS_NAMES", "Samples", "Solution", "describe_status", "COARSE_FACTOR", "DEFAULT_ACCURACY", "HONESTY",
-    "MAX_REFINE", "final_status", "refine_runs", "solve", "FlowMap", "flow_map", "Forward", "Reverse", "make_scheme", "plan",
+    "MAX_REFINE", "final_status", "refine_runs", "solve", "FlowMap", "flow_map", "Forward", "Reverse", "make_scheme", "plan", "SAMPLE_META", "Options", "Static", "lane_bucket", "make_options",
+    "make_static", "solve_lanes",
 ]  # fmt: skip

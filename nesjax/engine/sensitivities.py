@@ -50,8 +50,8 @@ from nesjax.engine.stepper import (
     substep,
     swap,
 )
-from nesjax.physics._tree import path_name
 from nesjax.physics.system import System
+from nesjax.physics.tree import path_name
 
 
 @dataclasses.dataclass(frozen=True)

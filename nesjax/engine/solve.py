@@ -29,7 +29,7 @@ import numpy as np
 
 from nesjax.engine.controller import EnesController, FixedStep
 from nesjax.engine.layout import Layout, make_layout
-from nesjax.engine.lockstep import run_lockstep
+from nesjax.engine.lockstep import run_lockstep, structure_shared
 from nesjax.engine.modal import ModalSystem, analyse_structures, modal_lanes
 from nesjax.engine.refine import COARSE_FACTOR, DEFAULT_ACCURACY, final_status, flag, refine_runs
 from nesjax.engine.saving import (
@@ -357,10 +357,12 @@ def _traced(tree) -> bool:
 
 
 def make_static(flat: System, n_lanes: int, template: System, scheme: Scheme, controller, n_samples: int = 0,
-                t_end: float = 20.0, keep: tuple[str, ...] = ()) -> Static:  # fmt: skip
+                t_end: float = 20.0, keep: tuple[str, ...] = (), lockstep_block: int = 0) -> Static:  # fmt: skip
     """The static part of a run over a flat (lanes-first) batch of designs:
     rigid-body modes and damping regime from the concrete structures, the layout
-    (``keep``: the differentiated leaf paths)."""
+    (``keep``: the differentiated leaf paths; ``lockstep_block`` > 0: one shared
+    step-size sequence per chunk, that many free-phase steps per controller decision,
+    ``nesjax.engine.lockstep``)."""
     if _traced(flat.structure):
         n_rigid, pairs = 0, False  # not checkable: a defective basis is flagged BAD_BASIS
     else:
@@ -368,7 +370,10 @@ def make_static(flat: System, n_lanes: int, template: System, scheme: Scheme, co
     layout = make_layout(template, n_rigid=n_rigid, pairs=pairs, keep=keep)
     if n_samples:
         SaveAt.check_memory(n_samples, n_lanes, template.n_dof, layout.n_rows)
-    return Static(layout=layout, scheme=scheme, adaptive=controller.adaptive, n_samples=n_samples)
+    static = Static(layout=layout, scheme=scheme, adaptive=controller.adaptive, n_samples=n_samples)
+    if lockstep_block:
+        static = static._replace(lockstep=True, shared_structure=structure_shared(flat), block=int(lockstep_block))
+    return static
 
 
 def make_options(t_end: float, controller, max_steps: int | None) -> Options:

@@ -1,7 +1,6 @@
 """What a system IS: structures, nonlinear attachments, loads and the ``System`` that
 holds them, as pure functions and pytrees (no solver: see ``nesjax.engine``)."""
 
-from nesjax.physics._tree import check_range
 from nesjax.physics.elements import NES, CubicSpring, Element, PolynomialNES
 from nesjax.physics.loads import (
     HalfSine,
@@ -22,6 +21,7 @@ from nesjax.physics.structures import (
     Structure,
 )
 from nesjax.physics.system import ALIASES, System, batch_shape, flatten_batch, resolve, with_leaves
+from nesjax.physics.tree import check_range
 
 __all__ = [
     "NES", "CubicSpring", "Element", "PolynomialNES", "HalfSine", "Harmonic", "Impulse", "InitialConditions", "Load", "Rectangular",

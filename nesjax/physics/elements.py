@@ -29,7 +29,7 @@ import functools
 import operator
 from typing import Any, ClassVar
 
-from nesjax.physics._tree import check_real, lists_to_arrays, physics_dataclass
+from nesjax.physics.tree import check_real, lists_to_arrays, physics_dataclass
 
 DISCRETE_GRADIENT = "discrete_gradient"
 TEXTBOOK = "textbook"

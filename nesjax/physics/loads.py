@@ -26,7 +26,7 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
-from nesjax.physics._tree import check_real, concrete, lists_to_arrays, physics_dataclass
+from nesjax.physics.tree import check_real, concrete, lists_to_arrays, physics_dataclass
 
 
 def _phi1(x):

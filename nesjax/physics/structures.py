@@ -33,7 +33,7 @@ from nesjax.modes import (
     pinned_phi,
     pinned_roots,
 )
-from nesjax.physics._tree import check_real, concrete, physics_dataclass, static
+from nesjax.physics.tree import check_real, concrete, physics_dataclass, static
 
 
 class Structure:

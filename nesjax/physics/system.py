@@ -18,10 +18,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nesjax.physics._tree import leaf_core_ndims, named_leaves, path_name, physics_dataclass, static
 from nesjax.physics.elements import Element
 from nesjax.physics.loads import Impulse, InitialConditions, Load
 from nesjax.physics.structures import Structure
+from nesjax.physics.tree import leaf_core_ndims, named_leaves, path_name, physics_dataclass, static
 
 # The paper's names (``Params`` fields) as paths of ``Params.to_system()``; ``k``,
 # ``c``, ``A``, ``T`` set both edges.

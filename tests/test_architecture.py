@@ -1,0 +1,80 @@
+"""The layering rules of docs/extending.md, read from the source's imports: physics
+never imports the engine; the engine never imports the studies, the CLI or the
+plots; nothing imports the CLI; no module imports another's underscore names; and
+nothing outside the engine imports an engine name that ``nesjax.engine`` does not
+export."""
+
+import ast
+import pathlib
+
+import nesjax.engine
+
+ROOT = pathlib.Path(__file__).resolve().parents[1] / "nesjax"
+STUDIES = ("nesjax.maps", "nesjax.design", "nesjax.fep", "nesjax.frc", "nesjax.cli", "nesjax.plots",
+           "nesjax.simulate", "nesjax.reproduce", "nesjax.params", "nesjax.model", "nesjax.linear")  # fmt: skip
+
+
+def _module(path: pathlib.Path) -> str:
+    parts = path.relative_to(ROOT.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _imports():
+    """(importing module, imported module, imported names or None) for every import,
+    at any depth (lazy imports inside functions count)."""
+    for path in sorted(ROOT.rglob("*.py")):
+        here = _module(path)
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                for alias in node.names:
+                    yield here, alias.name, None
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                yield here, node.module, [a.name for a in node.names]
+
+
+IMPORTS = list(_imports())
+
+
+def _under(module: str, package: str) -> bool:
+    return module == package or module.startswith(package + ".")
+
+
+def test_the_source_is_read():
+    assert len(IMPORTS) > 100 and any(m == "nesjax.engine.solve" for m, _, _ in IMPORTS)
+
+
+def test_physics_never_imports_the_engine_or_the_studies():
+    bad = [(m, t) for m, t, _ in IMPORTS if _under(m, "nesjax.physics")
+           and (_under(t, "nesjax.engine") or any(_under(t, s) for s in STUDIES))]  # fmt: skip
+    assert not bad
+
+
+def test_the_engine_never_imports_studies_cli_or_plots():
+    bad = [(m, t) for m, t, _ in IMPORTS if _under(m, "nesjax.engine") and any(_under(t, s) for s in STUDIES)]
+    assert not bad
+
+
+def test_nothing_imports_the_cli():
+    bad = [(m, t) for m, t, _ in IMPORTS if _under(t, "nesjax.cli") and m not in ("nesjax.__main__", "nesjax.cli")]
+    assert not bad
+
+
+def test_no_module_imports_another_modules_underscore_names():
+    bad = [(m, t, n) for m, t, names in IMPORTS if t.startswith("nesjax") and t != m
+           for n in (names or []) if n.startswith("_") and n != "__version__"]  # fmt: skip
+    bad += [(m, t) for m, t, _ in IMPORTS if t.startswith("nesjax") and any(p.startswith("_") for p in t.split("."))
+            and not t.endswith("__main__")]  # fmt: skip
+    assert not bad
+
+
+def test_outside_the_engine_only_its_exports_are_imported():
+    exported = set(nesjax.engine.__all__)
+    bad = []
+    for m, t, names in IMPORTS:
+        if _under(m, "nesjax.engine") or not _under(t, "nesjax.engine"):
+            continue
+        if t != "nesjax.engine":
+            bad.append((m, t))  # a submodule of the engine
+        else:
+            bad += [(m, n) for n in names or [] if n not in exported]
+    assert not bad
