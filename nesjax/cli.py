@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from nesjax.params import PARAM_HELP, PARAM_NAMES, Params, expand_shorthands
+from nesjax.physics.system import SHORTHANDS
 
 
 class _Parser(argparse.ArgumentParser):
@@ -68,7 +69,7 @@ def _add_run_flags(p: argparse.ArgumentParser) -> None:
 
 def _params_from(args: argparse.Namespace) -> Params:
     changes: dict[str, Any] = {}
-    for short in ("k", "c", "A", "T"):
+    for short in SHORTHANDS:
         val = getattr(args, short, None)
         if val is not None:
             if getattr(args, short + "1") is not None or getattr(args, short + "2") is not None:
@@ -95,7 +96,7 @@ def _model_from(args: argparse.Namespace):
     path = getattr(args, "system", None)
     if not path:
         return _params_from(args)
-    given = [n for n in (*PARAM_NAMES, "k", "c", "A", "T") if getattr(args, n, None) is not None]
+    given = [n for n in (*PARAM_NAMES, *SHORTHANDS) if getattr(args, n, None) is not None]
     if given:
         raise ValueError(f"--system {path!r} describes the whole model: drop --{given[0]} (edit the file instead)")
     from nesjax.physics.serialize import load_system

@@ -59,12 +59,12 @@ from nesjax.engine import (
 from nesjax.io import atomic_path, atomic_write_bytes, commit
 from nesjax.params import PARAM_NAMES, Params, check_params, expand_shorthands
 from nesjax.physics import System
-from nesjax.physics.system import flatten_batch, resolve, with_leaves
+from nesjax.physics.system import SHORTHANDS, flatten_batch, resolve, with_leaves
 from nesjax.physics.tree import named_leaves
 from nesjax.simulate import check_input, make_controller
 
 DEFAULT_CHUNK = 64  # lockstep chunks sorted by cost: small enough that chunk mates want similar steps
-AXIS_ALIASES = ("k", "c", "A", "T")
+AXIS_ALIASES = tuple(SHORTHANDS)  # k, c, A, T: both edges
 RESULT_FIELDS = ("e_nes", "e_nes_upper", "status", "n_steps", "n_rejected", "input_work",
                  "stored_energy", "energy_residual", "n_wanted")  # fmt: skip
 LOCKSTEP_RTOL = 3e-3  # lockstep maps: E_NES error <= 7.3e-4 at the 64 reference points, estimate honest at all

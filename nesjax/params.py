@@ -26,6 +26,8 @@ from typing import Any
 import jax
 import numpy as np
 
+from nesjax.physics.system import SHORTHANDS
+
 PARAM_NAMES: tuple[str, ...] = (
     "k1", "k2", "c1", "c2", "cs", "alpha", "ms", "xs", "A1", "A2", "T1", "T2",
 )  # fmt: skip
@@ -360,9 +362,8 @@ def expand_shorthands(changes: dict[str, Any]) -> dict[str, Any]:
     """``k, c, A, T`` -> both edges; unknown names are a ``ValueError``."""
     out: dict[str, Any] = {}
     for key, val in changes.items():
-        if key in ("k", "c", "A", "T"):
-            out[key + "1"] = val
-            out[key + "2"] = val
+        if key in SHORTHANDS:
+            out |= dict.fromkeys(SHORTHANDS[key], val)
         elif key in PARAM_NAMES:
             out[key] = val
         else:

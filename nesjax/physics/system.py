@@ -23,16 +23,17 @@ from nesjax.physics.loads import Impulse, InitialConditions, Load
 from nesjax.physics.structures import Structure
 from nesjax.physics.tree import leaf_core_ndims, named_leaves, path_name, physics_dataclass, static
 
-# The paper's names (``Params`` fields) as paths of ``Params.to_system()``; ``k``,
-# ``c``, ``A``, ``T`` set both edges.
-ALIASES: dict[str, tuple[str, ...]] = {
-    "k1": ("structure.k1",), "k2": ("structure.k2",), "c1": ("structure.c1",), "c2": ("structure.c2",),
-    "cs": ("nes[0].damping",), "alpha": ("nes[0].alpha",), "ms": ("nes[0].mass",), "xs": ("nes[0].at",),
-    "A1": ("loads[0].amplitude",), "A2": ("loads[1].amplitude",), "T1": ("loads[0].period",),
-    "T2": ("loads[1].period",),
-    "k": ("structure.k1", "structure.k2"), "c": ("structure.c1", "structure.c2"),
-    "A": ("loads[0].amplitude", "loads[1].amplitude"), "T": ("loads[0].period", "loads[1].period"),
+# The one table of the paper's names: each ``Params`` field as its path in
+# ``Params.to_system()``, and the shorthands that set both edges. ``ALIASES`` (name ->
+# paths) is what ``resolve`` reads; ``nesjax.params`` and the map axes use the same.
+PAPER_PATHS: dict[str, str] = {
+    "k1": "structure.k1", "k2": "structure.k2", "c1": "structure.c1", "c2": "structure.c2",
+    "cs": "nes[0].damping", "alpha": "nes[0].alpha", "ms": "nes[0].mass", "xs": "nes[0].at",
+    "A1": "loads[0].amplitude", "A2": "loads[1].amplitude", "T1": "loads[0].period", "T2": "loads[1].period",
 }  # fmt: skip
+SHORTHANDS: dict[str, tuple[str, str]] = {"k": ("k1", "k2"), "c": ("c1", "c2"), "A": ("A1", "A2"), "T": ("T1", "T2")}
+ALIASES: dict[str, tuple[str, ...]] = {**{name: (path,) for name, path in PAPER_PATHS.items()},
+                                       **{s: tuple(PAPER_PATHS[f] for f in fields) for s, fields in SHORTHANDS.items()}}
 
 
 @physics_dataclass
