@@ -49,6 +49,7 @@ nav:
   - Reproduction report: reproduce/report.md
   - Performance: performance.md
   - Configuration: configuration.md
+  - Extending nesjax: extending.md
   - Notebooks:
       - Getting started: notebooks/01_getting_started.ipynb
       - Maps and design: notebooks/02_maps_and_design.ipynb

@@ -11,6 +11,7 @@ import pytest
 
 import nesjax as nj
 from nesjax.physics.loads import Load
+from nesjax.physics.structures import Structure
 from nesjax.physics.tree import check_real, physics_dataclass
 from nesjax.reference import reference_solution
 
@@ -116,3 +117,69 @@ def test_default_modal_response_equals_the_closed_forms(load):
     mu = jnp.array([-0.01 + 3j, -0.1 + 20j, -0.5 + 1j, 0j])
     closed = np.asarray(load.response(mu, 20.0))
     np.testing.assert_allclose(np.asarray(Load.response(load, mu, 20.0)), closed, rtol=1e-12)
+
+
+@physics_dataclass
+class TwoStorey(Structure):
+    """A two-storey shear frame: floor masses m1, m2; storey springs k1 (ground to
+    floor 1), k2 (floor 1 to floor 2) with dampers c1, c2 beside them."""
+
+    m1: Any = 1.0
+    m2: Any = 1.0
+    k1: Any = 2.0
+    k2: Any = 1.0
+    c1: Any = 0.01
+    c2: Any = 0.01
+
+    def check(self) -> None:
+        for name in ("m1", "m2"):
+            check_real("TwoStorey", name, getattr(self, name), positive=True)
+        for name in ("k1", "k2", "c1", "c2"):
+            check_real("TwoStorey", name, getattr(self, name), nonnegative=True)
+
+    @property
+    def n_dof(self):
+        return 2
+
+    @property
+    def point_names(self):
+        return ("floor1", "floor2")
+
+    def point_row(self, at):
+        return jnp.eye(2)[self.point_names.index(at)]
+
+    def _storeys(self):  # each storey's stretch as a row over the floor displacements
+        return jnp.array([[1.0, 0.0], [-1.0, 1.0]])
+
+    def matrices(self):
+        r = self._storeys()
+        M = jnp.diag(jnp.stack([jnp.asarray(self.m1, jnp.float64), jnp.asarray(self.m2, jnp.float64)]))
+        K = self.k1 * jnp.outer(r[0], r[0]) + self.k2 * jnp.outer(r[1], r[1])
+        C = self.c1 * jnp.outer(r[0], r[0]) + self.c2 * jnp.outer(r[1], r[1])
+        return M, C, K
+
+    def dampers(self):
+        return jnp.stack([jnp.asarray(self.c1, jnp.float64), jnp.asarray(self.c2, jnp.float64)]), self._storeys()
+
+    def damper_names(self):
+        return ("c1", "c2")
+
+    def undamped(self):
+        return TwoStorey(self.m1, self.m2, self.k1, self.k2, 0.0, 0.0)
+
+
+def test_a_new_structure_runs_like_the_chain_it_equals_and_matches_the_reference():
+    """The frame is a grounded two-mass chain: same frequencies, same E_NES; and DOP853
+    agrees."""
+    nes = nj.NES(mass=0.05, alpha=1.0, damping=0.01, at="floor2")
+    frame = nj.System(TwoStorey(), nes=[nes], loads=[nj.Impulse(impulse=1.0, at="floor1")])
+    chain = nj.System(nj.Chain(masses=[1.0, 1.0], stiffnesses=[2.0, 1.0], dampings=[0.01, 0.01], grounded=True),
+                      nes=[nj.NES(mass=0.05, alpha=1.0, damping=0.01, at="x2")],
+                      loads=[nj.Impulse(impulse=1.0, at="x1")])  # fmt: skip
+    np.testing.assert_allclose(np.asarray(nj.natural_frequencies(frame)), np.asarray(nj.natural_frequencies(chain)),
+                               rtol=1e-12)  # fmt: skip
+    a = nj.simulate(frame, t_end=40.0, estimate=False, dt=1e-3)
+    b = nj.simulate(chain, t_end=40.0, estimate=False, dt=1e-3)
+    assert float(a.e_nes) == pytest.approx(float(b.e_nes), abs=1e-10)
+    ref = reference_solution(frame, t_end=40.0, rtol=1e-12)
+    assert abs(float(a.e_nes) - ref["e_nes"]) < 1e-8
