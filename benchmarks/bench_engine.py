@@ -1,4 +1,4 @@
-"""The general engine against the paper-only engine it replaced, side by side.
+"""The engine of this tree against an earlier commit, side by side.
 
     python benchmarks/bench_engine.py OLD_TREE [--rounds 3]
 
@@ -91,7 +91,7 @@ def main(argv) -> None:
                 print(f"round {r + 1}, {devices} device(s), {name}: {res}", flush=True)
     git = lambda t: subprocess.run(["git", "-C", str(t), "log", "-1", "--format=%h %s"], capture_output=True,  # noqa: E731
                                    text=True).stdout.strip()[:90]  # fmt: skip
-    lines = ["# The general engine against the paper-only engine (side by side)", "",
+    lines = ["# The engine against an earlier commit (side by side)", "",
              f"machine: {machine()}; command: `python benchmarks/bench_engine.py "
              f"OLD_TREE --rounds {rounds}`; best of {rounds} interleaved rounds, each in a fresh process after "
              "compile", "", f"old: `{git(old)}`", f"new: `{git(NEW)}`", "",
