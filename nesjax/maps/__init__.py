@@ -1,0 +1,49 @@
+"""Efficiency maps: E_NES over a grid of parameters, batched, sharded, resumable.
+
+The package: ``axes`` (the grid and the rules), ``store`` (chunk files, manifest,
+resume), ``sweep`` (chunks over the devices, refinement rounds), ``workers`` (worker
+processes), ``dataset`` (the ``xarray`` result and its files) and ``api``
+(``efficiency_map``).
+
+``efficiency_map(params, {"alpha": ..., "xs": ...})`` flattens the grid, runs it in
+fixed-size chunks through the lanes-last solver (one compiled program for every
+chunk), each chunk split over all local devices with ``shard_map`` (every device runs
+its own ``while_loop`` on its lanes: no per-step synchronisation), and returns an
+``xarray.Dataset`` with one dimension per axis.
+
+Per-point error estimate: every point is run twice, at the requested ``rtol`` and at
+``COARSE_FACTOR`` times it. The estimate is |E_NES(rtol) - E_NES(coarse)|: with the
+controller's error roughly proportional to rtol, this exceeds the fine run's own error
+by a wide margin where the error is regular, and it flags the hypersensitive points
+where it is not. Points whose error bound (twice the estimate, ``HONESTY``) exceeds
+``accuracy`` are refined, and flagged INACCURATE if refinement does not settle them.
+
+Lanes of a vmapped or batched ``while_loop`` all run until the slowest one finishes.
+The coarse pass tells us each point's cost (its step count), so the fine pass runs the
+points sorted by it: chunks hold points of similar cost. ``lane_efficiency`` in the
+attributes is useful lane-steps / lane-steps paid.
+
+With ``store=DIR`` every finished chunk is written atomically (``os.replace``) as a
+small ``.npz`` next to a manifest that fingerprints every point's parameters and the
+options; a rerun skips finished chunks, and a store made for another map is refused.
+Under ``jax.distributed`` (several processes), process p takes chunks p, p + P, ...,
+and all of them meet at the store (a shared directory) before assembling the result.
+"""
+
+from nesjax.maps.api import (
+    DEFAULT_CHUNK,
+    LOCKSTEP_BLOCK,
+    LOCKSTEP_RTOL,
+    RESULT_FIELDS,
+    efficiency_map,
+)
+from nesjax.maps.axes import AXIS_ALIASES, RULES, expand_axes, fig5_rule, grid_points
+from nesjax.maps.dataset import points_per_second, save_map, save_mat
+from nesjax.maps.store import CHUNK_FORMAT, StoreWarning
+from nesjax.maps.workers import worker_entry
+
+__all__ = [
+    "efficiency_map", "fig5_rule", "grid_points", "expand_axes", "save_map", "save_mat", "points_per_second",
+    "StoreWarning", "worker_entry", "DEFAULT_CHUNK", "LOCKSTEP_BLOCK", "LOCKSTEP_RTOL", "RESULT_FIELDS",
+    "AXIS_ALIASES", "RULES", "CHUNK_FORMAT",
+]  # fmt: skip

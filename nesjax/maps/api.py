@@ -1,0 +1,289 @@
+"""``efficiency_map``: a grid (or list) of designs in, an ``xarray.Dataset`` out."""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import jax
+import numpy as np
+
+from nesjax.engine import (
+    COARSE_FACTOR,
+    DEFAULT_ACCURACY,
+    MAX_REFINE,
+    final_status,
+    lane_bucket,
+    make_options,
+    make_scheme,
+    make_static,
+)
+from nesjax.maps.axes import expand_axes, flat_points, grid_points, system_grid
+from nesjax.maps.dataset import annotate
+from nesjax.maps.store import RESULT_FIELDS, Store, fingerprint
+from nesjax.maps.sweep import in_point_order, lane_efficiency, refine_points, run_sweep, template
+from nesjax.maps.workers import start_workers, stop_workers, worker_failure
+from nesjax.params import Params
+from nesjax.physics import System
+from nesjax.physics.system import flatten_batch
+from nesjax.physics.tree import named_leaves
+from nesjax.simulate import check_input, make_controller
+
+DEFAULT_CHUNK = 64  # lockstep chunks sorted by cost: small enough that chunk mates want similar steps
+
+LOCKSTEP_RTOL = 3e-3  # lockstep maps: E_NES error <= 7.3e-4 at the 64 reference points, estimate honest at all
+LOCKSTEP_BLOCK = 32  # lockstep free phase: steps per controller decision
+
+
+def efficiency_map(
+    params: Params | System | None = None,
+    axes: Mapping[str, Any] | None = None,
+    *,
+    t_end: float = 20.0,
+    rule: str | Callable | None = None,
+    chunk_size: int = DEFAULT_CHUNK,
+    store: str | os.PathLike | None = None,
+    progress: bool = True,
+    accuracy: float = DEFAULT_ACCURACY,
+    estimate: bool = True,
+    sort: bool = True,
+    workers: int = 1,
+    share: tuple[int, int] | None = None,
+    timeout: float = 3600.0,
+    n_modes: int = 7,
+    rtol: float | None = None,
+    dt: float | None = None,
+    dt0: float | None = None,
+    dt_min: float = 1e-9,
+    dt_max: float = 0.05,
+    max_steps: int | None = None,
+    scheme: str = "yoshida4",
+    cubic: str = "discrete_gradient",
+    lockstep: bool = True,
+    refine: int = MAX_REFINE,
+):
+    """E_NES over a grid of parameters (or a list of designs), as an ``xarray.Dataset``.
+
+    Args:
+        params: the base design: the paper's ``Params`` (default) or any ``System``;
+            with ``axes=None``, a list of designs (leaves with one batch axis, one
+            value per point; the result has a ``point`` dimension).
+        axes: {name: 1-D values}. For ``Params``: any field, or the shorthands
+            k, c, A, T (both supports / pulses). For a ``System``: any leaf path
+            (``"nes[0].alpha"``, ``"structure.k1"``, ``"loads[0].amplitude"``) or a
+            paper alias that resolves on it.
+        t_end: final time.
+        rule: ``"fig5"`` or a function deriving other parameters per point (it gets
+            and returns flat arrays: ``Params -> Params``, or ``System -> System``).
+        chunk_size: lanes per compiled call (memory is bounded by it, not by the
+            grid size); split over all local devices.
+        store: a directory where every finished chunk is kept, verified on load
+            (resume by calling again with the same arguments).
+        progress: a progress bar per pass (the whole map's, across processes).
+        accuracy: points whose error bound (twice the estimate) exceeds it are
+            refined (``refine``) and, if the answer still does not settle, flagged
+            INACCURATE.
+        estimate: run the coarse pass that gives the per-point error estimate (and
+            the cost used to sort points into chunks).
+        sort: run the fine pass in chunks of similar cost (needs ``estimate``).
+        lockstep: the lanes of a chunk share one step-size sequence, set by the
+            lane that needs the finest steps (``nesjax.engine.lockstep``: several
+            times faster per point); False gives every point its own steps, the same
+            as ``simulate`` of that point.
+        refine: rounds of refinement (``nesjax.engine.refine``): a point whose
+            error bound exceeds ``accuracy`` is rerun at rtol / 4 and dt_max /
+            4^(1/2.5) (all such points batched), then / 16, ..., until two successive
+            refinements agree within ``accuracy / 2``; the finest run is kept, its
+            ``error_estimate`` is that last difference, ``refinements`` counts the
+            rounds, and a point that never settles keeps INACCURATE. 0: none.
+        workers: worker processes sharing the chunks through the store (on CPU,
+            in-process devices, ``nesjax.configure(cpu_devices=...)``, are faster).
+        share: (i, n): this process's share under ``jax.distributed``.
+        timeout: seconds to wait for other processes' chunks.
+        n_modes: as for ``simulate`` (``Params`` only).
+        rtol: as for ``simulate`` (default: 3e-3 in lockstep, where every lane is
+            stepped at least as finely as its own error asks; 1.1e-3 otherwise).
+        dt: as for ``simulate``.
+        dt0: as for ``simulate``.
+        dt_min: as for ``simulate``.
+        dt_max: as for ``simulate``.
+        max_steps: as for ``simulate``.
+        scheme: as for ``simulate``.
+        cubic: as for ``simulate``.
+
+    Returns:
+        A Dataset with one dimension per axis and the variables ``e_nes``,
+        ``e_nes_upper``, ``status``, ``n_steps``, ``n_rejected``, ``error_estimate``
+        (NaN when ``estimate=False``), ``e_nes_coarse``, ``refinements``,
+        ``n_wanted`` (the steps a point alone would have taken), ``input_work``,
+        ``stored_energy``, ``energy_residual``, the per-point values of parameters a
+        rule changed, and the base parameters and run settings as attributes.
+
+    Raises:
+        TypeError, ValueError: bad arguments, named, before any compile.
+    """
+    import xarray as xr
+
+    import nesjax
+
+    wall0 = time.perf_counter()
+    params = Params() if params is None else params
+    call_params, call_axes = params, axes  # as given: what worker processes are started with
+    if not isinstance(params, Params | System):
+        raise TypeError(f"params must be a nesjax.Params or nesjax.System, got {type(params).__name__}")
+    if isinstance(chunk_size, bool) or int(chunk_size) != chunk_size or chunk_size < 1:
+        raise ValueError(f"chunk_size must be an integer >= 1, got {chunk_size!r}")
+    if not (isinstance(accuracy, int | float) and math.isfinite(accuracy) and accuracy > 0):
+        raise ValueError(f"accuracy must be finite and > 0, got {accuracy!r}")
+    if isinstance(workers, bool) or int(workers) != workers or workers < 1:
+        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+    if share is None:
+        share = (jax.process_index(), jax.process_count())
+    me, n_share = (int(share[0]), int(share[1]))
+    if not 0 <= me < n_share:
+        raise ValueError(f"share must be (i, n) with 0 <= i < n, got {share!r}")
+    if n_share > 1 and store is None:
+        raise ValueError("several processes (workers, jax.distributed) need a shared store= directory")
+    if not isinstance(lockstep, bool):
+        raise ValueError(f"lockstep must be True or False, got {lockstep!r}")
+    if isinstance(refine, bool) or not isinstance(refine, int | np.integer) or not 0 <= refine <= 8:
+        raise ValueError(f"refine must be an integer in 0..8, got {refine!r}")
+    if not isinstance(estimate, bool):
+        raise ValueError(f"estimate must be True or False, got {estimate!r}")
+    if rtol is None:
+        rtol = LOCKSTEP_RTOL if lockstep else nesjax.engine.DEFAULT_RTOL
+    controller = make_controller(rtol=rtol, dt=dt, dt0=dt0, dt_min=dt_min, dt_max=dt_max)
+    scheme_obj = make_scheme(scheme, cubic)
+    derived, base_attrs = {}, {}
+    if isinstance(params, Params):
+        ndims = [np.ndim(v) for v in params.as_dict().values()]
+        if axes is None and not any(ndims):
+            raise ValueError("axes is required, e.g. {'alpha': np.geomspace(50, 2000, 64)}")
+        if axes is not None and any(ndims):
+            raise ValueError("params must be a single design (scalar fields); put the varying ones in axes")
+        if axes is None and max(ndims) > 1:
+            raise ValueError("a list of designs needs 1-D params fields (one value per point)")
+        if axes is None:  # a list of designs: params fields are (n,) arrays, broadcast
+            n = np.broadcast_shapes(*(np.shape(v) for v in params.as_dict().values()))[0]
+            pts = flat_points(params, n, rule)
+            axes = {"point": np.arange(n, dtype=float)}
+            params = Params.tree_unflatten(None, [float(np.ravel(v)[0]) for v in pts.as_dict().values()])
+        else:
+            axes, pts = grid_points(params, axes, rule)
+        if isinstance(n_modes, bool) or not isinstance(n_modes, int | np.integer) or n_modes < 1:
+            raise ValueError(f"n_modes must be an integer >= 1, got {n_modes!r}")
+        base_flat = params.to_floats()
+        base_attrs = {f"param_{k}": v for k, v in base_flat.items()}
+        for name, v in pts.as_dict().items():
+            if name not in expand_axes(axes) and not np.all(v == base_flat[name]):
+                derived[name] = v
+        points, _ = flatten_batch(pts.to_system(n_modes=int(n_modes)))
+        n = pts.alpha.shape[0]
+        description = {"base": base_flat, "n_modes": int(n_modes)}
+    else:
+        axes, points, n = system_grid(params, axes, rule)
+        description = {"base": {k: np.asarray(v).tolist() for k, v in named_leaves(params).items()}
+                       if call_axes is not None else "list", "system": repr(jax.tree_util.tree_structure(params))}  # fmt: skip
+    check_input(points)
+    opts = make_options(t_end, controller, max_steps)
+    chunk = int(chunk_size)
+    n_dev = len(jax.local_devices())
+    chunk = n_dev * math.ceil(chunk / n_dev)  # every device gets the same number of lanes
+    chunk = min(chunk, n_dev * math.ceil(n / n_dev))
+    static = make_static(points, n, template(points), scheme_obj, controller,
+                         lockstep_block=LOCKSTEP_BLOCK if lockstep else 0)  # fmt: skip
+    record = {
+        "axes": {k: v.tolist() for k, v in axes.items()}, "rule": getattr(rule, "__name__", rule),
+        **description, "options": {**{k: float(v) for k, v in opts._asdict().items()},
+                                   **{k: float(v) for k, v in named_leaves(controller).items()}},
+        "static": repr(static), "chunk": chunk, "estimate": bool(estimate), "sort": bool(sort),
+        "coarse_factor": COARSE_FACTOR, "refine": int(refine), "accuracy": float(accuracy),
+    }  # fmt: skip
+    tmp_store = None
+    if workers > 1 and n_share == 1:
+        if store is None:
+            import tempfile
+
+            tmp_store = tempfile.TemporaryDirectory(prefix="nesjax-map-")
+            store = tmp_store.name
+        share, n_share = (0, workers), workers
+        me = 0
+    st = Store(store, fingerprint(points, record), record) if store is not None else None
+    procs = []
+    if workers > 1 and me == 0 and share == (0, workers):
+        procs = start_workers(
+            dict(params=call_params, axes=call_axes, t_end=t_end, rule=rule, chunk_size=chunk_size, store=store,
+                 progress=False, accuracy=accuracy, estimate=estimate, sort=sort, timeout=timeout, n_modes=n_modes,
+                 rtol=rtol, dt=dt, dt0=dt0, dt_min=dt_min, dt_max=dt_max, max_steps=max_steps, scheme=scheme,
+                 cubic=cubic, lockstep=lockstep, refine=refine),
+            workers, store,
+        )  # fmt: skip
+
+    natural = np.arange(n)
+    timings = {}
+    coarse = None
+    def sweep(name, order, ctl):
+        size = chunk
+        if name.startswith("refine"):  # a few points: a small program (one per power of two) of as many lanes
+            size = min(chunk, n_dev * lane_bucket(math.ceil(order.size / n_dev)))
+        return run_sweep(name, points, order, ctl, opts, static, size, st, progress, timeout, (me, n_share))
+
+    try:
+        if estimate:
+            res, timings["coarse_seconds"] = sweep("coarse", natural, controller.coarse(COARSE_FACTOR))
+            coarse = in_point_order(res, natural, n)
+        order = natural
+        if coarse is not None and sort:
+            order = np.argsort(coarse["n_wanted"], kind="stable")
+        res, timings["fine_seconds"] = sweep("fine", order, controller)
+        fine = in_point_order(res, order, n)
+        efficiency = lane_efficiency(res["n_wanted"], res["n_steps"], chunk, n_dev)
+        err = np.abs(fine["e_nes"] - coarse["e_nes"]) if coarse is not None else np.full(n, np.nan)
+        refinements, unsettled = np.zeros(n, np.int32), np.zeros(n, bool)
+        if coarse is not None and controller.adaptive and refine:
+            fine, err, refinements, unsettled, timings["refine_seconds"] = refine_points(fine, err, sweep, controller,
+                                                                                   accuracy, refine)  # fmt: skip
+    except BaseException:
+        stop_workers(procs, kill=True)
+        raise
+    stop_workers(procs)
+    for proc in procs:
+        if proc.returncode != 0:
+            raise RuntimeError(worker_failure(proc))
+    if tmp_store is not None:
+        tmp_store.cleanup()
+
+    shape = tuple(v.size for v in axes.values())
+    dims = tuple(axes)
+    status = final_status(fine["status"], err, unsettled, accuracy) if coarse is not None else fine["status"]
+    data = {name: (dims, fine[name].reshape(shape)) for name in RESULT_FIELDS}
+    data["status"] = (dims, status.reshape(shape))
+    data["error_estimate"] = (dims, err.reshape(shape))
+    data["refinements"] = (dims, refinements.reshape(shape))
+    if coarse is not None:
+        data["e_nes_coarse"] = (dims, coarse["e_nes"].reshape(shape))
+    for name, v in derived.items():
+        data[name] = (dims, v.reshape(shape))
+    lay = static.layout
+    attrs = dict(base_attrs)
+    attrs.update(
+        nesjax_version=nesjax.__version__, t_end=float(opts.t_end),
+        rtol=float(controller.rtol) if controller.adaptive else 0.0,
+        n_modes=int(n_modes) if isinstance(call_params, Params) else 0, structure=lay.structure,
+        scheme=scheme_obj.name, cubic=scheme_obj.cubic,
+        fixed_dt=float(controller.dt) if not controller.adaptive else 0.0, rule=str(record["rule"] or ""),
+        accuracy=float(accuracy), coarse_factor=COARSE_FACTOR if estimate else 0.0,
+        chunk_size=chunk, n_devices=n_dev, n_processes=n_share,
+        n_points=n, n_flagged=int(np.count_nonzero(status)),
+        lane_efficiency=efficiency,
+        lockstep=int(lockstep), n_refined=int(np.count_nonzero(refinements)),
+        n_unsettled=int(np.count_nonzero(unsettled)),
+        **{k: float(v) for k, v in timings.items()}, wall_seconds=time.perf_counter() - wall0,
+    )  # fmt: skip
+    coords = {name: (name, v) for name, v in axes.items()}
+    ds = xr.Dataset(data, coords=coords, attrs=attrs)
+    annotate(ds)
+    return ds

@@ -1,0 +1,107 @@
+"""The map as an ``xarray.Dataset``: attributes, throughput, NetCDF / Zarr / MATLAB files."""
+
+from __future__ import annotations
+
+import pathlib
+
+import numpy as np
+
+from nesjax.engine import (
+    COARSE_FACTOR,
+)
+from nesjax.io import atomic_path, commit
+
+
+def annotate(ds) -> None:
+    """Long names and units of a map's variables."""
+    meta = {
+        "e_nes": ("NES efficiency E_d / W_in at t_end", "1"),
+        "e_nes_upper": ("(E_d + stored) / W_in at t_end: upper end of E_NES(infinity)", "1"),
+        "e_nes_coarse": (f"E_NES of the coarse companion run (rtol x {COARSE_FACTOR:g})", "1"),
+        "refinements": ("refinement rounds (rtol / 4 each) until two successive runs agreed; 0: none needed", "1"),
+        "n_wanted": ("steps the point alone would have taken (lockstep chunks step as their finest lane)", "1"),
+        "error_estimate": (f"|E_NES(rtol) - E_NES({COARSE_FACTOR:g} rtol)|, the E_NES error estimate", "1"),
+        "status": ("status bits (0 ok; 16: error estimate above accuracy; see nesjax.describe_status)", "1"),
+        "n_steps": ("accepted steps", "1"), "n_rejected": ("rejected steps", "1"),
+        "input_work": ("input work W_in at t_end", "EI / L"), "stored_energy": ("energy stored at t_end", "EI / L"),
+        "energy_residual": ("W_in - stored - dissipated (discrete energy balance)", "EI / L"),
+    }  # fmt: skip
+    for name, (long_name, units) in meta.items():
+        if name in ds:
+            ds[name].attrs.update(long_name=long_name, units=units)
+
+
+def points_per_second(ds) -> float:
+    """Throughput of a map: points / wall-clock seconds of the whole call (both passes,
+    compilation and worker start-up included)."""
+    seconds = ds.attrs.get("wall_seconds", 0.0)
+    return ds.attrs["n_points"] / seconds if seconds > 0 else float("nan")
+
+
+def save_map(ds, path) -> pathlib.Path:
+    """Write a map atomically: ``.nc`` (NetCDF3 through scipy) or ``.zarr`` (a directory).
+
+    Args:
+        ds: the ``xarray.Dataset`` of ``efficiency_map`` (or any Dataset).
+        path: the file (``.nc``) or directory (``.zarr``) to write.
+
+    Returns:
+        The path written.
+
+    Raises:
+        ValueError: the suffix is neither ``.nc`` nor ``.zarr``.
+    """
+    import shutil
+
+    path = pathlib.Path(path)
+    if path.suffix not in (".nc", ".zarr"):
+        raise ValueError(f"map output must end in .nc or .zarr, got {str(path)!r}")
+    path, tmp = atomic_path(path)
+    try:
+        if path.suffix == ".nc":
+            ds.to_netcdf(tmp, engine="scipy", format="NETCDF3_64BIT")
+            commit(tmp, path)
+        else:
+            tmp.unlink()
+            ds.to_zarr(tmp, mode="w", zarr_format=2)  # v2: readable by every zarr reader
+            if path.exists():
+                shutil.rmtree(path)
+            commit(tmp, path)
+    finally:
+        if tmp.is_dir():
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            tmp.unlink(missing_ok=True)
+    return path
+
+
+def save_mat(ds, path) -> pathlib.Path:
+    """MATLAB export: every variable and axis as an array (axes in dimension order).
+
+    Args:
+        ds: the ``xarray.Dataset`` of ``efficiency_map``.
+        path: a ``.mat`` file name.
+
+    Returns:
+        The path written.
+
+    Raises:
+        ValueError: the suffix is not ``.mat``.
+    """
+    import scipy.io
+
+    path = pathlib.Path(path)
+    if path.suffix != ".mat":
+        raise ValueError(f"--mat needs a .mat file name, got {str(path)!r}")
+    out = {name: np.asarray(ds[name].values, dtype=float) for name in ds.data_vars}
+    for name in ds.dims:
+        out[f"axis_{name}"] = np.asarray(ds[name].values, dtype=float)
+    out["axis_names"] = np.array(list(ds.dims), dtype=object)
+    out["attrs"] = {k: v for k, v in ds.attrs.items()}
+    path, tmp = atomic_path(path)
+    try:
+        scipy.io.savemat(tmp, out, do_compression=True)
+        commit(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
