@@ -6,7 +6,7 @@ import math
 import os
 import time
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
@@ -14,6 +14,7 @@ import numpy as np
 from nesjax.engine import (
     COARSE_FACTOR,
     DEFAULT_ACCURACY,
+    DEFAULT_RTOL,
     MAX_REFINE,
     final_status,
     lane_bucket,
@@ -125,13 +126,100 @@ def efficiency_map(
     Raises:
         TypeError, ValueError: bad arguments, named, before any compile.
     """
-    import xarray as xr
-
-    import nesjax
-
     wall0 = time.perf_counter()
     params = Params() if params is None else params
-    call_params, call_axes = params, axes  # as given: what worker processes are started with
+    # as given: what worker processes are started with
+    call = dict(params=params, axes=axes, t_end=t_end, rule=rule, chunk_size=chunk_size, store=store, progress=False,
+                accuracy=accuracy, estimate=estimate, sort=sort, timeout=timeout, n_modes=n_modes, rtol=rtol, dt=dt,
+                dt0=dt0, dt_min=dt_min, dt_max=dt_max, max_steps=max_steps, scheme=scheme, cubic=cubic,
+                lockstep=lockstep, refine=refine)  # fmt: skip
+    me, n_share = _check_options(params, chunk_size, accuracy, workers, share, store, lockstep, refine, estimate)
+    if rtol is None:
+        rtol = LOCKSTEP_RTOL if lockstep else DEFAULT_RTOL
+    controller = make_controller(rtol=rtol, dt=dt, dt0=dt0, dt_min=dt_min, dt_max=dt_max)
+    scheme_obj = make_scheme(scheme, cubic)
+    grid = _paper_grid(params, axes, rule, n_modes) if isinstance(params, Params) else _system_grid(params, axes, rule)
+    check_input(grid.points)
+    opts = make_options(t_end, controller, max_steps)
+    n_dev = len(jax.local_devices())
+    chunk = n_dev * math.ceil(int(chunk_size) / n_dev)  # every device gets the same number of lanes
+    chunk = min(chunk, n_dev * math.ceil(grid.n / n_dev))
+    static = make_static(grid.points, grid.n, template(grid.points), scheme_obj, controller,
+                         lockstep_block=LOCKSTEP_BLOCK if lockstep else 0)  # fmt: skip
+    record = {
+        "axes": {k: v.tolist() for k, v in grid.axes.items()}, "rule": getattr(rule, "__name__", rule),
+        **grid.description, "options": {**{k: float(v) for k, v in opts._asdict().items()},
+                                        **{k: float(v) for k, v in named_leaves(controller).items()}},
+        "static": repr(static), "chunk": chunk, "estimate": bool(estimate), "sort": bool(sort),
+        "coarse_factor": COARSE_FACTOR, "refine": int(refine), "accuracy": float(accuracy),
+    }  # fmt: skip
+    tmp_store = None
+    if workers > 1 and n_share == 1:  # this process is worker 0 of a local share
+        if store is None:
+            import tempfile
+
+            tmp_store = tempfile.TemporaryDirectory(prefix="nesjax-map-")
+            store = call["store"] = tmp_store.name
+        me, n_share = 0, workers
+    st = Store(store, fingerprint(grid.points, record), record) if store is not None else None
+    procs = start_workers(call, workers, store) if workers > 1 and me == 0 and n_share == workers else []
+
+    def sweep(name, order, ctl):
+        size = chunk
+        if name.startswith("refine"):  # a few points: a small program (one per power of two) of as many lanes
+            size = min(chunk, n_dev * lane_bucket(math.ceil(order.size / n_dev)))
+        return run_sweep(name, grid.points, order, ctl, opts, static, size, st, progress, timeout, (me, n_share))
+
+    try:
+        passes = _passes(sweep, grid.n, controller, estimate, sort, refine, accuracy, chunk, n_dev)
+    except BaseException:
+        stop_workers(procs, kill=True)
+        raise
+    stop_workers(procs)
+    for proc in procs:
+        if proc.returncode != 0:
+            raise RuntimeError(worker_failure(proc))
+    if tmp_store is not None:
+        tmp_store.cleanup()
+    attrs = dict(
+        t_end=float(opts.t_end), rtol=float(controller.rtol) if controller.adaptive else 0.0,
+        n_modes=int(n_modes) if isinstance(params, Params) else 0, structure=static.layout.structure,
+        scheme=scheme_obj.name, cubic=scheme_obj.cubic,
+        fixed_dt=float(controller.dt) if not controller.adaptive else 0.0, rule=str(record["rule"] or ""),
+        accuracy=float(accuracy), coarse_factor=COARSE_FACTOR if estimate else 0.0, chunk_size=chunk,
+        n_devices=n_dev, n_processes=n_share, lockstep=int(lockstep),
+    )  # fmt: skip
+    return _dataset(grid, passes, attrs, accuracy, wall0)
+
+
+class Grid(NamedTuple):
+    """The points of a map: its axes, the flat system of every point, how many, what
+    describes them in the store's manifest, the per-point values a rule changed, and
+    the base design's attributes."""
+
+    axes: dict
+    points: System
+    n: int
+    description: dict
+    derived: dict
+    base_attrs: dict
+
+
+class Passes(NamedTuple):
+    """What the passes of a map give, in point order."""
+
+    fine: dict
+    coarse: dict | None
+    err: np.ndarray
+    refinements: np.ndarray
+    unsettled: np.ndarray
+    efficiency: float
+    timings: dict
+
+
+def _check_options(params, chunk_size, accuracy, workers, share, store, lockstep, refine, estimate):
+    """(this process's index, processes sharing the map); ``ValueError`` naming a bad
+    option."""
     if not isinstance(params, Params | System):
         raise TypeError(f"params must be a nesjax.Params or nesjax.System, got {type(params).__name__}")
     if isinstance(chunk_size, bool) or int(chunk_size) != chunk_size or chunk_size < 1:
@@ -153,137 +241,87 @@ def efficiency_map(
         raise ValueError(f"refine must be an integer in 0..8, got {refine!r}")
     if not isinstance(estimate, bool):
         raise ValueError(f"estimate must be True or False, got {estimate!r}")
-    if rtol is None:
-        rtol = LOCKSTEP_RTOL if lockstep else nesjax.engine.DEFAULT_RTOL
-    controller = make_controller(rtol=rtol, dt=dt, dt0=dt0, dt_min=dt_min, dt_max=dt_max)
-    scheme_obj = make_scheme(scheme, cubic)
-    derived, base_attrs = {}, {}
-    if isinstance(params, Params):
-        ndims = [np.ndim(v) for v in params.as_dict().values()]
-        if axes is None and not any(ndims):
-            raise ValueError("axes is required, e.g. {'alpha': np.geomspace(50, 2000, 64)}")
-        if axes is not None and any(ndims):
-            raise ValueError("params must be a single design (scalar fields); put the varying ones in axes")
-        if axes is None and max(ndims) > 1:
-            raise ValueError("a list of designs needs 1-D params fields (one value per point)")
-        if axes is None:  # a list of designs: params fields are (n,) arrays, broadcast
-            n = np.broadcast_shapes(*(np.shape(v) for v in params.as_dict().values()))[0]
-            pts = flat_points(params, n, rule)
-            axes = {"point": np.arange(n, dtype=float)}
-            params = Params.tree_unflatten(None, [float(np.ravel(v)[0]) for v in pts.as_dict().values()])
-        else:
-            axes, pts = grid_points(params, axes, rule)
-        if isinstance(n_modes, bool) or not isinstance(n_modes, int | np.integer) or n_modes < 1:
-            raise ValueError(f"n_modes must be an integer >= 1, got {n_modes!r}")
-        base_flat = params.to_floats()
-        base_attrs = {f"param_{k}": v for k, v in base_flat.items()}
-        for name, v in pts.as_dict().items():
-            if name not in expand_axes(axes) and not np.all(v == base_flat[name]):
-                derived[name] = v
-        points, _ = flatten_batch(pts.to_system(n_modes=int(n_modes)))
-        n = pts.alpha.shape[0]
-        description = {"base": base_flat, "n_modes": int(n_modes)}
+    return me, n_share
+
+
+def _paper_grid(params: Params, axes, rule, n_modes) -> Grid:
+    """The grid of the paper's model: axes over ``Params`` fields (or a list of designs)."""
+    ndims = [np.ndim(v) for v in params.as_dict().values()]
+    if axes is None and not any(ndims):
+        raise ValueError("axes is required, e.g. {'alpha': np.geomspace(50, 2000, 64)}")
+    if axes is not None and any(ndims):
+        raise ValueError("params must be a single design (scalar fields); put the varying ones in axes")
+    if axes is None and max(ndims) > 1:
+        raise ValueError("a list of designs needs 1-D params fields (one value per point)")
+    if axes is None:  # a list of designs: params fields are (n,) arrays, broadcast
+        n = np.broadcast_shapes(*(np.shape(v) for v in params.as_dict().values()))[0]
+        pts = flat_points(params, n, rule)
+        axes = {"point": np.arange(n, dtype=float)}
+        params = Params.tree_unflatten(None, [float(np.ravel(v)[0]) for v in pts.as_dict().values()])
     else:
-        axes, points, n = system_grid(params, axes, rule)
-        description = {"base": {k: np.asarray(v).tolist() for k, v in named_leaves(params).items()}
-                       if call_axes is not None else "list", "system": repr(jax.tree_util.tree_structure(params))}  # fmt: skip
-    check_input(points)
-    opts = make_options(t_end, controller, max_steps)
-    chunk = int(chunk_size)
-    n_dev = len(jax.local_devices())
-    chunk = n_dev * math.ceil(chunk / n_dev)  # every device gets the same number of lanes
-    chunk = min(chunk, n_dev * math.ceil(n / n_dev))
-    static = make_static(points, n, template(points), scheme_obj, controller,
-                         lockstep_block=LOCKSTEP_BLOCK if lockstep else 0)  # fmt: skip
-    record = {
-        "axes": {k: v.tolist() for k, v in axes.items()}, "rule": getattr(rule, "__name__", rule),
-        **description, "options": {**{k: float(v) for k, v in opts._asdict().items()},
-                                   **{k: float(v) for k, v in named_leaves(controller).items()}},
-        "static": repr(static), "chunk": chunk, "estimate": bool(estimate), "sort": bool(sort),
-        "coarse_factor": COARSE_FACTOR, "refine": int(refine), "accuracy": float(accuracy),
-    }  # fmt: skip
-    tmp_store = None
-    if workers > 1 and n_share == 1:
-        if store is None:
-            import tempfile
+        axes, pts = grid_points(params, axes, rule)
+    if isinstance(n_modes, bool) or not isinstance(n_modes, int | np.integer) or n_modes < 1:
+        raise ValueError(f"n_modes must be an integer >= 1, got {n_modes!r}")
+    base = params.to_floats()
+    derived = {name: v for name, v in pts.as_dict().items()
+               if name not in expand_axes(axes) and not np.all(v == base[name])}  # fmt: skip
+    points, _ = flatten_batch(pts.to_system(n_modes=int(n_modes)))
+    return Grid(axes=axes, points=points, n=pts.alpha.shape[0], description={"base": base, "n_modes": int(n_modes)},
+                derived=derived, base_attrs={f"param_{k}": v for k, v in base.items()})  # fmt: skip
 
-            tmp_store = tempfile.TemporaryDirectory(prefix="nesjax-map-")
-            store = tmp_store.name
-        share, n_share = (0, workers), workers
-        me = 0
-    st = Store(store, fingerprint(points, record), record) if store is not None else None
-    procs = []
-    if workers > 1 and me == 0 and share == (0, workers):
-        procs = start_workers(
-            dict(params=call_params, axes=call_axes, t_end=t_end, rule=rule, chunk_size=chunk_size, store=store,
-                 progress=False, accuracy=accuracy, estimate=estimate, sort=sort, timeout=timeout, n_modes=n_modes,
-                 rtol=rtol, dt=dt, dt0=dt0, dt_min=dt_min, dt_max=dt_max, max_steps=max_steps, scheme=scheme,
-                 cubic=cubic, lockstep=lockstep, refine=refine),
-            workers, store,
-        )  # fmt: skip
 
+def _system_grid(system: System, axes, rule) -> Grid:
+    """The grid of a ``System``: axes over leaf paths (or a list of designs)."""
+    grid_axes, points, n = system_grid(system, axes, rule)
+    description = {"base": {k: np.asarray(v).tolist() for k, v in named_leaves(system).items()}
+                   if axes is not None else "list", "system": repr(jax.tree_util.tree_structure(system))}  # fmt: skip
+    return Grid(axes=grid_axes, points=points, n=n, description=description, derived={}, base_attrs={})
+
+
+def _passes(sweep, n, controller, estimate, sort, refine, accuracy, chunk, n_dev) -> Passes:
+    """The coarse pass (the estimate and each point's cost), the fine pass in cost order,
+    and the refinement rounds."""
     natural = np.arange(n)
-    timings = {}
-    coarse = None
-    def sweep(name, order, ctl):
-        size = chunk
-        if name.startswith("refine"):  # a few points: a small program (one per power of two) of as many lanes
-            size = min(chunk, n_dev * lane_bucket(math.ceil(order.size / n_dev)))
-        return run_sweep(name, points, order, ctl, opts, static, size, st, progress, timeout, (me, n_share))
+    timings, coarse = {}, None
+    if estimate:
+        res, timings["coarse_seconds"] = sweep("coarse", natural, controller.coarse(COARSE_FACTOR))
+        coarse = in_point_order(res, natural, n)
+    order = np.argsort(coarse["n_wanted"], kind="stable") if coarse is not None and sort else natural
+    res, timings["fine_seconds"] = sweep("fine", order, controller)
+    fine = in_point_order(res, order, n)
+    efficiency = lane_efficiency(res["n_wanted"], res["n_steps"], chunk, n_dev)
+    err = np.abs(fine["e_nes"] - coarse["e_nes"]) if coarse is not None else np.full(n, np.nan)
+    refinements, unsettled = np.zeros(n, np.int32), np.zeros(n, bool)
+    if coarse is not None and controller.adaptive and refine:
+        fine, err, refinements, unsettled, timings["refine_seconds"] = refine_points(fine, err, sweep, controller,
+                                                                               accuracy, refine)  # fmt: skip
+    return Passes(fine, coarse, err, refinements, unsettled, efficiency, timings)
 
-    try:
-        if estimate:
-            res, timings["coarse_seconds"] = sweep("coarse", natural, controller.coarse(COARSE_FACTOR))
-            coarse = in_point_order(res, natural, n)
-        order = natural
-        if coarse is not None and sort:
-            order = np.argsort(coarse["n_wanted"], kind="stable")
-        res, timings["fine_seconds"] = sweep("fine", order, controller)
-        fine = in_point_order(res, order, n)
-        efficiency = lane_efficiency(res["n_wanted"], res["n_steps"], chunk, n_dev)
-        err = np.abs(fine["e_nes"] - coarse["e_nes"]) if coarse is not None else np.full(n, np.nan)
-        refinements, unsettled = np.zeros(n, np.int32), np.zeros(n, bool)
-        if coarse is not None and controller.adaptive and refine:
-            fine, err, refinements, unsettled, timings["refine_seconds"] = refine_points(fine, err, sweep, controller,
-                                                                                   accuracy, refine)  # fmt: skip
-    except BaseException:
-        stop_workers(procs, kill=True)
-        raise
-    stop_workers(procs)
-    for proc in procs:
-        if proc.returncode != 0:
-            raise RuntimeError(worker_failure(proc))
-    if tmp_store is not None:
-        tmp_store.cleanup()
 
-    shape = tuple(v.size for v in axes.values())
-    dims = tuple(axes)
-    status = final_status(fine["status"], err, unsettled, accuracy) if coarse is not None else fine["status"]
+def _dataset(grid: Grid, passes: Passes, attrs: dict, accuracy: float, wall0: float):
+    """The map as an ``xarray.Dataset`` (one dimension per axis)."""
+    import xarray as xr
+
+    import nesjax
+
+    shape = tuple(v.size for v in grid.axes.values())
+    dims = tuple(grid.axes)
+    fine, coarse = passes.fine, passes.coarse
+    status = final_status(fine["status"], passes.err, passes.unsettled, accuracy) if coarse is not None \
+        else fine["status"]  # fmt: skip
     data = {name: (dims, fine[name].reshape(shape)) for name in RESULT_FIELDS}
     data["status"] = (dims, status.reshape(shape))
-    data["error_estimate"] = (dims, err.reshape(shape))
-    data["refinements"] = (dims, refinements.reshape(shape))
+    data["error_estimate"] = (dims, passes.err.reshape(shape))
+    data["refinements"] = (dims, passes.refinements.reshape(shape))
     if coarse is not None:
         data["e_nes_coarse"] = (dims, coarse["e_nes"].reshape(shape))
-    for name, v in derived.items():
+    for name, v in grid.derived.items():
         data[name] = (dims, v.reshape(shape))
-    lay = static.layout
-    attrs = dict(base_attrs)
-    attrs.update(
-        nesjax_version=nesjax.__version__, t_end=float(opts.t_end),
-        rtol=float(controller.rtol) if controller.adaptive else 0.0,
-        n_modes=int(n_modes) if isinstance(call_params, Params) else 0, structure=lay.structure,
-        scheme=scheme_obj.name, cubic=scheme_obj.cubic,
-        fixed_dt=float(controller.dt) if not controller.adaptive else 0.0, rule=str(record["rule"] or ""),
-        accuracy=float(accuracy), coarse_factor=COARSE_FACTOR if estimate else 0.0,
-        chunk_size=chunk, n_devices=n_dev, n_processes=n_share,
-        n_points=n, n_flagged=int(np.count_nonzero(status)),
-        lane_efficiency=efficiency,
-        lockstep=int(lockstep), n_refined=int(np.count_nonzero(refinements)),
-        n_unsettled=int(np.count_nonzero(unsettled)),
-        **{k: float(v) for k, v in timings.items()}, wall_seconds=time.perf_counter() - wall0,
-    )  # fmt: skip
-    coords = {name: (name, v) for name, v in axes.items()}
-    ds = xr.Dataset(data, coords=coords, attrs=attrs)
+    attrs = {**grid.base_attrs, "nesjax_version": nesjax.__version__, **attrs, "n_points": grid.n,
+             "n_flagged": int(np.count_nonzero(status)), "lane_efficiency": passes.efficiency,
+             "n_refined": int(np.count_nonzero(passes.refinements)),
+             "n_unsettled": int(np.count_nonzero(passes.unsettled)),
+             **{k: float(v) for k, v in passes.timings.items()}, "wall_seconds": time.perf_counter() - wall0}  # fmt: skip
+    ds = xr.Dataset(data, coords={name: (name, v) for name, v in grid.axes.items()}, attrs=attrs)
     annotate(ds)
     return ds
