@@ -570,11 +570,8 @@ def _cmd_reproduce(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="nesjax", description=__doc__.split("\n")[0])
-    parser.add_argument("--version", action="version", version=_version())
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser, metavar="COMMAND")
-
+def _modes_parser(sub) -> None:
+    """The ``modes`` command's flags."""
     p = sub.add_parser("modes", help="natural frequencies and mode shapes (paper Table 1, 2, Fig. 3)",
                        description="Natural frequencies of the beam on its springs (Table 1), or with "
                                    "the linearised NES (--with-nes, Table 2); --plot draws Fig. 3.")
@@ -586,6 +583,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="FILE", help="draw the first six mode shapes to a PNG/PDF")
     p.set_defaults(func=_cmd_modes)
 
+
+def _simulate_parser(sub) -> None:
+    """The ``simulate`` command's flags."""
     p = sub.add_parser("simulate", help="one shock response: E_NES, energies, D(t) (Fig. 6)",
                        description="Integrate the beam-NES system under the half-sine shocks, or any system "
                                    "(--system FILE) under its loads.")
@@ -610,6 +610,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--save", metavar="FILE", help="write the time series (.nc NetCDF or .npz)")
     p.set_defaults(func=_cmd_simulate)
 
+
+def _analyze_parser(sub) -> None:
+    """The ``analyze`` command's flags."""
     p = sub.add_parser("analyze", help="wavelet, masked EMD and Hilbert analysis (Fig. 7-9)",
                        description="Time-frequency analysis of a shock response: band-split Morlet "
                                    "WT, masked EMD (paper Table 3 masks by default) and instantaneous "
@@ -625,6 +628,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.set_defaults(func=_cmd_analyze)
 
+
+def _map_parser(sub) -> None:
+    """The ``map`` command's flags."""
     p = sub.add_parser("map", help="E_NES over a parameter grid (Fig. 4, 5), vectorised and resumable",
                        description="Efficiency map: E_NES on the grid of the --axis values (any "
                                    "parameter name, or k, c, A, T), every point with an error "
@@ -652,6 +658,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar (results are still printed)")
     p.set_defaults(func=_cmd_map)
 
+
+def _optimize_parser(sub) -> None:
+    """The ``optimize`` command's flags."""
     p = sub.add_parser("optimize", help="gradient-based NES design (optax, multi-start, bounds)",
                        description="Maximise E_NES over the NES design from several starts with exact "
                                    "forward-mode gradients. Example: nesjax optimize --design alpha,xs "
@@ -679,6 +688,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar (results are still printed)")
     p.set_defaults(func=_cmd_optimize)
 
+
+def _fep_parser(sub) -> None:
+    """The ``fep`` command's flags."""
     p = sub.add_parser("fep", help="frequency-energy plot: nonlinear normal modes by shooting and continuation",
                        description="Backbones of the conservative system (dampers and loads removed): periodic "
                                    "orbits continued from each linear mode, with their Floquet stability; "
@@ -698,6 +710,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress lines (results are still printed)")
     p.set_defaults(func=_cmd_fep)
 
+
+def _frc_parser(sub) -> None:
+    """The ``frc`` command's flags."""
     p = sub.add_parser("frc", help="frequency-response curve: periodic orbits under a harmonic force, with "
                                    "stability, folds and Neimark-Sacker points",
                        description="The paper's beam with its NES (or the model the flags give) under a harmonic "
@@ -721,6 +736,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=_cmd_frc)
 
+
+def _reproduce_parser(sub) -> None:
+    """The ``reproduce`` command's flags."""
     p = sub.add_parser("reproduce", help="regenerate the paper's tables and figures, and our designs, with a report",
                        description="Run every artefact (Tables 1-2, Fig. 3-9, optimised designs) into --out "
                                    "and write report.md comparing the paper's numbers with ours.")
@@ -732,6 +750,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=None, help="worker processes for the maps (default 1: maps shard over in-process CPU devices)")
     p.add_argument("--quiet", action="store_true", help="no progress display (the summary is still printed)")
     p.set_defaults(func=_cmd_reproduce)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="nesjax", description=__doc__.split("\n")[0])
+    parser.add_argument("--version", action="version", version=_version())
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser, metavar="COMMAND")
+
+    _modes_parser(sub)
+    _simulate_parser(sub)
+    _analyze_parser(sub)
+    _map_parser(sub)
+    _optimize_parser(sub)
+    _fep_parser(sub)
+    _frc_parser(sub)
+    _reproduce_parser(sub)
     return parser
 
 
