@@ -550,7 +550,6 @@ def optimize(
         ValueError: bad names, bounds, starts, steps or options, before any compile.
         RuntimeError: every evaluation failed.
     """
-    import xarray as xr
     from tqdm.auto import tqdm
 
     params = Params() if params is None else params
@@ -571,25 +570,9 @@ def optimize(
     u = _starts(box, starts, seed)
     n_starts, k = u.shape
     opt = optax.chain(default_optimizer(steps) if optimizer is None else optimizer, project_unit_box())
-    # Validate everything before any compile.
-    system0 = to_system(params, simulate_options.get("n_modes", 7))
-    check_input(system0)
-    plan(system0, t_end=t_end, scheme=make_scheme(simulate_options.get("scheme", "yoshida4"),
-                                                  simulate_options.get("cubic", "discrete_gradient")),
-         controller=make_controller(**{k: v for k, v in simulate_options.items()
-                                       if k in ("rtol", "dt", "dt0", "dt_min", "dt_max")}),
-         saveat=SaveAt(), max_steps=simulate_options.get("max_steps"))  # fmt: skip
-
+    _check_run(params, t_end, simulate_options)  # everything validated before any compile
     n_amp = 1 if amps is None else amps.size
-    amp_names, amp_values = _amplitude_leaves(params)
-    a_ratio = amp_values / np.max(np.abs(amp_values)) if amp_values.size else amp_values
-
-    def lanes_for(x: np.ndarray):
-        values = {n: np.repeat(x[:, i], n_amp) for i, n in enumerate(box.names)}
-        if amps is not None:
-            a = np.tile(amps, n_starts)
-            values |= {n: a * r for n, r in zip(amp_names, a_ratio)}
-        return params.replace(**{n: np.asarray(v) for n, v in values.items()})
+    lanes_for = _lanes(params, box, amps, n_starts)
 
     state = jax.vmap(opt.init)(jnp.asarray(u))
     update = jax.jit(jax.vmap(opt.update))
@@ -606,17 +589,7 @@ def optimize(
     best = max([-np.inf] + [float(np.max(np.where(s == 0, o, -np.inf))) for o, s in zip(rec["obj"], rec["status"])])
     for it in range(done, steps + 1):
         x = box.from_unit(u)
-        sol, grads = solve_and_grad(lanes_for(x), box.names, t_end=t_end, **simulate_options)
-        e = np.asarray(sol.e_nes).reshape(n_starts, n_amp)
-        status = np.asarray(sol.status).reshape(n_starts, n_amp) & ~INACCURATE
-        de_dx = np.stack([np.asarray(grads[n]).reshape(n_starts, n_amp) for n in box.names], -1)
-        if amps is None:
-            obj, weights = e[:, 0], np.ones((n_starts, 1))
-        else:
-            obj, weights = robust_value(e, softmin)
-        g_u = np.einsum("sa,sak->sk", weights, de_dx) * box.chain_factor(x)
-        failed = np.any(status != 0, axis=1) | ~np.isfinite(obj) | ~np.all(np.isfinite(g_u), axis=1)
-        g_u = np.where(failed[:, None], 0.0, g_u)
+        e, obj, g_u, status, failed = _evaluate(lanes_for(x), x, box, amps, softmin, n_starts, t_end, simulate_options)
         for key, val in zip(rec, (u, x, e, obj, g_u, np.bitwise_or.reduce(status, axis=1))):
             rec[key].append(np.array(val))
         best = max(best, float(np.where(failed, -np.inf, obj).max()))
@@ -632,22 +605,89 @@ def optimize(
     wall = elapsed + time.perf_counter() - t0
 
     H = {key: np.stack(val) for key, val in rec.items()}  # (iteration, start, ...)
+    best_it, best_start, best_params, e_best = _best(H, params, box, amps, t_end, simulate_options)
+    history = _history(H, box, amps, objective, softmin, seed)
+    return OptimizeResult(
+        params=best_params,
+        e_nes=e_best,
+        objective=float(H["obj"][best_it, best_start]),
+        history=history,
+        best_start=int(best_start),
+        best_iteration=int(best_it),
+        n_simulations=int((steps + 1) * n_starts * n_amp),
+        wall_seconds=wall,
+        design=box.names,
+        box=box,
+    )
+
+
+def _best(H: dict, params, box: Box, amps, t_end, simulate_options):
+    """(iteration, start, design, E_NES) of the best successful evaluation; for a
+    robust objective the E_NES of the nominal shock (one extra run)."""
     score = np.where((H["status"] == 0) & np.isfinite(H["obj"]), H["obj"], -np.inf)
     if not np.isfinite(score).any():
         raise RuntimeError("optimize: every evaluation failed; see history.status for why")
     best_it, best_start = np.unravel_index(np.argmax(score), score.shape)
-    x_best = H["x"][best_it, best_start]
-    best_params = params.replace(**{n: float(v) for n, v in zip(box.names, x_best)})
-    e_nominal = H["e"][best_it, best_start]
-    if amps is not None:
-        # The nominal shock's E_NES of the best robust design (one extra run).
-        from nesjax.simulate import simulate
+    best_params = params.replace(**{n: float(v) for n, v in zip(box.names, H["x"][best_it, best_start])})
+    if amps is None:
+        return best_it, best_start, best_params, float(H["e"][best_it, best_start][0])
+    from nesjax.simulate import simulate
 
-        e_best = float(simulate(best_params, t_end=t_end, **simulate_options).raise_if_failed().e_nes)
+    e_best = float(simulate(best_params, t_end=t_end, **simulate_options).raise_if_failed().e_nes)
+    return best_it, best_start, best_params, e_best
+
+
+def _check_run(params, t_end, simulate_options) -> None:
+    """The run's input and options, validated on the host (``ValueError`` naming them)."""
+    system0 = to_system(params, simulate_options.get("n_modes", 7))
+    check_input(system0)
+    plan(system0, t_end=t_end, scheme=make_scheme(simulate_options.get("scheme", "yoshida4"),
+                                                  simulate_options.get("cubic", "discrete_gradient")),
+         controller=make_controller(**{k: v for k, v in simulate_options.items()
+                                       if k in ("rtol", "dt", "dt0", "dt_min", "dt_max")}),
+         saveat=SaveAt(), max_steps=simulate_options.get("max_steps"))  # fmt: skip
+
+
+def _lanes(params, box: Box, amps, n_starts: int):
+    """x (starts, k) -> the batch of designs one iteration runs: every start, and for a
+    robust objective every shock amplitude (the amplitudes' ratio kept)."""
+    n_amp = 1 if amps is None else amps.size
+    amp_names, amp_values = _amplitude_leaves(params)
+    a_ratio = amp_values / np.max(np.abs(amp_values)) if amp_values.size else amp_values
+
+    def lanes_for(x: np.ndarray):
+        values = {n: np.repeat(x[:, i], n_amp) for i, n in enumerate(box.names)}
+        if amps is not None:
+            a = np.tile(amps, n_starts)
+            values |= {n: a * r for n, r in zip(amp_names, a_ratio)}
+        return params.replace(**{n: np.asarray(v) for n, v in values.items()})
+
+    return lanes_for
+
+
+def _evaluate(batch, x, box: Box, amps, softmin, n_starts: int, t_end, simulate_options):
+    """One iteration's E_NES (starts, amplitudes), objective, gradient in the unit box
+    (zero where a run failed), status and failed starts."""
+    n_amp = 1 if amps is None else amps.size
+    sol, grads = solve_and_grad(batch, box.names, t_end=t_end, **simulate_options)
+    e = np.asarray(sol.e_nes).reshape(n_starts, n_amp)
+    status = np.asarray(sol.status).reshape(n_starts, n_amp) & ~INACCURATE
+    de_dx = np.stack([np.asarray(grads[n]).reshape(n_starts, n_amp) for n in box.names], -1)
+    if amps is None:
+        obj, weights = e[:, 0], np.ones((n_starts, 1))
     else:
-        e_best = float(e_nominal[0])
+        obj, weights = robust_value(e, softmin)
+    g_u = np.einsum("sa,sak->sk", weights, de_dx) * box.chain_factor(x)
+    failed = np.any(status != 0, axis=1) | ~np.isfinite(obj) | ~np.all(np.isfinite(g_u), axis=1)
+    return e, obj, np.where(failed[:, None], 0.0, g_u), status, failed
 
-    coords = {"iteration": np.arange(steps + 1), "start": np.arange(n_starts), "name": list(box.names)}
+
+def _history(H: dict, box: Box, amps, objective: str, softmin, seed: int):
+    """The optimisation history as an ``xarray.Dataset`` (iteration x start)."""
+    import xarray as xr
+
+    n_it, n_starts = H["obj"].shape
+    coords = {"iteration": np.arange(n_it), "start": np.arange(n_starts), "name": list(box.names)}
     data = {
         "e_nes": (("iteration", "start"), H["e"][..., 0]) if amps is None else (("iteration", "start", "amplitude"), H["e"]),
         "objective": (("iteration", "start"), H["obj"]),
@@ -664,15 +704,4 @@ def optimize(
                **{f"lower_{n}": lo for n, lo in zip(box.names, box.lower)},
                **{f"upper_{n}": hi for n, hi in zip(box.names, box.upper)}},
     )  # fmt: skip
-    return OptimizeResult(
-        params=best_params,
-        e_nes=e_best,
-        objective=float(H["obj"][best_it, best_start]),
-        history=history,
-        best_start=int(best_start),
-        best_iteration=int(best_it),
-        n_simulations=int((steps + 1) * n_starts * n_amp),
-        wall_seconds=wall,
-        design=box.names,
-        box=box,
-    )
+    return history

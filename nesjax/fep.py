@@ -44,6 +44,7 @@ import dataclasses
 import functools
 import math
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -251,7 +252,7 @@ def backbone(
     steps_per_period: int = 64,
     n_tol: float = N_TOL,
     progress: bool = False,
-):  # noqa: C901 - one continuation loop, read top to bottom
+):
     """The branch of periodic orbits that continues linear mode ``mode`` of the
     structure (the NES at rest) from ``energy[0]`` up to ``energy[1]``.
 
@@ -283,69 +284,114 @@ def backbone(
         ValueError: an unknown mode, a reversed or non-positive energy range, a
             system with no nonlinear element.
     """
-    import xarray as xr
-
     lo, hi = check_energy_range(energy)
     c = conservative(system)
+    _check_branch_args(c, mode, n_points, steps_per_period)
+    max_points = 6 * int(n_points) if max_points is None else int(max_points)
+    start = _first_orbit(c, mode, lo, int(steps_per_period), n_tol)
+    branch = _Branch(c, start, progress)
+    reached, stop_reason = _continue(branch, start, lo, hi, n_points, max_points, n_tol)
+    return _branch_dataset(branch.records, c, mode, start.omega0, start.phase, reached, stop_reason, lo, hi)
+
+
+def _check_branch_args(c: Conservative, mode, n_points, steps_per_period) -> None:
     n_modes = c.omega.size
     if isinstance(mode, bool) or not isinstance(mode, int | np.integer) or not 1 <= mode <= n_modes:
         raise ValueError(f"mode must be an integer in 1..{n_modes} (the structure's linear modes), got {mode!r}")
     if isinstance(n_points, bool) or int(n_points) != n_points or n_points < 2:
         raise ValueError(f"n_points must be an integer >= 2, got {n_points!r}")
-    max_points = 6 * int(n_points) if max_points is None else int(max_points)
-    n = c.n_dof
-    ns = c.system.structure.n_dof
-    omega0 = float(c.omega[mode - 1])
-    if omega0 <= 0:
+    if float(c.omega[mode - 1]) <= 0:
         raise ValueError(f"mode {mode} has zero frequency (a rigid-body mode): no backbone")
+    if isinstance(steps_per_period, bool) or not isinstance(steps_per_period, int | np.integer) \
+            or not 4 <= steps_per_period <= MAX_STEPS_PER_PERIOD:
+        raise ValueError(f"steps_per_period must be an integer in 4..{MAX_STEPS_PER_PERIOD}, got {steps_per_period!r}")
+
+
+class _Start(NamedTuple):
+    """The branch's first orbit and what the continuation keeps fixed."""
+
+    u: np.ndarray
+    it: int
+    res: float
+    J: np.ndarray
+    n_steps: int
+    disc: float
+    phase: int  # the dof whose velocity is zero at t = 0
+    t0: float  # the linear period (the unknown period is u[2n] t0)
+    omega0: float
+
+
+def _first_orbit(c: Conservative, mode: int, lo: float, n_steps: int, n_tol: float) -> _Start:
+    """The linear mode at energy ``lo`` (the NES at rest), corrected, with as many steps
+    per period as it needs."""
+    n, ns = c.n_dof, c.system.structure.n_dof
+    omega0 = float(c.omega[mode - 1])
     shape = c.shapes[:, mode - 1]
-    phase = int(np.argmax(np.abs(shape)))  # this dof's velocity is zero at t = 0
-    # start: the linear mode at energy lo, the NES at rest
+    phase = int(np.argmax(np.abs(shape)))
     amp = math.sqrt(2.0 * lo) / omega0  # E = 1/2 omega^2 a^2 (M-normalised)
     q0 = np.concatenate([amp * shape, np.zeros(n - ns)])
     t0 = 2 * math.pi / omega0
     u = np.concatenate([q0 / math.sqrt(lo), np.zeros(n), [1.0], [math.log(lo)]])
-    if isinstance(steps_per_period, bool) or not isinstance(steps_per_period, int | np.integer) \
-            or not 4 <= steps_per_period <= MAX_STEPS_PER_PERIOD:
-        raise ValueError(f"steps_per_period must be an integer in 4..{MAX_STEPS_PER_PERIOD}, got {steps_per_period!r}")
-    n_steps = int(steps_per_period)
-    while True:  # the first point, with as many steps per period as it needs
+    while True:
         u, it, res, J = _correct(c, u, n_steps, phase, t0, fixed_lambda=True)
         if not np.isfinite(res):
             raise ValueError(f"the first orbit (energy {lo:g}, mode {mode}) could not be computed: its shooting "
                              f"residual is not finite with {n_steps} steps per period")  # fmt: skip
         disc = _periodicity(c, u, 2 * n_steps, t0)
         if disc <= n_tol or n_steps >= MAX_STEPS_PER_PERIOD:
-            break
+            return _Start(u, it, res, J, n_steps, disc, phase, t0, omega0)
         n_steps *= 2
+
+
+class _Branch:
+    """The points of a branch so far (one record per accepted orbit)."""
+
+    def __init__(self, c: Conservative, start: _Start, progress: bool):
+        self.c, self.t0, self.omega0, self.progress = c, start.t0, start.omega0, progress
+        self.records: list[dict] = []
+
+    def record(self, u, it, res, J, n_steps, disc) -> None:
+        n = self.c.n_dof
+        mono = J[: 2 * n, : 2 * n] + np.eye(2 * n)  # d phi_T / d x0 (xi scaling cancels)
+        e = math.exp(u[-1])
+        self.records.append(dict(energy=e, period=u[2 * n] * self.t0, q0=u[:n] * math.sqrt(e),
+                                 v0=u[n : 2 * n] * math.sqrt(e), mult=np.linalg.eigvals(mono), it=it, res=res,
+                                 n=n_steps, disc=disc))  # fmt: skip
+        if self.progress:
+            print(f"point {len(self.records):4d}: E {e:.4g}, omega {self.omega0 / u[2 * n]:.6g}, {it} iterations, "
+                  f"{n_steps} steps/period", flush=True)  # fmt: skip
+
+    def stalled(self) -> bool:
+        """No progress in energy or frequency over the last points (a fold or a tongue's tip)."""
+        if len(self.records) <= STALL_POINTS:
+            return False
+        last = self.records[-STALL_POINTS:]
+        log_e = np.log([r["energy"] for r in last])
+        freq = np.array([1.0 / r["period"] for r in last])
+        return np.ptp(log_e) < STALL_LOG_E and np.ptp(freq) < STALL_FREQ * freq.mean()
+
+
+def _continue(branch: _Branch, start: _Start, lo, hi, n_points, max_points, n_tol) -> tuple[bool, str]:
+    """Pseudo-arclength continuation in (xi, T, log E) from the first orbit: predict
+    along the tangent, correct, double the steps per period where the orbit needs
+    them, shorten the step where the corrector struggles. Returns (reached the top
+    energy, why it stopped)."""
+    c, phase, t0 = branch.c, start.phase, start.t0
+    u, n_steps = start.u, start.n_steps
     lam_lo, lam_hi = math.log(lo), math.log(hi)
     ds0 = (lam_hi - lam_lo) / (n_points - 1)
     ds, ds_max = ds0, 1.25 * ds0
-    tangent = _null_vector(J)
+    tangent = _null_vector(start.J)
     if tangent[-1] < 0:
         tangent = -tangent
-    records = []
-
-    def record(u, it, res, J, n_steps, disc):
-        mono = J[: 2 * n, : 2 * n] + np.eye(2 * n)  # d phi_T / d x0 (xi scaling cancels)
-        mult = np.linalg.eigvals(mono)
-        e = math.exp(u[-1])
-        records.append(dict(energy=e, period=u[2 * n] * t0, q0=u[:n] * math.sqrt(e), v0=u[n : 2 * n] * math.sqrt(e),
-                            mult=mult, it=it, res=res, n=n_steps, disc=disc))  # fmt: skip
-        if progress:
-            print(f"point {len(records):4d}: E {e:.4g}, omega {omega0 / u[2 * n]:.6g}, {it} iterations, "
-                  f"{n_steps} steps/period", flush=True)  # fmt: skip
-
-    record(u, it, res, J, n_steps, disc)
-    reached, stop_reason = False, f"max_points ({max_points}) reached"
-    while len(records) < max_points:
+    branch.record(u, start.it, start.res, start.J, n_steps, start.disc)
+    while len(branch.records) < max_points:
         u_pred = u + ds * tangent
         u_new, it, res, J = _correct(c, u_pred, n_steps, phase, t0, tangent=tangent, u_pred=u_pred)
         if not (np.isfinite(res) and res <= 1e-10):
             ds *= 0.5
             if ds < 1e-6 * ds0:
-                stop_reason = "the corrector failed at the smallest step"
-                break
+                return False, "the corrector failed at the smallest step"
             continue
         # steps per period: check the orbit against twice as many steps
         disc = _periodicity(c, u_new, 2 * n_steps, t0)
@@ -365,37 +411,37 @@ def backbone(
             ds *= 0.5
             continue
         u, tangent = u_new, t_new
-        record(u, it, res, J, n_steps, disc)
+        branch.record(u, it, res, J, n_steps, disc)
         if u[-1] >= lam_hi:
-            reached, stop_reason = True, "reached the top energy"
-            break
+            return True, "reached the top energy"
         if u[-1] < lam_lo - 2.0:
-            stop_reason = "turned back below the start energy"
-            break
-        if len(records) > STALL_POINTS:
-            last = records[-STALL_POINTS:]
-            log_e = np.log([r["energy"] for r in last])
-            freq = np.array([1.0 / r["period"] for r in last])
-            if np.ptp(log_e) < STALL_LOG_E and np.ptp(freq) < STALL_FREQ * freq.mean():
-                stop_reason = "stalled: no progress in energy or frequency (a fold or a tongue's tip)"
-                break
+            return False, "turned back below the start energy"
+        if branch.stalled():
+            return False, "stalled: no progress in energy or frequency (a fold or a tongue's tip)"
         ds = min(ds * (1.4 if it <= 3 else (0.6 if it >= 7 else 1.0)), ds_max)
+    return False, f"max_points ({max_points}) reached"
+
+
+def _branch_dataset(records, c: Conservative, mode, omega0, phase, reached, stop_reason, lo, hi):
+    import xarray as xr
+
     mult = np.array([r["mult"] for r in records])
     ab = np.abs(mult)
+    column = lambda key: np.array([r[key] for r in records])  # noqa: E731
     data = {
-        "energy": ("point", np.array([r["energy"] for r in records])),
-        "period": ("point", np.array([r["period"] for r in records])),
-        "frequency": ("point", 2 * np.pi / np.array([r["period"] for r in records])),
-        "q0": (("point", "dof"), np.array([r["q0"] for r in records])),
-        "v0": (("point", "dof"), np.array([r["v0"] for r in records])),
+        "energy": ("point", column("energy")),
+        "period": ("point", column("period")),
+        "frequency": ("point", 2 * np.pi / column("period")),
+        "q0": (("point", "dof"), column("q0")),
+        "v0": (("point", "dof"), column("v0")),
         "multiplier_re": (("point", "floquet"), mult.real),
         "multiplier_im": (("point", "floquet"), mult.imag),
         "multiplier_abs": (("point", "floquet"), ab),
         "stable": ("point", np.all(ab <= 1.0 + STABILITY_TOL, axis=1)),
-        "newton_iterations": ("point", np.array([r["it"] for r in records])),
-        "residual": ("point", np.array([r["res"] for r in records])),
-        "steps_per_period": ("point", np.array([r["n"] for r in records])),
-        "discretization": ("point", np.array([r["disc"] for r in records])),
+        "newton_iterations": ("point", column("it")),
+        "residual": ("point", column("res")),
+        "steps_per_period": ("point", column("n")),
+        "discretization": ("point", column("disc")),
     }
     ds_out = xr.Dataset(data, coords={"point": np.arange(len(records)), "dof": list(c.system.dof_names)},
                         attrs={"mode": int(mode), "linear_frequency": omega0, "reached": int(reached),
