@@ -368,16 +368,38 @@ def substep(system: StepSystem, drive: Drive, layout: Layout, pieces, state: Ste
     Returns (new state, Newton converged) and, with ``keep``, the ``Intermediates``
     the written-out tangents need (single-element systems).
     """
-    s, rows = system, state.rows
     if prop is None:
-        prop = propagator(system, drive, layout, h, store=jnp.shape(s.mr)[-1] < state.y.shape[-1])
+        prop = propagator(system, drive, layout, h, store=jnp.shape(system.mr)[-1] < state.y.shape[-1])
+    lin = _linear_step(system, drive, layout, pieces, state, prop)
     h = prop.h
-    t0 = state.t
+    el = _element_step(system, drive, layout, prop, state, lin, cubic)
+    new, d_delta, dchi = _new_state(drive, layout, state, lin, el, h)
+    if not keep:
+        return new, el.converged
+    inter = Intermediates(prop.Rr, prop.Ri, prop.Dr, prop.Di, lin.z, prop.dz_n[0], prop.chi_n[0], state.chi, el.d0[0],
+                          el.d1[0], prop.Cm[0][0], h, el.n_bar[0], d_delta[0], dchi, lin.fbar)  # fmt: skip
+    return new, el.converged, inter
+
+
+class LinearStep(NamedTuple):
+    """The substep without element forces: modal state z, point rows chi, rigid-body
+    coordinates a, va (None without rigid modes), and the loads' mean forces fbar
+    (None in the free phase)."""
+
+    z: Any
+    chi: Any
+    a: Any
+    va: Any
+    fbar: Any
+
+
+def _linear_step(s: StepSystem, drive: Drive, layout: Layout, pieces, state: StepState, prop: Propagator) -> LinearStep:
+    """z R(h) plus the loads' trapezoidal forcing; rigid modes exactly."""
+    h, t0 = prop.h, state.t
     t1 = t0 + h
-    Rr, Ri, Dr, Di = prop.Rr, prop.Ri, prop.Dr, prop.Di
     z = state.zb
-    z_lin = Rr * z + Ri * swap(z)
-    r = rows.r
+    z_lin = prop.Rr * z + prop.Ri * swap(z)
+    r = state.rows.r
     a_lin = va_lin = None
     if r:
         a_lin, va_lin = state.a + h * state.va, state.va
@@ -390,63 +412,87 @@ def substep(system: StepSystem, drive: Drive, layout: Layout, pieces, state: Ste
         for i, row in enumerate(layout.load_rows):
             g = g + fbar[i] * s.Pb[row]
             gs = gs + fbar[i] * s.Pbs[row]
-        z_lin = z_lin + Dr * g + Di * gs
+        z_lin = z_lin + prop.Dr * g + prop.Di * gs
         if r:  # a'' = sum_l fbar_l B_l: exact for the trapezoidal rule
             acc = sum(fbar[i] * s.B[row] for i, row in enumerate(layout.load_rows))
             a_lin, va_lin = a_lin + 0.5 * h**2 * acc, va_lin + h * acc
     chi_lin = re_dot(s.Ub, z_lin)
     if r:
         chi_lin = chi_lin + re_dot(s.B, a_lin)
+    return LinearStep(z_lin, chi_lin, a_lin, va_lin, fbar)
+
+
+class ElementStep(NamedTuple):
+    """The substep with the element forces: per element its stretches d0, d1 and mean
+    force n_bar (lists; None without elements), the new z, chi, a, va, and whether
+    every Newton solve converged."""
+
+    d0: list
+    d1: list | None
+    n_bar: list | None
+    z: Any
+    chi: Any
+    a: Any
+    va: Any
+    converged: Any
+
+
+def _element_step(s: StepSystem, drive: Drive, layout: Layout, prop: Propagator, state: StepState, lin: LinearStep,
+                  cubic: str) -> ElementStep:  # fmt: skip
+    """The elements' forces by Newton (``_newton``), added to the linear step along
+    their unit-force responses."""
+    h = prop.h
     k_el, k_nes = layout.n_elements, layout.n_nes
     el_rows = layout.element_rows
-    dz_n, chi_n = prop.dz_n, prop.chi_n
-    chi = state.chi
-    ws, vs = state.ws, state.vs
+    chi, ws, vs = state.chi, state.ws, state.vs
     # per element, (lanes,) arrays in Python lists: no stacking inside the step
     d0 = [chi[row] - (ws[j] if j < k_nes else 0.0) for j, row in enumerate(el_rows)]
-    if k_el:
-        a = [chi_lin[row] - ((ws[j] + h * vs[j]) if j < k_nes else 0.0) for j, row in enumerate(el_rows)]
-        Cm = prop.Cm
-        n_bar, d1, step_size = _newton(d0, a, Cm, drive, layout, h, cubic)
-        n_bar = [materialize(nb, drive.one) for nb in n_bar]
-        converged = functools.reduce(operator.and_, [
-            jnp.abs(st) <= 1e-10 * (jnp.abs(x1) + jnp.abs(x0) + jnp.abs(aa) + 1e-300)
-            for st, x1, x0, aa in zip(step_size, d1, d0, a)])  # fmt: skip
-        z1 = z_lin + sum(n_bar[j] * dz_n[j] for j in range(k_el))
-        chi1 = chi_lin + sum(n_bar[j] * chi_n[j] for j in range(k_el))
-        if r:
-            acc = -sum(n_bar[j] * s.B[row] for j, row in enumerate(el_rows))
-            a_lin, va_lin = a_lin + 0.5 * h**2 * acc, va_lin + h * acc
-    else:
-        n_bar, z1, chi1, converged = None, z_lin, chi_lin, jnp.ones(h.shape, bool)
+    if not k_el:
+        return ElementStep(d0, None, None, lin.z, lin.chi, lin.a, lin.va, jnp.ones(h.shape, bool))
+    a = [lin.chi[row] - ((ws[j] + h * vs[j]) if j < k_nes else 0.0) for j, row in enumerate(el_rows)]
+    n_bar, d1, step_size = _newton(d0, a, prop.Cm, drive, layout, h, cubic)
+    n_bar = [materialize(nb, drive.one) for nb in n_bar]
+    converged = functools.reduce(operator.and_, [
+        jnp.abs(st) <= 1e-10 * (jnp.abs(x1) + jnp.abs(x0) + jnp.abs(aa) + 1e-300)
+        for st, x1, x0, aa in zip(step_size, d1, d0, a)])  # fmt: skip
+    z1 = lin.z + sum(n_bar[j] * prop.dz_n[j] for j in range(k_el))
+    chi1 = lin.chi + sum(n_bar[j] * prop.chi_n[j] for j in range(k_el))
+    a_lin, va_lin = lin.a, lin.va
+    if state.rows.r:
+        acc = -sum(n_bar[j] * s.B[row] for j, row in enumerate(el_rows))
+        a_lin, va_lin = a_lin + 0.5 * h**2 * acc, va_lin + h * acc
+    return ElementStep(d0, d1, n_bar, z1, chi1, a_lin, va_lin, converged)
+
+
+def _new_state(drive: Drive, layout: Layout, state: StepState, lin: LinearStep, el: ElementStep, h):
+    """The packed new state: the NES masses' own step, the load work and the dampers'
+    dissipation booked. Returns (state, per-NES change of stretch, change of chi)."""
+    rows, k_nes = state.rows, layout.n_nes
+    ws, vs = state.ws, state.vs
     # NES masses: ms (vs1 - vs0) / h = Nbar, ws1 = ws0 + h (vs0 + vs1) / 2
+    d_delta = []
     if k_nes:
-        vs1 = [vs[j] + h * n_bar[j] / drive.ms[j] for j in range(k_nes)]
+        vs1 = [vs[j] + h * el.n_bar[j] / drive.ms[j] for j in range(k_nes)]
         ws1 = [ws[j] + 0.5 * h * (vs[j] + vs1[j]) for j in range(k_nes)]
-    dchi = chi1 - chi
+    dchi = el.chi - state.chi
     if k_nes:
-        d_delta = [(chi1[row] - ws1[j]) - d0[j] for j, row in enumerate(layout.nes_rows)]
+        d_delta = [(el.chi[row] - ws1[j]) - el.d0[j] for j, row in enumerate(layout.nes_rows)]
     works = state.works
-    if fbar is not None and layout.n_loads:
-        works = works + jnp.stack([fbar[i] * dchi[row] for i, row in enumerate(layout.load_rows)])
-    parts = [z1]
-    if r:
-        parts += [a_lin, va_lin]
+    if lin.fbar is not None and layout.n_loads:
+        works = works + jnp.stack([lin.fbar[i] * dchi[row] for i, row in enumerate(layout.load_rows)])
+    parts = [el.z]
+    if rows.r:
+        parts += [el.a, el.va]
     if k_nes:
         parts += [jnp.stack(ws1), jnp.stack(vs1)]
-    parts += [chi1, works]
+    parts += [el.chi, works]
     if k_nes:
         parts.append(jnp.stack([state.e_ds[j] + drive.elements[j].viscous * d_delta[j] ** 2 / h for j in range(k_nes)]))
     if layout.n_dampers:
         parts.append(state.e_damps + jnp.stack([drive.c[d] * dchi[row] ** 2 for d, row in
                                                 enumerate(layout.damper_rows)]) / h)  # fmt: skip
-    parts.append(t1[None])
-    new = StepState(y=jnp.concatenate(parts), rows=rows)
-    if not keep:
-        return new, converged
-    inter = Intermediates(Rr, Ri, Dr, Di, z_lin, dz_n[0], chi_n[0], chi, d0[0], d1[0], Cm[0][0], h, n_bar[0],
-                          d_delta[0], dchi, fbar)  # fmt: skip
-    return new, converged, inter
+    parts.append((state.t + h)[None])
+    return StepState(y=jnp.concatenate(parts), rows=rows), d_delta, dchi
 
 
 def _newton(d0, a, Cm, drive: Drive, layout: Layout, h, cubic: str):
