@@ -8,7 +8,8 @@ modal amplitudes. The deflection of a beam point is ``chi(x) = b(x) . q`` with
 
     M q'' + C q' + K q + s (alpha delta^3 + cs delta') = f(t).
 
-Everything here is a pure JAX function of ``Params``; ``n_modes`` is static.
+The matrices come from ``Params.to_system()`` (the ``FreeFreeBeam``): this module
+only reorders them into the paper's coordinates; ``n_modes`` is static.
 """
 
 from __future__ import annotations
@@ -19,25 +20,11 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from nesjax.modes import free_free_roots, phi
 from nesjax.params import Params
 
 # Indices of the named degrees of freedom in q.
 THETA, WR, WS = 0, 1, 2
 N_RIGID = 3
-
-
-def point_vector(x, n_modes: int):
-    """b(x): the row that maps q to the beam deflection at x (NES column zero)."""
-    x = jnp.asarray(x, dtype=jnp.float64)
-    head = jnp.stack([-x, jnp.ones_like(x), jnp.zeros_like(x)], axis=-1)
-    return jnp.concatenate([head, phi(x, n_modes)], axis=-1)
-
-
-def half_sine(t, amplitude, period):
-    """F(t) = A sin(2 pi t / T) for 0 <= t <= T/2, else 0 (paper eq. 16)."""
-    on = (t >= 0.0) & (t <= 0.5 * period)
-    return jnp.where(on, amplitude * jnp.sin(2.0 * jnp.pi * t / period), 0.0)
 
 
 @jax.tree_util.register_dataclass
@@ -77,7 +64,8 @@ class Model:
         return self.M.shape[-1] - N_RIGID
 
     def force(self, t):
-        """Load vector f(t) = F1(t) b(x1) + F2(t) b(x2).
+        """Load vector f(t) = F1(t) b(x1) + F2(t) b(x2) (the ``HalfSine`` loads of
+        ``Params.to_system``).
 
         Args:
             t: time (scalar).
@@ -85,11 +73,13 @@ class Model:
         Returns:
             The (n,) generalised force.
         """
-        p = self.params
-        return half_sine(t, p.A1, p.T1) * self.b1 + half_sine(t, p.A2, p.T2) * self.b2
+        loads = self.params.to_system(n_modes=self.n_modes).loads
+        t = jnp.asarray(t, jnp.float64)
+        return sum(ld.force(t, ld.piece(t)) * b for ld, b in zip(loads, (self.b1, self.b2)))
 
     def nes_force(self, delta, ddelta):
-        """Scalar NES force alpha delta^3 + cs delta' (acts along s).
+        """Scalar NES force alpha delta^3 + cs delta' (acts along s): the ``NES``
+        element's law plus its damper.
 
         Args:
             delta: relative NES displacement s @ q.
@@ -98,7 +88,7 @@ class Model:
         Returns:
             The force, shaped like ``delta``.
         """
-        return self.params.alpha * delta**3 + self.params.cs * ddelta
+        return _nes(self.params).force(delta) + self.params.cs * ddelta
 
     def energies(self, q, v):
         """Kinetic, linear elastic (beam + supports) and NES spring energies.
@@ -112,12 +102,21 @@ class Model:
         """
         kinetic = 0.5 * v @ self.M @ v
         elastic = 0.5 * q @ self.K @ q
-        nes = 0.25 * self.params.alpha * (self.s @ q) ** 4
-        return kinetic, elastic, nes
+        return kinetic, elastic, _nes(self.params).potential(self.s @ q)
+
+
+def _nes(params: Params):
+    from nesjax.physics import NES
+
+    return NES(mass=params.ms, alpha=params.alpha, damping=params.cs, at=params.xs)
 
 
 def assemble(params: Params, n_modes: int = 7) -> Model:
-    """The paper's Galerkin model: M, C, K, b(x1), b(x2), b(xs) and s.
+    """The paper's Galerkin model: M, C, K, b(x1), b(x2), b(xs) and s, in the order
+    q = [theta, w_r, w_s, eta_1 .. eta_N].
+
+    The matrices are those of ``params.to_system(n_modes)`` (``FreeFreeBeam``, where
+    the beam is built), with the NES coordinate moved to third place.
 
     Args:
         params: the paper's parameters (scalars).
@@ -131,16 +130,13 @@ def assemble(params: Params, n_modes: int = 7) -> Model:
     """
     if int(n_modes) != n_modes or n_modes < 1:
         raise ValueError(f"n_modes must be an integer >= 1, got {n_modes!r}")
-    p = params
-    beta4 = free_free_roots(n_modes) ** 4
-    b1 = point_vector(-0.5, n_modes)
-    b2 = point_vector(0.5, n_modes)
-    bs = point_vector(p.xs, n_modes)
-    e_ws = jnp.zeros(n_modes + N_RIGID).at[WS].set(1.0)
-    s = bs - e_ws
-    rigid = jnp.stack([jnp.asarray(1.0 / 12.0), jnp.asarray(1.0), jnp.asarray(p.ms, jnp.float64)])
-    mass = jnp.concatenate([rigid, jnp.ones(n_modes)])
-    modal = jnp.concatenate([jnp.zeros(N_RIGID), jnp.asarray(beta4)])
-    K = jnp.diag(modal) + p.k1 * jnp.outer(b1, b1) + p.k2 * jnp.outer(b2, b2)
-    C = p.c1 * jnp.outer(b1, b1) + p.c2 * jnp.outer(b2, b2)
-    return Model(params=p, M=jnp.diag(mass), C=C, K=K, b1=b1, b2=b2, bs=bs, s=s)
+    system = params.to_system(n_modes=int(n_modes))
+    ns = system.structure.n_dof
+    order = jnp.array([THETA, WR, ns] + list(range(N_RIGID - 1, ns)))  # the system's q is [theta, w_r, eta, w_s]
+    M, _, K = system.matrices()  # no linear NES spring: K is the beam's and the supports'
+    _, C, _ = system.structure.matrices()
+    C = jnp.zeros_like(M).at[:ns, :ns].set(C)  # the supports' dampers (the NES damper acts along s)
+    pick = lambda a: a[jnp.ix_(order, order)]  # noqa: E731
+    row = lambda at: system.point_row(at)[order]  # noqa: E731
+    return Model(params=params, M=pick(M), C=pick(C), K=pick(K), b1=row("x1"), b2=row("x2"), bs=row(params.xs),
+                 s=system.nes_direction(0)[order])  # fmt: skip
