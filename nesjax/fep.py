@@ -53,7 +53,7 @@ import numpy as np
 from nesjax.engine import FlowMap, flow_map
 from nesjax.params import Params
 from nesjax.physics import check_range
-from nesjax.physics.system import System, batch_shape
+from nesjax.physics.system import System, batch_shape, linear_modes
 
 STABILITY_TOL = 1e-5  # |multiplier| above 1 + this: unstable
 MAX_STEPS_PER_PERIOD = 8192  # n stops doubling here (points beyond n_tol are flagged)
@@ -104,15 +104,8 @@ def conservative(system: System) -> Conservative:
     M, _, K = (np.asarray(a) for a in jax.jit(lambda s: s.matrices())(cons))
     ns = cons.structure.n_dof
     Ms, Ks = M[:ns, :ns], K[:ns, :ns]
-    lam, vec = _generalized_eigh(Ks, Ms)
-    return Conservative(system=cons, flow=flow_, M=M, K=K, omega=np.sqrt(np.clip(lam, 0.0, None)), shapes=vec)  # fmt: skip
-
-
-def _generalized_eigh(K, M):
-    L = np.linalg.cholesky(M)
-    Li = np.linalg.inv(L)
-    lam, w = np.linalg.eigh(Li @ K @ Li.T)
-    return lam, Li.T @ w
+    omega, shapes = (np.asarray(a) for a in linear_modes(Ms, Ks))  # the NES held at rest
+    return Conservative(system=cons, flow=flow_, M=M, K=K, omega=omega, shapes=shapes)
 
 
 def flow(c: Conservative, q0, v0, period, n_steps):

@@ -13,6 +13,7 @@ import numpy as np
 
 from nesjax.params import Params
 from nesjax.physics import System
+from nesjax.physics.system import linear_modes
 
 
 def _check_n_modes(n_modes) -> int:
@@ -32,13 +33,10 @@ def _system(model, n_modes) -> System:
     return model
 
 
-def _bare_eigh(system: System):
-    """Undamped eigenpairs of the structure alone: K y = lam M y, M-orthonormal y."""
+def _bare_modes(system: System):
+    """Undamped frequencies and M-orthonormal shapes of the structure alone."""
     M, _, K = system.structure.matrices()
-    L = jnp.linalg.cholesky(M)
-    Linv = jax.scipy.linalg.solve_triangular(L, jnp.eye(M.shape[0]), lower=True)
-    lam, y = jnp.linalg.eigh(Linv @ K @ Linv.T)
-    return lam, Linv.T @ y
+    return linear_modes(M, K)
 
 
 def natural_frequencies(model: Params | System | None = None, n_modes: int = 7, with_nes: bool = False):
@@ -71,8 +69,7 @@ def natural_frequencies(model: Params | System | None = None, n_modes: int = 7, 
     """
     system = _system(model, n_modes)
     if not with_nes:
-        lam, _ = _bare_eigh(system)
-        return jnp.sqrt(jnp.clip(lam, 0.0, None))
+        return _bare_modes(system)[0]
     M, C, K = (np.asarray(a) for a in system.matrices())
     n = M.shape[0]
     Minv = np.linalg.inv(M)
@@ -124,8 +121,8 @@ def mode_shapes(model: Params | System | None = None, n_modes: int = 7, x=None, 
             except ValueError:
                 raise ValueError(f"mode_shapes: x must lie on the {type(st).__name__}, got {float(v)}") from None
         rows = jax.vmap(st.point_row)(x)
-    lam, vecs = _bare_eigh(system)
+    omega, vecs = _bare_modes(system)
     w = (rows @ vecs[:, :n_shapes]).T
     peak = jnp.take_along_axis(w, jnp.argmax(jnp.abs(w), axis=1)[:, None], axis=1)
     w = w / jnp.where(peak == 0, 1.0, peak)
-    return jnp.sqrt(jnp.clip(lam[:n_shapes], 0.0, None)), x, w
+    return omega[:n_shapes], x, w

@@ -341,6 +341,26 @@ def with_leaves(system: System, changes: Mapping[str, Any]) -> System:
     return jax.tree_util.tree_unflatten(treedef, values)
 
 
+def linear_modes(M, K):
+    """Undamped eigenpairs of K y = omega^2 M y (M symmetric positive definite): the one
+    eigen-analysis behind ``nj.natural_frequencies``, ``nj.mode_shapes`` and the FEP's
+    starting modes. Differentiable (JAX).
+
+    Args:
+        M: (n, n) mass matrix.
+        K: (n, n) stiffness matrix.
+
+    Returns:
+        ``(omega, Y)``: n angular frequencies ascending (rigid-body modes at 0) and the
+        M-orthonormal mode shapes as columns.
+    """
+    M, K = jnp.asarray(M, jnp.float64), jnp.asarray(K, jnp.float64)
+    L = jnp.linalg.cholesky(M)
+    Linv = jax.scipy.linalg.solve_triangular(L, jnp.eye(M.shape[0]), lower=True)
+    lam, y = jnp.linalg.eigh(Linv @ K @ Linv.T)
+    return jnp.sqrt(jnp.clip(lam, 0.0, None)), Linv.T @ y
+
+
 def _parts(name: str, value, kind) -> tuple:
     """A list of parts as a tuple; one part alone is a list of one."""
     if isinstance(value, kind):
