@@ -107,7 +107,7 @@ class EnesController:
 
         Args:
             system: the run's ``StepSystem``.
-            drive: the run's ``Drive``.
+            drive: the run's ``StepInputs``.
             layout: the run's ``Layout``.
             high: the step's result.
             low: the embedded lower-order result.

@@ -17,7 +17,7 @@ from nesjax.engine.modal import analyse_structures, modal_lanes
 from nesjax.engine.saving import physical
 from nesjax.engine.schemes import Scheme, Yoshida4
 from nesjax.engine.solve import make_drive
-from nesjax.engine.stepper import StepState, rows_of, split
+from nesjax.engine.stepper import StepState, block_form, rows_of
 from nesjax.physics.system import System, batch_shape, flatten_batch
 
 
@@ -99,4 +99,4 @@ def flow_map(system: System, scheme: Scheme | None = None) -> FlowMap:
     modal = modal_lanes(flat, layout, 1.0)
     drive = make_drive(flat, layout, modal, jnp.ones(()))
     return FlowMap(layout=layout, scheme=Yoshida4() if scheme is None else scheme, modal=modal,
-                   step_system=split(modal), drive=drive)  # fmt: skip
+                   step_system=block_form(modal), drive=drive)  # fmt: skip

@@ -53,7 +53,7 @@ class Scheme:
 
         Args:
             system: the run's ``StepSystem``.
-            drive: the run's ``Drive``.
+            drive: the run's ``StepInputs``.
             layout: the run's ``Layout``.
             pieces: the loads' active pieces, or None after the loads.
             state: the state at the step's start.
@@ -85,14 +85,14 @@ class Newmark(Scheme):
     def adaptive_fractions(self) -> tuple:
         return (0.5, 0.5)
 
-    def step_and_embedded(self, system, drive, system2, drive2, layout, pieces, state, h):
+    def step_and_embedded(self, system, drive, system_pair, drive_pair, layout, pieces, state, h):
         """Two half steps and, for the error estimate, one full step.
 
         Args:
             system: the run's ``StepSystem`` (eigenbasis, point rows, lanes last).
-            drive: the run's ``Drive`` (cubic stiffnesses, NES masses, loads).
-            system2: ``system`` with a stacked pair axis (``with_pair_axis``).
-            drive2: ``drive`` with the same pair axis.
+            drive: the run's ``StepInputs`` (elements, NES masses, loads).
+            system_pair: ``system`` with a stacked pair axis (``with_pair_axis``).
+            drive_pair: ``drive`` with the same pair axis.
             layout: the run's ``Layout`` (static row bookkeeping).
             pieces: the loads' active pieces on this step, or None after the loads.
             state: the state at the step's start.
@@ -120,17 +120,17 @@ class Yoshida4(Scheme):
     name = "yoshida4"
     fractions: tuple = (YOSHIDA_G1, YOSHIDA_G0, YOSHIDA_G1)
 
-    def step_and_embedded(self, system, drive, system2, drive2, layout, pieces, state, h):
+    def step_and_embedded(self, system, drive, system_pair, drive_pair, layout, pieces, state, h):
         """The composition's first substep (g1 h) and the embedded step (h) start from
         the same state, so they run as one substep on a stacked pair axis: one set of
-        kernels instead of two (``system2``, ``drive2``: ``with_pair_axis`` of the
+        kernels instead of two (``system_pair``, ``drive_pair``: ``with_pair_axis`` of the
         others, made once per run).
 
         Args:
             system: the run's ``StepSystem`` (eigenbasis, point rows, lanes last).
-            drive: the run's ``Drive`` (cubic stiffnesses, NES masses, loads).
-            system2: ``system`` with a stacked pair axis (``with_pair_axis``).
-            drive2: ``drive`` with the same pair axis.
+            drive: the run's ``StepInputs`` (elements, NES masses, loads).
+            system_pair: ``system`` with a stacked pair axis (``with_pair_axis``).
+            drive_pair: ``drive`` with the same pair axis.
             layout: the run's ``Layout`` (static row bookkeeping).
             pieces: the loads' active pieces on this step, or None after the loads.
             state: the state at the step's start.
@@ -143,7 +143,7 @@ class Yoshida4(Scheme):
         pair = lambda y: jnp.broadcast_to(y[:, None], (y.shape[0], 2, *y.shape[1:]))  # noqa: E731
         h2 = jnp.stack([YOSHIDA_G1 * h, h])
         pieces2 = None if pieces is None else jax.tree_util.tree_map(lambda p: jnp.expand_dims(p, -2), pieces)
-        both, ok2 = substep(system2, drive2, layout, pieces2, StepState(y=pair(state.y), rows=state.rows), h2,
+        both, ok2 = substep(system_pair, drive_pair, layout, pieces2, StepState(y=pair(state.y), rows=state.rows), h2,
                             self.cubic)  # fmt: skip
         first = StepState(y=both.y[:, 0], rows=state.rows)
         low = StepState(y=both.y[:, 1], rows=state.rows)

@@ -43,10 +43,10 @@ from nesjax.engine.solve import (
 from nesjax.engine.stepper import (
     StepState,
     StepSystem,
+    block_form,
     materialize,
     msum,
     re_dot,
-    split,
     substep,
     swap,
 )
@@ -208,7 +208,7 @@ class Tangent(NamedTuple):
     ``drive``: d(alpha, cs, ms)/d theta, three tuples of K Python floats (unit seeds:
     a term that is zero for all K is never built; XLA does not fold 0 * x).
     ``system``: None, or the derivative along each theta of the NES rows of the step
-    system (Pb, Pbs, Ub at the NES row, each (2nz, lanes, K)): the design leaves the
+    system (Pb, iPb, Ub at the NES row, each (2nz, lanes, K)): the design leaves the
     eigenvalues and the load rows unchanged (the NES is folded into the rank-one
     force); only its position moves the NES rows. ``nes``: the run's
     ``NesWeights``; ``d_nes``: their derivative (stacked like ``system``) or None."""
@@ -372,7 +372,7 @@ class TangentHooks:
             pair = lambda y: jnp.broadcast_to(y[:, None], (y.shape[0], 2, *y.shape[1:]))  # noqa: E731
             h2 = jnp.stack([YOSHIDA_G1 * h, h])
             pieces2 = None if pieces is None else jax.tree_util.tree_map(lambda p: jnp.expand_dims(p, -2), pieces)
-            both, ok2, tans = _substep_with_tangents(run.system2, run.drive2, layout, pieces2,
+            both, ok2, tans = _substep_with_tangents(run.system_pair, run.drive_pair, layout, pieces2,
                                                      StepState(y=pair(s0.y), rows=s0.rows), h2, cubic, tans, True)  # fmt: skip
             high = StepState(y=both.y[:, 0], rows=s0.rows)
             low = StepState(y=both.y[:, 1], rows=s0.rows)
@@ -416,7 +416,7 @@ def written_out_gradients(flat: System, wrt: tuple[str, ...], controller, opts: 
 
     def inputs(f):
         modal = modal_lanes(f, layout, opts.t_end)
-        return split(modal), nes_weights(modal, nr), modal
+        return block_form(modal), nes_weights(modal, nr), modal
 
     d_rows = d_nes = None
     if "nes[0].at" in wrt:
@@ -426,7 +426,7 @@ def written_out_gradients(flat: System, wrt: tuple[str, ...], controller, opts: 
         zeros[index["nes[0].at"]] = jnp.ones_like(leaves[index["nes[0].at"]])
         tangent = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(flat), zeros)
         (_, nes, modal), (d_sys, d_nes, _) = jax.jvp(inputs, (flat,), (tangent,))
-        d_rows = (d_sys.Pb[nr], d_sys.Pbs[nr], d_sys.Ub[nr])
+        d_rows = (d_sys.Pb[nr], d_sys.iPb[nr], d_sys.Ub[nr])
     else:
         _, nes, modal = inputs(flat)
     size = group_size or TANGENT_GROUP
@@ -478,7 +478,7 @@ class TapeHooks:
     def step(self, c, run, pieces, s0, h, forced):
         static = self.static
         if static.adaptive:
-            high, low, ok = static.scheme.step_and_embedded(run.system, run.drive, run.system2, run.drive2,
+            high, low, ok = static.scheme.step_and_embedded(run.system, run.drive, run.system_pair, run.drive_pair,
                                                             static.layout, pieces, s0, h)  # fmt: skip
         else:
             (high, ok), low = static.scheme.step(run.system, run.drive, static.layout, pieces, s0, h), None
@@ -550,7 +550,7 @@ def reverse_gradients(flat: System, wrt: tuple[str, ...], controller, opts: Opti
         def f(y_, sub, dr):
             s_ = StepState(y=y_, rows=rows)
             pieces = tuple(ld.piece(s_.t + 0.5 * h) for ld in dr.loads) if forced else None
-            return _advance(static, split(dataclasses.replace(modal, **sub)), dr, pieces, s_, h).y
+            return _advance(static, block_form(dataclasses.replace(modal, **sub)), dr, pieces, s_, h).y
 
         _, vjp = jax.vjp(f, st.y, sub0, drive)
         l_y, l_sub, l_drv = vjp(lam)

@@ -51,7 +51,7 @@ from nesjax.engine.solution import (
     OK,
     Solution,
 )
-from nesjax.engine.stepper import Drive, StepState, initial_state, materialize, split
+from nesjax.engine.stepper import StepInputs, StepState, block_form, initial_state, materialize
 from nesjax.physics.system import System, batch_shape, flatten_batch, lane
 
 BAD_CONDITION = 1e12  # condition number of the eigenvector matrix flagged BAD_BASIS
@@ -80,8 +80,8 @@ def _lanes_last(tree):
     return jax.tree_util.tree_map(lambda a: jnp.moveaxis(jnp.asarray(a), 0, -1), tree)
 
 
-def make_drive(flat: System, layout: Layout, modal: ModalSystem, one) -> Drive:
-    """The ``Drive`` of a flat (lanes-first) system, lanes last."""
+def make_drive(flat: System, layout: Layout, modal: ModalSystem, one) -> StepInputs:
+    """The ``StepInputs`` of a flat (lanes-first) system, lanes last."""
     lanes = jax.tree_util.tree_leaves(flat)[0].shape[0]
 
     def stack(values):
@@ -94,14 +94,14 @@ def make_drive(flat: System, layout: Layout, modal: ModalSystem, one) -> Drive:
 
     elements = tuple(lanes_of(el, absent) for el, absent in zip(flat.nes + flat.springs, layout.absent_terms))
     coeffs = jax.vmap(lambda st: st.dampers()[0])(flat.structure)  # (lanes, D)
-    return Drive(
+    return StepInputs(
         elements=elements, ms=stack([n.mass for n in flat.nes]),
         loads=tuple(_lanes_last(ld) for ld in flat.force_loads),
         c=jnp.moveaxis(coeffs, 0, -1), e0=modal.e0 if layout.n_initial else 0.0, one=one,
     )  # fmt: skip
 
 
-def _breaks(drive: Drive, t_end, lanes):
+def _breaks(drive: StepInputs, t_end, lanes):
     """Break times (n, lanes) and the end of the forced phase (lanes,)."""
     t_end = jnp.asarray(t_end, jnp.float64)
     if not drive.loads:  # initial conditions only: no forced phase
@@ -139,9 +139,9 @@ class Run(NamedTuple):
 
     modal: ModalSystem
     system: Any  # StepSystem
-    system2: Any  # with the pair axis
-    drive: Drive
-    drive2: Drive
+    system_pair: Any  # with the pair axis
+    drive: StepInputs
+    drive_pair: StepInputs
     breaks: Any
     t_forced: Any
     ts: Any  # sample times
@@ -153,16 +153,16 @@ def prepare_run(flat: System, controller, opts: Options, static: Static, modal: 
     layout = static.layout
     one = jnp.asarray(opts.t_end, jnp.float64) / opts.t_end  # a run-time 1.0
     modal = modal_lanes(flat, layout, opts.t_end) if modal is None else modal
-    sys_ = split(modal)
+    sys_ = block_form(modal)
     if static.shared_structure:  # one eigenvalue set for all lanes: R(h), D(h) once per mode
         sys_ = sys_._replace(mr=sys_.mr[:, :1], mi=sys_.mi[:, :1])
     drive = make_drive(flat, layout, modal, one)
-    sys2, drive2 = with_pair_axis((sys_, drive))
+    sys2, drive_pair = with_pair_axis((sys_, drive))
     breaks, t_forced = _breaks(drive, opts.t_end, modal.mu.shape[1:])
     n = static.n_samples
     ts = jnp.asarray(opts.t_end, jnp.float64) * jnp.arange(n) / max(n - 1, 1)
     mats = sample_matrices(flat, layout) if n else None
-    return Run(modal, sys_, sys2, drive, drive2, breaks, t_forced, ts, mats)
+    return Run(modal, sys_, sys2, drive, drive_pair, breaks, t_forced, ts, mats)
 
 
 def step_body(c: Loop, run: Run, controller, opts: Options, static: Static, forced: bool, hooks=None) -> Loop:
@@ -189,7 +189,7 @@ def step_body(c: Loop, run: Run, controller, opts: Options, static: Static, forc
     if hooks is not None:
         high, low, newton_ok, tans_high = hooks.step(c, run, pieces, s0, h, forced)
     elif static.adaptive:
-        high, low, newton_ok = scheme.step_and_embedded(run.system, run.drive, run.system2, run.drive2, layout,
+        high, low, newton_ok = scheme.step_and_embedded(run.system, run.drive, run.system_pair, run.drive_pair, layout,
                                                         pieces, s0, h)  # fmt: skip
     else:
         (high, newton_ok), low = scheme.step(run.system, run.drive, layout, pieces, s0, h), None

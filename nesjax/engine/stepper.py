@@ -164,24 +164,25 @@ class StepSystem(NamedTuple):
     mr: Any  # (2nz, lanes) Re mu, twice
     mi: Any  # (2nz, lanes) Im mu, twice
     Pb: Any  # (n_force_rows, 2nz, lanes) [Re P; Im P]
-    Pbs: Any  # (n_force_rows, 2nz, lanes) [-Im P; Re P]
+    iPb: Any  # (n_force_rows, 2nz, lanes) [-Im P; Re P]: i P in block form
     Ub: Any  # (n_rows, 2nz, lanes) [Re U, -Im U]: chi = sum(Ub * z)
     B: Any  # (n_rows, r, lanes) rigid rows
     weight: Any  # (2nz, lanes) energy weights, twice
 
 
-def split(system: ModalSystem) -> StepSystem:
+def block_form(system: ModalSystem) -> StepSystem:
+    """The ``StepSystem`` of a complex ``ModalSystem`` (real block form, made once per run)."""
     re, im = jnp.real, jnp.imag
     twice = lambda a: jnp.concatenate([a, a], axis=0)  # noqa: E731
     rows = lambda a: jnp.concatenate([re(a), im(a)], axis=1)  # noqa: E731
     return StepSystem(
         mr=twice(re(system.mu)), mi=twice(im(system.mu)), Pb=rows(system.P),
-        Pbs=jnp.concatenate([-im(system.P), re(system.P)], axis=1),
+        iPb=jnp.concatenate([-im(system.P), re(system.P)], axis=1),
         Ub=jnp.concatenate([re(system.U), -im(system.U)], axis=1), B=system.B, weight=twice(system.weight),
     )  # fmt: skip
 
 
-class Drive(NamedTuple):
+class StepInputs(NamedTuple):
     """What the step needs of the attachments, loads and dampers (lanes last).
 
     elements: the nonlinear elements (NES first, then springs), ``Element`` pytrees
@@ -323,7 +324,7 @@ class Propagator(NamedTuple):
     Cm: Any  # (k x k) lists: compliance of the stretches to the element forces
 
 
-def propagator(system: StepSystem, drive: Drive, layout: Layout, h, store: bool = False) -> Propagator:
+def propagator(system: StepSystem, drive: StepInputs, layout: Layout, h, store: bool = False) -> Propagator:
     """The ``Propagator`` of substeps of size h (``store``: each array computed once
     and kept, not re-fused into every consumer: for data shared by many substeps or
     many lanes)."""
@@ -335,7 +336,7 @@ def propagator(system: StepSystem, drive: Drive, layout: Layout, h, store: bool 
     Rr, Ri, Dr, Di = (keep(x) for x in (2.0 * ar * inv - 1.0, -2.0 * ai * inv, h * ar * inv, -h * ai * inv))
     el_rows = layout.element_rows
     # change of z (and of every point row) per unit force of each element: -D P_j
-    dz_n = [keep(-(Dr * s.Pb[row] + Di * s.Pbs[row])) for row in el_rows]
+    dz_n = [keep(-(Dr * s.Pb[row] + Di * s.iPb[row])) for row in el_rows]
     chi_n = [re_dot(s.Ub, d) for d in dz_n]
     if layout.n_rigid:
         chi_n = [c - 0.5 * h**2 * re_dot(s.B, s.B[row]) for c, row in zip(chi_n, el_rows)]
@@ -349,7 +350,7 @@ def propagator(system: StepSystem, drive: Drive, layout: Layout, h, store: bool 
     return Propagator(h, Rr, Ri, Dr, Di, dz_n, chi_n, Cm)
 
 
-def substep(system: StepSystem, drive: Drive, layout: Layout, pieces, state: StepState, h, cubic: str,
+def substep(system: StepSystem, drive: StepInputs, layout: Layout, pieces, state: StepState, h, cubic: str,
             keep: bool = False, prop: Propagator | None = None):  # fmt: skip
     """One trapezoidal step of size h (may be negative inside a composition).
 
@@ -393,7 +394,7 @@ class LinearStep(NamedTuple):
     fbar: Any
 
 
-def _linear_step(s: StepSystem, drive: Drive, layout: Layout, pieces, state: StepState, prop: Propagator) -> LinearStep:
+def _linear_step(s: StepSystem, drive: StepInputs, layout: Layout, pieces, state: StepState, prop: Propagator) -> LinearStep:
     """z R(h) plus the loads' trapezoidal forcing; rigid modes exactly."""
     h, t0 = prop.h, state.t
     t1 = t0 + h
@@ -411,7 +412,7 @@ def _linear_step(s: StepSystem, drive: Drive, layout: Layout, pieces, state: Ste
         g = gs = 0.0
         for i, row in enumerate(layout.load_rows):
             g = g + fbar[i] * s.Pb[row]
-            gs = gs + fbar[i] * s.Pbs[row]
+            gs = gs + fbar[i] * s.iPb[row]
         z_lin = z_lin + prop.Dr * g + prop.Di * gs
         if r:  # a'' = sum_l fbar_l B_l: exact for the trapezoidal rule
             acc = sum(fbar[i] * s.B[row] for i, row in enumerate(layout.load_rows))
@@ -437,7 +438,7 @@ class ElementStep(NamedTuple):
     converged: Any
 
 
-def _element_step(s: StepSystem, drive: Drive, layout: Layout, prop: Propagator, state: StepState, lin: LinearStep,
+def _element_step(s: StepSystem, drive: StepInputs, layout: Layout, prop: Propagator, state: StepState, lin: LinearStep,
                   cubic: str) -> ElementStep:  # fmt: skip
     """The elements' forces by Newton (``_newton``), added to the linear step along
     their unit-force responses."""
@@ -464,7 +465,7 @@ def _element_step(s: StepSystem, drive: Drive, layout: Layout, prop: Propagator,
     return ElementStep(d0, d1, n_bar, z1, chi1, a_lin, va_lin, converged)
 
 
-def _new_state(drive: Drive, layout: Layout, state: StepState, lin: LinearStep, el: ElementStep, h):
+def _new_state(drive: StepInputs, layout: Layout, state: StepState, lin: LinearStep, el: ElementStep, h):
     """The packed new state: the NES masses' own step, the load work and the dampers'
     dissipation booked. Returns (state, per-NES change of stretch, change of chi)."""
     rows, k_nes = state.rows, layout.n_nes
@@ -495,7 +496,7 @@ def _new_state(drive: Drive, layout: Layout, state: StepState, lin: LinearStep, 
     return StepState(y=jnp.concatenate(parts), rows=rows), d_delta, dchi
 
 
-def _newton(d0, a, Cm, drive: Drive, layout: Layout, h, cubic: str):
+def _newton(d0, a, Cm, drive: StepInputs, layout: Layout, h, cubic: str):
     """Newton on G(d1) = d1 - a + C Nbar(d0, d1) = 0 for the elements' stretches
     (lists of per-element (lanes,) arrays; C a list of lists).
 
