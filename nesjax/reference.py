@@ -82,37 +82,53 @@ def reference_solution(
     model = Params() if model is None else model
     system = model.to_system(n_modes=n_modes) if isinstance(model, Params) else model
     M, C, C_struct, K, S, c_nes, rows, elements, loads = _host(system)
-    n = M.shape[0]
-    k = S.shape[0]
+    n, k = M.shape[0], S.shape[0]
     Minv = np.linalg.inv(M)
-
-    def forces(t, pieces):
-        f = np.zeros(n)
-        for ((force, _, _), row), on in zip(loads, pieces):
-            f = f + force(t, on) * row
-        return f
 
     def rhs(t, y, pieces):
         q, v = y[:n], y[n : 2 * n]
-        f = forces(t, pieces)
+        f = sum((force(t, on) * row for ((force, _, _), row), on in zip(loads, pieces)), np.zeros(n))
         dd = S @ v
         acc = Minv @ (f - C @ v - K @ q - _element_force(rows, elements, q))
         return np.concatenate([v, acc, [f @ v], c_nes * dd**2, [v @ C_struct @ v]])
 
+    q0, v0 = (np.asarray(a) for a in jax.jit(lambda s: s.initial_state())(system))
+    e0 = _energy(M, K, rows, elements, q0, v0) if system.initial_loads else 0.0
+    y0 = np.concatenate([q0, v0, [0.0], np.zeros(k), [0.0]])
+    start = time.perf_counter()
+    y, nfev, ts, ys = _piecewise(rhs, y0, _cuts(loads, t_end), loads, t_eval, method, rtol, atol)
+    seconds = time.perf_counter() - start
+    q, v = y[:n], y[n : 2 * n]
+    work = y[2 * n] + e0
+    e_d_each = y[2 * n + 1 : 2 * n + 1 + k]
+    out = {
+        "e_nes": float(np.sum(e_d_each) / work),
+        "e_nes_each": (e_d_each / work).tolist(),
+        "input_work": float(work),
+        "nes_dissipation": float(np.sum(e_d_each)),
+        "support_dissipation": float(y[2 * n + 1 + k]),
+        "stored_energy": float(_energy(M, K, rows, elements, q, v)),
+        "nfev": nfev,
+        "seconds": seconds,
+    }
+    if t_eval is not None:
+        out["t"] = np.concatenate(ts) if ts else np.zeros(0)
+        out["y"] = np.concatenate(ys) if ys else np.zeros((0, 2 * n + 3))
+    return out
+
+
+def _cuts(loads, t_end) -> list[float]:
+    """0, every load break inside the run, t_end: the pieces on which the force is smooth."""
     breaks = {0.0, float(t_end)}
     for (_, times, _), _row in loads:
-        for b in times:
-            if 0 < b < t_end:
-                breaks.add(float(b))
-    cuts = sorted(breaks)
-    q0, v0 = (np.asarray(a) for a in jax.jit(lambda s: s.initial_state())(system))
-    e0 = _energy(M, K, rows, elements, q0, v0)
-    if not system.initial_loads:
-        e0 = 0.0
-    y = np.concatenate([q0, v0, [0.0], np.zeros(k), [0.0]])
-    nfev = 0
-    ts, ys = [], []
-    start = time.perf_counter()
+        breaks |= {float(b) for b in times if 0 < b < t_end}
+    return sorted(breaks)
+
+
+def _piecewise(rhs, y, cuts, loads, t_eval, method, rtol, atol):
+    """``solve_ivp`` piece by piece (each load switched on where the piece lies in its
+    support). Returns (final state, evaluations, sample times, samples)."""
+    nfev, ts, ys = 0, [], []
     for t0, t1 in zip(cuts[:-1], cuts[1:]):
         mid = 0.5 * (t0 + t1)
         pieces = [float(lo <= mid < hi) for (_, _, (lo, hi)), _row in loads]
@@ -128,23 +144,4 @@ def reference_solution(
         if te is not None and te.size:
             ts.append(sol.t)
             ys.append(sol.y.T)
-    seconds = time.perf_counter() - start
-    q, v = y[:n], y[n : 2 * n]
-    stored = _energy(M, K, rows, elements, q, v)
-    work = y[2 * n] + e0
-    e_d_each = y[2 * n + 1 : 2 * n + 1 + k]
-    e_sup = y[2 * n + 1 + k]
-    out = {
-        "e_nes": float(np.sum(e_d_each) / work),
-        "e_nes_each": (e_d_each / work).tolist(),
-        "input_work": float(work),
-        "nes_dissipation": float(np.sum(e_d_each)),
-        "support_dissipation": float(e_sup),
-        "stored_energy": float(stored),
-        "nfev": nfev,
-        "seconds": seconds,
-    }
-    if t_eval is not None:
-        out["t"] = np.concatenate(ts) if ts else np.zeros(0)
-        out["y"] = np.concatenate(ys) if ys else np.zeros((0, 2 * n + 3))
-    return out
+    return y, nfev, ts, ys
