@@ -7,6 +7,7 @@ engine, built from the same step as ``solve`` (modal basis, Newton over the
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
@@ -96,7 +97,13 @@ def flow_map(system: System, scheme: Scheme | None = None) -> FlowMap:
     if n_rigid:
         raise ValueError("flow_map: structures with free rigid-body modes are not supported")
     layout = make_layout(free, n_rigid=0, pairs=True)
-    modal = modal_lanes(flat, layout, 1.0)
-    drive = make_drive(flat, layout, modal, jnp.ones(()))
+    modal, step_system, drive = _prepare(flat, layout)
     return FlowMap(layout=layout, scheme=Yoshida4() if scheme is None else scheme, modal=modal,
-                   step_system=block_form(modal), drive=drive)  # fmt: skip
+                   step_system=step_system, drive=drive)  # fmt: skip
+
+
+@functools.partial(jax.jit, static_argnames=("layout",))
+def _prepare(flat: System, layout):
+    # compiled, as in ``solve``: the eigen-analysis is not run op by op
+    modal = modal_lanes(flat, layout, 1.0)
+    return modal, block_form(modal), make_drive(flat, layout, modal, jnp.ones(()))
