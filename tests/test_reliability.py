@@ -108,6 +108,25 @@ def test_store_without_manifest_does_not_reuse_chunks_of_another_map(tmp_path):
     xr.testing.assert_identical(ds.drop_attrs(), _map(t_end=2.0).drop_attrs())
 
 
+def test_store_of_an_earlier_engine_is_recomputed_with_a_warning(tmp_path):
+    """A store whose manifest names another engine (or none: made before engines were
+    named) is not read, even where its settings look the same: one StoreWarning, its
+    chunks deleted, the map recomputed (equal to a fresh one)."""
+    import json
+
+    store = tmp_path / "s"
+    _map(store, t_end=1.0)
+    manifest = json.loads((store / "manifest.json").read_text())
+    manifest.pop("engine")
+    (store / "manifest.json").write_text(json.dumps(manifest))
+    ds, msgs = _warnings_of(lambda: _map(store, t_end=1.0))
+    assert len(msgs) == 1 and "earlier nesjax engine" in msgs[0]
+    xr.testing.assert_identical(ds.drop_attrs(), _map(t_end=1.0).drop_attrs())
+    assert json.loads((store / "manifest.json").read_text())["engine"]
+    _, msgs = _warnings_of(lambda: _map(store, t_end=1.0))  # now a store of this engine: reused quietly
+    assert not msgs
+
+
 def test_store_recomputes_swapped_truncated_and_random_chunks(tmp_path):
     store = tmp_path / "s"
     fresh = _map(store)

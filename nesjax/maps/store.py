@@ -32,6 +32,9 @@ class StoreWarning(UserWarning):
 
 
 CHUNK_FORMAT = "nesjax-map-chunk/3"
+# Changes whenever the engine may give other numbers for the same settings: a store
+# made by another engine is recomputed (with a StoreWarning), never read.
+STORE_ENGINE = "elements/1"
 
 
 def _digest(data: Mapping[str, np.ndarray]) -> str:
@@ -49,7 +52,9 @@ class Store:
     its pass and index, and a digest of its arrays; a chunk that fails any check on
     load (unreadable, from another map, another chunk's file, altered) is recomputed
     with a ``StoreWarning`` naming the file. The manifest records the map's settings
-    for people, and makes a rerun with other settings fail early with a clear error.
+    for people, and makes a rerun with other settings fail early with a clear error;
+    a store made by an earlier engine (``STORE_ENGINE``) is recomputed with a
+    ``StoreWarning``.
     """
 
     def __init__(self, path, key: str, record: dict):
@@ -59,7 +64,7 @@ class Store:
             raise ValueError(f"store {str(self.path)!r} exists and is not a directory")
         self.path.mkdir(parents=True, exist_ok=True)
         manifest = self.path / "manifest.json"
-        mine = {"format": "nesjax-map-store/2", "key": key, "record": record}
+        mine = {"format": "nesjax-map-store/2", "key": key, "record": record, "engine": STORE_ENGINE}
         theirs = None
         if manifest.exists():
             try:
@@ -70,6 +75,14 @@ class Store:
                 warnings.warn(f"store: {manifest} is unreadable; rewriting it (every chunk is still "
                               "checked on its own)", StoreWarning, stacklevel=3)  # fmt: skip
                 theirs = None
+        if theirs is not None and theirs.get("engine") != STORE_ENGINE:
+            warnings.warn(f"store {str(self.path)!r} was made by an earlier nesjax engine "
+                          f"({theirs.get('engine', 'before elements/1')}); its chunks are recomputed",
+                          StoreWarning, stacklevel=3)  # fmt: skip
+            if jax.process_index() == 0:
+                for old in self.path.glob("*.npz"):
+                    old.unlink()
+            theirs = None
         if theirs is not None and theirs.get("key") != key:
             old = theirs.get("record", {}) if isinstance(theirs.get("record"), dict) else {}
             diff = sorted(k for k in set(record) | set(old) if record.get(k) != old.get(k))
