@@ -82,14 +82,6 @@ def _params_from(args: argparse.Namespace) -> Params:
     return Params().replace(**expand_shorthands(changes))
 
 
-DESIGN = ("ms", "alpha", "cs", "xs")
-SYSTEM_DESIGN = ("nes[0].mass", "nes[0].alpha", "nes[0].damping", "nes[0].at")
-
-
-def _numeric_at(system) -> bool:
-    return bool(system.nes) and not isinstance(system.nes[0].at, str)
-
-
 def _model_from(args: argparse.Namespace):
     """The ``System`` of ``--system FILE``, else the paper's ``Params`` from the flags
     (giving both is an error)."""
@@ -361,14 +353,11 @@ def _parse_robust(text: str) -> np.ndarray:
 
 
 def _cmd_optimize(args) -> int:
-    from nesjax.design import optimize
+    from nesjax.design import DESIGN, optimize, system_design
 
     params = _model_from(args)
-    if args.design is None:  # the first NES's mass, stiffness, damping (and a numeric position)
-        if not isinstance(params, Params) and (not params.nes or type(params.nes[0]).__name__ != "NES"):
-            raise ValueError(f"--design: the default design is an NES's (mass, alpha, damping, at); {args.system} "
-                             "has none first: name the leaves to optimise with --design and their --bounds")
-        design = DESIGN if isinstance(params, Params) else SYSTEM_DESIGN[: 4 if _numeric_at(params) else 3]
+    if args.design is None:
+        design = DESIGN if isinstance(params, Params) else system_design(params)
     else:
         design = tuple(n.strip() for n in args.design.split(",") if n.strip())
     bounds = parse_bounds(args.bounds)

@@ -57,6 +57,7 @@ from nesjax.physics.system import resolve
 from nesjax.simulate import check_input, make_controller, to_system
 
 DESIGN = ("ms", "alpha", "cs", "xs")
+SYSTEM_DESIGN = ("nes[0].mass", "nes[0].alpha", "nes[0].damping", "nes[0].at")
 DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
     "ms": (0.01, 0.1),  # a realistic mass budget: 1 to 10 % of the beam's mass
     "alpha": (10.0, 1e4),
@@ -92,6 +93,19 @@ def _check_wrt(wrt: Sequence[str], system: System | None = None, allowed: Sequen
     if len(set(wrt)) != len(wrt):
         raise ValueError(f"wrt names a parameter twice: {wrt}")
     return wrt
+
+
+def system_design(system: System) -> tuple[str, ...]:
+    """The default design of a ``System``: its first NES's mass, alpha and damping, and
+    its position when that is a number (a named point cannot move).
+
+    Raises:
+        ValueError: the first absorber is not an ``NES`` (name the leaves instead).
+    """
+    if not system.nes or type(system.nes[0]).__name__ != "NES":
+        raise ValueError("design: the default design is an NES's (mass, alpha, damping, at); this system has "
+                         "none first: name the leaves to optimise (design=...) and their bounds")
+    return SYSTEM_DESIGN[: 4 if not isinstance(system.nes[0].at, str) else 3]
 
 
 def _numeric_at(system: System) -> bool:
@@ -557,7 +571,7 @@ def optimize(
         raise TypeError(f"params must be a nesjax.Params or nesjax.System, got {type(params).__name__}")
     is_system = isinstance(params, System)
     if is_system and tuple(design) == DESIGN:
-        design = ("nes[0].mass", "nes[0].alpha", "nes[0].damping", "nes[0].at")
+        design = system_design(params)
     box = make_box(design, bounds, params if is_system else None)
     steps = int(steps)
     if steps < 1:

@@ -123,4 +123,4 @@ def test_cli_optimize_asks_for_a_design_beyond_an_nes(tmp_path, capsys):
                        loads=[nj.Impulse(impulse=1.0, at="x")])  # fmt: skip
     path = str(nj.save_system(system, tmp_path / "bistable.json"))
     assert main(["optimize", "--system", path, "--quiet"]) == 2
-    assert "name the leaves to optimise with --design" in capsys.readouterr().err
+    assert "name the leaves to optimise" in capsys.readouterr().err
