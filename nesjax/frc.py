@@ -747,6 +747,16 @@ def _output_index(system: System, output) -> int:
     return 0 if output is None else names.index(output)
 
 
+def _on_host(host, shapes, *args):
+    """``host(*args)`` (a NumPy-side solve that itself runs JAX programs): called directly
+    when the arguments are concrete (plain use, eager ``jax.grad``), through
+    ``jax.pure_callback`` only under ``jit`` / ``vmap``, since JAX run from inside a
+    callback is not safe on every backend."""
+    if not any(isinstance(a, jax.core.Tracer) for a in args):
+        return jax.tree_util.tree_map(lambda v: jnp.asarray(v, jnp.float64), host(*args))
+    return jax.pure_callback(host, shapes, *args)
+
+
 def _amplitude(system, index, omega, j, guess, n_steps):
     """``amplitude`` with omega a (constant) JAX scalar."""
     leaves, treedef = jax.tree_util.tree_flatten(system)
@@ -761,7 +771,7 @@ def _amplitude(system, index, omega, j, guess, n_steps):
 
     shapes = (jax.ShapeDtypeStruct((n2,), jnp.float64), jax.ShapeDtypeStruct((n2, n2), jnp.float64))
     omega = jax.lax.stop_gradient(omega)
-    x_star, A = jax.pure_callback(host, shapes, omega, *[jax.lax.stop_gradient(jnp.asarray(v)) for v in leaves])
+    x_star, A = _on_host(host, shapes, omega, *[jax.lax.stop_gradient(jnp.asarray(v)) for v in leaves])
     f = _forced(system, index)
     x1, _, _, _ = _flow(system, f, x_star, omega, n_steps)
     # one Newton step of phi(x) - x = 0 with A = d phi / dx - I held fixed
@@ -834,6 +844,5 @@ def peak_amplitude(system: System, curve, output: str | None = None, *, steps_pe
         r = minimize_scalar(neg, bounds=(min(lo, hi), max(lo, hi)), method="bounded", options={"xatol": 1e-10})
         return np.asarray(r.x, np.float64)
 
-    omega = jax.pure_callback(host, jax.ShapeDtypeStruct((), jnp.float64),
-                              *[jax.lax.stop_gradient(jnp.asarray(v)) for v in leaves])  # fmt: skip
+    omega = _on_host(host, jax.ShapeDtypeStruct((), jnp.float64), *[jax.lax.stop_gradient(jnp.asarray(v)) for v in leaves])
     return _amplitude(system, index, omega, j, x_guess, n_steps)
