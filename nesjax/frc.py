@@ -35,6 +35,7 @@ a branch moves with its amplitude at fixed omega (d amplitude / d omega = 0 ther
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any, NamedTuple
 
@@ -772,6 +773,14 @@ def _amplitude(system, index, omega, j, guess, n_steps):
     shapes = (jax.ShapeDtypeStruct((n2,), jnp.float64), jax.ShapeDtypeStruct((n2, n2), jnp.float64))
     omega = jax.lax.stop_gradient(omega)
     x_star, A = _on_host(host, shapes, omega, *[jax.lax.stop_gradient(jnp.asarray(v)) for v in leaves])
+    return _peak_of_orbit(system, omega, x_star, A, index=index, j=j, n_steps=int(n_steps))
+
+
+@functools.partial(jax.jit, static_argnames=("index", "j", "n_steps"))
+def _peak_of_orbit(system, omega, x_star, A, *, index: int, j: int, n_steps: int):
+    """The differentiable part of ``amplitude`` (compiled, not dispatched op by op):
+    one Newton step from the host's orbit with its Jacobian held fixed (the
+    implicit-function derivative), then the refined peak of output j."""
     f = _forced(system, index)
     x1, _, _, _ = _flow(system, f, x_star, omega, n_steps)
     # one Newton step of phi(x) - x = 0 with A = d phi / dx - I held fixed
