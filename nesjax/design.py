@@ -108,10 +108,6 @@ def system_design(system: System) -> tuple[str, ...]:
     return SYSTEM_DESIGN[: 4 if not isinstance(system.nes[0].at, str) else 3]
 
 
-def _numeric_at(system: System) -> bool:
-    return len(system.nes) == 1 and not isinstance(system.nes[0].at, str)
-
-
 def solve_and_grad(
     params: Params | System | None = None,
     wrt: Sequence[str] = DESIGN,
