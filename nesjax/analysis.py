@@ -10,6 +10,7 @@ copied.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Sequence
 
 import numpy as np
@@ -18,6 +19,23 @@ from scipy.signal import find_peaks
 
 MORLET_BANDWIDTH = 1.5  # B of PyWavelets' "cmorB-C": envelope exp(-t^2 / B)
 
+
+
+@functools.cache
+def _emd():
+    """The ``emd`` package, with its log records sent to the root logger: at import it
+    binds a handler to the ``sys.stdout`` of that moment, which puts its warnings into
+    JSON printed on stdout and fails once that stream is closed (a captured one)."""
+    import logging
+
+    import emd
+
+    logger = logging.getLogger("emd")
+    for handler in list(logger.handlers):
+        logger.removeHandler(handler)
+    logger.propagate = True  # no handler anywhere: Python's last resort, the current stderr
+    logger.setLevel(logging.WARNING)
+    return emd
 
 def _check_dt(dt) -> float:
     try:
@@ -337,7 +355,7 @@ def masked_emd(
     Raises:
         ValueError: for a constant signal, a bad dt or bad masks.
     """
-    import emd
+    emd = _emd()
 
     x, dt = _check_signal(signal, dt)
     if not np.any(x - x.mean()):
@@ -400,7 +418,7 @@ def hilbert(imfs, dt, *, threshold: float = 0.05, trim: int = 0) -> HilbertResul
     Raises:
         ValueError: for bad IMFs, dt, threshold or trim.
     """
-    import emd
+    emd = _emd()
 
     imfs = _check_imfs(imfs)
     dt = _check_dt(dt)
@@ -438,7 +456,7 @@ def hilbert_huang(imfs, dt, *, omega_edges=None, n_bins: int = 200, threshold: f
     Raises:
         ValueError: for bad IMFs, dt, bins or edges.
     """
-    import emd
+    emd = _emd()
 
     imfs = _check_imfs(imfs)
     dt = _check_dt(dt)

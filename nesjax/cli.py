@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from nesjax.params import PARAM_HELP, PARAM_NAMES, Params, expand_shorthands
+from nesjax.params import PARAM_HELP, PARAM_NAMES, Params, as_system, expand_shorthands
 from nesjax.physics.system import SHORTHANDS
 
 
@@ -353,11 +353,11 @@ def _parse_robust(text: str) -> np.ndarray:
 
 
 def _cmd_optimize(args) -> int:
-    from nesjax.design import DESIGN, optimize, system_design
+    from nesjax.design import optimize, system_design
 
     params = _model_from(args)
     if args.design is None:
-        design = DESIGN if isinstance(params, Params) else system_design(params)
+        design = system_design(as_system(params, args.n_modes))
     else:
         design = tuple(n.strip() for n in args.design.split(",") if n.strip())
     bounds = parse_bounds(args.bounds)
@@ -433,7 +433,7 @@ def _cmd_fep(args) -> int:
         if path and pathlib.Path(path).suffix not in kinds:
             raise ValueError(f"{path!r}: expected a {' or '.join(kinds)} file")
     params = _model_from(args)
-    system = params.to_system(n_modes=args.n_modes) if isinstance(params, Params) else params
+    system = as_system(params, args.n_modes)
     fep.check_energy_range(energy)
     branches = []
     for m in modes:
@@ -494,7 +494,7 @@ def _cmd_frc(args) -> int:
     if args.sweep is not None and args.sweep < 2:
         raise ValueError(f"--sweep must be >= 2 frequencies, got {args.sweep}")
     params = _model_from(args)
-    base = params.to_system(n_modes=args.n_modes) if isinstance(params, Params) else params
+    base = as_system(params, args.n_modes)
     own = [ld for ld in base.loads if isinstance(ld, Harmonic)] if not isinstance(params, Params) else []
     if len(own) == 1 and args.amplitude is None and args.at is None:
         system = base  # the file's own harmonic load

@@ -51,10 +51,10 @@ from nesjax.engine import (
     solve,
 )
 from nesjax.io import atomic_write_bytes
-from nesjax.params import PARAM_NAMES, Params
+from nesjax.params import PARAM_NAMES, Params, as_system, in_form_of
 from nesjax.physics import System
-from nesjax.physics.system import resolve
-from nesjax.simulate import check_input, make_controller, to_system
+from nesjax.physics.system import paper_labels, paper_values, resolve
+from nesjax.simulate import check_input, make_controller
 
 DESIGN = ("ms", "alpha", "cs", "xs")
 SYSTEM_DESIGN = ("nes[0].mass", "nes[0].alpha", "nes[0].damping", "nes[0].at")
@@ -97,7 +97,8 @@ def _check_wrt(wrt: Sequence[str], system: System | None = None, allowed: Sequen
 
 def system_design(system: System) -> tuple[str, ...]:
     """The default design of a ``System``: its first NES's mass, alpha and damping, and
-    its position when that is a number (a named point cannot move).
+    its position when that is a number (a named point cannot move); named as the paper
+    names them (ms, alpha, cs, xs) in a system of the paper's form.
 
     Raises:
         ValueError: the first absorber is not an ``NES`` (name the leaves instead).
@@ -105,7 +106,9 @@ def system_design(system: System) -> tuple[str, ...]:
     if not system.nes or type(system.nes[0]).__name__ != "NES":
         raise ValueError("design: the default design is an NES's (mass, alpha, damping, at); this system has "
                          "none first: name the leaves to optimise (design=...) and their bounds")
-    return SYSTEM_DESIGN[: 4 if not isinstance(system.nes[0].at, str) else 3]
+    paths = SYSTEM_DESIGN[: 4 if not isinstance(system.nes[0].at, str) else 3]
+    labels = paper_labels(system) if paper_values(system) is not None else {}
+    return tuple(labels.get(p, p) for p in paths)
 
 
 def solve_and_grad(
@@ -164,7 +167,7 @@ def solve_and_grad(
     """
     if n_samples or save_every:
         raise ValueError("solve_and_grad computes no time series: drop n_samples/save_every")
-    system = to_system(params, n_modes)
+    system = as_system(params, n_modes)
     check_input(system)
     wrt = _check_wrt(wrt, system)
     if mode not in GRAD_MODES:
@@ -358,11 +361,9 @@ class OptimizeResult:
         Returns:
             A dict of plain Python values.
         """
-        best = _floats(self.params)
         return {
-            "design": {n: float(np.asarray(self.params.get(n) if isinstance(self.params, System)
-                                           else getattr(self.params, n))) for n in self.design},  # fmt: skip
-            "params": best,
+            "design": {n: float(self.history[n].values[self.best_iteration, self.best_start]) for n in self.design},
+            "params": self.params.to_floats(),
             "e_nes": self.e_nes,
             "objective": self.objective,
             "best_start": self.best_start,
@@ -399,34 +400,23 @@ def _starts(box: Box, starts, seed: int) -> np.ndarray:
     return box.to_unit(x)
 
 
-def _floats(model) -> dict[str, float]:
-    """Host-side floats of a ``Params`` or of a ``System``'s leaves (by path)."""
-    if isinstance(model, Params):
-        return model.to_floats()
-    from nesjax.physics.tree import named_leaves
-
-    return {k: np.asarray(v).tolist() for k, v in named_leaves(model).items()}
-
-
-def _amplitude_leaves(params) -> tuple[list[str], np.ndarray]:
-    """The names of the shock amplitudes a robust objective scales together (their
-    ratio kept): A1, A2 for ``Params``; every force load's amplitude for a system."""
-    if isinstance(params, Params):
-        return ["A1", "A2"], np.array([float(params.A1), float(params.A2)])
-    names = [f"loads[{i}].amplitude" for i, ld in enumerate(params.loads) if hasattr(ld, "amplitude")]
+def _amplitude_leaves(system: System) -> tuple[list[str], np.ndarray]:
+    """The paths of the shock amplitudes a robust objective scales together (their
+    ratio kept): every force load's amplitude."""
+    names = [f"loads[{i}].amplitude" for i, ld in enumerate(system.loads) if hasattr(ld, "amplitude")]
     if not names:
         return [], np.ones(0)
-    return names, np.array([float(params.get(n)) for n in names])
+    return names, np.array([float(system.get(n)) for n in names])
 
 
-def _amplitudes(params, objective: str, amplitudes) -> np.ndarray | None:
+def _amplitudes(system: System, objective: str, amplitudes) -> np.ndarray | None:
     if objective not in OBJECTIVES:
         raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
     if objective == "e_nes":
         if amplitudes is not None:
             raise ValueError('amplitudes are used only with objective="robust"')
         return None
-    names, values = _amplitude_leaves(params)
+    names, values = _amplitude_leaves(system)
     if not names:
         raise ValueError("objective='robust' needs loads with an amplitude to scale")
     a_nom = float(np.max(np.abs(values)))
@@ -453,7 +443,7 @@ def robust_value(e, softmin: float | None):
 def _checkpoint_key(params, box, objective, amps, softmin, steps, u0, t_end, simulate_options) -> str:
     """Fingerprint of everything that decides the iterates (the optimizer excepted)."""
     record = {
-        "params": _floats(params), "names": box.names, "lower": box.lower, "upper": box.upper,
+        "params": params.to_floats(), "names": box.names, "lower": box.lower, "upper": box.upper,
         "objective": objective, "amplitudes": None if amps is None else np.asarray(amps).tolist(),
         "softmin": softmin, "steps": steps, "starts": np.asarray(u0).tolist(), "t_end": t_end,
         "options": {k: repr(v) for k, v in sorted(simulate_options.items())},
@@ -563,16 +553,14 @@ def optimize(
     from tqdm.auto import tqdm
 
     params = Params() if params is None else params
-    if not isinstance(params, Params | System):
-        raise TypeError(f"params must be a nesjax.Params or nesjax.System, got {type(params).__name__}")
-    is_system = isinstance(params, System)
-    if is_system and tuple(design) == DESIGN:
-        design = system_design(params)
-    box = make_box(design, bounds, params if is_system else None)
+    system = as_system(params, simulate_options.get("n_modes", 7))  # the model given, as the System it runs
+    if tuple(design) == DESIGN:
+        design = system_design(system)
+    box = make_box(design, bounds, system)
     steps = int(steps)
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
-    amps = _amplitudes(params, objective, amplitudes)
+    amps = _amplitudes(system, objective, amplitudes)
     if softmin is not None and (amps is None or not (math.isfinite(softmin) and softmin > 0)):
         raise ValueError("softmin must be a positive number, and is used only with objective='robust'")
     if checkpoint is not None:
@@ -580,9 +568,9 @@ def optimize(
     u = _starts(box, starts, seed)
     n_starts, k = u.shape
     opt = optax.chain(default_optimizer(steps) if optimizer is None else optimizer, project_unit_box())
-    _check_run(params, t_end, simulate_options)  # everything validated before any compile
+    _check_run(system, t_end, simulate_options)  # everything validated before any compile
     n_amp = 1 if amps is None else amps.size
-    lanes_for = _lanes(params, box, amps, n_starts)
+    lanes_for = _lanes(system, box, amps, n_starts)
 
     state = jax.vmap(opt.init)(jnp.asarray(u))
     update = jax.jit(jax.vmap(opt.update))
@@ -615,10 +603,10 @@ def optimize(
     wall = elapsed + time.perf_counter() - t0
 
     H = {key: np.stack(val) for key, val in rec.items()}  # (iteration, start, ...)
-    best_it, best_start, best_params, e_best = _best(H, params, box, amps, t_end, simulate_options)
+    best_it, best_start, best_system, e_best = _best(H, system, box, amps, t_end, simulate_options)
     history = _history(H, box, amps, objective, softmin, seed)
     return OptimizeResult(
-        params=best_params,
+        params=in_form_of(params, best_system),
         e_nes=e_best,
         objective=float(H["obj"][best_it, best_start]),
         history=history,
@@ -631,38 +619,37 @@ def optimize(
     )
 
 
-def _best(H: dict, params, box: Box, amps, t_end, simulate_options):
+def _best(H: dict, system: System, box: Box, amps, t_end, simulate_options):
     """(iteration, start, design, E_NES) of the best successful evaluation; for a
     robust objective the E_NES of the nominal shock (one extra run)."""
     score = np.where((H["status"] == 0) & np.isfinite(H["obj"]), H["obj"], -np.inf)
     if not np.isfinite(score).any():
         raise RuntimeError("optimize: every evaluation failed; see history.status for why")
     best_it, best_start = np.unravel_index(np.argmax(score), score.shape)
-    best_params = params.replace(**{n: float(v) for n, v in zip(box.names, H["x"][best_it, best_start])})
+    best = system.replace(**{n: float(v) for n, v in zip(box.names, H["x"][best_it, best_start])})
     if amps is None:
-        return best_it, best_start, best_params, float(H["e"][best_it, best_start][0])
+        return best_it, best_start, best, float(H["e"][best_it, best_start][0])
     from nesjax.simulate import simulate
 
-    e_best = float(simulate(best_params, t_end=t_end, **simulate_options).raise_if_failed().e_nes)
-    return best_it, best_start, best_params, e_best
+    e_best = float(simulate(best, t_end=t_end, **simulate_options).raise_if_failed().e_nes)
+    return best_it, best_start, best, e_best
 
 
-def _check_run(params, t_end, simulate_options) -> None:
+def _check_run(system: System, t_end, simulate_options) -> None:
     """The run's input and options, validated on the host (``ValueError`` naming them)."""
-    system0 = to_system(params, simulate_options.get("n_modes", 7))
-    check_input(system0)
-    plan(system0, t_end=t_end, scheme=make_scheme(simulate_options.get("scheme", "yoshida4"),
+    check_input(system)
+    plan(system, t_end=t_end, scheme=make_scheme(simulate_options.get("scheme", "yoshida4"),
                                                   simulate_options.get("cubic", "discrete_gradient")),
          controller=make_controller(**{k: v for k, v in simulate_options.items()
                                        if k in ("rtol", "dt", "dt0", "dt_min", "dt_max")}),
          saveat=SaveAt(), max_steps=simulate_options.get("max_steps"))  # fmt: skip
 
 
-def _lanes(params, box: Box, amps, n_starts: int):
+def _lanes(system: System, box: Box, amps, n_starts: int):
     """x (starts, k) -> the batch of designs one iteration runs: every start, and for a
     robust objective every shock amplitude (the amplitudes' ratio kept)."""
     n_amp = 1 if amps is None else amps.size
-    amp_names, amp_values = _amplitude_leaves(params)
+    amp_names, amp_values = _amplitude_leaves(system)
     a_ratio = amp_values / np.max(np.abs(amp_values)) if amp_values.size else amp_values
 
     def lanes_for(x: np.ndarray):
@@ -670,7 +657,7 @@ def _lanes(params, box: Box, amps, n_starts: int):
         if amps is not None:
             a = np.tile(amps, n_starts)
             values |= {n: a * r for n, r in zip(amp_names, a_ratio)}
-        return params.replace(**{n: np.asarray(v) for n, v in values.items()})
+        return system.replace(**{n: np.asarray(v) for n, v in values.items()})
 
     return lanes_for
 

@@ -51,7 +51,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nesjax.engine import FlowMap, flow_map
-from nesjax.params import Params
+from nesjax.params import Params, as_system
 from nesjax.physics import check_range
 from nesjax.physics.system import System, batch_shape, linear_modes
 
@@ -87,10 +87,7 @@ def conservative(system: System) -> Conservative:
     Raises:
         ValueError: a batched system, no nonlinear element, or free rigid-body modes.
     """
-    if isinstance(system, Params):
-        system = system.to_system()
-    if not isinstance(system, System):
-        raise TypeError(f"expected a nesjax.System or Params, got {type(system).__name__}")
+    system = as_system(system)
     if batch_shape(system) != ():
         raise ValueError("fep: give one design (no batch axes)")
     if not system.nes and not system.springs:

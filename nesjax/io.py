@@ -71,7 +71,8 @@ def samples_dataset(solution, model=None):
     import xarray as xr
 
     from nesjax.engine import SAMPLE_META
-    from nesjax.params import Params
+    from nesjax.params import as_system
+    from nesjax.physics.system import paper_values
 
     s = solution.samples
     if s is None:
@@ -83,9 +84,7 @@ def samples_dataset(solution, model=None):
             continue
         val = np.asarray(getattr(s, f.name))
         data[f.name] = (dims.get(f.name, ("t", "nes") if val.ndim == 2 else ("t",)), val)
-    attrs = {}
-    if isinstance(model, Params):
-        attrs = {f"param_{k}": v for k, v in model.to_floats().items()}
+    attrs = {f"param_{k}": v for k, v in (paper_values(as_system(model)) or {}).items()}
     summary = solution.summary()
     attrs.update({k: float(np.asarray(v)) for k, v in summary.items() if k != "status_text" and np.ndim(v) == 0})
     attrs["status_text"] = summary["status_text"] or ""

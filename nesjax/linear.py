@@ -11,26 +11,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nesjax.params import Params
+from nesjax.params import Params, as_system
 from nesjax.physics import System
 from nesjax.physics.system import linear_modes
-
-
-def _check_n_modes(n_modes) -> int:
-    if isinstance(n_modes, bool) or int(n_modes) != n_modes or n_modes < 1:
-        raise ValueError(f"n_modes must be an integer >= 1, got {n_modes!r}")
-    return int(n_modes)
-
-
-def _system(model, n_modes) -> System:
-    """The System of a ``Params`` (``n_modes`` elastic modes) or a ``System`` as is."""
-    if model is None:
-        model = Params()
-    if isinstance(model, Params):
-        return model.to_system(n_modes=_check_n_modes(n_modes))
-    if not isinstance(model, System):
-        raise TypeError(f"expected a nesjax.System or Params, got {type(model).__name__}")
-    return model
 
 
 def _bare_modes(system: System):
@@ -67,7 +50,7 @@ def natural_frequencies(model: Params | System | None = None, n_modes: int = 7, 
         ValueError: for a bad ``n_modes``.
         TypeError: neither ``Params`` nor ``System``.
     """
-    system = _system(model, n_modes)
+    system = as_system(model, n_modes)
     if not with_nes:
         return _bare_modes(system)[0]
     M, C, K = (np.asarray(a) for a in system.matrices())
@@ -101,7 +84,7 @@ def mode_shapes(model: Params | System | None = None, n_modes: int = 7, x=None, 
     Raises:
         ValueError: for a bad ``n_modes`` or ``n_shapes``, or points off the structure.
     """
-    system = _system(model, n_modes)
+    system = as_system(model, n_modes)
     st = system.structure
     if n_shapes < 1 or n_shapes > st.n_dof:
         raise ValueError(f"n_shapes must be in [1, {st.n_dof}], got {n_shapes}")

@@ -26,7 +26,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from nesjax.physics.system import SHORTHANDS
+from nesjax.physics.system import PAPER_PATHS, SHORTHANDS
 
 PARAM_NAMES: tuple[str, ...] = (
     "k1", "k2", "c1", "c2", "cs", "alpha", "ms", "xs", "A1", "A2", "T1", "T2",
@@ -205,6 +205,36 @@ class Params:
                    HalfSine(amplitude=self.A2, period=self.T2, at="x2")],
         )  # fmt: skip
 
+    @classmethod
+    def from_system(cls, system) -> Params:
+        """The ``Params`` of a system of the preset's form (what ``to_system`` makes),
+        read through ``PAPER_PATHS``; the inverse of ``to_system`` (leaves as they are,
+        batched or not).
+
+        Args:
+            system: a ``System`` (``Params.to_system()``'s form: a ``FreeFreeBeam``, one
+                ``NES`` at a numeric point, two ``HalfSine`` loads at x1 and x2).
+
+        Returns:
+            The ``Params`` (validated).
+
+        Raises:
+            ValueError: the system is not of that form (other structure, elements or loads).
+        """
+        from nesjax.physics.tree import named_leaves
+
+        leaves = named_leaves(system)
+        missing = [p for p in PAPER_PATHS.values() if p not in leaves]
+        if missing:
+            raise ValueError(f"not a system of the paper's form: it has no {', '.join(missing)}")
+        params = cls(**{name: leaves[path] for name, path in PAPER_PATHS.items()})
+        n_modes = getattr(system.structure, "n_modes", None)
+        template = params.to_system(n_modes=n_modes)
+        if jax.tree_util.tree_structure(template) != jax.tree_util.tree_structure(system):
+            raise ValueError("not a system of the paper's form: it has other structure, elements or loads than "
+                             "Params.to_system() makes")  # fmt: skip
+        return params
+
     def to_floats(self) -> dict[str, float]:
         """Host-side plain floats (for JSON, attributes, reports).
 
@@ -371,3 +401,51 @@ def expand_shorthands(changes: dict[str, Any]) -> dict[str, Any]:
                 f"unknown parameter {key!r}; known: {', '.join(PARAM_NAMES)} (and k, c, A, T)"
             )
     return out
+
+
+def as_system(model, n_modes: int = 7):
+    """What a face was given, as the ``System`` that everything below the faces works on:
+    the paper's preset ``Params`` (validated; ``to_system(n_modes)``), a ``System`` as
+    it is, None for ``Params()``. The one place that tells the two apart.
+
+    Args:
+        model: a ``Params``, a ``System`` or None.
+        n_modes: the elastic modes of the preset's beam (a ``System`` carries its own).
+
+    Raises:
+        TypeError: neither. ValueError: a bad parameter or ``n_modes``, named.
+    """
+    from nesjax.physics import System
+
+    if model is None:
+        model = Params()
+    if isinstance(model, Params):
+        check_params(model.as_dict())
+        if isinstance(n_modes, bool) or not isinstance(n_modes, int | np.integer) or n_modes < 1:
+            raise ValueError(f"n_modes must be an integer >= 1, got {n_modes!r}")
+        return model.to_system(n_modes=int(n_modes))
+    if isinstance(model, System):
+        return model
+    raise TypeError(f"expected a nesjax.Params or nesjax.System, got {type(model).__name__}")
+
+
+def system_function(fn, model, n_modes: int = 7):
+    """A function of designs written in the form a face was given (``Params -> Params``
+    when ``model`` is a ``Params``), as a function ``System -> System``; names and
+    None pass through."""
+    if not callable(fn) or not isinstance(model, Params):
+        return fn
+
+    def on_systems(system):
+        out = fn(Params.from_system(system))
+        if not isinstance(out, Params):
+            raise TypeError("a rule must return a nesjax.Params")
+        return as_system(out, n_modes)
+
+    return on_systems
+
+
+def in_form_of(model, system):
+    """``system`` in the form a face was given: a ``Params`` again when ``model`` was
+    one (``Params.from_system``), else the system itself."""
+    return Params.from_system(system) if isinstance(model, Params) else system

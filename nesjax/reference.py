@@ -16,7 +16,7 @@ import jax
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from nesjax.params import Params
+from nesjax.params import Params, as_system
 from nesjax.physics import System
 
 
@@ -79,8 +79,7 @@ def reference_solution(
     Raises:
         RuntimeError: ``solve_ivp`` failed on a piece.
     """
-    model = Params() if model is None else model
-    system = model.to_system(n_modes=n_modes) if isinstance(model, Params) else model
+    system = as_system(model, n_modes)
     M, C, C_struct, K, S, c_nes, rows, elements, loads = _host(system)
     n, k = M.shape[0], S.shape[0]
     Minv = np.linalg.inv(M)

@@ -32,7 +32,7 @@ from nesjax.engine import (
     make_scheme,
     solve,
 )
-from nesjax.params import Params, check_params
+from nesjax.params import Params, as_system
 from nesjax.physics import System
 from nesjax.physics.loads import (
     HalfSine,
@@ -46,26 +46,13 @@ __all__ = [
 
 
 def to_system(model: Params | System | None, n_modes: int = 7) -> System:
-    """The ``System`` of a ``Params`` (``Params.to_system``) or a ``System`` itself.
+    """The ``System`` of a ``Params`` (``Params.to_system``) or a ``System`` itself
+    (``nesjax.params.as_system``).
 
     Raises:
         TypeError: neither.
     """
-    if model is None:
-        model = Params()
-    if isinstance(model, Params):
-        check_params(model.as_dict())
-        _check_n_modes(n_modes)
-        return model.to_system(n_modes=int(n_modes))
-    if isinstance(model, System):
-        return model
-    raise TypeError(f"expected a nesjax.Params or nesjax.System, got {type(model).__name__}")
-
-
-def _check_n_modes(n_modes) -> None:
-    ok = isinstance(n_modes, int | np.integer) and not isinstance(n_modes, bool)
-    if not ok or n_modes < 1:
-        raise ValueError(f"n_modes must be an integer >= 1, got {n_modes!r}")
+    return as_system(model, n_modes)
 
 
 def _has_tracer(tree) -> bool:

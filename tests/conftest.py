@@ -17,6 +17,10 @@ from nesjax.config import CACHE_ENV, default_cache_dir  # noqa: E402
 os.environ[CACHE_ENV] = str(default_cache_dir())  # subprocesses use the same one
 
 nesjax.configure()
+# Start the backend now: one CPU device per test process, whatever a test runs first
+# (the CLI's in-process main() asks for one device per core while it still can, and a
+# map's lockstep lanes are grouped per device).
+jax.devices()
 
 
 def pytest_xdist_auto_num_workers(config):

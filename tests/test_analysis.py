@@ -124,3 +124,19 @@ def test_paper_case_analysis_content():
     assert np.median(early) > 2 * w1  # high-frequency capture first
     assert abs(np.median(late) / w1 - 1) < 0.1  # then near the first linear mode
     assert x.shape == (20001,)
+
+
+def test_emd_warnings_reach_the_log_not_stdout(capsys, caplog):
+    """emd binds a stdout handler at import: its warnings would land in JSON printed on
+    stdout, and fail once that (captured) stream is closed."""
+    import logging
+
+    from nesjax.analysis import masked_emd
+
+    t = np.linspace(0, 1, 2001)
+    masked_emd(np.sin(2 * np.pi * 50 * t), dt=t[1], masks=[(0.5, 50.0)])
+    with caplog.at_level(logging.WARNING):
+        logging.getLogger("emd.sift").warning("a warning of emd's")
+    assert capsys.readouterr().out == ""
+    assert "a warning of emd's" in caplog.text
+    assert not logging.getLogger("emd").handlers

@@ -78,3 +78,21 @@ def test_outside_the_engine_only_its_exports_are_imported():
         else:
             bad += [(m, n) for n in names or [] if n not in exported]
     assert not bad
+
+
+def _branches_on_params():
+    """(module, line) of every ``isinstance(..., Params ...)`` in the package."""
+    for path in sorted(ROOT.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "isinstance" and len(node.args) == 2:
+                if "Params" in {n.id for n in ast.walk(node.args[1]) if isinstance(n, ast.Name)}:
+                    yield _module(path), node.lineno
+
+
+def test_only_the_preset_and_the_cli_tell_params_from_a_system():
+    """One model: a face turns the paper's ``Params`` into its ``System``
+    (``nesjax.params.as_system``) and answers in the form given (``in_form_of``);
+    nothing else branches on ``Params`` (the CLI reads the paper's flags or a file)."""
+    found = list(_branches_on_params())
+    assert any(m == "nesjax.params" for m, _ in found)  # the check sees the one that must exist
+    assert [(m, line) for m, line in found if m not in ("nesjax.params", "nesjax.cli")] == []

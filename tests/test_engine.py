@@ -194,7 +194,7 @@ BAD = [
     ("sampled times not increasing", lambda: nj.Sampled(t=[0.0, 0.2, 0.1], f=[0.0, 1.0, 0.0]), "increasing"),
     ("harmonic omega 0", lambda: nj.Harmonic(omega=0.0), "omega"),
     ("chain springs count", lambda: nj.Chain(masses=[1.0, 1.0], stiffnesses=[1.0]), "stiffnesses"),
-    ("unknown map axis", lambda: nj.efficiency_map(lo_nes(), {"structure.kk": [1.0]}, progress=False), "unknown leaf"),
+    ("unknown map axis", lambda: nj.efficiency_map(lo_nes(), {"structure.kk": [1.0]}, progress=False), "unknown axis"),
     ("unknown gradient leaf", lambda: nj.e_nes_and_grad(lo_nes(), wrt=("nes[3].alpha",)), "unknown leaf"),
 ]  # fmt: skip
 

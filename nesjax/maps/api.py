@@ -22,14 +22,14 @@ from nesjax.engine import (
     make_scheme,
     make_static,
 )
-from nesjax.maps.axes import expand_axes, flat_points, grid_points, system_grid
+from nesjax.maps.axes import system_grid
 from nesjax.maps.dataset import annotate
 from nesjax.maps.store import RESULT_FIELDS, Store, fingerprint
 from nesjax.maps.sweep import in_point_order, lane_efficiency, refine_points, run_sweep, template
 from nesjax.maps.workers import start_workers, stop_workers, worker_failure
-from nesjax.params import Params
+from nesjax.params import Params, as_system, in_form_of, system_function
 from nesjax.physics import System
-from nesjax.physics.system import flatten_batch
+from nesjax.physics.system import paper_labels, paper_values, resolve
 from nesjax.physics.tree import named_leaves
 from nesjax.simulate import check_input, make_controller
 
@@ -127,18 +127,19 @@ def efficiency_map(
         TypeError, ValueError: bad arguments, named, before any compile.
     """
     wall0 = time.perf_counter()
-    params = Params() if params is None else params
     # as given: what worker processes are started with
     call = dict(params=params, axes=axes, t_end=t_end, rule=rule, chunk_size=chunk_size, store=store, progress=False,
                 accuracy=accuracy, estimate=estimate, sort=sort, timeout=timeout, n_modes=n_modes, rtol=rtol, dt=dt,
                 dt0=dt0, dt_min=dt_min, dt_max=dt_max, max_steps=max_steps, scheme=scheme, cubic=cubic,
                 lockstep=lockstep, refine=refine)  # fmt: skip
-    me, n_share = _check_options(params, chunk_size, accuracy, workers, share, store, lockstep, refine, estimate)
+    params = Params() if params is None else params
+    system = as_system(params, n_modes)  # the model given, as the System the map runs
+    me, n_share = _check_options(chunk_size, accuracy, workers, share, store, lockstep, refine, estimate)
     if rtol is None:
         rtol = LOCKSTEP_RTOL if lockstep else DEFAULT_RTOL
     controller = make_controller(rtol=rtol, dt=dt, dt0=dt0, dt_min=dt_min, dt_max=dt_max)
     scheme_obj = make_scheme(scheme, cubic)
-    grid = _paper_grid(params, axes, rule, n_modes) if isinstance(params, Params) else _system_grid(params, axes, rule)
+    grid = _grid(params, system, axes, rule, n_modes)
     check_input(grid.points)
     opts = make_options(t_end, controller, max_steps)
     n_dev = len(jax.local_devices())
@@ -183,7 +184,7 @@ def efficiency_map(
         tmp_store.cleanup()
     attrs = dict(
         t_end=float(opts.t_end), rtol=float(controller.rtol) if controller.adaptive else 0.0,
-        n_modes=int(n_modes) if isinstance(params, Params) else 0, structure=static.layout.structure,
+        n_modes=int(getattr(system.structure, "n_modes", 0)), structure=static.layout.structure,
         scheme=scheme_obj.name, cubic=scheme_obj.cubic,
         fixed_dt=float(controller.dt) if not controller.adaptive else 0.0, rule=str(record["rule"] or ""),
         accuracy=float(accuracy), coarse_factor=COARSE_FACTOR if estimate else 0.0, chunk_size=chunk,
@@ -217,11 +218,9 @@ class Passes(NamedTuple):
     timings: dict
 
 
-def _check_options(params, chunk_size, accuracy, workers, share, store, lockstep, refine, estimate):
+def _check_options(chunk_size, accuracy, workers, share, store, lockstep, refine, estimate):
     """(this process's index, processes sharing the map); ``ValueError`` naming a bad
     option."""
-    if not isinstance(params, Params | System):
-        raise TypeError(f"params must be a nesjax.Params or nesjax.System, got {type(params).__name__}")
     if isinstance(chunk_size, bool) or int(chunk_size) != chunk_size or chunk_size < 1:
         raise ValueError(f"chunk_size must be an integer >= 1, got {chunk_size!r}")
     if not (isinstance(accuracy, int | float) and math.isfinite(accuracy) and accuracy > 0):
@@ -244,38 +243,27 @@ def _check_options(params, chunk_size, accuracy, workers, share, store, lockstep
     return me, n_share
 
 
-def _paper_grid(params: Params, axes, rule, n_modes) -> Grid:
-    """The grid of the paper's model: axes over ``Params`` fields (or a list of designs)."""
-    ndims = [np.ndim(v) for v in params.as_dict().values()]
-    if axes is None and not any(ndims):
-        raise ValueError("axes is required, e.g. {'alpha': np.geomspace(50, 2000, 64)}")
-    if axes is not None and any(ndims):
-        raise ValueError("params must be a single design (scalar fields); put the varying ones in axes")
-    if axes is None and max(ndims) > 1:
-        raise ValueError("a list of designs needs 1-D params fields (one value per point)")
-    if axes is None:  # a list of designs: params fields are (n,) arrays, broadcast
-        n = np.broadcast_shapes(*(np.shape(v) for v in params.as_dict().values()))[0]
-        pts = flat_points(params, n, rule)
-        axes = {"point": np.arange(n, dtype=float)}
-        params = Params.tree_unflatten(None, [float(np.ravel(v)[0]) for v in pts.as_dict().values()])
+def _grid(model, system: System, axes, rule, n_modes: int) -> Grid:
+    """The points of a map: axes over leaf paths or the paper's names (or a list of
+    designs), checked in the terms of the model given; the per-point values of leaves
+    that are not axes and differ from the base design (a rule's, a list's) are kept,
+    named as the paper names them where it does."""
+    grid_axes, points, n = system_grid(system, axes, system_function(rule, model, n_modes),
+                                       check=lambda flat: in_form_of(model, flat))  # fmt: skip
+    base, labels = named_leaves(system), paper_labels(system)
+    by_axes = {p for name in grid_axes if name != "point" for p in resolve(system, name)}
+    derived = {labels.get(path, path): v for path, v in named_leaves(points).items()
+               if np.ndim(v) == 1 and path not in by_axes
+               and not np.all(v == (v[0] if axes is None else base[path]))}  # fmt: skip
+    description = {"base": {k: np.asarray(v).tolist() for k, v in base.items()} if axes is not None else "list",
+                   "system": repr(jax.tree_util.tree_structure(system))}  # fmt: skip
+    if axes is None:  # a list: the paper's parameters it holds constant
+        values = {labels[p]: float(v[0]) for p, v in named_leaves(points).items()
+                  if p in labels and np.ndim(v) == 1 and np.all(v == v[0])}  # fmt: skip
     else:
-        axes, pts = grid_points(params, axes, rule)
-    if isinstance(n_modes, bool) or not isinstance(n_modes, int | np.integer) or n_modes < 1:
-        raise ValueError(f"n_modes must be an integer >= 1, got {n_modes!r}")
-    base = params.to_floats()
-    derived = {name: v for name, v in pts.as_dict().items()
-               if name not in expand_axes(axes) and not np.all(v == base[name])}  # fmt: skip
-    points, _ = flatten_batch(pts.to_system(n_modes=int(n_modes)))
-    return Grid(axes=axes, points=points, n=pts.alpha.shape[0], description={"base": base, "n_modes": int(n_modes)},
-                derived=derived, base_attrs={f"param_{k}": v for k, v in base.items()})  # fmt: skip
-
-
-def _system_grid(system: System, axes, rule) -> Grid:
-    """The grid of a ``System``: axes over leaf paths (or a list of designs)."""
-    grid_axes, points, n = system_grid(system, axes, rule)
-    description = {"base": {k: np.asarray(v).tolist() for k, v in named_leaves(system).items()}
-                   if axes is not None else "list", "system": repr(jax.tree_util.tree_structure(system))}  # fmt: skip
-    return Grid(axes=grid_axes, points=points, n=n, description=description, derived={}, base_attrs={})
+        values = paper_values(system) or {}
+    return Grid(axes=grid_axes, points=points, n=n, description=description, derived=derived,
+                base_attrs={f"param_{k}": v for k, v in values.items()})  # fmt: skip
 
 
 def _passes(sweep, n, controller, estimate, sort, refine, accuracy, chunk, n_dev) -> Passes:

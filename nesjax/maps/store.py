@@ -32,9 +32,10 @@ class StoreWarning(UserWarning):
 
 
 CHUNK_FORMAT = "nesjax-map-chunk/3"
-# Changes whenever the engine may give other numbers for the same settings: a store
-# made by another engine is recomputed (with a StoreWarning), never read.
-STORE_ENGINE = "elements/1"
+# Changes whenever the engine may give other numbers for the same settings, or the
+# manifest's record changes form: a store made by another engine is recomputed (with a
+# StoreWarning), never read.
+STORE_ENGINE = "elements/2"
 
 
 def _digest(data: Mapping[str, np.ndarray]) -> str:

@@ -36,6 +36,22 @@ ALIASES: dict[str, tuple[str, ...]] = {**{name: (path,) for name, path in PAPER_
                                        **{s: tuple(PAPER_PATHS[f] for f in fields) for s, fields in SHORTHANDS.items()}}
 
 
+def paper_labels(system) -> dict[str, str]:
+    """{leaf path: the paper's name} for the paths of ``PAPER_PATHS`` this system has:
+    how results name a leaf the paper has a name for."""
+    leaves = named_leaves(system)
+    return {path: name for name, path in PAPER_PATHS.items() if path in leaves}
+
+
+def paper_values(system) -> dict[str, float] | None:
+    """The paper's parameters of a single design that has every path of ``PAPER_PATHS``
+    (as ``Params.to_floats``), else None: the attributes results carry."""
+    leaves = named_leaves(system)
+    if not all(p in leaves and np.ndim(leaves[p]) == 0 for p in PAPER_PATHS.values()):
+        return None
+    return {name: float(np.asarray(leaves[path])) for name, path in PAPER_PATHS.items()}
+
+
 @physics_dataclass
 class System:
     """A linear structure with NES, cubic springs and loads.
@@ -279,6 +295,15 @@ class System:
         """
         return tuple(named_leaves(self))
 
+    def to_floats(self) -> dict:
+        """Host-side plain values by leaf path, for JSON and reports (as
+        ``Params.to_floats``).
+
+        Returns:
+            ``{leaf path: float, or nested lists for arrays}``.
+        """
+        return {k: np.asarray(v).tolist() for k, v in named_leaves(self).items()}
+
     def get(self, name: str):
         """The leaf at a path.
 
@@ -313,7 +338,7 @@ class System:
         return out
 
 
-def resolve(system: System, name: str) -> tuple[str, ...]:
+def resolve(system: System, name: str, what: str = "leaf") -> tuple[str, ...]:
     """Leaf paths a name stands for: itself, or a paper alias (``k`` -> both supports).
 
     Raises:
@@ -326,7 +351,9 @@ def resolve(system: System, name: str) -> tuple[str, ...]:
         return ALIASES[name]
     close = [n for n in leaves if n.split(".")[-1] == name.split(".")[-1]]
     hint = f"; did you mean {', '.join(close)}?" if close else ""
-    raise ValueError(f"unknown leaf {name!r} of this system; its leaves are {', '.join(leaves)}{hint}")
+    paper = [a for a, paths in ALIASES.items() if all(p in leaves for p in paths)]
+    also = f" (or the paper's names {', '.join(paper)})" if paper else ""
+    raise ValueError(f"unknown {what} {name!r} of this system; its leaves are {', '.join(leaves)}{also}{hint}")
 
 
 def with_leaves(system: System, changes: Mapping[str, Any]) -> System:
