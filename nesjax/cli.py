@@ -482,9 +482,31 @@ def _parse_range(flag: str, text: str) -> tuple[float, float]:
     return lo, hi
 
 
+def _forced_system(args, omega0: float):
+    """The system ``frc`` follows: a ``--system`` file with its own harmonic load as it
+    is; otherwise its structure and absorbers (or the paper's beam and NES) with one
+    ``Harmonic`` of ``--amplitude`` at ``--at`` (defaults: the file's load, else 1 at
+    the structure's first point)."""
+    from nesjax.physics import Harmonic, System
+
+    base = as_system(_model_from(args), args.n_modes)
+    own = [ld for ld in base.loads if isinstance(ld, Harmonic)]  # the paper's shocks are not
+    if len(own) == 1 and args.amplitude is None and args.at is None:
+        return base  # the file's own harmonic load
+    at = args.at if args.at is not None else (own[0].at if own else base.structure.point_names[0])
+    try:
+        at = float(at)
+    except (TypeError, ValueError):
+        pass
+    base.structure.check_point(at, "--at")
+    amplitude = args.amplitude if args.amplitude is not None else (float(own[0].amplitude) if own else 1.0)
+    return System(structure=base.structure, nes=base.nes, springs=base.springs,
+                  loads=[Harmonic(amplitude=amplitude, omega=omega0, at=at)])  # fmt: skip
+
+
 def _cmd_frc(args) -> int:
     from nesjax import frc
-    from nesjax.physics import Harmonic, System, check_range
+    from nesjax.physics import check_range
 
     omega = _parse_range("--omega", args.omega)
     check_range("omega", omega)
@@ -493,21 +515,7 @@ def _cmd_frc(args) -> int:
             raise ValueError(f"{path!r}: expected a {' or '.join(kinds)} file")
     if args.sweep is not None and args.sweep < 2:
         raise ValueError(f"--sweep must be >= 2 frequencies, got {args.sweep}")
-    params = _model_from(args)
-    base = as_system(params, args.n_modes)
-    own = [ld for ld in base.loads if isinstance(ld, Harmonic)] if not isinstance(params, Params) else []
-    if len(own) == 1 and args.amplitude is None and args.at is None:
-        system = base  # the file's own harmonic load
-    else:
-        at = args.at if args.at is not None else (own[0].at if own else base.structure.point_names[0])
-        try:
-            at = float(at)
-        except (TypeError, ValueError):
-            pass
-        base.structure.check_point(at, "--at")
-        amplitude = args.amplitude if args.amplitude is not None else (float(own[0].amplitude) if own else 1.0)
-        system = System(structure=base.structure, nes=base.nes, springs=base.springs,
-                        loads=[Harmonic(amplitude=amplitude, omega=omega[0], at=at)])  # fmt: skip
+    system = _forced_system(args, omega[0])
     curve = frc.response_curve(system, omega, n_points=args.n_points, progress=not args.quiet)
     sweeps = []
     if args.sweep:

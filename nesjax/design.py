@@ -25,6 +25,7 @@ can be used unchanged.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -550,8 +551,6 @@ def optimize(
         ValueError: bad names, bounds, starts, steps or options, before any compile.
         RuntimeError: every evaluation failed.
     """
-    from tqdm.auto import tqdm
-
     params = Params() if params is None else params
     system = as_system(params, simulate_options.get("n_modes", 7))  # the model given, as the System it runs
     if tuple(design) == DESIGN:
@@ -573,35 +572,18 @@ def optimize(
     lanes_for = _lanes(system, box, amps, n_starts)
 
     state = jax.vmap(opt.init)(jnp.asarray(u))
-    update = jax.jit(jax.vmap(opt.update))
-
     rec = {key: [] for key in ("u", "x", "e", "obj", "grad", "status")}
-    elapsed = 0.0
+    elapsed, save = 0.0, None
     if checkpoint is not None:
         ckpt_key = _checkpoint_key(params, box, objective, amps, softmin, steps, u, t_end, simulate_options)
         if checkpoint.exists():
             u, state, rec, elapsed = _load_checkpoint(checkpoint, ckpt_key, state)
-    t0 = time.perf_counter()
-    done = len(rec["u"])
-    bar = tqdm(total=steps + 1, initial=done, desc="optimize", unit="it", disable=not progress)
-    best = max([-np.inf] + [float(np.max(np.where(s == 0, o, -np.inf))) for o, s in zip(rec["obj"], rec["status"])])
-    for it in range(done, steps + 1):
-        x = box.from_unit(u)
-        e, obj, g_u, status, failed = _evaluate(lanes_for(x), x, box, amps, softmin, n_starts, t_end, simulate_options)
-        for key, val in zip(rec, (u, x, e, obj, g_u, np.bitwise_or.reduce(status, axis=1))):
-            rec[key].append(np.array(val))
-        best = max(best, float(np.where(failed, -np.inf, obj).max()))
-        bar.set_postfix(best=f"{best:.4f}")
-        bar.update()
-        if it < steps:
-            # optax minimises: descend on -objective.
-            upd, state = update(jnp.asarray(-g_u), state, jnp.asarray(u))
-            u = np.clip(np.asarray(optax.apply_updates(jnp.asarray(u), upd)), 0.0, 1.0)  # clip: round-off only
-        if checkpoint is not None:
-            _save_checkpoint(checkpoint, ckpt_key, u, state, rec, elapsed + time.perf_counter() - t0)
-    bar.close()
-    wall = elapsed + time.perf_counter() - t0
+        save = functools.partial(_save_checkpoint, checkpoint, ckpt_key)
 
+    def evaluate(x):
+        return _evaluate(lanes_for(x), x, box, amps, softmin, n_starts, t_end, simulate_options)
+
+    wall = _iterate(u, state, rec, elapsed, steps, box, evaluate, jax.jit(jax.vmap(opt.update)), save, progress)
     H = {key: np.stack(val) for key, val in rec.items()}  # (iteration, start, ...)
     best_it, best_start, best_system, e_best = _best(H, system, box, amps, t_end, simulate_options)
     history = _history(H, box, amps, objective, softmin, seed)
@@ -617,6 +599,34 @@ def optimize(
         design=box.names,
         box=box,
     )
+
+
+def _iterate(u, state, rec: dict, elapsed: float, steps: int, box: Box, evaluate, update, save, progress: bool) -> float:
+    """Iterations ``len(rec["u"])`` .. ``steps`` (appended to ``rec``): evaluate every
+    start, take one optax step in the unit box, checkpoint (``save``); the wall time,
+    earlier runs' included."""
+    from tqdm.auto import tqdm
+
+    t0 = time.perf_counter()
+    done = len(rec["u"])
+    bar = tqdm(total=steps + 1, initial=done, desc="optimize", unit="it", disable=not progress)
+    best = max([-np.inf] + [float(np.max(np.where(s == 0, o, -np.inf))) for o, s in zip(rec["obj"], rec["status"])])
+    for it in range(done, steps + 1):
+        x = box.from_unit(u)
+        e, obj, g_u, status, failed = evaluate(x)
+        for key, val in zip(rec, (u, x, e, obj, g_u, np.bitwise_or.reduce(status, axis=1))):
+            rec[key].append(np.array(val))
+        best = max(best, float(np.where(failed, -np.inf, obj).max()))
+        bar.set_postfix(best=f"{best:.4f}")
+        bar.update()
+        if it < steps:
+            # optax minimises: descend on -objective.
+            upd, state = update(jnp.asarray(-g_u), state, jnp.asarray(u))
+            u = np.clip(np.asarray(optax.apply_updates(jnp.asarray(u), upd)), 0.0, 1.0)  # clip: round-off only
+        if save is not None:
+            save(u, state, rec, elapsed + time.perf_counter() - t0)
+    bar.close()
+    return elapsed + time.perf_counter() - t0
 
 
 def _best(H: dict, system: System, box: Box, amps, t_end, simulate_options):

@@ -391,20 +391,8 @@ def response_curve(
     if not (isinstance(n_tol, int | float) and math.isfinite(n_tol) and n_tol > 0):
         raise ValueError(f"n_tol must be finite and > 0, got {n_tol!r}")
     n = system.n_dof
-    n_steps = max(n_steps, _stable_steps(system, lo))
     x_lin = _linear_start(system, index, lo)
     scale = float(max(np.linalg.norm(x_lin), 1e-300))
-    u = np.concatenate([x_lin / scale, [lo]])
-
-    while True:  # the first orbit, with as many steps per period as it needs
-        u, it, res, J = _correct(system, index, u, scale, n_steps, fixed_omega=True)
-        if not np.isfinite(res) or res > 1e-8:
-            raise ValueError(f"the first orbit (omega {lo:g}) did not converge from the linear response "
-                             f"(residual {res:.2g}); start the range where the response is nearly linear")
-        disc = _discretization(system, index, u, scale, n_steps)
-        if disc <= n_tol or n_steps >= MAX_STEPS_PER_PERIOD:
-            break
-        n_steps *= 2
     # arclength in (x0 / max(|x0|, scale), omega / span): relative changes of the orbit
     # and of omega weigh alike wherever the amplitude is
     span = hi - lo
@@ -412,10 +400,43 @@ def response_curve(
     def metric(u):
         return np.concatenate([np.full(2 * n, 1.0 / max(np.linalg.norm(u[:-1]), 1.0)), [1.0 / span]])
 
-    tangent = _unit(_tangent(J), metric(u))
-    ds0 = 2.0 / n_points
+    first = _first_orbit(system, index, x_lin, lo, scale, max(n_steps, _stable_steps(system, lo)), n_tol, metric)
+    points, stop_reason = _continue(system, index, first, scale, n_tol, (lo, hi), 2.0 / n_points, max_points,
+                                    metric, progress)  # fmt: skip
+    found = _locate_events(system, index, points, scale, metric)
+    return _dataset(xr, system, index, points, scale, found, stop_reason, (lo, hi))
+
+
+def _first_orbit(system, index, x_lin, lo: float, scale: float, n_steps: int, n_tol: float, metric) -> _Point:
+    """The orbit at the lowest omega, corrected from the linear response, with as many
+    steps per period as its discretisation error asks.
+
+    Raises:
+        ValueError: it does not converge (the range starts where the response is far
+            from linear).
+    """
+    u = np.concatenate([x_lin / scale, [lo]])
+    while True:
+        u, it, res, J = _correct(system, index, u, scale, n_steps, fixed_omega=True)
+        if not np.isfinite(res) or res > 1e-8:
+            raise ValueError(f"the first orbit (omega {lo:g}) did not converge from the linear response "
+                             f"(residual {res:.2g}); start the range where the response is nearly linear")
+        disc = _discretization(system, index, u, scale, n_steps)
+        if disc <= n_tol or n_steps >= MAX_STEPS_PER_PERIOD:
+            return _Point(u, J, _unit(_tangent(J), metric(u)), it, res, n_steps, disc)
+        n_steps *= 2
+
+
+def _continue(system, index, first: _Point, scale: float, n_tol: float, omega_range, ds0: float, max_points: int,
+              metric, progress: bool) -> tuple[list[_Point], str]:  # fmt: skip
+    """Pseudo-arclength continuation from ``first`` until omega leaves the range, the
+    corrector fails at the smallest step or ``max_points``: (points, why it stopped).
+    A point whose discretisation error exceeds ``n_tol`` is redone with twice the
+    steps per period."""
+    lo, hi = omega_range
+    span, n_steps = hi - lo, first.n_steps
     ds, ds_max = ds0, 8 * ds0
-    points = [_Point(u, J, tangent, it, res, n_steps, disc)]
+    points = [first]
     stop_reason = f"max_points ({max_points}) reached"
     while len(points) < max_points:
         last = points[-1]
@@ -445,8 +466,7 @@ def response_curve(
         if u_new[-1] < lo - 1e-12 * span:
             stop_reason = "turned back below the low omega"
             break
-    found = _locate_events(system, index, points, scale, metric)
-    return _dataset(xr, system, index, points, scale, found, stop_reason, (lo, hi))
+    return points, stop_reason
 
 
 def _period_map_impl(system, index, x0, omega, n_steps):

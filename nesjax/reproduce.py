@@ -384,35 +384,43 @@ def design(ctx: Context) -> Artefact:
     plot_off_design(check, e_nom, e_rob, best, rb, amps, ctx.out / "design_robust.png")
     ref_full = reference_solution(full.params, rtol=1e-10, atol=1e-12)
     ref_paper = reference_solution(Params(), rtol=1e-10, atol=1e-12)
-    fb = full.params.to_floats()
     inside = (check >= amps[0]) & (check <= amps[-1])
     summary = {"nominal": nom.summary(), "full": full.summary(), "robust": rob.summary(),
                "scipy_check": {"full": ref_full["e_nes"], "paper": ref_paper["e_nes"]},
                "off_design": {"A": check.tolist(), "nominal": e_nom.tolist(), "robust": e_rob.tolist()}}  # fmt: skip
     _write_json(ctx.out / "design.json", summary)
+    rows = _design_rows(nom, full, rob, ref_paper["e_nes"], ref_full["e_nes"], e_nom[inside], e_rob[inside], steps)
+    files = ["design_paths.png", "design_robust.png", "design.json", "design_nominal_history.nc",
+             "design_full_history.nc", "design_robust_history.nc"]  # fmt: skip
+    return Artefact("design", "Optimised NES designs (nesjax; not in the paper)", files, rows)
+
+
+def _design_rows(nom, full, rob, e_paper: float, e_full: float, e_nom, e_rob, steps: int) -> list[tuple]:
+    """The design artefact's table: the paper's design, the nominal, full and robust
+    optima (E_NES of the paper's and the full design by scipy; E_NES of the nominal
+    and robust optima over the robust range of amplitudes)."""
+    best, fb, rb = nom.params.to_floats(), full.params.to_floats(), rob.params.to_floats()
+
     def moved(res) -> str:  # say so when the optimiser never improved on its starts
         if res.best_iteration == 0:
             return "; NOT converged: the best design is a start point (iteration 0), give more steps/starts"
         return f"; best at iteration {res.best_iteration} of {steps}"
 
     same = np.allclose([rb["alpha"], rb["xs"]], [best["alpha"], best["xs"]], rtol=1e-6)
-    rows = [
+    return [
         ("paper's design (alpha 570, ms 0.04, cs 0.1, x_s -0.5)", "(no optimisation in the paper)",
-         f"E_NES {ref_paper['e_nes']:.4f} (scipy, rtol 1e-10)", ""),
+         f"E_NES {e_paper:.4f} (scipy, rtol 1e-10)", ""),
         ("optimum over (alpha, x_s), alpha in [50, 2000]", "-", f"E_NES {nom.e_nes:.4f} at alpha {best['alpha']:.0f}, "
          f"x_s {best['xs']:.2f}", f"{nom.n_simulations} simulations (the paper's design among the starts)" + moved(nom)),
         ("optimum over (ms, alpha, cs, x_s)", "-", f"E_NES {full.e_nes:.4f} at ms {fb['ms']:.3f}, alpha "
          f"{fb['alpha']:.0f}, cs {fb['cs']:.3f}, x_s {fb['xs']:.2f}",
-         f"scipy: {ref_full['e_nes']:.4f}; gain over the paper's design {ref_full['e_nes'] - ref_paper['e_nes']:+.4f}"
+         f"scipy: {e_full:.4f}; gain over the paper's design {e_full - e_paper:+.4f}"
          + moved(full)),
         ("robust optimum over A in [20, 120]", "-", f"alpha {rb['alpha']:.0f}, x_s {rb['xs']:.2f}: mean E_NES "
-         f"{e_rob[inside].mean():.4f}, worst {e_rob[inside].min():.4f}",
-         f"nominal optimum: mean {e_nom[inside].mean():.4f}, worst {e_nom[inside].min():.4f}" + moved(rob)
+         f"{e_rob.mean():.4f}, worst {e_rob.min():.4f}",
+         f"nominal optimum: mean {e_nom.mean():.4f}, worst {e_nom.min():.4f}" + moved(rob)
          + ("; the robust optimum IS the nominal one" if same else "")),
     ]  # fmt: skip
-    files = ["design_paths.png", "design_robust.png", "design.json", "design_nominal_history.nc",
-             "design_full_history.nc", "design_robust_history.nc"]  # fmt: skip
-    return Artefact("design", "Optimised NES designs (nesjax; not in the paper)", files, rows)
 
 
 def fep_artefact(ctx: Context) -> Artefact:

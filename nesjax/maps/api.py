@@ -171,15 +171,8 @@ def efficiency_map(
             size = min(chunk, n_dev * lane_bucket(math.ceil(order.size / n_dev)))
         return run_sweep(name, grid.points, order, ctl, opts, static, size, st, progress, timeout, (me, n_share))
 
-    try:
-        passes = _passes(sweep, grid.n, controller, estimate, sort, refine, accuracy, chunk, n_dev)
-    except BaseException:
-        stop_workers(procs, kill=True)
-        raise
-    stop_workers(procs)
-    for proc in procs:
-        if proc.returncode != 0:
-            raise RuntimeError(worker_failure(proc))
+    passes = _with_workers(procs, lambda: _passes(sweep, grid.n, controller, estimate, sort, refine, accuracy,
+                                                  chunk, n_dev))  # fmt: skip
     if tmp_store is not None:
         tmp_store.cleanup()
     attrs = dict(
@@ -191,6 +184,21 @@ def efficiency_map(
         n_devices=n_dev, n_processes=n_share, lockstep=int(lockstep),
     )  # fmt: skip
     return _dataset(grid, passes, attrs, accuracy, wall0)
+
+
+def _with_workers(procs, run):
+    """``run()``, then the worker processes stopped (killed if it raised); a
+    ``RuntimeError`` with its output when one of them failed."""
+    try:
+        out = run()
+    except BaseException:
+        stop_workers(procs, kill=True)
+        raise
+    stop_workers(procs)
+    for proc in procs:
+        if proc.returncode != 0:
+            raise RuntimeError(worker_failure(proc))
+    return out
 
 
 class Grid(NamedTuple):
