@@ -34,9 +34,9 @@ def test_chains_of_adds_equal_reductions():
     rng = np.random.default_rng(1)
     x = jnp.asarray(rng.normal(size=(9, 5)))
     np.testing.assert_allclose(np.asarray(jax.jit(msum)(x)), np.asarray(x.sum(axis=0)), rtol=1e-14)
-    Ub = jnp.asarray(rng.normal(size=(4, 9, 5)))
-    np.testing.assert_allclose(np.asarray(jax.jit(re_dot)(Ub, x)),
-                               np.einsum("rkl,kl->rl", np.asarray(Ub), np.asarray(x)), rtol=1e-13)  # fmt: skip
+    chi_of_z = jnp.asarray(rng.normal(size=(4, 9, 5)))
+    np.testing.assert_allclose(np.asarray(jax.jit(re_dot)(chi_of_z, x)),
+                               np.einsum("rkl,kl->rl", np.asarray(chi_of_z), np.asarray(x)), rtol=1e-13)  # fmt: skip
 
 
 def test_materialize_is_the_identity_and_keeps_gradients():

@@ -108,6 +108,37 @@ def _step(run, layout, scheme, pieces, state, props, fractions):
     return state, ok
 
 
+def _block_step(c: LockLoop, block: int, breaks, t_stop, forced: bool):
+    """(the shared h, whether the block lands on the next break, its end time): the
+    block never overshoots a break of the loads, and shrinks (or halves, so the next
+    one is not tiny) to land on it."""
+    t0 = c.t
+    if forced:
+        later = jnp.where(breaks > t0, breaks, jnp.inf)
+        tb = jnp.min(later, axis=0)
+    else:
+        tb = t_stop
+    gap = tb - t0
+    span = block * c.h
+    hits = span >= gap
+    h = jnp.where(hits, gap, jnp.where(span > 0.5 * gap, 0.5 * gap, span)) / block
+    return h, hits, jnp.where(hits, tb, t0 + block * h)
+
+
+def _rest_of_block(run, layout, scheme, state, props, fractions, n: int):
+    """``n`` more steps of the probe's size, without estimate or control: (state,
+    whether every Newton solve converged)."""
+
+    def one(carry, _):
+        st, ok = carry
+        st, conv = _step(run, layout, scheme, None, st, props, fractions)
+        return (st, ok & conv), None
+
+    # a loop, not unrolled: a small program compiles in seconds, and XLA:CPU runs the
+    # loop's body at the same speed
+    return jax.lax.scan(one, (state, jnp.ones(state.t.shape, bool)), None, length=n)[0]
+
+
 def _body(c: LockLoop, run, controller, opts, static, breaks, t_stop, forced: bool) -> LockLoop:
     """One controller decision of the chunk: a probe step with its embedded estimate
     (shared h, per-lane errors, the worst lane decides) and, in the free phase once
@@ -120,17 +151,7 @@ def _body(c: LockLoop, run, controller, opts, static, breaks, t_stop, forced: bo
     block = 1 if forced else max(int(static.block), 1)
     fractions = scheme.adaptive_fractions
     t0 = c.t
-    if forced:
-        later = jnp.where(breaks > t0, breaks, jnp.inf)
-        tb = jnp.min(later, axis=0)
-    else:
-        tb = t_stop
-    gap = tb - t0
-    span = block * c.h
-    hits = span >= gap
-    # land on the break: the whole block shrinks (or halves, so the next one is not tiny)
-    h = jnp.where(hits, gap, jnp.where(span > 0.5 * gap, 0.5 * gap, span)) / block
-    t_new = jnp.where(hits, tb, t0 + block * h)
+    h, hits, t_new = _block_step(c, block, breaks, t_stop, forced)
     pieces = tuple(ld.piece(t0 + 0.5 * h) for ld in run.drive.loads) if forced else None
     s0 = c.state
     props = _props(run, layout, h, fractions + (1.0,))
@@ -150,17 +171,9 @@ def _body(c: LockLoop, run, controller, opts, static, breaks, t_stop, forced: bo
     retire = live & at_floor & (ratio > 1.0)
     late = jnp.zeros(live.shape, bool)
     if block > 1:
-        def rest(state):
-            def one(carry, _):
-                st, ok = carry
-                st, conv = _step(run, layout, scheme, None, st, props, fractions)
-                return (st, ok & conv), None
-
-            # a loop, not unrolled: a small program compiles in seconds, and XLA:CPU
-            # runs the loop's body at the same speed
-            return jax.lax.scan(one, (state, jnp.ones(state.t.shape, bool)), None, length=block - 1)[0]
-
-        high, rest_ok = jax.lax.cond(accept, rest, lambda st: (st, jnp.ones(st.t.shape, bool)), high)
+        high, rest_ok = jax.lax.cond(accept, lambda st: _rest_of_block(run, layout, scheme, st, props, fractions,
+                                                                        block - 1),
+                                     lambda st: (st, jnp.ones(st.t.shape, bool)), high)  # fmt: skip
         # A Newton failure after the probe rejects the block (the probe said nothing of
         # it); at the floor the failing lanes are flagged instead.
         late = live & ~rest_ok & ~retire

@@ -208,7 +208,7 @@ class Tangent(NamedTuple):
     ``drive``: d(alpha, cs, ms)/d theta, three tuples of K Python floats (unit seeds:
     a term that is zero for all K is never built; XLA does not fold 0 * x).
     ``system``: None, or the derivative along each theta of the NES rows of the step
-    system (Pb, iPb, Ub at the NES row, each (2nz, lanes, K)): the design leaves the
+    system (Pb, iPb, chi_of_z at the NES row, each (2nz, lanes, K)): the design leaves the
     eigenvalues and the load rows unchanged (the NES is folded into the rank-one
     force); only its position moves the NES rows. ``nes``: the run's
     ``NesWeights``; ``d_nes``: their derivative (stacked like ``system``) or None."""
@@ -246,6 +246,57 @@ def _newton_partials(k, drive, layout, cubic: str):
     return p, p0, p1, g_d1, g_d0, f1, f0
 
 
+def _linear_tangent(tan: Tangent, s: StepSystem, k, nes, ds, nz: int, nr: int, forced: bool):
+    """The linear part of a substep's tangent: (dz_lin, dchi_lin, the NES force's
+    columns chi_n and dz_n, the NES row i_n in them, and where the attachment point is
+    a design leaf dchi_n and ddz_n, else None)."""
+    dz = tan.y[: 2 * nz]
+    dz_lin = k.Rr * dz + k.Ri * swap(dz)
+    dchi_n = ddz_n = None
+    if forced:
+        chi_n, dz_n, i_n = k.chi_n, k.dz_n, nr
+        dchi_lin = re_dot(s.chi_of_z, dz_lin)
+        if ds is not None:  # the attachment point moves the NES rows of the system
+            d_pb, d_ipb, d_chi_of_z = ds
+            ddz_n = -(k.Dr * d_pb + k.Di * d_ipb)
+            dchi_lin = dchi_lin.at[nr].add(msum(d_chi_of_z * k.z_lin))
+            dchi_n = re_dot(s.chi_of_z, ddz_n).at[nr].add(msum(d_chi_of_z * k.dz_n))
+    else:  # dz holds d zeta (``to_nes_coordinates``): the NES row is a plain sum
+        chi_n, dz_n, i_n = k.chi_n[nr : nr + 1], -(k.Dr * nes.qb + k.Di * nes.qbs), 0
+        dchi_lin = msum(dz_lin[:nz])[None]
+        if tan.d_nes is not None:
+            ddz_n = -(k.Dr * tan.d_nes.qb + k.Di * tan.d_nes.qbs)
+            dchi_n = msum(ddz_n[:nz])[None]
+    return dz_lin, dchi_lin, chi_n, dz_n, i_n, dchi_n, ddz_n
+
+
+def _force_tangent(k, partials, dd0, da, dchi_nn, seeds, cs, ms):
+    """d n_bar, the derivative of the step's mean NES force, from the implicit
+    function theorem on the Newton equation: G(delta1; delta0, a, c, alpha, cs) = 0
+    => d delta1 = -(d G along theta) / G_d1. ``dchi_nn``: how the attachment point
+    moves the NES row's own force column (or None); ``seeds``: (d alpha, d cs, d ms)
+    or None each."""
+    h, d0, d1, c, n_bar = k.h, k.d0, k.d1, k.c, k.n_bar
+    p, p0, p1, g_d1, g_d0, f1, f0 = partials
+    d_alpha, d_cs, d_ms = seeds
+    g_theta = g_d0 * dd0 - da
+    if dchi_nn is not None:
+        g_theta = g_theta - n_bar * dchi_nn
+    if d_ms is not None:
+        g_theta = g_theta - d_ms * (n_bar * 0.5 * h**2 / ms**2)
+    if d_alpha is not None:
+        g_theta = g_theta + d_alpha * (c * p)
+    if d_cs is not None:
+        g_theta = g_theta + d_cs * (c * (d1 - d0) / h)
+    dd1 = -g_theta / g_d1
+    dn_bar = (f0 * dd0 + f1 * dd1) + cs * (dd1 - dd0) / h
+    if d_alpha is not None:
+        dn_bar = dn_bar + d_alpha * p
+    if d_cs is not None:
+        dn_bar = dn_bar + d_cs * ((d1 - d0) / h)
+    return dn_bar
+
+
 def tangent_step(tan: Tangent, s: StepSystem, drive, layout, fbar, k, partials, rows):
     """A substep's derivative along a group of stacked tangents (see ``substep``).
 
@@ -260,46 +311,15 @@ def tangent_step(tan: Tangent, s: StepSystem, drive, layout, fbar, k, partials, 
     nes = jax.tree_util.tree_map(_trailing, tan.nes)
     ds, dy = tan.system, StepState(y=tan.y, rows=rows)
     d_alpha, d_cs, d_ms = (_seed(v) for v in tan.drive)
-    h, d0, d1, c, n_bar = k.h, k.d0, k.d1, k.c, k.n_bar
-    p, p0, p1, g_d1, g_d0, f1, f0 = partials
+    h, n_bar = k.h, k.n_bar
     nz = rows.nz
     nr = layout.nes_rows[0]
     forced = fbar is not None
-    dz = tan.y[: 2 * nz]
-    dz_lin = k.Rr * dz + k.Ri * swap(dz)
-    dchi_n = None
-    if forced:
-        chi_n, dz_n, i_n = k.chi_n, k.dz_n, nr
-        dchi_lin = re_dot(s.Ub, dz_lin)
-        if ds is not None:  # the attachment point moves the NES rows of the system
-            d_pb, d_pbs, d_ub = ds
-            ddz_n = -(k.Dr * d_pb + k.Di * d_pbs)
-            dchi_lin = dchi_lin.at[nr].add(msum(d_ub * k.z_lin))
-            dchi_n = re_dot(s.Ub, ddz_n).at[nr].add(msum(d_ub * k.dz_n))
-    else:  # dz holds d zeta (``to_nes_coordinates``): the NES row is a plain sum
-        chi_n, dz_n, i_n = k.chi_n[nr : nr + 1], -(k.Dr * nes.qb + k.Di * nes.qbs), 0
-        dchi_lin = msum(dz_lin[:nz])[None]
-        if tan.d_nes is not None:
-            ddz_n = -(k.Dr * tan.d_nes.qb + k.Di * tan.d_nes.qbs)
-            dchi_n = msum(ddz_n[:nz])[None]
+    dz_lin, dchi_lin, chi_n, dz_n, i_n, dchi_n, ddz_n = _linear_tangent(tan, s, k, nes, ds, nz, nr, forced)
     dd0 = dy.chi[nr] - dy.ws[0]
     da = dchi_lin[i_n] - dy.ws[0] - h * dy.vs[0]
-    # G(delta1; delta0, a, c, alpha, cs) = 0  =>  d delta1 = -(d G along theta) / G_d1
-    g_theta = g_d0 * dd0 - da
-    if dchi_n is not None:
-        g_theta = g_theta - n_bar * dchi_n[i_n]
-    if d_ms is not None:
-        g_theta = g_theta - d_ms * (n_bar * 0.5 * h**2 / ms**2)
-    if d_alpha is not None:
-        g_theta = g_theta + d_alpha * (c * p)
-    if d_cs is not None:
-        g_theta = g_theta + d_cs * (c * (d1 - d0) / h)
-    dd1 = -g_theta / g_d1
-    dn_bar = (f0 * dd0 + f1 * dd1) + cs * (dd1 - dd0) / h
-    if d_alpha is not None:
-        dn_bar = dn_bar + d_alpha * p
-    if d_cs is not None:
-        dn_bar = dn_bar + d_cs * ((d1 - d0) / h)
+    dn_bar = _force_tangent(k, partials, dd0, da, None if dchi_n is None else dchi_n[i_n], (d_alpha, d_cs, d_ms),
+                            cs, ms)  # fmt: skip
     dn_bar = materialize(dn_bar, one)  # stored once, not recomputed by each row using it
     dz1 = dz_lin + dn_bar * dz_n
     dchi1 = dchi_lin + dn_bar * chi_n
@@ -426,7 +446,7 @@ def written_out_gradients(flat: System, wrt: tuple[str, ...], controller, opts: 
         zeros[index["nes[0].at"]] = jnp.ones_like(leaves[index["nes[0].at"]])
         tangent = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(flat), zeros)
         (_, nes, modal), (d_sys, d_nes, _) = jax.jvp(inputs, (flat,), (tangent,))
-        d_rows = (d_sys.Pb[nr], d_sys.iPb[nr], d_sys.Ub[nr])
+        d_rows = (d_sys.Pb[nr], d_sys.iPb[nr], d_sys.chi_of_z[nr])
     else:
         _, nes, modal = inputs(flat)
     size = group_size or TANGENT_GROUP
@@ -502,44 +522,11 @@ def _advance(static: Static, system, drive, pieces, st, h):
     return scheme.step(system, drive, layout, pieces, st, h)[0]
 
 
-@functools.partial(jax.jit, static_argnames=("wrt", "static", "n_tape"))
-def reverse_gradients(flat: System, wrt: tuple[str, ...], controller, opts: Options, static: Static, n_tape: int):
-    """Reverse mode: the run records the start state and dt of every accepted step;
-    a second loop walks it backwards with the step's vjp, accumulating the cotangents
-    of the modal system and the drive, which the vjp of their assembly maps to the
-    leaves. Same derivative as forward mode (dt held constant)."""
-    layout = static.layout
-    hooks = TapeHooks(n_tape, static)
-    out, run = run_loops(flat, controller, opts, static, hooks=hooks)
-    sol = finish(out, run, flat, static)
-    tape, final = out.tape, out.state
-    index = leaf_index(flat)
-    leaves, treedef = jax.tree_util.tree_flatten(flat)
-    x = {n: leaves[index[n]] for n in wrt}
-    one = run.drive.one
-
-    def inputs(x_):
-        f = with_leaf_values(flat, x_)
-        modal = modal_lanes(f, layout, opts.t_end)
-        return modal, make_drive(f, layout, modal, one)
-
-    (modal, drive), vjp_inputs = jax.vjp(inputs, x)
-    lanes = jnp.arange(final.y.shape[1])
-    n = out.n_steps
-    work = final.work + drive.e0
-    work_safe = jnp.where(work != 0, work, jnp.nan)
-    rows = final.rows
-    # dE_NES / d(final state): E_NES = E_d / (sum of works + e0)
-    lam0 = jnp.zeros_like(final.y)
-    lam0 = lam0.at[rows.e_d : rows.e_d + rows.k].set(1.0 / work_safe)
-    lam0 = lam0.at[rows.work : rows.work + rows.n_loads].set(-final.e_d / work_safe**2)
-    # Only the fields the step reads get cotangents, and the eigenvalues' (the costly
-    # part) only when a structure leaf is asked for: the attachments and loads leave
-    # them unchanged.
-    structural = any(n.startswith("structure.") for n in wrt)
-    sub_keys = ["mu", "P", "U", "B", "weight"] if structural else ["P", "U", "B"]
-    sub0 = {key: getattr(modal, key) for key in sub_keys}
-    t_forced = run.t_forced
+def _walk_back(tape, rows, t_forced, static: Static, modal, drive, sub0: dict, lam0, n):
+    """The tape walked backwards with each step's vjp, every lane from its own last
+    step: free vibration first (the last steps, without load terms), then the loaded
+    phase. (cotangent of the start state, of the modal fields ``sub0``, of the drive)."""
+    lanes = jnp.arange(lam0.shape[1])
 
     def walk(c, forced: bool):
         """Step every lane whose next tape entry belongs to this phase one step back."""
@@ -570,12 +557,51 @@ def reverse_gradients(flat: System, wrt: tuple[str, ...], controller, opts: Opti
         return jnp.any((j >= 0) & (t >= t_forced))
 
     zeros_like = lambda tree: jax.tree_util.tree_map(jnp.zeros_like, tree)  # noqa: E731
-    init = (n - 1, lam0, zeros_like(sub0), zeros_like(drive))
-    # Free vibration first (the last steps), without load terms, then the loaded phase.
-    c = jax.lax.while_loop(lambda c: pending(c, False), lambda c: walk(c, False), init)
-    if layout.n_loads:
+    c = (n - 1, lam0, zeros_like(sub0), zeros_like(drive))
+    c = jax.lax.while_loop(lambda c: pending(c, False), lambda c: walk(c, False), c)
+    if static.layout.n_loads:
         c = jax.lax.while_loop(lambda c: pending(c, True), lambda c: walk(c, True), c)
-    _, lam, g_sub, g_drv = c
+    return c[1:]
+
+
+@functools.partial(jax.jit, static_argnames=("wrt", "static", "n_tape"))
+def reverse_gradients(flat: System, wrt: tuple[str, ...], controller, opts: Options, static: Static, n_tape: int):
+    """Reverse mode: the run records the start state and dt of every accepted step;
+    a second loop walks it backwards with the step's vjp, accumulating the cotangents
+    of the modal system and the drive, which the vjp of their assembly maps to the
+    leaves. Same derivative as forward mode (dt held constant)."""
+    layout = static.layout
+    hooks = TapeHooks(n_tape, static)
+    out, run = run_loops(flat, controller, opts, static, hooks=hooks)
+    sol = finish(out, run, flat, static)
+    tape, final = out.tape, out.state
+    index = leaf_index(flat)
+    leaves, treedef = jax.tree_util.tree_flatten(flat)
+    x = {n: leaves[index[n]] for n in wrt}
+    one = run.drive.one
+
+    def inputs(x_):
+        f = with_leaf_values(flat, x_)
+        modal = modal_lanes(f, layout, opts.t_end)
+        return modal, make_drive(f, layout, modal, one)
+
+    (modal, drive), vjp_inputs = jax.vjp(inputs, x)
+    n = out.n_steps
+    work = final.work + drive.e0
+    work_safe = jnp.where(work != 0, work, jnp.nan)
+    rows = final.rows
+    # dE_NES / d(final state): E_NES = E_d / (sum of works + e0)
+    lam0 = jnp.zeros_like(final.y)
+    lam0 = lam0.at[rows.e_d : rows.e_d + rows.k].set(1.0 / work_safe)
+    lam0 = lam0.at[rows.work : rows.work + rows.n_loads].set(-final.e_d / work_safe**2)
+    # Only the fields the step reads get cotangents, and the eigenvalues' (the costly
+    # part) only when a structure leaf is asked for: the attachments and loads leave
+    # them unchanged.
+    structural = any(n.startswith("structure.") for n in wrt)
+    sub_keys = ["mu", "P", "U", "B", "weight"] if structural else ["P", "U", "B"]
+    sub0 = {key: getattr(modal, key) for key in sub_keys}
+    lam, g_sub, g_drv = _walk_back(tape, rows, run.t_forced, static, modal, drive, sub0, lam0, n)
+    zeros_like = lambda tree: jax.tree_util.tree_map(jnp.zeros_like, tree)  # noqa: E731
     # The initial state depends on the leaves too (initial conditions): its cotangent
     # is lam at t = 0 pushed through initial_state, and the final work's e0.
     g_modal = dataclasses.replace(zeros_like(modal), **g_sub)

@@ -165,13 +165,12 @@ def prepare_run(flat: System, controller, opts: Options, static: Static, modal: 
     return Run(modal, sys_, sys2, drive, drive_pair, breaks, t_forced, ts, mats)
 
 
-def step_body(c: Loop, run: Run, controller, opts: Options, static: Static, forced: bool, hooks=None) -> Loop:
-    """One attempted step of every live lane: propose h, step, judge, accept/reject,
-    record. ``hooks``: the tangent/tape extension of ``nesjax.engine.sensitivities``."""
-    layout, scheme = static.layout, static.scheme
-    t_end = jnp.asarray(opts.t_end, jnp.float64)
-    t_stop = run.t_forced if forced else t_end
+def _propose(c: Loop, run: Run, controller, t_end, forced: bool):
+    """The step each lane attempts: (running, h, the proposed h, whether it lands on
+    the next break of the loads, the step's end time). A step never overshoots a break
+    and never leaves a sliver under half a step before one."""
     s0 = c.state
+    t_stop = run.t_forced if forced else t_end
     running = (s0.t < t_stop) & (c.status == OK)
     tb = _next_break(s0.t, run.breaks) if forced else t_end
     gap = tb - s0.t
@@ -180,7 +179,36 @@ def step_body(c: Loop, run: Run, controller, opts: Options, static: Static, forc
     h = jnp.where(hits, gap, jnp.where(h_prop > 0.5 * gap, 0.5 * gap, h_prop))
     h = jnp.where(running, h, controller.dt_max)  # finished lanes: a harmless step, discarded
     h = materialize(jax.lax.stop_gradient(h), run.drive.one)
-    t_new = jnp.where(hits, tb, s0.t + h)
+    return running, h, h_prop, hits, jnp.where(hits, tb, s0.t + h)
+
+
+def _judge(controller, run: Run, layout, s0, high, low, h, faults, hits, h_prop):
+    """The adaptive controller's verdict on a step: (accept, local error, status, next
+    h). It only picks dt, held constant under jvp: no tangent flows through it (nor
+    through the embedded step, which then costs nothing)."""
+    sg = jax.lax.stop_gradient
+    # The error scale is the energy this run's loads put into this structure: its
+    # linear estimate, or the input work so far where that is larger. Taken at the
+    # step's start, so a wrong step cannot inflate its own scale.
+    w_ref = jnp.maximum(jnp.abs(sg(s0.work + run.drive.e0)), sg(run.modal.w_scale))
+    ratio, local = controller.error_ratio(sg(run.system), sg(run.drive), layout, sg(high), sg(low), h, w_ref)
+    ratio = jnp.where(faults == 0, ratio, jnp.inf)
+    accept = ratio <= 1.0
+    h_next = controller.next_step(ratio, accept, h)
+    # A step at the floor that still fails ends the run instead of looping.
+    stuck = (~accept) & (h <= controller.dt_min * (1 + 1e-12))
+    status = jnp.where(stuck, DT_MIN | faults, OK)
+    h_next = jnp.where(accept, jnp.maximum(h_next, jnp.where(hits, h_prop, 0.0)), h_next)
+    return accept, local, status, h_next
+
+
+def step_body(c: Loop, run: Run, controller, opts: Options, static: Static, forced: bool, hooks=None) -> Loop:
+    """One attempted step of every live lane: propose h, step, judge, accept/reject,
+    record. ``hooks``: the tangent/tape extension of ``nesjax.engine.sensitivities``."""
+    layout, scheme = static.layout, static.scheme
+    t_end = jnp.asarray(opts.t_end, jnp.float64)
+    s0 = c.state
+    running, h, h_prop, hits, t_new = _propose(c, run, controller, t_end, forced)
     pieces = None
     if forced:
         t_mid = s0.t + 0.5 * h
@@ -199,21 +227,7 @@ def step_body(c: Loop, run: Run, controller, opts: Options, static: Static, forc
     faults = jnp.where(finite, 0, NONFINITE) | jnp.where(newton_ok, 0, NEWTON_FAILED)
     faults = materialize(faults.astype(jnp.float64), run.drive.one).astype(jnp.int32)
     if static.adaptive:
-        # The controller only picks dt, held constant under jvp: no tangent flows
-        # through it (nor through the embedded step, which then costs nothing).
-        sg = jax.lax.stop_gradient
-        # The error scale is the energy this run's loads put into this structure:
-        # its linear estimate, or the input work so far where that is larger. Taken
-        # at the step's start, so a wrong step cannot inflate its own scale.
-        w_ref = jnp.maximum(jnp.abs(sg(s0.work + run.drive.e0)), sg(run.modal.w_scale))
-        ratio, local = controller.error_ratio(sg(run.system), sg(run.drive), layout, sg(high), sg(low), h, w_ref)
-        ratio = jnp.where(faults == 0, ratio, jnp.inf)
-        accept = ratio <= 1.0
-        h_next = controller.next_step(ratio, accept, h)
-        # A step at the floor that still fails ends the run instead of looping.
-        stuck = (~accept) & (h <= controller.dt_min * (1 + 1e-12))
-        status = jnp.where(stuck, DT_MIN | faults, OK)
-        h_next = jnp.where(accept, jnp.maximum(h_next, jnp.where(hits, h_prop, 0.0)), h_next)
+        accept, local, status, h_next = _judge(controller, run, layout, s0, high, low, h, faults, hits, h_prop)
     else:
         accept = jnp.ones(h.shape, bool)
         local = jnp.zeros(h.shape)

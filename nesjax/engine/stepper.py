@@ -165,7 +165,7 @@ class StepSystem(NamedTuple):
     mi: Any  # (2nz, lanes) Im mu, twice
     Pb: Any  # (n_force_rows, 2nz, lanes) [Re P; Im P]
     iPb: Any  # (n_force_rows, 2nz, lanes) [-Im P; Re P]: i P in block form
-    Ub: Any  # (n_rows, 2nz, lanes) [Re U, -Im U]: chi = sum(Ub * z)
+    chi_of_z: Any  # (n_rows, 2nz, lanes) [Re U, -Im U]: the rows' coordinates chi = Re(U z) = re_dot(chi_of_z, z)
     B: Any  # (n_rows, r, lanes) rigid rows
     weight: Any  # (2nz, lanes) energy weights, twice
 
@@ -178,7 +178,7 @@ def block_form(system: ModalSystem) -> StepSystem:
     return StepSystem(
         mr=twice(re(system.mu)), mi=twice(im(system.mu)), Pb=rows(system.P),
         iPb=jnp.concatenate([-im(system.P), re(system.P)], axis=1),
-        Ub=jnp.concatenate([re(system.U), -im(system.U)], axis=1), B=system.B, weight=twice(system.weight),
+        chi_of_z=jnp.concatenate([re(system.U), -im(system.U)], axis=1), B=system.B, weight=twice(system.weight),
     )  # fmt: skip
 
 
@@ -215,11 +215,11 @@ def msum(x):
     return functools.reduce(operator.add, [x[k] for k in range(x.shape[0])])
 
 
-def re_dot(Ub, z):
-    """Re(U z) for block rows Ub (rows, 2nz, lanes) and z (2nz, lanes)."""
+def re_dot(rows, z):
+    """Re(U z) for block rows (rows, 2nz, lanes) and z (2nz, lanes)."""
     if z.shape[0] == 0:
-        return jnp.zeros((Ub.shape[0],) + z.shape[1:], z.dtype)
-    return functools.reduce(operator.add, [Ub[:, k] * z[k] for k in range(z.shape[0])])
+        return jnp.zeros((rows.shape[0],) + z.shape[1:], z.dtype)
+    return functools.reduce(operator.add, [rows[:, k] * z[k] for k in range(z.shape[0])])
 
 
 def materialize(x, one):
@@ -337,7 +337,7 @@ def propagator(system: StepSystem, drive: StepInputs, layout: Layout, h, store: 
     el_rows = layout.element_rows
     # change of z (and of every point row) per unit force of each element: -D P_j
     dz_n = [keep(-(Dr * s.Pb[row] + Di * s.iPb[row])) for row in el_rows]
-    chi_n = [re_dot(s.Ub, d) for d in dz_n]
+    chi_n = [re_dot(s.chi_of_z, d) for d in dz_n]
     if layout.n_rigid:
         chi_n = [c - 0.5 * h**2 * re_dot(s.B, s.B[row]) for c, row in zip(chi_n, el_rows)]
     chi_n = [keep(c) for c in chi_n]
@@ -417,7 +417,7 @@ def _linear_step(s: StepSystem, drive: StepInputs, layout: Layout, pieces, state
         if r:  # a'' = sum_l fbar_l B_l: exact for the trapezoidal rule
             acc = sum(fbar[i] * s.B[row] for i, row in enumerate(layout.load_rows))
             a_lin, va_lin = a_lin + 0.5 * h**2 * acc, va_lin + h * acc
-    chi_lin = re_dot(s.Ub, z_lin)
+    chi_lin = re_dot(s.chi_of_z, z_lin)
     if r:
         chi_lin = chi_lin + re_dot(s.B, a_lin)
     return LinearStep(z_lin, chi_lin, a_lin, va_lin, fbar)
