@@ -520,8 +520,10 @@ def optimize(
     Args:
         params: the structure and the shock (``Params`` or a ``System``); its design
             values are the default of the names not optimised.
-        design: names to optimise: a subset of ms, alpha, cs, xs (for a ``System``:
-            leaf paths, with bounds).
+        design: names to optimise: leaf paths or the paper's names (ms, alpha, cs, xs
+            have default bounds; any other leaf needs its bounds). Default: the first
+            NES's mass, alpha, damping and (numeric) position, named ms, alpha, cs, xs
+            in a system of the paper's form (``Params``), else by path.
         bounds: {name: (min, max)}; defaults ms [0.01, 0.1], alpha [10, 1e4]
             (optimised in log space), cs [0.01, 1], xs [-0.5, 0.5].
         objective: "e_nes" (E_NES at t_end for the given shock) or "robust": the mean

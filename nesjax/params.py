@@ -412,6 +412,9 @@ def as_system(model, n_modes: int = 7):
         model: a ``Params``, a ``System`` or None.
         n_modes: the elastic modes of the preset's beam (a ``System`` carries its own).
 
+    Returns:
+        The ``System``.
+
     Raises:
         TypeError: neither. ValueError: a bad parameter or ``n_modes``, named.
     """
@@ -431,8 +434,17 @@ def as_system(model, n_modes: int = 7):
 
 def system_function(fn, model, n_modes: int = 7):
     """A function of designs written in the form a face was given (``Params -> Params``
-    when ``model`` is a ``Params``), as a function ``System -> System``; names and
-    None pass through."""
+    when ``model`` is a ``Params``), as a function ``System -> System``.
+
+    Args:
+        fn: the user's function (a map's ``rule``), a rule's name, or None.
+        model: what the face was given.
+        n_modes: the preset's elastic modes (for the ``System`` of its answer).
+
+    Returns:
+        A function of systems; names, None and functions given with a ``System``
+        pass through.
+    """
     if not callable(fn) or not isinstance(model, Params):
         return fn
 
@@ -446,6 +458,14 @@ def system_function(fn, model, n_modes: int = 7):
 
 
 def in_form_of(model, system):
-    """``system`` in the form a face was given: a ``Params`` again when ``model`` was
-    one (``Params.from_system``), else the system itself."""
+    """``system`` in the form a face was given.
+
+    Args:
+        model: what the face was given (``Params`` or ``System``).
+        system: a system of the preset's form when ``model`` is a ``Params``.
+
+    Returns:
+        A ``Params`` again when ``model`` was one (``Params.from_system``, which
+        validates it in the paper's terms), else ``system`` itself.
+    """
     return Params.from_system(system) if isinstance(model, Params) else system

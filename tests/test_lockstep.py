@@ -55,3 +55,24 @@ def test_every_lane_reports_a_status_when_the_chunk_runs_out_of_steps(scheme):
                         max_steps=50, progress=False, estimate=False, scheme=scheme)  # fmt: skip
     assert np.all((ds.status.values & MAX_STEPS) != 0)
 
+
+
+def test_solve_lockstep_is_the_kernel_a_map_chunk_runs():
+    """``solve(batch, lockstep=32)`` is the engine entry of the maps' lockstep chunks:
+    a list of four designs (one chunk, no estimate) gives the same numbers bit for bit;
+    every lane shares the step count, and each agrees with a tight run of its own
+    within the lockstep accuracy (every lane stepped at least as finely as it asks)."""
+    from nesjax.engine import EnesController, Forward, SaveAt, solve
+    from nesjax.maps.api import LOCKSTEP_BLOCK, LOCKSTEP_RTOL
+
+    designs = Params(alpha=np.array([300.0, 570.0, 900.0, 1500.0]), xs=np.array([-0.5, -0.2, 0.1, 0.4]))
+    sol = solve(designs.to_system(), t_end=3.0, controller=EnesController(rtol=LOCKSTEP_RTOL), lockstep=LOCKSTEP_BLOCK)
+    ds = efficiency_map(designs, t_end=3.0, estimate=False, refine=0, progress=False)
+    np.testing.assert_array_equal(np.asarray(sol.e_nes), ds.e_nes.values)
+    np.testing.assert_array_equal(np.asarray(sol.n_steps), ds.n_steps.values)
+    assert np.unique(np.asarray(sol.n_steps)).size == 1 and not np.any(np.asarray(sol.status))
+    tight = simulate(designs, t_end=3.0, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(sol.e_nes), np.asarray(tight.e_nes), atol=1e-3)
+    for bad in (dict(adjoint=Forward(("nes[0].alpha",))), dict(saveat=SaveAt(n=10)), dict(lockstep=-1)):
+        with pytest.raises(ValueError, match="lockstep"):
+            solve(designs.to_system(), t_end=1.0, **{"lockstep": 32, **bad})

@@ -399,10 +399,11 @@ def make_options(t_end: float, controller, max_steps: int | None) -> Options:
 
 
 def plan(system: System, *, t_end: float, scheme: Scheme, controller, saveat: SaveAt,
-         max_steps: int | None, pad: bool = True, keep: tuple[str, ...] = ()):  # fmt: skip
+         max_steps: int | None, pad: bool = True, keep: tuple[str, ...] = (), lockstep_block: int = 0):  # fmt: skip
     """Validate on the host and prepare a run: (flat system, batch shape, controller,
-    options, static); ``keep``: leaf paths to be differentiated. Raises ``ValueError``
-    naming what is wrong, before any compile."""
+    options, static); ``keep``: leaf paths to be differentiated; ``lockstep_block``
+    as for ``make_static``. Raises ``ValueError`` naming what is wrong, before any
+    compile."""
     if not isinstance(system, System):
         raise TypeError(f"expected a nesjax.System, got {type(system).__name__}")
     controller = controller.checked()
@@ -412,7 +413,8 @@ def plan(system: System, *, t_end: float, scheme: Scheme, controller, saveat: Sa
     n_pad = 0 if (_traced(system) or not pad) else lane_bucket(n) - n
     flat, shape = flatten_batch(system, n_pad)
     template = lane(flat, 0)  # one design: a batch of positions gives one row each
-    static = make_static(flat, n + n_pad, template, scheme, controller, saveat.count(opts.t_end), opts.t_end, keep)
+    static = make_static(flat, n + n_pad, template, scheme, controller, saveat.count(opts.t_end), opts.t_end, keep,
+                         lockstep_block)  # fmt: skip
     return flat, shape, controller, opts, static
 
 
@@ -509,12 +511,14 @@ def solve(
     accuracy: float = DEFAULT_ACCURACY,
     refine: int = 0,
     adjoint=None,
+    lockstep: int = 0,
 ) -> Solution:
     """Integrate a system (any batch shape) from its initial state under its loads.
 
     The engine's one entry: ``simulate`` and ``e_nes_and_grad`` / ``optimize`` (with
     an ``adjoint``) call it; maps run its lanes level (``solve_lanes`` on the
-    ``plan`` of a whole grid, sharded by chunks).
+    ``plan`` of a whole grid, sharded by chunks: the same compiled kernels, lockstep
+    included).
 
     Args:
         system: a ``System``; leaves may carry batch axes (broadcast together).
@@ -533,6 +537,11 @@ def solve(
         adjoint: ``Forward(wrt)`` or ``Reverse(wrt)`` (``nesjax.engine``): also the
             derivatives of E_NES along the leaf paths ``wrt``, in
             ``Solution.gradients`` (no estimate then).
+        lockstep: > 0: the whole batch shares one step-size sequence, set by the
+            design that needs the finest steps, with this many free-phase steps per
+            controller decision (``nesjax.engine.lockstep``; a map's chunks run so);
+            no time series, adjoint or tracing then. 0 (default): every design its
+            own steps.
 
     Returns:
         A ``Solution`` with the system's batch shape.
@@ -547,10 +556,14 @@ def solve(
     if not isinstance(estimate, bool | np.bool_):
         raise ValueError(f"estimate must be True or False, got {estimate!r}")
     rounds = _positive_int("refine", refine, minimum=0)
+    block = _positive_int("lockstep", lockstep, minimum=0)
+    if block and (adjoint is not None or saveat.count(t_end) or _traced(system)):
+        raise ValueError("solve: a lockstep run keeps no time series and carries no derivatives (adjoint, "
+                         "jax.grad); give lockstep=0")  # fmt: skip
     if adjoint is not None:
         return _solve_with_adjoint(system, adjoint, t_end, scheme, controller, saveat, max_steps, estimate)
     flat, shape, controller, opts, static = plan(system, t_end=t_end, scheme=scheme, controller=controller,
-                                                 saveat=saveat, max_steps=max_steps)  # fmt: skip
+                                                 saveat=saveat, max_steps=max_steps, lockstep_block=block)  # fmt: skip
     traced = _traced(flat)
     solve_fn = differentiable_solve if traced else solve_lanes
     sol = solve_fn(flat, controller, opts, static)

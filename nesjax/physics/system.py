@@ -37,15 +37,28 @@ ALIASES: dict[str, tuple[str, ...]] = {**{name: (path,) for name, path in PAPER_
 
 
 def paper_labels(system) -> dict[str, str]:
-    """{leaf path: the paper's name} for the paths of ``PAPER_PATHS`` this system has:
-    how results name a leaf the paper has a name for."""
+    """How results name a leaf the paper has a name for.
+
+    Args:
+        system: any ``System``.
+
+    Returns:
+        ``{leaf path: the paper's name}`` for the paths of ``PAPER_PATHS`` it has.
+    """
     leaves = named_leaves(system)
     return {path: name for name, path in PAPER_PATHS.items() if path in leaves}
 
 
 def paper_values(system) -> dict[str, float] | None:
-    """The paper's parameters of a single design that has every path of ``PAPER_PATHS``
-    (as ``Params.to_floats``), else None: the attributes results carry."""
+    """The paper's parameters of a design, the attributes results carry.
+
+    Args:
+        system: any ``System``.
+
+    Returns:
+        ``{name: float}`` (as ``Params.to_floats``) for a single design that has every
+        path of ``PAPER_PATHS``, else None.
+    """
     leaves = named_leaves(system)
     if not all(p in leaves and np.ndim(leaves[p]) == 0 for p in PAPER_PATHS.values()):
         return None
