@@ -23,19 +23,26 @@ MORLET_BANDWIDTH = 1.5  # B of PyWavelets' "cmorB-C": envelope exp(-t^2 / B)
 
 @functools.cache
 def _emd():
-    """The ``emd`` package, with its log records sent to the root logger: at import it
-    binds a handler to the ``sys.stdout`` of that moment, which puts its warnings into
-    JSON printed on stdout and fails once that stream is closed (a captured one)."""
+    """The ``emd`` package, imported without its import-time logging set-up: emd calls
+    ``logging.config.dictConfig`` with ``disable_existing_loggers``, which silences
+    every logger already in the process and closes every handler (absl's closes the
+    stream it was made with: a test run's captured stderr), and binds a handler to the
+    ``sys.stdout`` of that moment (its warnings would go into JSON printed on stdout).
+    Its records go to the root logger instead, from WARNING up."""
     import logging
-
-    import emd
+    import logging.config
+    import sys
+    from unittest import mock
 
     logger = logging.getLogger("emd")
-    for handler in list(logger.handlers):
-        logger.removeHandler(handler)
-    logger.propagate = True  # no handler anywhere: Python's last resort, the current stderr
     logger.setLevel(logging.WARNING)
-    return emd
+    if "emd" not in sys.modules:
+        with mock.patch.object(logging.config, "dictConfig", lambda config: None):
+            import emd  # noqa: F401
+    for handler in list(logger.handlers):  # imported before nesjax: its handler goes
+        logger.removeHandler(handler)
+    logger.propagate = True
+    return sys.modules["emd"]
 
 def _check_dt(dt) -> float:
     try:

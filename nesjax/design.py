@@ -41,12 +41,15 @@ import numpy as np
 import optax
 
 from nesjax.engine import (
+    DEFAULT_ACCURACY,
     DEFAULT_RTOL,
     INACCURATE,
+    MAX_REFINE,
     Forward,
     Reverse,
     SaveAt,
     Solution,
+    make_controller,
     make_scheme,
     plan,
     solve,
@@ -54,8 +57,8 @@ from nesjax.engine import (
 from nesjax.io import atomic_write_bytes
 from nesjax.params import PARAM_NAMES, Params, as_system, in_form_of
 from nesjax.physics import System
+from nesjax.physics.inputs import check_input
 from nesjax.physics.system import paper_labels, paper_values, resolve
-from nesjax.simulate import check_input, make_controller
 
 DESIGN = ("ms", "alpha", "cs", "xs")
 SYSTEM_DESIGN = ("nes[0].mass", "nes[0].alpha", "nes[0].damping", "nes[0].at")
@@ -641,20 +644,25 @@ def _best(H: dict, system: System, box: Box, amps, t_end, simulate_options):
     best = system.replace(**{n: float(v) for n, v in zip(box.names, H["x"][best_it, best_start])})
     if amps is None:
         return best_it, best_start, best, float(H["e"][best_it, best_start][0])
-    from nesjax.simulate import simulate
+    # the nominal shock's E_NES as simulate gives it: estimated, refined where unsure
+    sol = solve(best, t_end=t_end, **_engine_options(simulate_options), estimate=True, accuracy=DEFAULT_ACCURACY,
+                refine=MAX_REFINE)  # fmt: skip
+    return best_it, best_start, best, float(sol.raise_if_failed().e_nes)
 
-    e_best = float(simulate(best, t_end=t_end, **simulate_options).raise_if_failed().e_nes)
-    return best_it, best_start, best, e_best
+
+def _engine_options(simulate_options) -> dict:
+    """``solve``'s scheme, controller and max_steps from ``simulate``'s options."""
+    return dict(scheme=make_scheme(simulate_options.get("scheme", "yoshida4"),
+                                   simulate_options.get("cubic", "discrete_gradient")),
+                controller=make_controller(**{k: v for k, v in simulate_options.items()
+                                              if k in ("rtol", "dt", "dt0", "dt_min", "dt_max")}),
+                max_steps=simulate_options.get("max_steps"))  # fmt: skip
 
 
 def _check_run(system: System, t_end, simulate_options) -> None:
     """The run's input and options, validated on the host (``ValueError`` naming them)."""
     check_input(system)
-    plan(system, t_end=t_end, scheme=make_scheme(simulate_options.get("scheme", "yoshida4"),
-                                                  simulate_options.get("cubic", "discrete_gradient")),
-         controller=make_controller(**{k: v for k, v in simulate_options.items()
-                                       if k in ("rtol", "dt", "dt0", "dt_min", "dt_max")}),
-         saveat=SaveAt(), max_steps=simulate_options.get("max_steps"))  # fmt: skip
+    plan(system, t_end=t_end, saveat=SaveAt(), **_engine_options(simulate_options))
 
 
 def _lanes(system: System, box: Box, amps, n_starts: int):

@@ -479,9 +479,21 @@ def response_ridge(system: System | Params, *, t_end: float = 20.0, n_samples: i
         conservative energy at each time (NumPy arrays).
     """
     from nesjax.analysis import cwt
-    from nesjax.simulate import simulate
+    from nesjax.engine import (
+        DEFAULT_ACCURACY,
+        MAX_REFINE,
+        SaveAt,
+        make_controller,
+        make_scheme,
+        solve,
+    )
+    from nesjax.physics.inputs import check_input
 
-    sol = simulate(system, t_end=t_end, n_samples=n_samples)
+    system = as_system(system)
+    check_input(system)
+    # simulate's run: its default scheme and controller, estimated and refined
+    sol = solve(system, t_end=t_end, scheme=make_scheme("yoshida4", "discrete_gradient"), controller=make_controller(),
+                saveat=SaveAt(n=n_samples), estimate=True, accuracy=DEFAULT_ACCURACY, refine=MAX_REFINE)  # fmt: skip
     sol.raise_if_failed()
     s = sol.samples
     t = np.asarray(s.t)

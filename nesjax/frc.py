@@ -594,11 +594,11 @@ def save_curve(curve, path):
     Returns:
         The path written.
     """
-    from nesjax.maps import save_map
+    from nesjax.io import save_dataset
 
     out = curve.assign(stable=curve["stable"].astype("i1"),
                        event_kind=curve["event_kind"].astype("S4"))  # fmt: skip
-    return save_map(out, path)
+    return save_dataset(out, path)
 
 
 # -- sweeps -----------------------------------------------------------------------------------

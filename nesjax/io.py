@@ -54,6 +54,44 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> pathlib.Path:
     return atomic_write_bytes(path, text.encode())
 
 
+def save_dataset(ds, path) -> pathlib.Path:
+    """Write an ``xarray.Dataset`` atomically: ``.nc`` (NetCDF3 through scipy) or ``.zarr``
+    (a directory). Maps (``save_map``), curves and histories are written by it.
+
+    Args:
+        ds: the Dataset.
+        path: the file (``.nc``) or directory (``.zarr``) to write.
+
+    Returns:
+        The path written.
+
+    Raises:
+        ValueError: the suffix is neither ``.nc`` nor ``.zarr``.
+    """
+    import shutil
+
+    path = pathlib.Path(path)
+    if path.suffix not in (".nc", ".zarr"):
+        raise ValueError(f"output must end in .nc or .zarr, got {str(path)!r}")
+    path, tmp = atomic_path(path)
+    try:
+        if path.suffix == ".nc":
+            ds.to_netcdf(tmp, engine="scipy", format="NETCDF3_64BIT")
+            commit(tmp, path)
+        else:
+            tmp.unlink()
+            ds.to_zarr(tmp, mode="w", zarr_format=2)  # v2: readable by every zarr reader
+            if path.exists():
+                shutil.rmtree(path)
+            commit(tmp, path)
+    finally:
+        if tmp.is_dir():
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            tmp.unlink(missing_ok=True)
+    return path
+
+
 def samples_dataset(solution, model=None):
     """The sampled time series as an ``xarray.Dataset`` (dims ``t``, ``dof``, and
     ``point`` / ``nes`` where there are such axes), with long names and units.

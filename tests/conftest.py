@@ -21,6 +21,11 @@ nesjax.configure()
 # (the CLI's in-process main() asks for one device per core while it still can, and a
 # map's lockstep lanes are grouped per device).
 jax.devices()
+# emd, imported plainly, reconfigures logging and closes every handler (absl's closes
+# the captured stderr it was made with); nesjax imports it without that, and first.
+import nesjax.analysis  # noqa: E402
+
+nesjax.analysis._emd()
 
 
 def pytest_xdist_auto_num_workers(config):

@@ -126,6 +126,33 @@ def test_paper_case_analysis_content():
     assert x.shape == (20001,)
 
 
+def test_importing_emd_through_nesjax_leaves_the_process_logging_alone():
+    """emd's import runs logging.config.dictConfig(disable_existing_loggers=True):
+    every logger already made is silenced and every handler closed (a test run's
+    captured stderr with it). Through nesjax it is not (a fresh process: emd is not
+    imported yet)."""
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent("""
+        import io, logging
+        import numpy as np
+        stream = io.StringIO()
+        mine = logging.getLogger("user.app")
+        mine.addHandler(logging.StreamHandler(stream))
+        from nesjax.analysis import masked_emd
+        t = np.linspace(0, 1, 2001)
+        masked_emd(np.sin(2 * np.pi * 50 * t), dt=t[1], masks=[(0.5, 50.0)])
+        mine.warning("still here")
+        assert not mine.disabled and not stream.closed and "still here" in stream.getvalue()
+        assert not logging.getLogger("emd").handlers
+        print("ok")
+    """)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-2000:]
+
+
 def test_emd_warnings_reach_the_log_not_stdout(capsys, caplog):
     """emd binds a stdout handler at import: its warnings would land in JSON printed on
     stdout, and fail once that (captured) stream is closed."""

@@ -54,6 +54,17 @@ def test_the_engine_never_imports_studies_cli_or_plots():
     assert not bad
 
 
+def test_the_studies_never_import_each_other_or_a_face():
+    """maps, design, fep and frc are siblings on the engine: none imports another, nor
+    simulate, the CLI or reproduce (what they share lives below: the input check in
+    physics, the controller options in the engine, the atomic writers in io)."""
+    studies = ("nesjax.maps", "nesjax.design", "nesjax.fep", "nesjax.frc")
+    faces = ("nesjax.simulate", "nesjax.cli", "nesjax.reproduce")
+    bad = [(m, t) for m, t, _ in IMPORTS for s in studies if _under(m, s)
+           and (any(_under(t, o) for o in studies if o != s) or any(_under(t, f) for f in faces))]  # fmt: skip
+    assert not bad
+
+
 def test_nothing_imports_the_cli():
     bad = [(m, t) for m, t, _ in IMPORTS if _under(t, "nesjax.cli") and m not in ("nesjax.__main__", "nesjax.cli")]
     assert not bad

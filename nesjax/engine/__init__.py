@@ -9,7 +9,7 @@ static)`` runs any chunk of it (``lane_bucket``: the padded chunk sizes). ``flow
 is the fixed-step flow of shooting methods (fep). Nothing outside the engine imports
 a name this module does not export."""
 
-from nesjax.engine.controller import DEFAULT_RTOL, EnesController, FixedStep
+from nesjax.engine.controller import DEFAULT_RTOL, EnesController, FixedStep, make_controller
 from nesjax.engine.flow import FlowMap, flow_map
 from nesjax.engine.refine import (
     COARSE_FACTOR,
@@ -50,7 +50,7 @@ from nesjax.engine.solve import (
 )
 
 __all__ = [
-    "DEFAULT_RTOL", "EnesController", "FixedStep", "SaveAt", "Newmark", "Scheme", "Yoshida4", "BAD_BASIS",
+    "DEFAULT_RTOL", "EnesController", "FixedStep", "make_controller", "SaveAt", "Newmark", "Scheme", "Yoshida4", "BAD_BASIS",
     "DT_MIN", "FAILED", "INACCURATE", "MAX_STEPS", "NEWTON_FAILED", "NO_INPUT", "NONFINITE", "OK",
     "STATUS_NAMES", "Samples", "Solution", "describe_status", "COARSE_FACTOR", "DEFAULT_ACCURACY", "HONESTY",
     "MAX_REFINE", "final_status", "refine_runs", "solve", "FlowMap", "flow_map", "Forward", "Reverse", "make_scheme", "plan", "SAMPLE_META", "Options", "Static", "lane_bucket", "make_options",

@@ -194,3 +194,14 @@ class FixedStep:
     @property
     def dt_max(self):
         return self.dt
+
+
+def make_controller(*, rtol=DEFAULT_RTOL, dt=None, dt0=None, dt_min=1e-9, dt_max=0.05):
+    """``FixedStep(dt)`` when ``dt`` is given, else ``EnesController``, validated.
+
+    Raises:
+        ValueError: a bad tolerance or step size, named.
+    """
+    if dt is not None:
+        return FixedStep(dt=dt).checked()
+    return EnesController(rtol=rtol, dt0=1e-4 if dt0 is None else dt0, dt_min=dt_min, dt_max=dt_max).checked()

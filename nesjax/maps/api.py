@@ -18,6 +18,7 @@ from nesjax.engine import (
     MAX_REFINE,
     final_status,
     lane_bucket,
+    make_controller,
     make_options,
     make_scheme,
     make_static,
@@ -29,9 +30,9 @@ from nesjax.maps.sweep import in_point_order, lane_efficiency, refine_points, ru
 from nesjax.maps.workers import start_workers, stop_workers, worker_failure
 from nesjax.params import Params, as_system, in_form_of, system_function
 from nesjax.physics import System
+from nesjax.physics.inputs import check_input
 from nesjax.physics.system import paper_labels, paper_values, resolve
 from nesjax.physics.tree import named_leaves
-from nesjax.simulate import check_input, make_controller
 
 DEFAULT_CHUNK = 64  # lockstep chunks sorted by cost: small enough that chunk mates want similar steps
 

@@ -9,7 +9,7 @@ import numpy as np
 from nesjax.engine import (
     COARSE_FACTOR,
 )
-from nesjax.io import atomic_path, commit
+from nesjax.io import atomic_path, commit, save_dataset
 
 
 def annotate(ds) -> None:
@@ -51,28 +51,7 @@ def save_map(ds, path) -> pathlib.Path:
     Raises:
         ValueError: the suffix is neither ``.nc`` nor ``.zarr``.
     """
-    import shutil
-
-    path = pathlib.Path(path)
-    if path.suffix not in (".nc", ".zarr"):
-        raise ValueError(f"map output must end in .nc or .zarr, got {str(path)!r}")
-    path, tmp = atomic_path(path)
-    try:
-        if path.suffix == ".nc":
-            ds.to_netcdf(tmp, engine="scipy", format="NETCDF3_64BIT")
-            commit(tmp, path)
-        else:
-            tmp.unlink()
-            ds.to_zarr(tmp, mode="w", zarr_format=2)  # v2: readable by every zarr reader
-            if path.exists():
-                shutil.rmtree(path)
-            commit(tmp, path)
-    finally:
-        if tmp.is_dir():
-            shutil.rmtree(tmp, ignore_errors=True)
-        else:
-            tmp.unlink(missing_ok=True)
-    return path
+    return save_dataset(ds, path)
 
 
 def save_mat(ds, path) -> pathlib.Path:
