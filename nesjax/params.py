@@ -27,6 +27,7 @@ import jax
 import numpy as np
 
 from nesjax.physics.system import PAPER_PATHS, SHORTHANDS
+from nesjax.physics.tree import check_real
 
 PARAM_NAMES: tuple[str, ...] = (
     "k1", "k2", "c1", "c2", "cs", "alpha", "ms", "xs", "A1", "A2", "T1", "T2",
@@ -66,22 +67,9 @@ def check_params(values: dict[str, Any]) -> None:
         if isinstance(value, jax.core.Tracer):
             shapes[name] = np.shape(value)
             continue
-        if value is None or isinstance(value, str | bytes | bool):
-            raise ValueError(f"parameter {name!r} must be a real number, got {value!r}")
-        try:
-            arr = np.asarray(value)
-            if arr.dtype.kind not in "iuf":
-                raise TypeError
-            arr = arr.astype(float)
-        except (TypeError, ValueError):
-            raise ValueError(f"parameter {name!r} must be a real number (or an array of them), got {value!r}") from None
+        check_real("", f"parameter {name!r}", value, positive=name in _POSITIVE, nonnegative=name in _NONNEGATIVE)
+        arr = np.asarray(value, float)
         shapes[name] = arr.shape
-        if not np.all(np.isfinite(arr)):
-            raise ValueError(f"parameter {name!r} must be finite, got {value!r}")
-        if name in _POSITIVE and np.any(arr <= 0):
-            raise ValueError(f"parameter {name!r} must be > 0, got {value!r}")
-        if name in _NONNEGATIVE and np.any(arr < 0):
-            raise ValueError(f"parameter {name!r} must be >= 0, got {value!r}")
         if name == "xs" and np.any((arr < -0.5) | (arr > 0.5)):
             raise ValueError(
                 f"parameter 'xs' (attachment point) must lie on the beam, in [-0.5, 0.5], got {value!r}"
