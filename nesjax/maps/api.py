@@ -259,15 +259,15 @@ def _grid(model, system: System, axes, rule, n_modes: int) -> Grid:
     named as the paper names them where it does."""
     grid_axes, points, n = system_grid(system, axes, system_function(rule, model, n_modes),
                                        check=lambda flat: in_form_of(model, flat))  # fmt: skip
-    base, labels = named_leaves(system), paper_labels(system)
+    base, labels, per_point = named_leaves(system), paper_labels(system), named_leaves(points)
     by_axes = {p for name in grid_axes if name != "point" for p in resolve(system, name)}
-    derived = {labels.get(path, path): v for path, v in named_leaves(points).items()
+    derived = {labels.get(path, path): v for path, v in per_point.items()
                if np.ndim(v) == 1 and path not in by_axes
                and not np.all(v == (v[0] if axes is None else base[path]))}  # fmt: skip
     description = {"base": {k: np.asarray(v).tolist() for k, v in base.items()} if axes is not None else "list",
                    "system": repr(jax.tree_util.tree_structure(system))}  # fmt: skip
     if axes is None:  # a list: the paper's parameters it holds constant
-        values = {labels[p]: float(v[0]) for p, v in named_leaves(points).items()
+        values = {labels[p]: float(v[0]) for p, v in per_point.items()
                   if p in labels and np.ndim(v) == 1 and np.all(v == v[0])}  # fmt: skip
     else:
         values = paper_values(system) or {}
