@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from nesjax import checks
 from nesjax.params import PARAM_HELP, PARAM_NAMES, Params, as_system, expand_shorthands
 from nesjax.physics.system import SHORTHANDS
 
@@ -86,13 +87,14 @@ def _model_from(args: argparse.Namespace):
     """The ``System`` of ``--system FILE``, else the paper's ``Params`` from the flags
     (giving both is an error)."""
     path = getattr(args, "system", None)
-    if not path:
+    if path is None:
         return _params_from(args)
     given = [n for n in (*PARAM_NAMES, *SHORTHANDS) if getattr(args, n, None) is not None]
     if given:
         raise ValueError(f"--system {path!r} describes the whole model: drop --{given[0]} (edit the file instead)")
     from nesjax.physics.serialize import load_system
 
+    checks.input_path("--system", path)
     return load_system(path)
 
 
@@ -287,9 +289,6 @@ def _cmd_map(args) -> int:
     opts = dict(t_end=args.t_end, n_modes=args.n_modes)
     if args.rtol is not None:
         opts["rtol"] = args.rtol
-    for path, kinds in ((args.out, (".nc", ".zarr")), (args.mat, (".mat",)), (args.plot, (".png", ".pdf", ".svg"))):
-        if path and pathlib.Path(path).suffix not in kinds:
-            raise ValueError(f"{path!r}: expected a {' or '.join(kinds)} file")
     workers = 1 if args.workers is None else args.workers  # in-process devices share the cores
     ds = efficiency_map(params, axes, rule=args.rule, chunk_size=args.chunk_size, store=args.store,
                         progress=not args.quiet, accuracy=args.accuracy, workers=workers, **opts)
@@ -364,9 +363,6 @@ def _cmd_optimize(args) -> int:
     opts = dict(t_end=args.t_end, n_modes=args.n_modes)
     if args.rtol is not None:
         opts["rtol"] = args.rtol
-    for path, kinds in ((args.out, (".nc",)), (args.plot, (".png", ".pdf", ".svg"))):
-        if path and pathlib.Path(path).suffix not in kinds:
-            raise ValueError(f"{path!r}: expected a {' or '.join(kinds)} file")
     amps = None if args.robust is None else _parse_robust(args.robust)
     res = optimize(params, design, bounds, objective="e_nes" if amps is None else "robust", amplitudes=amps,
                    softmin=args.softmin, steps=args.steps, starts=args.starts, seed=args.seed,
@@ -429,9 +425,6 @@ def _cmd_fep(args) -> int:
     if not modes:
         raise ValueError("--modes: give at least one mode")
     energy = _parse_energy(args.energy)
-    for path, kinds in ((args.out, (".nc",)), (args.plot, (".png", ".pdf", ".svg"))):
-        if path and pathlib.Path(path).suffix not in kinds:
-            raise ValueError(f"{path!r}: expected a {' or '.join(kinds)} file")
     params = _model_from(args)
     system = as_system(params, args.n_modes)
     fep.check_energy_range(energy)
@@ -487,10 +480,13 @@ def _forced_system(args, omega0: float):
     is; otherwise its structure and absorbers (or the paper's beam and NES) with one
     ``Harmonic`` of ``--amplitude`` at ``--at`` (defaults: the file's load, else 1 at
     the structure's first point)."""
+    from nesjax import frc
     from nesjax.physics import Harmonic, System
 
     base = as_system(_model_from(args), args.n_modes)
     own = [ld for ld in base.loads if isinstance(ld, Harmonic)]  # the paper's shocks are not
+    if len(own) > 1:
+        frc.check_forced(base)  # the library's message: exactly one Harmonic load
     if len(own) == 1 and args.amplitude is None and args.at is None:
         return base  # the file's own harmonic load
     at = args.at if args.at is not None else (own[0].at if own else base.structure.point_names[0])
@@ -510,12 +506,13 @@ def _cmd_frc(args) -> int:
 
     omega = _parse_range("--omega", args.omega)
     check_range("omega", omega)
-    for path, kinds in ((args.out, (".nc",)), (args.plot, (".png", ".pdf", ".svg"))):
-        if path and pathlib.Path(path).suffix not in kinds:
-            raise ValueError(f"{path!r}: expected a {' or '.join(kinds)} file")
     if args.sweep is not None and args.sweep < 2:
         raise ValueError(f"--sweep must be >= 2 frequencies, got {args.sweep}")
     system = _forced_system(args, omega[0])
+    frc.check_forced(system)
+    names = frc.output_names(system)
+    if args.output is not None and args.output not in names:
+        raise ValueError(f"--output must be one of {', '.join(names)}; got {args.output!r}")
     curve = frc.response_curve(system, omega, n_points=args.n_points, progress=not args.quiet)
     sweeps = []
     if args.sweep:
@@ -531,10 +528,10 @@ def _cmd_frc(args) -> int:
         frc.save_curve(curve, args.out)
     ev = frc.events(curve)
     name = args.output or str(curve["output"].values[0])
-    amp = curve["amplitude"].sel(output=name).values
+    peak = frc.peak(system, curve, name)
     summary = {
         "points": int(curve.point.size), "stop_reason": curve.attrs["stop_reason"],
-        "peak_amplitude": float(amp.max()), "peak_omega": float(curve["omega"].values[int(np.argmax(amp))]),
+        "peak_amplitude": peak.amplitude, "peak_omega": peak.omega, "peak_found": peak.how,
         "n_unstable": int(curve.attrs["n_unstable"]),
         "events": [{"kind": str(k), "omega": float(o)} for k, o in zip(ev["kind"].values, ev["omega"].values)],
         "sweeps": [{"direction": sw.attrs["direction"], "modulated": int(np.sum(sw["regime"].values == "modulated"))}
@@ -790,16 +787,34 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
 
+PLOT_FORMATS = (".png", ".pdf", ".svg", ".eps", ".jpg", ".jpeg")
+# Per command, its output options and the formats each takes (None: a directory).
+OUTPUTS: dict[str, dict[str, tuple[str, ...] | None]] = {
+    "modes": {"plot": PLOT_FORMATS},
+    "simulate": {"plot": PLOT_FORMATS, "save": (".nc", ".npz")},
+    "analyze": {"plot_dir": None},
+    "map": {"plot": PLOT_FORMATS, "out": (".nc", ".zarr"), "mat": (".mat",), "store": None},
+    "optimize": {"plot": PLOT_FORMATS, "out": (".nc",), "checkpoint": (".npz",)},
+    "fep": {"plot": PLOT_FORMATS, "out": (".nc",)},
+    "frc": {"plot": PLOT_FORMATS, "out": (".nc",)},
+    "reproduce": {"out": None},
+}
+
+
 def _prepare_outputs(args) -> None:
-    """The folders of every output file exist before any work (a missing folder is
-    made; one that cannot be is an error now, not after the computation)."""
-    for name in ("plot", "save", "out", "mat", "plot_dir", "store"):
+    """Every output path is checked (format, writable place) before any work, and its
+    folder made: a bad path is an error now, not after the computation."""
+    for name, formats in OUTPUTS.get(args.command, {}).items():
         path = getattr(args, name, None)
-        if not path:
+        if path is None:
             continue
-        path = pathlib.Path(path)
-        folder = path if name in ("plot_dir", "store") else path.parent
-        folder.mkdir(parents=True, exist_ok=True)
+        flag = "--" + name.replace("_", "-")
+        path = checks.output_path(flag, path, formats, directory=formats is None)
+        folder = path if formats is None else path.parent
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise PermissionError(f"{flag}: cannot make the folder {str(folder)!r} ({e.strerror})") from None
 
 
 if __name__ == "__main__":

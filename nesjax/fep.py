@@ -43,6 +43,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import sys
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -50,6 +51,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from nesjax import checks
 from nesjax.engine import FlowMap, flow_map
 from nesjax.params import Params, as_system
 from nesjax.physics import check_range
@@ -93,6 +95,7 @@ def conservative(system: System) -> Conservative:
     if not system.nes and not system.springs:
         raise ValueError("fep: the system has no nonlinear element (NES or cubic spring): its periodic orbits are "
                          "the linear modes, at every energy")  # fmt: skip
+    system.check_stable_rest("fep")
     cons = system.undamped()
     try:
         flow_ = flow_map(cons)
@@ -218,6 +221,9 @@ def _chord(c, u, n_steps, phase, t0, J, tangent, u_pred, tol, max_iter=6):
 ENERGY_LIMITS = (1e-30, 1e30)  # conservative energies a backbone may span
 
 
+MIN_MAX_POINTS = 200  # the default max_points of a coarse branch (small n_points)
+
+
 def check_energy_range(energy_range) -> tuple[float, float]:
     """A backbone's (low, high) energy range, validated (``check_range`` and
     ``ENERGY_LIMITS``).
@@ -254,7 +260,7 @@ def backbone(
         mode: 1 for the lowest linear mode of the structure, 2 for the next, ...
         energy: (low, high) conservative energies.
         n_points: about how many points the branch gets (sets the first step).
-        max_points: hard limit on points (default 6 n_points).
+        max_points: hard limit on points, >= 2 (default 6 n_points, at least 200).
         steps_per_period: steps per period to start with (doubled where needed).
         n_tol: relative periodicity residual over twice the steps that makes the
             steps double.
@@ -277,7 +283,9 @@ def backbone(
     lo, hi = check_energy_range(energy)
     c = conservative(system)
     _check_branch_args(c, mode, n_points, steps_per_period)
-    max_points = 6 * int(n_points) if max_points is None else int(max_points)
+    max_points = max(6 * int(n_points), MIN_MAX_POINTS) if max_points is None else checks.count("max_points", max_points, 2)
+    n_tol = checks.threshold("n_tol", n_tol, 0.0, 1.0)
+    checks.switch("progress", progress)
     start = _first_orbit(c, mode, lo, int(steps_per_period), n_tol)
     branch = _Branch(c, start, progress)
     reached, stop_reason = _continue(branch, start, lo, hi, n_points, max_points, n_tol)
@@ -288,8 +296,7 @@ def _check_branch_args(c: Conservative, mode, n_points, steps_per_period) -> Non
     n_modes = c.omega.size
     if isinstance(mode, bool) or not isinstance(mode, int | np.integer) or not 1 <= mode <= n_modes:
         raise ValueError(f"mode must be an integer in 1..{n_modes} (the structure's linear modes), got {mode!r}")
-    if isinstance(n_points, bool) or int(n_points) != n_points or n_points < 2:
-        raise ValueError(f"n_points must be an integer >= 2, got {n_points!r}")
+    checks.count("n_points", n_points, 2)
     if float(c.omega[mode - 1]) <= 0:
         raise ValueError(f"mode {mode} has zero frequency (a rigid-body mode): no backbone")
     if isinstance(steps_per_period, bool) or not isinstance(steps_per_period, int | np.integer) \
@@ -349,7 +356,7 @@ class _Branch:
                                  n=n_steps, disc=disc))  # fmt: skip
         if self.progress:
             print(f"point {len(self.records):4d}: E {e:.4g}, omega {self.omega0 / u[2 * n]:.6g}, {it} iterations, "
-                  f"{n_steps} steps/period", flush=True)  # fmt: skip
+                  f"{n_steps} steps/period", file=sys.stderr, flush=True)  # fmt: skip
 
     def stalled(self) -> bool:
         """No progress in energy or frequency over the last points (a fold or a tongue's tip)."""

@@ -37,25 +37,52 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import sys
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from nesjax import checks
 from nesjax.physics import System, check_range
 from nesjax.physics.loads import Harmonic
 from nesjax.physics.system import batch_shape
 
-__all__ = ["response_curve", "events", "sweep", "amplitude", "peak_amplitude", "save_curve", "output_names",
+__all__ = ["response_curve", "events", "sweep", "amplitude", "peak", "Peak", "peak_amplitude", "save_curve", "output_names",
+           "check_forced",
            "STEPS_PER_PERIOD"]
 
 STEPS_PER_PERIOD = 128  # RK4 steps per period to start with (doubled where the orbit asks)
 MAX_STEPS_PER_PERIOD = 8192
 EVENT_KINDS = ("fold", "PD", "NS")
+MIN_MAX_POINTS = 200  # the default max_points of a coarse curve (small n_points)
+
+
+def _frequencies(name: str, omega) -> np.ndarray:
+    """A 1-D array of positive, finite frequencies (ValueError naming ``name``)."""
+    try:
+        om = np.asarray(omega, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a 1-D array of positive, finite frequencies, got {omega!r}") from None
+    if om.ndim != 1 or om.size < 1 or not np.all(np.isfinite(om)) or np.any(om <= 0):
+        raise ValueError(f"{name} must be a 1-D array of positive, finite frequencies, got {omega!r}")
+    return om
 
 
 # -- the forced system ----------------------------------------------------------------------
+
+
+def check_forced(system: System) -> System:
+    """``system`` when it can have a periodic forced response: one ``Harmonic`` load
+    acting for the whole run and no other load, one design, a structure whose
+    periodic orbits are isolated (every mode held by a stiffness and damped).
+
+    Raises:
+        TypeError, ValueError: naming what to change.
+    """
+    _harmonic_index(system)
+    return system
 
 
 def _harmonic_index(system: System) -> int:
@@ -75,7 +102,24 @@ def _harmonic_index(system: System) -> int:
                          "periodic response")  # fmt: skip
     if batch_shape(system) != ():
         raise ValueError("a forced response takes one design (no batch axes)")
+    _check_held(system)
     return harmonic[0]
+
+
+def _check_held(system: System) -> None:
+    """ValueError when the structure has a mode no stiffness holds (a rigid-body mode:
+    its periodic orbits are not isolated, any constant offset is one too) and no
+    grounded spring restores it."""
+    if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(system.structure)):
+        return
+    if system.springs:  # a grounded spring's nonlinear terms may hold the mode
+        return
+    _, _, K = (np.asarray(a) for a in jax.jit(lambda st: st.matrices())(system.structure))
+    sv = np.linalg.svd(K, compute_uv=False)
+    if sv.size and sv.min() <= 1e-12 * max(sv.max(), 1e-300):
+        raise ValueError(f"structure: {type(system.structure).__name__} has a mode that no stiffness holds (K is "
+                         "singular: a rigid-body mode); its forced periodic orbits are not isolated (any constant "
+                         "offset is one too): give the structure a stiffness (supports) for a forced response")
 
 
 class Forced(NamedTuple):
@@ -230,7 +274,12 @@ def _linear_start(system: System, index: int, omega: float) -> np.ndarray:
     M, C, K = (np.asarray(a) for a in system.matrices())
     ld = system.loads[index]
     b = np.asarray(system.point_row(ld.at))
-    Q = np.linalg.solve(K - omega**2 * M + 1j * omega * C, b * float(ld.amplitude))
+    try:
+        Q = np.linalg.solve(K - omega**2 * M + 1j * omega * C, b * float(ld.amplitude))
+    except np.linalg.LinAlgError:
+        raise ValueError(f"omega {omega:g} is a resonance of the undamped linear structure (its linear response "
+                         "is unbounded there): start the range off the resonance, or give the structure damping") \
+            from None  # fmt: skip
     z = Q * np.exp(1j * (float(ld.phase) - omega * float(ld.start)))
     return np.concatenate([z.imag, (1j * omega * z).imag])
 
@@ -321,11 +370,6 @@ def _test_functions(J, tangent) -> dict[str, float]:
             "NS": float(np.abs(mult[cplx]).max() - 1.0) if np.any(cplx) else -1.0}  # fmt: skip
 
 
-def _positive_int(name: str, value, minimum: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
-
 
 @dataclasses.dataclass
 class _Point:
@@ -360,7 +404,7 @@ def response_curve(
             relative to the range, x0 relative to its size) and adapt to the Newton
             iterations between half and 8 times that; straight stretches get few
             points, resonances and folds more.
-        max_points: most points (default 6 x n_points).
+        max_points: most points, >= 2 (default 6 x n_points, at least 200).
         steps_per_period: RK4 steps per period to start with; doubled (up to 8192)
             while an orbit computed with twice as many steps differs by more than
             ``n_tol`` (relative).
@@ -384,12 +428,13 @@ def response_curve(
     import xarray as xr
 
     index = _harmonic_index(system)
+    system.check_stable_rest("frc.response_curve")
     lo, hi = check_range("omega", omega)
-    n_points = _positive_int("n_points", n_points, 2)
-    max_points = 6 * n_points if max_points is None else _positive_int("max_points", max_points, 2)
-    n_steps = _positive_int("steps_per_period", steps_per_period, 16)
-    if not (isinstance(n_tol, int | float) and math.isfinite(n_tol) and n_tol > 0):
-        raise ValueError(f"n_tol must be finite and > 0, got {n_tol!r}")
+    n_points = checks.count("n_points", n_points, 2)
+    max_points = max(6 * n_points, MIN_MAX_POINTS) if max_points is None else checks.count("max_points", max_points, 2)
+    n_steps = checks.count("steps_per_period", steps_per_period, 16)
+    n_tol = checks.threshold("n_tol", n_tol, 0.0, 1.0)
+    checks.switch("progress", progress)
     n = system.n_dof
     x_lin = _linear_start(system, index, lo)
     scale = float(max(np.linalg.norm(x_lin), 1e-300))
@@ -454,11 +499,15 @@ def _continue(system, index, first: _Point, scale: float, n_tol: float, omega_ra
         if disc > n_tol and n_steps < MAX_STEPS_PER_PERIOD:
             n_steps *= 2  # the orbit asks for finer steps: redo this point with them
             continue
+        if u_new[-1] > hi > last.u[-1]:  # past the end: land on it (omega fixed at hi)
+            landed = _land(system, index, last.u, u_new, hi, scale, n_steps)
+            if landed is not None:
+                u_new, it, res, J = landed
         t_new = _unit(_tangent(J, last.tangent * m * m), metric(u_new))
         points.append(_Point(u_new, J, t_new, it, res, n_steps, disc))
         if progress:
             print(f"point {len(points):4d}: omega {u_new[-1]:.6g}, {it} iterations, {n_steps} steps/period",
-                  flush=True)  # fmt: skip
+                  file=sys.stderr, flush=True)  # fmt: skip
         ds = min(ds * (1.5 if it <= 3 else 0.7 if it >= 6 else 1.0), ds_max)
         if u_new[-1] >= hi:
             stop_reason = "reached the top omega"
@@ -467,6 +516,16 @@ def _continue(system, index, first: _Point, scale: float, n_tol: float, omega_ra
             stop_reason = "turned back below the low omega"
             break
     return points, stop_reason
+
+
+def _land(system, index, u0, u1, omega, scale, n_steps):
+    """The orbit at exactly ``omega``, between the points u0 and u1 that bracket it:
+    (u, iterations, residual, Jacobian), or None when it does not converge."""
+    s = (omega - u0[-1]) / (u1[-1] - u0[-1])
+    guess = u0 + s * (u1 - u0)
+    guess[-1] = omega
+    u, it, res, J = _correct(system, index, guess, scale, n_steps, fixed_omega=True)
+    return (u, it, res, J) if np.isfinite(res) and res <= 1e-10 else None
 
 
 def _period_map_impl(system, index, x0, omega, n_steps):
@@ -579,8 +638,18 @@ def events(curve):
     """
     import xarray as xr
 
+    _check_curve("curve", curve)
     return xr.Dataset({"kind": curve["event_kind"], "omega": curve["event_omega"],
-                       "amplitude": curve["event_amplitude"]}).drop_vars([], errors="ignore")  # fmt: skip
+                       "amplitude": curve["event_amplitude"]})  # fmt: skip
+
+
+def _check_curve(name: str, curve):
+    """A ``response_curve`` Dataset (TypeError / ValueError naming ``name`` otherwise)."""
+    return checks.dataset(name, curve, ("omega", "amplitude", "x0", "event_kind", "event_omega", "event_amplitude"),
+                          "nesjax.frc.response_curve",
+                          dims={"omega": ("point",), "amplitude": ("point", "output"), "x0": ("point", "state"),
+                                "event_kind": ("event",), "event_omega": ("event",),
+                                "event_amplitude": ("event", "output")})  # fmt: skip
 
 
 def save_curve(curve, path):
@@ -596,6 +665,7 @@ def save_curve(curve, path):
     """
     from nesjax.io import save_dataset
 
+    _check_curve("curve", curve)
     out = curve.assign(stable=curve["stable"].astype("i1"),
                        event_kind=curve["event_kind"].astype("S4"))  # fmt: skip
     return save_dataset(out, path)
@@ -668,16 +738,16 @@ def sweep(
     from nesjax.analysis import hilbert
 
     index = _harmonic_index(system)
-    om = np.asarray(omega, float)
-    if om.ndim != 1 or om.size < 1 or not np.all(np.isfinite(om)) or np.any(om <= 0):
-        raise ValueError("omega must be a 1-D array of positive, finite frequencies")
+    om = _frequencies("omega", omega)
     if om.size > 1 and np.any(np.diff(om) <= 0):
         raise ValueError("omega must be increasing (give direction='down' to sweep downwards)")
     if direction not in ("up", "down"):
         raise ValueError(f"direction must be 'up' or 'down', got {direction!r}")
-    n_transient = _positive_int("n_transient", n_transient, 1)
-    n_measure = _positive_int("n_measure", n_measure, 4)
-    n_steps = max(_positive_int("steps_per_period", steps_per_period, 16), _stable_steps(system, float(om.min())))
+    n_transient = checks.count("n_transient", n_transient, 1)
+    n_measure = checks.count("n_measure", n_measure, 4)
+    # the depth (max - min) / (max + min) of a positive envelope lies in [0, 1]
+    modulation_threshold = checks.threshold("modulation_threshold", modulation_threshold, 0.0, 1.0)
+    n_steps = max(checks.count("steps_per_period", steps_per_period, 16), _stable_steps(system, float(om.min())))
     run = om if direction == "up" else om[::-1]
     x_start = _linear_start(system, index, float(run[0]))
     w, dw = (np.asarray(a) for a in _sweep_program(system, index, jnp.asarray(run), jnp.asarray(x_start),
@@ -756,9 +826,22 @@ def amplitude(system: System, omega: float, output: str | None = None, *, x0=Non
     """
     index = _harmonic_index(system)
     j = _output_index(system, output)
-    n_steps = _positive_int("steps_per_period", steps_per_period, 16)
+    n_steps = checks.count("steps_per_period", steps_per_period, 16)
+    omega = checks.positive("omega", omega)
+    if x0 is not None:
+        x0 = _state_guess("x0", x0, 2 * system.n_dof)
     return _amplitude(system, index, jnp.asarray(float(omega)), j, None if x0 is None else np.asarray(x0, float),
                       n_steps)  # fmt: skip
+
+
+def _state_guess(name: str, x0, size: int) -> np.ndarray:
+    try:
+        x = np.asarray(x0, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a state vector of {size} numbers, got {x0!r}") from None
+    if x.shape != (size,) or not np.all(np.isfinite(x)):
+        raise ValueError(f"{name} must be a finite state vector of shape ({size},), got shape {x.shape}")
+    return x
 
 
 def _output_index(system: System, output) -> int:
@@ -834,6 +917,93 @@ def _refined_peak(w, dw, k: int, h: float):
     return best
 
 
+class Peak(NamedTuple):
+    """A response curve's largest amplitude at one output: where (``omega``), how
+    large, and how it was found: ``"refined"`` (the maximum along the branch between
+    the curve's points, by Brent's method in arclength: it holds at folds too, where
+    the amplitude has no smooth maximum in omega), ``"end"`` (at an end of the
+    curve) or ``"point"`` (the largest computed point: the refining orbits did not
+    converge)."""
+
+    omega: float
+    amplitude: float
+    how: str
+
+
+def peak(system: System, curve, output: str | None = None) -> Peak:
+    """The largest amplitude of a response curve at one output, refined between the
+    curve's points along the branch (plain floats; ``peak_amplitude`` is its
+    differentiable twin, for smooth peaks).
+
+    Args:
+        system: the curve's system (concrete).
+        curve: its ``response_curve``.
+        output: an output name (default: the first).
+
+    Returns:
+        A ``Peak``.
+    """
+    from scipy.optimize import minimize_scalar
+
+    index = _harmonic_index(system)
+    j = _output_index(system, output)
+    checks.concrete("peak", system)
+    _check_curve("curve", curve)
+    amp = curve["amplitude"].values[:, j]
+    om = curve["omega"].values
+    i = int(np.argmax(amp))
+    if i == 0 or i == amp.size - 1:
+        return Peak(float(om[i]), float(amp[i]), "end")
+    x0 = curve["x0"].values
+    n_steps = int(curve["steps_per_period"].values[i]) if "steps_per_period" in curve else STEPS_PER_PERIOD
+    scale = float(max(np.linalg.norm(x0[i]), 1e-300))
+    u_a, u_b = (np.concatenate([x0[k] / scale, [om[k]]]) for k in (i - 1, i + 1))
+    secant = u_b - u_a
+    found = {}
+
+    def neg(s):  # the orbit on the hyperplane through u_a + s secant, normal to the secant
+        u_pred = u_a + s * secant
+        u, _, res, _ = _correct(system, index, u_pred, scale, n_steps, tangent=secant, u_pred=u_pred)
+        if not (np.isfinite(res) and res <= 1e-9):
+            raise RuntimeError("the corrector did not converge")
+        a = float(_orbit_measures(system, index, u, scale, n_steps)[0][j])
+        found[a] = float(u[-1])
+        return -a
+
+    try:
+        r = minimize_scalar(neg, bounds=(0.0, 1.0), method="bounded", options={"xatol": 1e-9})
+    except RuntimeError:
+        return Peak(float(om[i]), float(amp[i]), "point")
+    a = -float(r.fun)
+    if a < amp[i]:
+        return Peak(float(om[i]), float(amp[i]), "point")
+    return Peak(found[a], a, "refined")
+
+
+def _peak_search(system, index: int, j: int, curve, n_steps: int):
+    """(refined omega of the peak, the curve point it starts from)."""
+    from scipy.optimize import minimize_scalar
+
+    _check_curve("curve", curve)
+    if curve.sizes["point"] == 0 or curve["x0"].shape[1] != 2 * system.n_dof:
+        raise ValueError(f"curve: not a response curve of this system (it has {curve.sizes['point']} points of "
+                         f"state size {curve['x0'].shape[1]}; the system's state has {2 * system.n_dof})")
+    amp = curve["amplitude"].values[:, j]
+    i = int(np.argmax(amp))
+    om = curve["omega"].values
+    lo, hi = om[max(i - 1, 0)], om[min(i + 1, om.size - 1)]
+    if lo == hi:
+        return float(om[i]), i
+    x_guess = curve["x0"].values[i]
+
+    def neg(w):
+        x, _ = _solve_orbit(system, index, float(w), x_guess, n_steps)
+        return -float(_amplitude(system, index, jnp.asarray(w), j, x, n_steps))
+
+    r = minimize_scalar(neg, bounds=(min(lo, hi), max(lo, hi)), method="bounded", options={"xatol": 1e-10})
+    return float(r.x), i
+
+
 def peak_amplitude(system: System, curve, output: str | None = None, *, steps_per_period: int = 512):
     """The largest amplitude of a response curve at one output, differentiable with
     respect to the system's leaves. The peak's omega is refined between the curve's
@@ -851,27 +1021,16 @@ def peak_amplitude(system: System, curve, output: str | None = None, *, steps_pe
     Returns:
         A scalar (a JAX value).
     """
-    from scipy.optimize import minimize_scalar
-
     index = _harmonic_index(system)
     j = _output_index(system, output)
-    n_steps = _positive_int("steps_per_period", steps_per_period, 16)
-    amp = curve["amplitude"].values[:, j]
-    i = int(np.argmax(amp))
-    om = curve["omega"].values
-    lo, hi = om[max(i - 1, 0)], om[min(i + 1, om.size - 1)]
-    x_guess = curve["x0"].values[i]
+    n_steps = checks.count("steps_per_period", steps_per_period, 16)
+    _check_curve("curve", curve)
+    x_guess = curve["x0"].values[int(np.argmax(curve["amplitude"].values[:, j]))] if curve.sizes["point"] else None
     leaves, treedef = jax.tree_util.tree_flatten(system)
 
     def host(*values):
         concrete = jax.tree_util.tree_unflatten(treedef, [np.asarray(v) for v in values])
-
-        def neg(w):
-            x, _ = _solve_orbit(concrete, index, float(w), x_guess, n_steps)
-            return -float(_amplitude(concrete, index, jnp.asarray(w), j, x, n_steps))
-
-        r = minimize_scalar(neg, bounds=(min(lo, hi), max(lo, hi)), method="bounded", options={"xatol": 1e-10})
-        return np.asarray(r.x, np.float64)
+        return np.asarray(_peak_search(concrete, index, j, curve, n_steps)[0], np.float64)
 
     omega = _on_host(host, jax.ShapeDtypeStruct((), jnp.float64), *[jax.lax.stop_gradient(jnp.asarray(v)) for v in leaves])
     return _amplitude(system, index, omega, j, x_guess, n_steps)

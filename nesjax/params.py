@@ -26,6 +26,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from nesjax import checks
 from nesjax.physics.system import PAPER_PATHS, SHORTHANDS
 from nesjax.physics.tree import check_real
 
@@ -82,6 +83,7 @@ def check_params(values: dict[str, Any]) -> None:
 
 
 @jax.tree_util.register_pytree_node_class
+@checks.keywords
 @dataclasses.dataclass(frozen=True)
 class Params:
     """The paper's non-dimensional parameters; an immutable JAX pytree.

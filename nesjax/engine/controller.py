@@ -8,30 +8,21 @@ decides: accept or reject, and the next step size. Its tolerances are traced val
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 
+from nesjax import checks
 from nesjax.engine.stepper import StepState, StepSystem, msum
 
 DEFAULT_RTOL = 1.1e-3  # tuned on the 64 reference points: E_NES error <= 6.1e-4 there
 
 
-def _positive(name, value) -> float:
-    if isinstance(value, bool | str) or value is None:
-        raise ValueError(f"{name} must be a positive number, got {value!r}")
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a positive number, got {value!r}") from None
-    if not math.isfinite(v) or v <= 0:
-        raise ValueError(f"{name} must be finite and > 0, got {value!r}")
-    return v
 
 
 @jax.tree_util.register_dataclass
+@checks.keywords
 @dataclasses.dataclass(frozen=True)
 class EnesController:
     """Adaptive steps with a local error measure tied to E_NES.
@@ -80,13 +71,13 @@ class EnesController:
         Raises:
             ValueError: naming the bad tolerance or step size.
         """
-        rtol = _positive("rtol", self.rtol)
+        rtol = checks.positive("rtol", self.rtol)
         if rtol >= 1:
             raise ValueError(f"rtol must be in (0, 1), got {self.rtol!r}")
-        dt_min, dt_max = _positive("dt_min", self.dt_min), _positive("dt_max", self.dt_max)
+        dt_min, dt_max = checks.positive("dt_min", self.dt_min), checks.positive("dt_max", self.dt_max)
         if dt_min >= dt_max:
             raise ValueError(f"dt_min ({dt_min}) must be < dt_max ({dt_max})")
-        dt0 = min(max(_positive("dt0", self.dt0), dt_min), dt_max)
+        dt0 = min(max(checks.positive("dt0", self.dt0), dt_min), dt_max)
         return dataclasses.replace(self, rtol=rtol, dt0=dt0, dt_min=dt_min, dt_max=dt_max)
 
     def coarse(self, factor: float) -> EnesController:
@@ -156,6 +147,7 @@ class EnesController:
 
 
 @jax.tree_util.register_dataclass
+@checks.keywords
 @dataclasses.dataclass(frozen=True)
 class FixedStep:
     """Constant steps of size ``dt`` (pulse ends and other load breaks are still step
@@ -178,7 +170,7 @@ class FixedStep:
         Raises:
             ValueError: for a step that is not finite and > 0.
         """
-        return dataclasses.replace(self, dt=_positive("dt", self.dt))
+        return dataclasses.replace(self, dt=checks.positive("dt", self.dt))
 
     def coarse(self, factor: float) -> FixedStep:
         """Twice the step (the companion run of an error estimate).

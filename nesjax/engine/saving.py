@@ -11,8 +11,8 @@ import os
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
+from nesjax import checks
 from nesjax.engine.layout import Layout, row_vectors
 from nesjax.engine.solution import Samples
 from nesjax.engine.stepper import StepState
@@ -28,6 +28,7 @@ def physical_memory() -> float:
         return 8.0 * 2**30
 
 
+@checks.keywords
 @dataclasses.dataclass(frozen=True)
 class SaveAt:
     """Uniform samples on [0, t_end]: ``n`` of them, or one every ``every`` (which
@@ -59,19 +60,14 @@ class SaveAt:
         if self.n is not None and self.every is not None:
             raise ValueError("give n_samples or save_every, not both")
         if self.every is not None:
-            every = _positive("save_every", self.every)
+            every = checks.positive("save_every", self.every)
             n = int(round(t_end / every)) + 1
             if not math.isclose((n - 1) * every, t_end, rel_tol=1e-9):
                 raise ValueError(f"save_every ({every}) must divide t_end ({t_end})")
             return n
         if self.n is None:
             return 0
-        ok = isinstance(self.n, int | np.integer) and not isinstance(self.n, bool)
-        if not ok and isinstance(self.n, float) and math.isfinite(self.n) and self.n == int(self.n):
-            ok = True
-        if not ok or self.n < 2:
-            raise ValueError(f"n_samples must be an integer >= 2, got {self.n!r}")
-        return int(self.n)
+        return checks.count("n_samples", self.n, 2)
 
     @staticmethod
     def check_memory(n_samples: int, n_lanes: int, n_dof: int, n_rows: int) -> None:
@@ -96,15 +92,6 @@ class SaveAt:
                 "fewer samples, a shorter t_end or smaller batches"
             )
 
-
-def _positive(name, value) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a positive number, got {value!r}") from None
-    if isinstance(value, bool) or not math.isfinite(v) or v <= 0:
-        raise ValueError(f"{name} must be finite and > 0, got {value!r}")
-    return v
 
 
 def physical(modal, state: StepState, layout: Layout):

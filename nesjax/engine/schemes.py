@@ -15,6 +15,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from nesjax import checks
 from nesjax.engine.stepper import CUBIC_FORMS, StepState, substep
 
 _CBRT2 = 2.0 ** (1.0 / 3.0)
@@ -69,6 +70,7 @@ class Scheme:
         return state, ok
 
 
+@checks.keywords
 @dataclasses.dataclass(frozen=True)
 class Newmark(Scheme):
     """Plain trapezoidal (Newmark average-acceleration) steps, 2nd order; adaptive
@@ -108,6 +110,7 @@ class Newmark(Scheme):
         return high, low, ok1 & ok2 & ok3
 
 
+@checks.keywords
 @dataclasses.dataclass(frozen=True)
 class Yoshida4(Scheme):
     """The 4th-order composition of three trapezoidal substeps (default), with the

@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from nesjax import checks
 from nesjax.engine.modal import ModalSystem, modal_lanes
 from nesjax.engine.schemes import YOSHIDA_G1, Newmark, Yoshida4
 from nesjax.engine.solve import (
@@ -54,6 +55,7 @@ from nesjax.physics.system import System
 from nesjax.physics.tree import path_name
 
 
+@checks.keywords
 @dataclasses.dataclass(frozen=True)
 class Forward:
     """Forward-mode sensitivities of E_NES (the ``adjoint`` of ``solve``).
@@ -70,6 +72,7 @@ class Forward:
     name = "forward"
 
 
+@checks.keywords
 @dataclasses.dataclass(frozen=True)
 class Reverse:
     """Reverse-mode sensitivities: a tape of the accepted steps walked backwards. On

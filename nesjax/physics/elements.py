@@ -269,6 +269,10 @@ class PolynomialNES(Element):
 
     A negative ``k1`` with a hardening ``k3`` (or ``k5``) is the bistable NES: two
     stable equilibria at d^2 = -k1 / k3 (k5 = 0) and a snap-through between them.
+    Released at rest (d = 0, the hilltop) it can give up dV = V(0) - min V of its own
+    (k1^2 / (4 k3) for k5 = 0): E_NES, the dissipation over the loads' input work,
+    is then bounded by 1 + dV / W_in and can exceed 1 for small inputs. ``fep`` and
+    ``frc`` continue from rest and refuse it.
 
     Attributes:
         mass: the NES mass.

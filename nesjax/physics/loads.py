@@ -28,6 +28,38 @@ import numpy as np
 
 from nesjax.physics.tree import check_real, concrete, lists_to_arrays, physics_dataclass
 
+DENSE_SEARCH = 32  # up to this many sorted times, a comparison against all is cheaper than a bisection
+
+
+def count_at_most(ts, t):
+    """How many of the times ``ts`` (sorted along axis 0, other axes lanes) are <= t
+    (broadcast against ``ts.shape[1:]``): ``searchsorted(ts, t, side="right")`` per lane.
+    A bisection (log2 m gathers) for many times, so a load of 1e6 samples costs a
+    step 20 comparisons, not 1e6."""
+    m = ts.shape[0]
+    if m <= DENSE_SEARCH:
+        return jnp.sum(ts <= t, axis=0)
+    shape = jnp.broadcast_shapes(ts.shape[1:], jnp.shape(t))
+    full = jnp.broadcast_to(ts, (m, *shape))
+    lo, hi = jnp.zeros(shape, jnp.int32), jnp.full(shape, m, jnp.int32)
+    for _ in range(int(m).bit_length()):  # hi - lo halves each time: m < 2^bits
+        mid = (lo + hi) // 2
+        v = jnp.take_along_axis(full, jnp.minimum(mid, m - 1)[None], axis=0)[0]
+        go = (mid < hi) & (v <= t)
+        lo, hi = jnp.where(go, mid + 1, lo), jnp.where(go, hi, mid)
+    return lo
+
+
+def next_break(t, breaks):
+    """The first of ``breaks`` after t per lane (inf when none); ``breaks`` as for
+    ``count_at_most`` (sorted along axis 0 when there are more than ``DENSE_SEARCH``)."""
+    if breaks.shape[0] <= DENSE_SEARCH:
+        return jnp.min(jnp.where(breaks > t, breaks, jnp.inf), axis=0)
+    i = count_at_most(breaks, t)
+    full = jnp.broadcast_to(breaks, (breaks.shape[0], *i.shape))
+    nxt = jnp.take_along_axis(full, jnp.minimum(i, breaks.shape[0] - 1)[None], axis=0)[0]
+    return jnp.where(i < breaks.shape[0], nxt, jnp.inf)
+
 
 def _phi1(x):
     """(e^x - 1) / x, also for x -> 0 (complex x)."""
@@ -417,7 +449,7 @@ class Sampled(Load):
     # Inside the integrator leaves are lanes-last: the sample axis is the first one.
     def piece(self, t):
         ts = jnp.asarray(self.t, jnp.float64)
-        i = jnp.clip(jnp.sum(ts <= t, axis=0) - 1, 0, ts.shape[0] - 2)
+        i = jnp.clip(count_at_most(ts, t) - 1, 0, ts.shape[0] - 2)
         on = ((t >= ts[0]) & (t < ts[-1])).astype(jnp.float64)
         return i, on
 

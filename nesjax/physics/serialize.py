@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from nesjax import checks
 from nesjax.physics import elements, loads, structures
 from nesjax.physics.system import System
 
@@ -137,43 +138,60 @@ def save_system(system: System, path) -> pathlib.Path:
     """Write a system to a JSON file (atomically).
 
     Args:
-        system: the system (concrete values).
+        system: the system (concrete values), or the paper's ``Params`` (written as
+            its ``to_system()``).
         path: a ``.json`` file.
 
     Returns:
         The path written.
 
     Raises:
-        ValueError: another suffix.
+        TypeError: not a system.
+        ValueError: another suffix, or traced values (inside ``jax.jit``).
     """
     from nesjax.io import atomic_write_text
 
-    path = pathlib.Path(path)
-    if path.suffix != ".json":
-        raise ValueError(f"a system file ends in .json, got {str(path)!r}")
+    if not isinstance(system, System) and callable(getattr(system, "to_system", None)):
+        system = system.to_system()
+    if not isinstance(system, System):
+        raise TypeError(f"save_system: expected a nesjax.System (or Params), got {type(system).__name__}")
+    checks.concrete("save_system", system)
+    path = checks.output_path("path", path, (".json",))
     atomic_write_text(path, json.dumps(system_to_dict(system), indent=2) + "\n")
     return path
+
+
+MAX_FILE_BYTES = 64 << 20  # a system file holds matrices of a few thousand dofs at most
 
 
 def load_system(path) -> System:
     """Read a system from a JSON file written by ``save_system`` (or by hand).
 
     Args:
-        path: the ``.json`` file.
+        path: the JSON file.
 
     Returns:
         The ``System``.
 
     Raises:
-        ValueError: not JSON, or not a system description (named).
-        OSError: the file cannot be read.
+        ValueError: not UTF-8 JSON, nested too deeply, too large, or not a system
+            description (each naming the file).
+        FileNotFoundError, IsADirectoryError, PermissionError: the path cannot be read.
     """
-    path = pathlib.Path(path)
+    path = checks.input_path("system file", path)
+    if path.stat().st_size > MAX_FILE_BYTES:
+        raise ValueError(f"{str(path)!r} is {path.stat().st_size >> 20} MiB: too large for a system file")
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError:
+        raise ValueError(f"{str(path)!r} is not a text (UTF-8 JSON) file") from None
     except json.JSONDecodeError as e:
         raise ValueError(f"{str(path)!r} is not JSON: {e}") from None
+    except RecursionError:
+        raise ValueError(f"{str(path)!r}: the JSON is nested too deeply for a system file") from None
     try:
         return system_from_dict(data)
     except ValueError as e:
         raise ValueError(f"{str(path)!r}: {e}") from None
+    except RecursionError:
+        raise ValueError(f"{str(path)!r}: the JSON is nested too deeply for a system file") from None

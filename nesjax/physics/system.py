@@ -284,6 +284,29 @@ class System:
                     v0 = v0 + jnp.asarray(ld.velocity, jnp.float64)
         return q0, v0
 
+    def check_stable_rest(self, study: str) -> None:
+        """ValueError when an element's rest position (stretch 0) is an unstable
+        equilibrium (a negative linear coefficient: the bistable NES): the branches of
+        periodic orbits that ``study`` continues from the linear modes at rest do not
+        exist there (every orbit near rest leaves it for one of the wells).
+
+        Args:
+            study: the caller's name, for the message (``"fep"``).
+
+        Raises:
+            ValueError: naming the element and its negative linear coefficient.
+        """
+        for name, elements in (("nes", self.nes), ("springs", self.springs)):
+            for j, el in enumerate(elements):
+                k = el.linear_coefficient()
+                if isinstance(k, jax.core.Tracer) or not np.any(np.asarray(k) < 0):
+                    continue
+                field = "k1" if hasattr(el, "k1") else "linear_stiffness"
+                raise ValueError(f"{study}: {name}[{j}].{field} = {float(np.min(k)):g} < 0 makes rest an unstable "
+                                 "equilibrium (a bistable element, its wells away from 0): the branch from the "
+                                 "linear modes at rest does not exist; nesjax continues from rest only. Simulate "
+                                 "the transient (nesjax.simulate) to follow the wells")  # fmt: skip
+
     def undamped(self) -> System:
         """The conservative system (what a frequency-energy plot is drawn for).
 

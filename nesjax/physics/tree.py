@@ -21,6 +21,8 @@ from typing import Any
 import jax
 import numpy as np
 
+from nesjax import checks
+
 
 def static(default=dataclasses.MISSING, **kw):
     """A dataclass field that is pytree metadata (hashable; a change recompiles)."""
@@ -32,7 +34,7 @@ _STATIC_MARK = "__static__"
 
 def physics_dataclass(cls):
     """Make ``cls`` a frozen dataclass and a pytree with attribute keys (see module)."""
-    cls = dataclasses.dataclass(frozen=True)(cls)
+    cls = checks.keywords(dataclasses.dataclass(frozen=True)(cls))
     fields = [f.name for f in dataclasses.fields(cls)]
     fixed_static = {f.name for f in dataclasses.fields(cls) if f.metadata.get("static")}
     maybe = set(getattr(cls, "_maybe_static", ()))

@@ -1,0 +1,306 @@
+"""Hostile input to the newer surface (forced response, polynomial elements, system
+files, lockstep): every input is a clear error naming what to change, a right answer
+(checked independently), or a flagged one; never silent, never a hang, never an error
+from deep inside numpy / jax / json."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+import nesjax as nj
+from nesjax import frc
+from nesjax.cli import main
+from nesjax.engine import MAX_STEPS, FixedStep
+from nesjax.physics.serialize import load_system, save_system
+from nesjax.reference import reference_solution
+
+
+def lo_harmonic(damping=0.05, stiffness=1.0, loads=None):
+    return nj.System(structure=nj.Oscillator(mass=1.0, stiffness=stiffness, damping=damping),
+                     springs=[nj.CubicSpring(alpha=1.0, at="x")] if stiffness else [],
+                     loads=loads if loads is not None else [nj.Harmonic(amplitude=0.05, omega=1.0, at="x")])  # fmt: skip
+
+
+# -- thresholds, counts, Datasets -----------------------------------------------------------
+
+
+@pytest.mark.parametrize("value", [-1.0, float("nan"), 0.0, 1.0, "0.1", None])
+def test_sweep_modulation_threshold_is_checked(value):
+    with pytest.raises(ValueError, match="modulation_threshold"):
+        frc.sweep(lo_harmonic(), [0.9, 1.0], modulation_threshold=value)
+
+
+@pytest.mark.parametrize("omega", [["a", "b"], [1.0, None], "fast", [[1.0, 2.0]], []])
+def test_sweep_frequencies_are_checked(omega):
+    with pytest.raises(ValueError, match="omega"):
+        frc.sweep(lo_harmonic(), omega)
+
+
+@pytest.mark.parametrize("omega", [-1.0, 0.0, float("nan"), "1"])
+def test_amplitude_needs_a_positive_frequency(omega):
+    with pytest.raises(ValueError, match="omega"):
+        frc.amplitude(lo_harmonic(), omega)
+
+
+def test_events_says_what_it_needs():
+    import xarray as xr
+
+    sweep_like = xr.Dataset({"amplitude": (("omega", "output"), np.zeros((2, 1)))})
+    for junk in (None, {"event_kind": []}, xr.Dataset(), sweep_like, 3.0):
+        with pytest.raises((TypeError, ValueError), match="curve"):
+            frc.events(junk)
+    bad_dims = xr.Dataset({"omega": ("point", [1.0]), "amplitude": (("point", "output"), [[1.0]]),
+                           "x0": (("point", "state"), [[0.0, 0.0]]), "event_kind": ("x", ["fold"]),
+                           "event_omega": ("event", [1.0]), "event_amplitude": (("event", "output"), [[1.0]])})  # fmt: skip
+    with pytest.raises(ValueError, match="event_kind"):
+        frc.events(bad_dims)
+
+
+@pytest.mark.parametrize("kw", [dict(max_points=0), dict(max_points=1), dict(max_points=2.5), dict(n_points=0),
+                                dict(n_tol=-1.0), dict(n_tol=float("inf")), dict(progress="yes")])  # fmt: skip
+def test_backbone_counts_and_tolerances_are_checked(kw):
+    system = nj.System(structure=nj.Oscillator(), nes=[nj.NES(mass=0.05, alpha=1.0, damping=0.01, at="x")])
+    name = next(iter(kw))
+    with pytest.raises(ValueError, match=name):
+        nj.fep.backbone(system, mode=1, energy=(1e-4, 1.0), **kw)
+
+
+@pytest.mark.parametrize("value", ["64", None, float("inf"), float("nan"), 0, 2.5, True, 10**9])
+def test_map_chunk_size_is_a_count(value):
+    with pytest.raises(ValueError, match="chunk_size"):
+        nj.efficiency_map(axes={"alpha": [100.0, 200.0]}, chunk_size=value, progress=False)
+
+
+def test_a_store_that_cannot_be_written_is_named(tmp_path):
+    with pytest.raises(PermissionError, match="store"):
+        nj.efficiency_map(axes={"alpha": [100.0, 200.0]}, store="/proc/nesjax-store", progress=False)
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises((NotADirectoryError, ValueError), match="store"):
+        nj.efficiency_map(axes={"alpha": [100.0, 200.0]}, store=blocker, progress=False)
+
+
+def test_unknown_fields_name_the_valid_ones():
+    with pytest.raises(TypeError, match=r"Params: unknown field 'bogus'.*alpha"):
+        nj.Params(bogus=1)
+    with pytest.raises(TypeError, match=r"NES: unknown field 'masss'.*mass"):
+        nj.NES(masss=1.0)
+    with pytest.raises(TypeError, match=r"EnesController: unknown field 'rtl'.*rtol"):
+        nj.EnesController(rtl=1e-3)
+    with pytest.raises(TypeError, match="System: unknown field"):
+        nj.System(structure=nj.Oscillator(), nes_list=[])
+
+
+# -- lockstep: bounded, steps counted as steps --------------------------------------------
+
+
+@pytest.mark.parametrize("lockstep", [10**9, 2**63, -1, 1.5, "8"])
+def test_lockstep_is_bounded(lockstep):
+    with pytest.raises(ValueError, match="lockstep"):
+        nj.engine.solve(nj.Params().to_system(), t_end=1.0, lockstep=lockstep)
+
+
+def test_lockstep_with_fixed_steps_is_named():
+    with pytest.raises(ValueError, match="lockstep.*FixedStep"):
+        nj.engine.solve(nj.Params().to_system(), t_end=1.0, lockstep=8, controller=FixedStep(1e-3))
+
+
+def test_lockstep_max_steps_counts_steps_not_decisions():
+    """A block of 512 steps per decision used to count as one step: max_steps=10 then
+    let a run take thousands."""
+    sol = nj.engine.solve(nj.Params(alpha=np.array([300.0, 600.0])).to_system(), t_end=1.0, lockstep=512,
+                          max_steps=600)  # fmt: skip
+    assert np.all(np.asarray(sol.status) & MAX_STEPS)
+    assert np.all(np.asarray(sol.n_steps) + np.asarray(sol.n_rejected) <= 600 + 512)
+
+
+# -- system files ---------------------------------------------------------------------------
+
+
+def test_system_files_that_are_not_json_are_named(tmp_path):
+    binary = tmp_path / "b.json"
+    binary.write_bytes(bytes(range(256)))
+    nested = tmp_path / "n.json"
+    nested.write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(ValueError, match=r"b\.json.*not a text"):
+        load_system(binary)
+    with pytest.raises(ValueError, match=r"n\.json.*nested too deeply"):
+        load_system(nested)
+    with pytest.raises(IsADirectoryError, match="is a directory"):
+        load_system(tmp_path)
+    with pytest.raises(FileNotFoundError, match="no such file"):
+        load_system(tmp_path / "missing.json")
+    with pytest.raises(ValueError, match="empty"):
+        load_system("")
+
+
+def test_save_system_takes_params_and_refuses_tracers(tmp_path):
+    path = save_system(nj.Params(alpha=321.0), tmp_path / "p.json")
+    assert float(load_system(path).nes[0].alpha) == 321.0
+    with pytest.raises(ValueError, match="save_system needs concrete values"):
+        jax.jit(lambda a: save_system(nj.Params(alpha=a).to_system(), tmp_path / "q.json") and 0.0)(1.0)
+    with pytest.raises(TypeError, match="save_system"):
+        save_system({"structure": None}, tmp_path / "r.json")
+    with pytest.raises(ValueError, match="unknown format"):
+        save_system(nj.Params(), tmp_path / "p.txt")
+
+
+# -- the command line -----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("argv, needle", [(["simulate", "--system", ""], "--system: the path is empty"),
+                                          (["simulate", "--system", "/nonexistent/x.json"], "--system: no such file"),
+                                          (["map", "--system", "/", "--axis", "nes[0].alpha=1:2:2"],
+                                           "--system: '/' is a directory"),
+                                          (["simulate", "--save", "out.csv"], "--save: unknown format '.csv'"),
+                                          (["simulate", "--plot", "out.txt"], "--plot: unknown format '.txt'"),
+                                          (["map", "--axis", "alpha=1:2:2", "--mat", "m.txt"], "--mat"),
+                                          (["fep", "--out", "/proc/x.nc"], "--out: cannot write")])  # fmt: skip
+def test_cli_paths_are_checked_before_any_work(argv, needle, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    assert needle in capsys.readouterr().err
+
+
+def _write(tmp_path, system, name="s.json"):
+    return str(save_system(system, tmp_path / name))
+
+
+def test_cli_frc_refuses_two_harmonic_loads_as_the_library_does(tmp_path, capsys):
+    two = lo_harmonic(loads=[nj.Harmonic(amplitude=0.05, omega=1.0, at="x"),
+                             nj.Harmonic(amplitude=0.02, omega=1.0, at="x")])  # fmt: skip
+    with pytest.raises(ValueError, match="exactly one Harmonic load, got 2"):
+        frc.response_curve(two, omega=(0.8, 1.2))
+    assert main(["frc", "--system", _write(tmp_path, two), "--omega", "0.8:1.2"]) == 2
+    assert "exactly one Harmonic load, got 2" in capsys.readouterr().err
+
+
+def test_cli_frc_checks_output_name_before_the_curve(tmp_path, capsys):
+    assert main(["frc", "--system", _write(tmp_path, lo_harmonic()), "--omega", "0.8:1.2", "--output",
+                 "bogus"]) == 2  # fmt: skip
+    assert "--output must be one of x" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_cli_frc_json_is_the_only_stdout_and_its_peak_is_refined(tmp_path, capsys):
+    soft = lo_harmonic(loads=[nj.Harmonic(amplitude=0.005, omega=1.0, at="x")])  # no fold: a smooth peak
+    assert main(["frc", "--system", _write(tmp_path, soft), "--omega", "0.8:1.2", "--n-points", "12",
+                 "--json"]) == 0  # fmt: skip
+    out = capsys.readouterr()
+    summary = json.loads(out.out)  # progress went to stderr
+    assert "point" in out.err
+    curve = frc.response_curve(soft, omega=(0.8, 1.2), n_points=12)
+    assert summary["peak_found"] == "refined"
+    assert summary["peak_amplitude"] > float(curve["amplitude"].values[:, 0].max())
+    # a maximum of the orbit amplitude at fixed omega: lower on both sides
+    x0 = curve["x0"].values[int(np.argmax(curve["amplitude"].values[:, 0]))]
+    for dw in (-1e-3, 1e-3):
+        assert float(frc.amplitude(soft, summary["peak_omega"] + dw, x0=x0)) < summary["peak_amplitude"]
+
+
+@pytest.mark.slow
+def test_the_peak_of_a_curve_that_folds_is_refined_along_the_branch():
+    """At a fold the amplitude has no smooth maximum in omega; along the branch it
+    does: the refined peak is above every computed point and at least as high as the
+    located fold, and a finer curve does not find a higher one."""
+    system = lo_harmonic()
+    curve = frc.response_curve(system, omega=(0.8, 1.6), n_points=20)
+    peak = frc.peak(system, curve)
+    assert peak.how == "refined"
+    assert peak.amplitude >= float(curve["amplitude"].values[:, 0].max())
+    ev = frc.events(curve)
+    assert peak.amplitude >= float(ev["amplitude"].values[ev["kind"].values == "fold", 0].max()) - 1e-9
+    fine = frc.response_curve(system, omega=(0.8, 1.6), n_points=200)
+    assert float(fine["amplitude"].values[:, 0].max()) <= peak.amplitude + 1e-9
+    again = frc.peak(system, fine)  # refined from other points: the same maximum
+    assert abs(again.amplitude - peak.amplitude) < 1e-8 and abs(again.omega - peak.omega) < 1e-6
+
+
+# -- forced response of systems without isolated orbits ---------------------------------------
+
+
+def test_frc_of_a_structure_without_stiffness_is_named():
+    system = nj.System(structure=nj.Oscillator(mass=1.0, stiffness=0.0, damping=0.1),
+                       nes=[nj.NES(mass=0.05, alpha=1.0, damping=0.01, at="x")],
+                       loads=[nj.Harmonic(amplitude=0.1, omega=1.0, at="x")])  # fmt: skip
+    for call in (lambda: frc.response_curve(system, omega=(0.5, 1.5)), lambda: frc.sweep(system, [1.0, 1.1]),
+                 lambda: frc.amplitude(system, 1.0)):  # fmt: skip
+        with pytest.raises(ValueError, match="no stiffness holds"):
+            call()
+
+
+def test_frc_starting_on_an_undamped_resonance_is_named():
+    system = nj.System(structure=nj.Oscillator(mass=1.0, stiffness=1.0, damping=0.0),
+                       loads=[nj.Harmonic(amplitude=0.1, omega=1.0, at="x")])  # fmt: skip
+    with pytest.raises(ValueError, match="omega 1 is a resonance of the undamped"):
+        frc.response_curve(system, omega=(1.0, 1.5))
+
+
+@pytest.mark.slow
+def test_a_coarse_curve_reaches_the_end_and_lands_on_it():
+    curve = frc.response_curve(lo_harmonic(), omega=(0.5, 2.0), n_points=2)
+    assert curve.attrs["stop_reason"] == "reached the top omega"
+    assert curve["omega"].values[-1] == pytest.approx(2.0, abs=1e-12)
+    assert curve["omega"].values.max() <= 2.0 + 1e-12
+
+
+# -- structures on dampers alone --------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_a_free_free_beam_on_dampers_alone_runs_and_matches_dop853():
+    """Two damped rigid-body motions share the eigenvalue 0, each with its own
+    eigenvector: a full eigenspace, not a Jordan block."""
+    p = nj.Params(k1=0.0, k2=0.0, c1=0.02, c2=0.02)
+    sol = nj.simulate(p, t_end=5.0)
+    ref = reference_solution(p, t_end=5.0, rtol=1e-11, atol=1e-14)
+    assert int(sol.status) == 0
+    assert abs(float(sol.e_nes) - ref["e_nes"]) < 1e-4
+    assert abs(float(sol.e_nes) - ref["e_nes"]) <= 2 * float(sol.error_estimate)
+
+
+def test_a_matrix_structure_with_two_damped_rigid_modes_is_accepted():
+    M = np.eye(2)
+    C = np.array([[0.03, 0.0], [0.0, 0.02]])
+    structure = nj.MatrixStructure(M=M, C=C, K=np.zeros((2, 2)), points={"a": [1.0, 0.0], "b": [0.0, 1.0]})
+    system = nj.System(structure=structure, nes=[nj.NES(mass=0.05, alpha=1.0, damping=0.01, at="a")],
+                       loads=[nj.Impulse(impulse=1.0, at="a")])  # fmt: skip
+    sol = nj.simulate(system, t_end=5.0, estimate=False)
+    ref = reference_solution(system, t_end=5.0, rtol=1e-11, atol=1e-14)
+    assert abs(float(sol.e_nes) - ref["e_nes"]) < 1e-4
+
+
+def test_critical_damping_is_still_refused_with_its_fix():
+    system = nj.System(structure=nj.Oscillator(mass=1.0, stiffness=1.0, damping=2.0),
+                       nes=[nj.NES(mass=0.05, alpha=1.0, damping=0.01, at="x")],
+                       loads=[nj.Impulse(impulse=1.0, at="x")])  # fmt: skip
+    with pytest.raises(ValueError, match="critically damped"):
+        nj.simulate(system, t_end=1.0)
+
+
+# -- bistable elements -------------------------------------------------------------------------
+
+
+def test_continuation_studies_refuse_a_bistable_element_saying_why():
+    nes = nj.PolynomialNES(mass=0.05, k1=-0.02, k3=1.0, damping=0.01, at="x")
+    forced = nj.System(structure=nj.Oscillator(damping=0.05), nes=[nes], loads=[nj.Harmonic(0.1, 1.0, "x")])
+    with pytest.raises(ValueError, match=r"nes\[0\]\.k1 = -0.02 < 0 makes rest an unstable equilibrium"):
+        frc.response_curve(forced, omega=(0.5, 1.5))
+    with pytest.raises(ValueError, match=r"fep: nes\[0\]\.k1"):
+        nj.fep.backbone(forced, mode=1, energy=(1e-4, 1.0))
+
+
+@pytest.mark.slow
+def test_bistable_e_nes_is_bounded_by_the_energy_its_wells_release():
+    """E_NES = E_d / W_in can exceed 1 for a bistable NES released on its hilltop; the
+    energy balance bounds it by 1 + dV / W_in, dV = k1^2 / (4 k3)."""
+    nes = nj.PolynomialNES(mass=0.05, k1=-0.02, k3=1.0, damping=0.05, at="x")
+    system = nj.System(structure=nj.Oscillator(damping=0.05), nes=[nes], loads=[nj.Impulse(impulse=0.005, at="x")])
+    sol = nj.simulate(system, t_end=300.0)
+    d_v = 0.02**2 / 4
+    assert float(sol.e_nes) > 1.0  # the wells gave more than the load
+    assert float(sol.nes_dissipation) <= float(sol.input_work) + d_v + 1e-9
+    ref = reference_solution(system, t_end=300.0, rtol=1e-10, atol=1e-14)
+    assert abs(float(sol.e_nes) - ref["e_nes"]) < 1e-3 * float(sol.e_nes) or int(sol.status)
