@@ -16,7 +16,7 @@ import xarray as xr
 
 import nesjax
 from nesjax import Params, efficiency_map, simulate
-from nesjax.engine import HONESTY
+from nesjax.engine import HONESTY, SENSITIVE
 from nesjax.maps import fig5_rule, save_map, save_mat
 from nesjax.simulate import INACCURATE
 
@@ -52,7 +52,8 @@ def test_lockstep_map_agrees_with_tight_single_runs():
     point is flagged, and a chunk takes one step sequence (n_steps equal within it)."""
     ds = efficiency_map(axes=SMALL, t_end=T_END, chunk_size=16, progress=False)
     assert ds.attrs["lockstep"] == 1 and np.all(ds.status == 0)
-    assert np.unique(ds.n_steps).size == 1  # one chunk: one clock
+    first = ds.refinements.values == 0  # (a refined point keeps its refined run)
+    assert np.unique(ds.n_steps.values[first]).size == 1  # one chunk: one clock
     assert np.all(ds.n_wanted <= ds.n_steps)  # no lane wanted finer steps than it got
     for a, x in [(200.0, -0.5), (900.0, 0.1), (1800.0, 0.4)]:
         tight = float(simulate(Params(alpha=a, xs=x), t_end=T_END, rtol=1e-5).e_nes)
@@ -254,9 +255,10 @@ def test_flags_catch_every_point_off_by_more_than_the_accuracy():
 def test_refinement_settles_loose_maps_and_says_what_it_refined():
     """At rtol 1e-2 (lockstep) some of the 64 reference points have estimates above the
     accuracy (their error bound, HONESTY x the estimate, above it); refinement reruns
-    exactly those at rtol / 4, / 16, ... until two successive refinements agree,
-    after which every refined point is within 1e-3 of the DOP853 reference or still
-    flagged."""
+    exactly those at rtol / 4, / 16, ... until a refined run agrees with its own
+    companion and with the run before (two rounds where the first disagreement was
+    more than SENSITIVE accuracies), after which every refined point is within 1e-3
+    of the DOP853 reference or still flagged."""
     params, ref = _reference_points()
     raw = efficiency_map(params, progress=False, chunk_size=64, rtol=1e-2, refine=0)
     ds = efficiency_map(params, progress=False, chunk_size=64, rtol=1e-2)
@@ -264,7 +266,12 @@ def test_refinement_settles_loose_maps_and_says_what_it_refined():
     assert asked.sum() >= 3  # there is something to refine
     refined = ds.refinements.values > 0
     np.testing.assert_array_equal(refined, asked)
-    assert np.all(ds.refinements.values[refined] >= 2)  # acceptance needs two refinements
+    sensitive = HONESTY * raw.error_estimate.values > SENSITIVE * 1e-3
+    assert np.any(sensitive & refined)
+    settled = refined & ((ds.status.values & INACCURATE) == 0)
+    assert np.all(ds.refinements.values[settled & sensitive] >= 2)  # a sensitive point needs two rounds
+    # a settled point's estimate covers its own companion and the run before it
+    assert np.all(HONESTY * ds.error_estimate.values[settled] <= 1e-3)
     assert ds.attrs["n_refined"] == asked.sum()
     err = np.abs(ds.e_nes.values - ref)
     bad = refined & (err > 1e-3)

@@ -16,7 +16,9 @@ from nesjax.engine.refine import (
     DEFAULT_ACCURACY,
     HONESTY,
     MAX_REFINE,
+    SENSITIVE,
     final_status,
+    refine_paired,
     refine_runs,
 )
 from nesjax.engine.saving import SaveAt
@@ -53,6 +55,6 @@ __all__ = [
     "DEFAULT_RTOL", "EnesController", "FixedStep", "make_controller", "SaveAt", "Newmark", "Scheme", "Yoshida4", "BAD_BASIS",
     "DT_MIN", "FAILED", "INACCURATE", "MAX_STEPS", "NEWTON_FAILED", "NO_INPUT", "NONFINITE", "OK",
     "STATUS_NAMES", "Samples", "Solution", "describe_status", "COARSE_FACTOR", "DEFAULT_ACCURACY", "HONESTY",
-    "MAX_REFINE", "final_status", "refine_runs", "solve", "FlowMap", "flow_map", "Forward", "Reverse", "make_scheme", "plan", "SAMPLE_META", "Options", "Static", "lane_bucket", "make_options",
+    "MAX_REFINE", "SENSITIVE", "final_status", "refine_paired", "refine_runs", "solve", "FlowMap", "flow_map", "Forward", "Reverse", "make_scheme", "plan", "SAMPLE_META", "Options", "Static", "lane_bucket", "make_options",
     "make_static", "solve_lanes",
 ]  # fmt: skip

@@ -42,6 +42,10 @@ import numpy as np
 
 from nesjax.engine.solution import DT_MIN, MAX_STEPS, NEWTON_FAILED, NONFINITE, OK
 from nesjax.engine.stepper import StepState, initial_state, propagator, substep
+from nesjax.physics.loads import DENSE_SEARCH, next_break
+
+EXPERIMENT: dict = {}
+MAX_BLOCK = 4096  # most steps per controller decision (a block is one unrolled scan of that length)
 
 
 class LockLoop(NamedTuple):
@@ -51,12 +55,13 @@ class LockLoop(NamedTuple):
     state: StepState
     t: Any  # (1,) the chunk's time
     h: Any  # (1,) the proposed next step
-    trips: Any  # () attempted steps of the chunk
+    trips: Any  # () steps attempted by the chunk (a block counts its steps)
     n_steps: Any  # (lanes,)
     n_rejected: Any  # (lanes,)
     status: Any  # (lanes,)
     err_sum: Any  # (lanes,)
     n_wanted: Any  # (lanes,) steps the lane alone would have asked for
+    comp: Any = ()  # the companions' states (``Static.companion``): the same run at 2, 4, ... times the step
 
 
 def structure_shared(flat) -> bool:
@@ -75,12 +80,15 @@ def run_lockstep(flat, controller, opts, static, run):
     zi, zf = jnp.zeros(lanes, jnp.int32), jnp.zeros(lanes)
     one = jnp.ones((1,))
     init = LockLoop(state=state0, t=0.0 * one, h=controller.dt0 * one, trips=jnp.zeros((), jnp.int32),
-                    n_steps=zi, n_rejected=zi, status=zi, err_sum=zf, n_wanted=zf)  # fmt: skip
+                    n_steps=zi, n_rejected=zi, status=zi, err_sum=zf, n_wanted=zf,
+                    comp=tuple(state0 for _ in static.companion))  # fmt: skip
     t_end = jnp.asarray(opts.t_end, jnp.float64) * one
     # Every lane's load breaks are step boundaries of the chunk (lanes whose loads
     # differ in timing, e.g. the pulse durations of the paper's Fig. 5 rule, only add
     # a few boundaries); the forced phase lasts until the last lane's loads end.
     breaks = jnp.reshape(run.breaks, (-1, 1))
+    if breaks.shape[0] > DENSE_SEARCH:
+        breaks = jnp.sort(breaks, axis=0)
     t_forced = jnp.max(run.t_forced, keepdims=True)
 
     def live(c, t_stop):
@@ -114,8 +122,7 @@ def _block_step(c: LockLoop, block: int, breaks, t_stop, forced: bool):
     one is not tiny) to land on it."""
     t0 = c.t
     if forced:
-        later = jnp.where(breaks > t0, breaks, jnp.inf)
-        tb = jnp.min(later, axis=0)
+        tb = next_break(t0, breaks)
     else:
         tb = t_stop
     gap = tb - t0
@@ -125,13 +132,15 @@ def _block_step(c: LockLoop, block: int, breaks, t_stop, forced: bool):
     return h, hits, jnp.where(hits, tb, t0 + block * h)
 
 
-def _rest_of_block(run, layout, scheme, state, props, fractions, n: int):
+def _rest_of_block(run, layout, scheme, state, props, fractions, n: int, pieces=None):
     """``n`` more steps of the probe's size, without estimate or control: (state,
     whether every Newton solve converged)."""
+    if n == 0:
+        return state, jnp.ones(state.t.shape, bool)
 
     def one(carry, _):
         st, ok = carry
-        st, conv = _step(run, layout, scheme, None, st, props, fractions)
+        st, conv = _step(run, layout, scheme, pieces, st, props, fractions)
         return (st, ok & conv), None
 
     # a loop, not unrolled: a small program compiles in seconds, and XLA:CPU runs the
@@ -149,6 +158,9 @@ def _body(c: LockLoop, run, controller, opts, static, breaks, t_stop, forced: bo
     so one decision per block saves the embedded substep and the control work."""
     layout, scheme = static.layout, static.scheme
     block = 1 if forced else max(int(static.block), 1)
+    if static.companion:  # a companion at m h takes one step per m of the block's
+        m = max(static.companion)
+        block = m if forced else m * max(block // m, 1)
     fractions = scheme.adaptive_fractions
     t0 = c.t
     h, hits, t_new = _block_step(c, block, breaks, t_stop, forced)
@@ -170,10 +182,25 @@ def _body(c: LockLoop, run, controller, opts, static, breaks, t_stop, forced: bo
     accept = (worst <= 1.0) | at_floor
     retire = live & at_floor & (ratio > 1.0)
     late = jnp.zeros(live.shape, bool)
+    comp = c.comp
     if block > 1:
-        high, rest_ok = jax.lax.cond(accept, lambda st: _rest_of_block(run, layout, scheme, st, props, fractions,
-                                                                        block - 1),
-                                     lambda st: (st, jnp.ones(st.t.shape, bool)), high)  # fmt: skip
+        def rest(states):
+            fine, companions = states
+            fine, ok = _rest_of_block(run, layout, scheme, fine, props, fractions, block - 1, pieces)
+            out = []
+            for m, companion in zip(static.companion, companions):  # m times the step, from its own state
+                props_m = _props(run, layout, float(m) * h, fractions)
+                companion, ok_m = _rest_of_block(run, layout, scheme, companion, props_m, fractions, block // m,
+                                                 pieces)  # fmt: skip
+                ok = ok & ok_m & jnp.all(jnp.isfinite(companion.y), axis=0)
+                out.append(companion)
+            return (fine, tuple(out)), ok
+
+        if EXPERIMENT.get("nocond"):
+            (high, comp), rest_ok = rest((high, comp))
+        else:
+            (high, comp), rest_ok = jax.lax.cond(accept, rest, lambda st: (st, jnp.ones(st[0].t.shape, bool)),
+                                                 (high, comp))  # fmt: skip
         # A Newton failure after the probe rejects the block (the probe said nothing of
         # it); at the floor the failing lanes are flagged instead.
         late = live & ~rest_ok & ~retire
@@ -186,13 +213,15 @@ def _body(c: LockLoop, run, controller, opts, static, breaks, t_stop, forced: bo
     if block > 1:
         h_next = jnp.where(again, jnp.maximum(0.5 * h, controller.dt_min), h_next)
     own = controller.next_step(ratio, True, h)  # the step this lane alone would take next
-    trips = c.trips + 1
+    trips = c.trips + jnp.where(accept, block, 1)  # steps attempted: max_steps counts steps, not decisions
     status = c.status | jnp.where(retire, DT_MIN | faults, OK) | jnp.where(late & accept, NEWTON_FAILED, OK)
     over = (trips >= opts.max_steps) & (t_new[0] < opts.t_end)
     status = status | jnp.where(live & over, MAX_STEPS, OK)
+    comp = tuple(StepState(y=jnp.where(take, new.with_t(jnp.broadcast_to(t_new, s0.t.shape)).y, old.y), rows=s0.rows)
+                 for new, old in zip(comp, c.comp))  # fmt: skip
     return LockLoop(
         state=StepState(y=jnp.where(take, high.y, s0.y), rows=s0.rows), t=jnp.where(accept, t_new, t0),
         h=h_next, trips=trips, n_steps=c.n_steps + block * take, n_rejected=c.n_rejected + (live & ~accept),
         status=status, err_sum=c.err_sum + jnp.where(take, block * local, 0.0),
-        n_wanted=c.n_wanted + jnp.where(take, block * h / own, 0.0),
+        n_wanted=c.n_wanted + jnp.where(take, block * h / own, 0.0), comp=comp,
     )  # fmt: skip

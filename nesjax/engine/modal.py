@@ -90,8 +90,37 @@ def _inv_sqrt_sym(A):
     return (v / jnp.sqrt(w)) @ v.T
 
 
-def modal_system(system: System, layout: Layout, t_end=jnp.inf) -> ModalSystem:
-    """Diagonalise one design's flexible generator (see the module docstring)."""
+def _generator(system: System, layout: Layout):
+    """The flexible first-order generator A of one design's structure (its rigid-body
+    motions split off) and what ``modal_system`` builds on it: (A, N, Q, Mf, Kf)."""
+    M, C, K = system.structure.matrices()
+    r = layout.n_rigid
+    if r:
+        _, Q = _rigid_split(M, C, K, r)
+        Mf, Cf, Kf = Q.T @ M @ Q, Q.T @ C @ Q, Q.T @ K @ Q
+    else:
+        Mf, Cf, Kf = M, C, K
+    m = Mf.shape[0]
+    if _is_diagonal(system):  # lumped or modal mass: no solve
+        minv = 1.0 / jnp.diag(Mf)
+        Ak, Ac = -Kf * minv[:, None], -Cf * minv[:, None]
+    else:
+        Ak, Ac = -jnp.linalg.solve(Mf, Kf), -jnp.linalg.solve(Mf, Cf)
+    return jnp.block([[jnp.zeros((m, m)), jnp.eye(m)], [Ak, Ac]])
+
+
+def generator_eig(system: System, layout: Layout):
+    """(mu, V, V^-1, cond(V)): the eigen-decomposition ``modal_system`` uses."""
+    mu, V = jax.lax.linalg.eig(_generator(system, layout), compute_left_eigenvectors=False,
+                               enable_eigvec_derivs=True)  # fmt: skip
+    Vinv = jnp.linalg.inv(V)
+    return mu, V, Vinv, jnp.linalg.norm(V, 2) * jnp.linalg.norm(Vinv, 2)
+
+
+def modal_system(system: System, layout: Layout, t_end=jnp.inf, eig=None) -> ModalSystem:
+    """Diagonalise one design's flexible generator (see the module docstring);
+    ``eig``: its ``generator_eig`` when the caller has it (designs that share a
+    structure share it)."""
     M, C, K = system.structure.matrices()
     n, r = layout.n_s, layout.n_rigid
     if r:
@@ -101,22 +130,16 @@ def modal_system(system: System, layout: Layout, t_end=jnp.inf) -> ModalSystem:
         N, Q = jnp.zeros((n, 0)), None
         Mf, Cf, Kf = M, C, K
     m = Mf.shape[0]
+    del Cf  # (the generator holds it)
     rows = row_vectors(system, layout)  # (R, n)
     rows_f = rows if Q is None else rows @ Q  # (R, m)
-    diag = _is_diagonal(system)
-    if diag:  # lumped or modal mass: no solve
-        minv = 1.0 / jnp.diag(Mf)
-        Ak, Ac = -Kf * minv[:, None], -Cf * minv[:, None]
-        g_rows = rows_f[: layout.n_force_rows] * minv
+    if _is_diagonal(system):  # lumped or modal mass: no solve
+        g_rows = rows_f[: layout.n_force_rows] / jnp.diag(Mf)
     else:
-        Ak, Ac = -jnp.linalg.solve(Mf, Kf), -jnp.linalg.solve(Mf, Cf)
         g_rows = jnp.linalg.solve(Mf, rows_f[: layout.n_force_rows].T).T
-    A = jnp.block([[jnp.zeros((m, m)), jnp.eye(m)], [Ak, Ac]])
     # Simple eigenvalues (rigid motions split off, distinct frequencies): the
     # eigenvector derivatives are valid, and the gauge of V cancels against inv(V).
-    mu, V = jax.lax.linalg.eig(A, compute_left_eigenvectors=False, enable_eigvec_derivs=True)
-    Vinv = jnp.linalg.inv(V)
-    cond = jnp.linalg.norm(V, 2) * jnp.linalg.norm(Vinv, 2)
+    mu, V, Vinv, cond = generator_eig(system, layout) if eig is None else eig
     if layout.pairs:
         keep = jnp.argsort(-jnp.imag(mu))[:m]
         mu, Vinv = mu[keep], Vinv[keep]
@@ -183,14 +206,18 @@ def _is_diagonal(system: System) -> bool:
     return isinstance(system.structure, FreeFreeBeam | PinnedBeam | CantileverBeam | Oscillator | Chain)
 
 
-def modal_lanes(flat: System, layout: Layout, t_end=jnp.inf) -> ModalSystem:
-    """``modal_system`` of every design of a flat (lanes-first) system, lanes last.
+def modal_lanes(flat: System, layout: Layout, t_end=jnp.inf, shared: bool = False) -> ModalSystem:
+    """``modal_system`` of every design of a flat (lanes-first) system, lanes last
+    (``shared``: every lane has the same structure, so one eigen-decomposition).
 
     One design per LAPACK call (a sequential map, not vmap): jaxlib 0.10's batched
     LAPACK kernels split a batch over the thread pool that runs the program's other
     kernels and block on it, so two batched calls at once can deadlock a small pool
     (seen on 2 cores)."""
-    systems = jax.lax.map(lambda s: modal_system(s, layout, t_end), flat)
+    eig = None
+    if shared:  # one structure for every lane: one eigen-decomposition
+        eig = generator_eig(jax.tree_util.tree_map(lambda a: a[0], flat), layout)
+    systems = jax.lax.map(lambda s: modal_system(s, layout, t_end, eig), flat)
     return jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, 0, -1), systems)
 
 
@@ -235,13 +262,33 @@ def _analyse(key: bytes, n: int, M_bytes: bytes, C_bytes: bytes, K_bytes: bytes)
     mu = np.linalg.eigvals(A)
     real = np.abs(mu.imag) <= _HOST_TOL * np.maximum(np.abs(mu), 1e-300)
     pairs = not np.any(real)
-    re = np.sort(mu.real[real])
-    close = np.abs(np.diff(re)) <= 1e-6 * np.maximum(np.abs(re[1:]), 1e-300)
-    if np.any(close):  # a Jordan block: no eigenbasis for the diagonal step
-        raise ValueError(f"the structure has a critically damped mode (a double real eigenvalue "
-                         f"{re[1:][close][0]:.6g}): nesjax's modal step needs distinct eigenvalues; move the damping "
-                         "off critical by a relative 1e-6 (the response changes by about as much)")  # fmt: skip
+    defective = _defective_real_eigenvalue(A, np.sort(mu.real[real]), scale=max(np.abs(A).max(), 1e-300))
+    if defective is not None:  # a Jordan block: no eigenbasis for the diagonal step
+        raise ValueError(f"the structure has a critically damped mode (a double real eigenvalue {defective:.6g} "
+                         "with one eigenvector): nesjax's modal step needs an eigenbasis; move the damping off "
+                         "critical by a relative 1e-6 (the response changes by about as much)")  # fmt: skip
     return r, bool(pairs)
+
+
+def _defective_real_eigenvalue(A: np.ndarray, re: np.ndarray, scale: float) -> float | None:
+    """A repeated real eigenvalue of A with fewer eigenvectors than its multiplicity
+    (critical damping), or None. A repeated eigenvalue with a full eigenspace is
+    physics, not a defect: two damped rigid-body motions of a structure on dampers
+    alone both have the eigenvalue 0, each with its own eigenvector."""
+    i = 0
+    while i < re.size:
+        j = i + 1
+        while j < re.size and abs(re[j] - re[i]) <= 1e-6 * max(abs(re[i]), 1e-8 * scale):
+            j += 1
+        if j - i > 1:
+            lam = float(np.mean(re[i:j]))
+            sv = np.linalg.svd(A - lam * np.eye(A.shape[0]), compute_uv=False)
+            # the eigenspace's dimension: singular values at the level of the eigenvalues' spread
+            tol = max(1e-7 * scale, 10 * abs(re[j - 1] - re[i]))
+            if np.count_nonzero(sv <= tol) < j - i:
+                return lam
+        i = j
+    return None
 
 
 def analyse_structures(flat_structure, n_lanes: int) -> tuple[int, bool]:

@@ -26,29 +26,36 @@ COARSE_FACTOR = 4.0  # an estimate's companion run: rtol x 4 (adaptive) or dt x 
 DEFAULT_ACCURACY = 1e-3  # E_NES error bounds above it set INACCURATE
 HONESTY = 2.0  # a run's error bound: HONESTY x its estimate (true <= 2 x estimate, measured)
 MAX_REFINE = 3  # refinement rounds of a run whose bound exceeds the accuracy
+SENSITIVE = 5.0  # a first error bound above this many accuracies marks a sensitive point (refine_paired)
 
 
-def unverified(err, status, accuracy: float):
+def unverified(err, status, accuracy: float, e_nes=None):
     """Where the estimate cannot vouch for E_NES within ``accuracy``: the error bound
-    ``HONESTY * err`` above it, or no finite estimate; failed runs say so already.
+    ``HONESTY * err`` above it, no finite estimate, or (with ``e_nes``) an estimate
+    that is exactly zero for a nonzero E_NES (the two runs took the very same steps,
+    as when every step is pinned to a load's sample times: their agreement vouches
+    for nothing); failed runs say so already.
 
     Args:
         err: error estimates (NaN where not computed counts as unverified).
         status: the runs' status words.
         accuracy: the wanted E_NES accuracy.
+        e_nes: the runs' E_NES, for the exact-zero rule.
 
     Returns:
         A boolean array of err's shape.
     """
     xp = _xp(err, status)
     bad = (HONESTY * err > accuracy) | ~xp.isfinite(err)
+    if e_nes is not None:
+        bad = bad | ((err == 0) & (xp.asarray(e_nes) != 0))
     return bad & ((status & FAILED) == 0)
 
 
-def flag(err, status, accuracy: float):
+def flag(err, status, accuracy: float, e_nes=None):
     """``status`` with INACCURATE where ``unverified``."""
     xp = _xp(err, status)
-    return status | xp.where(unverified(err, status, accuracy), INACCURATE, 0).astype(status.dtype)
+    return status | xp.where(unverified(err, status, accuracy, e_nes), INACCURATE, 0).astype(status.dtype)
 
 
 def _xp(*arrays):
@@ -118,8 +125,70 @@ def refine_runs(results: dict, err: np.ndarray, run: Callable, controller, accur
     return Refined(results, err, refinements, unsettled)
 
 
-def final_status(status: np.ndarray, err: np.ndarray, unsettled: np.ndarray, accuracy: float) -> np.ndarray:
+def refine_paired(results: dict, err: np.ndarray, run: Callable, controller, accuracy: float,
+                  rounds: int = MAX_REFINE) -> Refined:  # fmt: skip
+    """Refinement of runs that carry their own companion (lockstep runs with the same
+    run at twice the step, ``e_nes_companion``): rerun the unverified lanes at
+    ``controller.coarse(1 / 4**k)``, k = 1 .. rounds.
+
+    A lane settles at round k when two independent checks vouch for it: the new run's
+    own estimate (its difference from its companion) and its agreement with the
+    previous run (the first pass for k = 1), each times ``HONESTY`` within
+    ``accuracy``. The first says the new run is converged in its step size; the second
+    that the previous pair was not two runs of one step-size sequence that are the
+    same kind of wrong (on the wrong side of a sensitive point such a pair can agree),
+    and at a hypersensitive point, where every affordable run lands at random within
+    a band wider than the accuracy, three runs must agree, not two. A point whose first
+    error bound exceeds ``SENSITIVE`` accuracies needs two rounds: at a branch point
+    the runs of a whole range of step sizes can sit on the same wrong branch, and
+    agree. The estimate is
+    the larger difference. A refined run that fails keeps the previous result,
+    unsettled; lanes left after the last round are unsettled and keep their finest run.
+
+    Args:
+        results: lanes-first arrays, at least ``e_nes``, ``e_nes_companion`` and ``status``.
+        err: the lanes' estimates.
+        run: ``run(lanes, controller) -> dict`` of the same arrays for those lanes.
+        controller: the original run's (adaptive) controller.
+        accuracy: the wanted E_NES accuracy.
+        rounds: most refinement rounds.
+
+    Returns:
+        A ``Refined``.
+    """
+    results = {k: np.array(v, copy=True) for k, v in results.items()}
+    err = np.array(err, float, copy=True)
+    n = err.shape[0]
+    refinements = np.zeros(n, np.int32)
+    unsettled = np.zeros(n, bool)
+    todo = np.flatnonzero(unverified(err, results["status"], accuracy, results["e_nes"]))
+    # A first disagreement far beyond the accuracy marks a sensitive point: one
+    # agreeing refinement is not enough there (the runs of a range of step sizes can
+    # all sit on the same wrong branch), two successive ones must agree.
+    sensitive = HONESTY * err > SENSITIVE * accuracy
+    for k in range(1, rounds + 1):
+        if not todo.size:
+            break
+        res = run(todo, controller.coarse(COARSE_FACTOR**-k))
+        good = (np.asarray(res["status"]) & FAILED) == 0
+        unsettled[todo[~good]] = True
+        keep, res = todo[good], {f: np.asarray(v)[good] for f, v in res.items()}
+        agree = np.abs(res["e_nes"] - results["e_nes"][keep])
+        own = np.abs(res["e_nes"] - res["e_nes_companion"])
+        err[keep] = np.maximum(own, agree)
+        degenerate = (own == 0) & (res["e_nes"] != 0)
+        for f, v in res.items():
+            results[f][keep] = v
+        refinements[keep] = k
+        vouched = (HONESTY * err[keep] <= accuracy) & ~degenerate & ((k >= 2) | ~sensitive[keep])
+        todo = keep[~vouched]
+    unsettled[todo] = True
+    return Refined(results, err, refinements, unsettled)
+
+
+def final_status(status: np.ndarray, err: np.ndarray, unsettled: np.ndarray, accuracy: float,
+                 e_nes=None) -> np.ndarray:  # fmt: skip
     """Status words after refinement: INACCURATE where unverified or unsettled."""
     status = np.asarray(status) & ~INACCURATE
-    bad = unverified(err, status, accuracy) | (unsettled & ((status & FAILED) == 0))
+    bad = unverified(err, status, accuracy, e_nes) | (unsettled & ((status & FAILED) == 0))
     return status | np.where(bad, INACCURATE, 0).astype(status.dtype)

@@ -178,6 +178,9 @@ class Solution:
             asked for (its cost had it run alone); None otherwise.
         refinements: with an estimate, the refinement rounds each run took (rtol / 4
             each; 0: none needed; ``nesjax.engine.refine``); None without.
+        e_nes_companion: lockstep runs with a companion: E_NES of the same run at
+            twice the step (the same clock and control), whose difference from
+            ``e_nes`` gives the estimate; None otherwise.
         gradients: with an ``adjoint`` (``Forward`` / ``Reverse``), {leaf path:
             dE_NES / d leaf} with the batch shape; None without.
     """
@@ -202,6 +205,8 @@ class Solution:
     samples: Samples | None = None
     n_wanted: Any = None
     refinements: Any = None
+    e_nes_companion: Any = None
+    e_nes_companions: Any = None
     gradients: Any = None
 
     @property

@@ -27,9 +27,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from nesjax import checks
 from nesjax.engine.controller import EnesController, FixedStep
 from nesjax.engine.layout import Layout, make_layout
-from nesjax.engine.lockstep import run_lockstep, structure_shared
+from nesjax.engine.lockstep import MAX_BLOCK, run_lockstep, structure_shared
 from nesjax.engine.modal import ModalSystem, analyse_structures, modal_lanes
 from nesjax.engine.refine import COARSE_FACTOR, DEFAULT_ACCURACY, final_status, flag, refine_runs
 from nesjax.engine.saving import (
@@ -52,6 +53,7 @@ from nesjax.engine.solution import (
     Solution,
 )
 from nesjax.engine.stepper import StepInputs, StepState, block_form, initial_state, materialize
+from nesjax.physics.loads import DENSE_SEARCH, next_break
 from nesjax.physics.system import System, batch_shape, flatten_batch, lane
 
 BAD_CONDITION = 1e12  # condition number of the eigenvector matrix flagged BAD_BASIS
@@ -74,6 +76,7 @@ class Static(NamedTuple):
     lockstep: bool = False  # one shared step-size sequence per chunk (``nesjax.engine.lockstep``)
     shared_structure: bool = False  # every lane has the same structure: propagators once per mode
     block: int = 1  # lockstep, free phase: steps per controller decision
+    companion: tuple = ()  # lockstep: also the same run at these multiples of the step (``e_nes_companions``)
 
 
 def _lanes_last(tree):
@@ -110,12 +113,8 @@ def _breaks(drive: StepInputs, t_end, lanes):
     t_forced = jnp.minimum(jnp.max(ends, axis=0), t_end)
     br = [jnp.broadcast_to(ld.breaks(), (ld.breaks().shape[0], *lanes)) for ld in drive.loads]
     breaks = jnp.concatenate(br + [t_forced[None]])
-    return jnp.where(breaks < t_end, breaks, t_end), t_forced
-
-
-def _next_break(t, breaks):
-    later = jnp.where(breaks > t, breaks, jnp.inf)
-    return jnp.min(later, axis=0)
+    breaks = jnp.where(breaks < t_end, breaks, t_end)
+    return (jnp.sort(breaks, axis=0) if breaks.shape[0] > DENSE_SEARCH else breaks), t_forced
 
 
 class Loop(NamedTuple):
@@ -152,7 +151,7 @@ def prepare_run(flat: System, controller, opts: Options, static: Static, modal: 
     """What the loop reads, made once per run (``modal``: when the caller has it)."""
     layout = static.layout
     one = jnp.asarray(opts.t_end, jnp.float64) / opts.t_end  # a run-time 1.0
-    modal = modal_lanes(flat, layout, opts.t_end) if modal is None else modal
+    modal = modal_lanes(flat, layout, opts.t_end, static.shared_structure) if modal is None else modal
     sys_ = block_form(modal)
     if static.shared_structure:  # one eigenvalue set for all lanes: R(h), D(h) once per mode
         sys_ = sys_._replace(mr=sys_.mr[:, :1], mi=sys_.mi[:, :1])
@@ -172,7 +171,7 @@ def _propose(c: Loop, run: Run, controller, t_end, forced: bool):
     s0 = c.state
     t_stop = run.t_forced if forced else t_end
     running = (s0.t < t_stop) & (c.status == OK)
-    tb = _next_break(s0.t, run.breaks) if forced else t_end
+    tb = next_break(s0.t, run.breaks) if forced else t_end
     gap = tb - s0.t
     h_prop = jax.lax.stop_gradient(c.h)
     hits = h_prop >= gap
@@ -338,21 +337,17 @@ def solve_lanes(flat: System, controller, opts: Options, static: Static) -> Solu
         lock = run_lockstep(flat, controller, opts, static, run)
         out = Loop(state=lock.state, h=lock.h, n_steps=lock.n_steps, n_rejected=lock.n_rejected, status=lock.status,
                    err_sum=lock.err_sum, k_sample=None, buffers={})  # fmt: skip
-        return dataclasses.replace(finish(out, run, flat, static), n_wanted=lock.n_wanted)
+        sol = dataclasses.replace(finish(out, run, flat, static), n_wanted=lock.n_wanted)
+        if lock.comp:
+            e_c = [st.e_d / jnp.where(st.work + run.drive.e0 != 0, st.work + run.drive.e0, jnp.nan) for st in lock.comp]
+            sol = dataclasses.replace(sol, e_nes_companion=e_c[0], e_nes_companions=jnp.stack(e_c, axis=-1))
+        return sol
     out, run = run_loops(flat, controller, opts, static)
     return finish(out, run, flat, static)
 
 
 # -- host side: validation, layout, batching ------------------------------------------
 
-
-def _positive_int(name, value, minimum=1):
-    ok = isinstance(value, int | np.integer) and not isinstance(value, bool)
-    if not ok and isinstance(value, float | np.floating) and math.isfinite(value) and value == int(value):
-        ok = True
-    if not ok or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
 
 
 def lane_bucket(n: int) -> int:
@@ -392,10 +387,10 @@ def make_static(flat: System, n_lanes: int, template: System, scheme: Scheme, co
 
 def make_options(t_end: float, controller, max_steps: int | None) -> Options:
     """Validated traced options."""
-    t_end = _positive_float("t_end", t_end)
+    t_end = checks.positive("t_end", t_end)
     if max_steps is None:
         max_steps = 2_000_000 if controller.adaptive else int(math.ceil(t_end / float(controller.dt))) + 8
-    return Options(t_end=t_end, max_steps=_positive_int("max_steps", max_steps))
+    return Options(t_end=t_end, max_steps=checks.count("max_steps", max_steps))
 
 
 def plan(system: System, *, t_end: float, scheme: Scheme, controller, saveat: SaveAt,
@@ -417,17 +412,6 @@ def plan(system: System, *, t_end: float, scheme: Scheme, controller, saveat: Sa
                          lockstep_block)  # fmt: skip
     return flat, shape, controller, opts, static
 
-
-def _positive_float(name, value) -> float:
-    if isinstance(value, bool | str) or value is None:
-        raise ValueError(f"{name} must be a positive number, got {value!r}")
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a positive number, got {value!r}") from None
-    if not math.isfinite(v) or v <= 0:
-        raise ValueError(f"{name} must be finite and > 0, got {value!r}")
-    return v
 
 
 def unflatten(tree, shape: tuple[int, ...]):
@@ -552,14 +536,17 @@ def solve(
     scheme = Yoshida4() if scheme is None else scheme
     controller = EnesController() if controller is None else controller
     saveat = SaveAt() if saveat is None else saveat
-    accuracy = _positive_float("accuracy", accuracy)
+    accuracy = checks.positive("accuracy", accuracy)
     if not isinstance(estimate, bool | np.bool_):
         raise ValueError(f"estimate must be True or False, got {estimate!r}")
-    rounds = _positive_int("refine", refine, minimum=0)
-    block = _positive_int("lockstep", lockstep, minimum=0)
+    rounds = checks.count("refine", refine, 0, 8)
+    block = checks.count("lockstep", lockstep, 0, MAX_BLOCK)
     if block and (adjoint is not None or saveat.count(t_end) or _traced(system)):
         raise ValueError("solve: a lockstep run keeps no time series and carries no derivatives (adjoint, "
                          "jax.grad); give lockstep=0")  # fmt: skip
+    if block and not getattr(controller, "adaptive", False):
+        raise ValueError(f"solve: lockstep shares an adaptive controller's steps; with {type(controller).__name__} "
+                         "every design already takes the same steps: give lockstep=0")  # fmt: skip
     if adjoint is not None:
         return _solve_with_adjoint(system, adjoint, t_end, scheme, controller, saveat, max_steps, estimate)
     flat, shape, controller, opts, static = plan(system, t_end=t_end, scheme=scheme, controller=controller,

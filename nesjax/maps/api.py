@@ -11,6 +11,7 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
+from nesjax import checks
 from nesjax.engine import (
     COARSE_FACTOR,
     DEFAULT_ACCURACY,
@@ -34,7 +35,8 @@ from nesjax.physics.inputs import check_input
 from nesjax.physics.system import paper_labels, paper_values, resolve
 from nesjax.physics.tree import named_leaves
 
-DEFAULT_CHUNK = 64  # lockstep chunks sorted by cost: small enough that chunk mates want similar steps
+DEFAULT_CHUNK = 64
+MAX_CHUNK = 1 << 20  # lanes of one compiled call  # lockstep chunks sorted by cost: small enough that chunk mates want similar steps
 
 LOCKSTEP_RTOL = 3e-3  # lockstep maps: E_NES error <= 7.3e-4 at the 64 reference points, estimate honest at all
 LOCKSTEP_BLOCK = 32  # lockstep free phase: steps per controller decision
@@ -135,7 +137,8 @@ def efficiency_map(
                 lockstep=lockstep, refine=refine)  # fmt: skip
     params = Params() if params is None else params
     system = as_system(params, n_modes)  # the model given, as the System the map runs
-    me, n_share = _check_options(chunk_size, accuracy, workers, share, store, lockstep, refine, estimate)
+    me, n_share = _check_options(chunk_size, accuracy, workers, share, store, lockstep, refine, estimate, sort,
+                                 progress, timeout)
     if rtol is None:
         rtol = LOCKSTEP_RTOL if lockstep else DEFAULT_RTOL
     controller = make_controller(rtol=rtol, dt=dt, dt0=dt0, dt_min=dt_min, dt_max=dt_max)
@@ -148,6 +151,9 @@ def efficiency_map(
     chunk = min(chunk, n_dev * math.ceil(grid.n / n_dev))
     static = make_static(grid.points, grid.n, template(grid.points), scheme_obj, controller,
                          lockstep_block=LOCKSTEP_BLOCK if lockstep else 0)  # fmt: skip
+    # the estimate rides along in lockstep: the same run at twice the step, in the same loop
+    paired = bool(estimate and lockstep and controller.adaptive)
+    static = static._replace(companion=(2,) if paired else ())
     record = {
         "axes": {k: v.tolist() for k, v in grid.axes.items()}, "rule": getattr(rule, "__name__", rule),
         **grid.description, "options": {**{k: float(v) for k, v in opts._asdict().items()},
@@ -166,14 +172,16 @@ def efficiency_map(
     st = Store(store, fingerprint(grid.points, record), record) if store is not None else None
     procs = start_workers(call, workers, store) if workers > 1 and me == 0 and n_share == workers else []
 
-    def sweep(name, order, ctl):
+    def sweep(name, order, ctl, companion=True):
         size = chunk
         if name.startswith("refine"):  # a few points: a small program (one per power of two) of as many lanes
             size = min(chunk, n_dev * lane_bucket(math.ceil(order.size / n_dev)))
-        return run_sweep(name, grid.points, order, ctl, opts, static, size, st, progress, timeout, (me, n_share))
+        run_static = static if companion else static._replace(companion=())
+        return run_sweep(name, grid.points, order, ctl, opts, run_static, size, st, progress, timeout, (me, n_share))
 
-    passes = _with_workers(procs, lambda: _passes(sweep, grid.n, controller, estimate, sort, refine, accuracy,
-                                                  chunk, n_dev))  # fmt: skip
+    run_passes = _paired_passes if paired else _passes
+    passes = _with_workers(procs, lambda: run_passes(sweep, grid.n, controller, estimate, sort, refine, accuracy,
+                                                     chunk, n_dev))  # fmt: skip
     if tmp_store is not None:
         tmp_store.cleanup()
     attrs = dict(
@@ -227,28 +235,28 @@ class Passes(NamedTuple):
     timings: dict
 
 
-def _check_options(chunk_size, accuracy, workers, share, store, lockstep, refine, estimate):
+def _check_options(chunk_size, accuracy, workers, share, store, lockstep, refine, estimate, sort, progress, timeout):
     """(this process's index, processes sharing the map); ``ValueError`` naming a bad
     option."""
-    if isinstance(chunk_size, bool) or int(chunk_size) != chunk_size or chunk_size < 1:
-        raise ValueError(f"chunk_size must be an integer >= 1, got {chunk_size!r}")
-    if not (isinstance(accuracy, int | float) and math.isfinite(accuracy) and accuracy > 0):
-        raise ValueError(f"accuracy must be finite and > 0, got {accuracy!r}")
-    if isinstance(workers, bool) or int(workers) != workers or workers < 1:
-        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+    checks.count("chunk_size", chunk_size, 1, MAX_CHUNK)
+    checks.positive("accuracy", accuracy)
+    checks.count("workers", workers, 1, 256)
+    checks.count("refine", refine, 0, 8)
+    for name, value in (("lockstep", lockstep), ("estimate", estimate), ("sort", sort), ("progress", progress)):
+        checks.switch(name, value)
+    checks.positive("timeout", timeout)
     if share is None:
         share = (jax.process_index(), jax.process_count())
-    me, n_share = (int(share[0]), int(share[1]))
+    try:
+        me, n_share = (checks.count("share[0]", share[0], 0), checks.count("share[1]", share[1], 1))
+    except (TypeError, IndexError, KeyError):
+        raise ValueError(f"share must be (i, n) with 0 <= i < n, got {share!r}") from None
     if not 0 <= me < n_share:
         raise ValueError(f"share must be (i, n) with 0 <= i < n, got {share!r}")
     if n_share > 1 and store is None:
         raise ValueError("several processes (workers, jax.distributed) need a shared store= directory")
-    if not isinstance(lockstep, bool):
-        raise ValueError(f"lockstep must be True or False, got {lockstep!r}")
-    if isinstance(refine, bool) or not isinstance(refine, int | np.integer) or not 0 <= refine <= 8:
-        raise ValueError(f"refine must be an integer in 0..8, got {refine!r}")
-    if not isinstance(estimate, bool):
-        raise ValueError(f"estimate must be True or False, got {estimate!r}")
+    if store is not None:
+        checks.output_path("store", store, directory=True)
     return me, n_share
 
 
@@ -295,6 +303,25 @@ def _passes(sweep, n, controller, estimate, sort, refine, accuracy, chunk, n_dev
     return Passes(fine, coarse, err, refinements, unsettled, efficiency, timings)
 
 
+def _paired_passes(sweep, n, controller, estimate, sort, refine, accuracy, chunk, n_dev) -> Passes:
+    """Lockstep with a companion: one pass gives each point's E_NES and its estimate
+    (the difference from the same run at twice the step, in the same loop); the
+    refinement rounds rerun the unverified points, sorted by their wanted steps when
+    ``sort``, each with its own companion (``nesjax.engine.refine_paired``)."""
+    natural = np.arange(n)
+    timings = {}
+    res, timings["fine_seconds"] = sweep("fine", natural, controller)
+    fine = in_point_order(res, natural, n)
+    efficiency = lane_efficiency(res["n_wanted"], res["n_steps"], chunk, n_dev)
+    err = np.abs(fine["e_nes"] - fine["e_nes_companion"])
+    coarse = {"e_nes": fine["e_nes_companion"].copy()}
+    refinements, unsettled = np.zeros(n, np.int32), np.zeros(n, bool)
+    if refine:
+        fine, err, refinements, unsettled, timings["refine_seconds"] = refine_points(
+            fine, err, sweep, controller, accuracy, refine, paired=True, sort=sort)  # fmt: skip
+    return Passes(fine, coarse, err, refinements, unsettled, efficiency, timings)
+
+
 def _dataset(grid: Grid, passes: Passes, attrs: dict, accuracy: float, wall0: float):
     """The map as an ``xarray.Dataset`` (one dimension per axis)."""
     import xarray as xr
@@ -304,9 +331,9 @@ def _dataset(grid: Grid, passes: Passes, attrs: dict, accuracy: float, wall0: fl
     shape = tuple(v.size for v in grid.axes.values())
     dims = tuple(grid.axes)
     fine, coarse = passes.fine, passes.coarse
-    status = final_status(fine["status"], passes.err, passes.unsettled, accuracy) if coarse is not None \
-        else fine["status"]  # fmt: skip
-    data = {name: (dims, fine[name].reshape(shape)) for name in RESULT_FIELDS}
+    status = final_status(fine["status"], passes.err, passes.unsettled, accuracy, fine["e_nes"]) \
+        if coarse is not None else fine["status"]  # fmt: skip
+    data = {name: (dims, fine[name].reshape(shape)) for name in RESULT_FIELDS if name != "e_nes_companion"}
     data["status"] = (dims, status.reshape(shape))
     data["error_estimate"] = (dims, passes.err.reshape(shape))
     data["refinements"] = (dims, passes.refinements.reshape(shape))

@@ -24,7 +24,7 @@ def fingerprint(points: System, record: dict) -> str:
 
 
 RESULT_FIELDS = ("e_nes", "e_nes_upper", "status", "n_steps", "n_rejected", "input_work",
-                 "stored_energy", "energy_residual", "n_wanted")  # fmt: skip
+                 "stored_energy", "energy_residual", "n_wanted", "e_nes_companion")  # fmt: skip
 
 
 class StoreWarning(UserWarning):
@@ -35,7 +35,7 @@ CHUNK_FORMAT = "nesjax-map-chunk/3"
 # Changes whenever the engine may give other numbers for the same settings, or the
 # manifest's record changes form: a store made by another engine is recomputed (with a
 # StoreWarning), never read.
-STORE_ENGINE = "elements/2"
+STORE_ENGINE = "companion/1"
 
 
 def _digest(data: Mapping[str, np.ndarray]) -> str:
@@ -63,7 +63,10 @@ class Store:
         self.key = key
         if self.path.exists() and not self.path.is_dir():
             raise ValueError(f"store {str(self.path)!r} exists and is not a directory")
-        self.path.mkdir(parents=True, exist_ok=True)
+        try:
+            self.path.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise PermissionError(f"store: cannot make the directory {str(self.path)!r} ({e.strerror})") from None
         manifest = self.path / "manifest.json"
         mine = {"format": "nesjax-map-store/2", "key": key, "record": record, "engine": STORE_ENGINE}
         theirs = None

@@ -16,6 +16,7 @@ import numpy as np
 from nesjax.engine import (
     Options,
     Static,
+    refine_paired,
     refine_runs,
     solve_lanes,
 )
@@ -50,6 +51,8 @@ def _run_chunk(points: System, idx: np.ndarray, controller, opts: Options, stati
     sol = fn(sub, controller, opts)
     if sol.n_wanted is None:  # per-lane clocks: every lane took what it wanted
         sol = dataclasses.replace(sol, n_wanted=sol.n_steps.astype(np.float64))
+    if sol.e_nes_companion is None:
+        sol = dataclasses.replace(sol, e_nes_companion=np.full(np.shape(sol.e_nes), np.nan))
     out = {name: np.asarray(getattr(sol, name))[: idx.size] for name in RESULT_FIELDS}
     out["index"] = idx
     return out
@@ -150,20 +153,22 @@ def in_point_order(results: dict, order: np.ndarray, n: int) -> dict:
     return out
 
 
-def refine_points(fine: dict, err: np.ndarray, sweep, controller, accuracy: float, rounds: int):
+def refine_points(fine: dict, err: np.ndarray, sweep, controller, accuracy: float, rounds: int,
+                  paired: bool = False, sort: bool = True):  # fmt: skip
     """``nesjax.engine.refine`` over map points: each round's points in one batched
-    sweep, sorted by their wanted steps. Returns the refined results, estimates,
-    rounds per point, unsettled points and the seconds spent."""
+    sweep, sorted by their wanted steps (``sort``); ``paired``: the runs carry their
+    own companion (``refine_paired``). Returns the refined results, estimates, rounds
+    per point, unsettled points and the seconds spent."""
     seconds = [0.0]
 
     def run(todo, ctl):
-        by_cost = np.argsort(fine["n_wanted"][todo], kind="stable")
+        by_cost = np.argsort(fine["n_wanted"][todo], kind="stable") if sort else np.arange(todo.size)
         res, sec = sweep(f"refine{len(seconds)}", todo[by_cost], ctl)
         seconds.append(sec)
         back = np.argsort(by_cost)  # the sweep's results are in its order
         return {f: v[back] for f, v in res.items()}
 
-    done = refine_runs(fine, err, run, controller, accuracy, rounds)
+    done = (refine_paired if paired else refine_runs)(fine, err, run, controller, accuracy, rounds)
     return done.results, done.err, done.refinements, done.unsettled, sum(seconds)
 
 
