@@ -4,6 +4,9 @@
 
 from __future__ import annotations
 
+import numpy as np
+
+from nesjax import checks
 from nesjax.engine import (
     BAD_BASIS,
     COARSE_FACTOR,
@@ -12,6 +15,7 @@ from nesjax.engine import (
     DT_MIN,
     FAILED,
     INACCURATE,
+    LOCKSTEP_RTOL,
     MAX_REFINE,
     MAX_STEPS,
     NEWTON_FAILED,
@@ -31,6 +35,7 @@ from nesjax.engine import (
 from nesjax.params import Params, as_system
 from nesjax.physics import System
 from nesjax.physics.inputs import check_input
+from nesjax.physics.system import batch_shape
 
 __all__ = [
     "simulate", "to_system", "check_input", "make_controller", "Solution", "Samples", "describe_status",
@@ -54,7 +59,7 @@ def simulate(
     *,
     t_end: float = 20.0,
     n_modes: int = 7,
-    rtol: float = DEFAULT_RTOL,
+    rtol: float | None = None,
     dt: float | None = None,
     dt0: float | None = None,
     dt_min: float = 1e-9,
@@ -67,6 +72,7 @@ def simulate(
     estimate: bool = True,
     accuracy: float = DEFAULT_ACCURACY,
     refine: int = MAX_REFINE,
+    lockstep: bool | None = None,
 ) -> Solution:
     """Integrate a system from its initial state (rest, unless it has initial
     conditions) under its loads.
@@ -84,6 +90,9 @@ def simulate(
             carries its own).
         rtol: controller tolerance: each step's local error measure, per unit of the
             run's energy scale, is kept below rtol sqrt(dt). Must be in (0, 1).
+            Default: 1.1e-3 (``DEFAULT_RTOL``) for runs on their own clock, 3e-3
+            (``LOCKSTEP_RTOL``) in lockstep batches, where every design is stepped at
+            least as finely as its own error asks.
         dt: a fixed step size instead of the adaptive controller.
         dt0: first adaptive step.
         dt_min: smallest adaptive step.
@@ -110,6 +119,13 @@ def simulate(
             returned and ``refinements`` counts the rounds. 0: flag only. Adaptive
             runs outside JAX transformations only (under ``jit``/``grad`` the
             decision needs concrete values; fixed steps are the caller's choice).
+        lockstep: how a batch runs. None (default): a batch of two or more designs
+            with an estimate and no time series runs as a map does (lockstep chunks
+            of ``BATCH_CHUNK`` designs, each with its companion at twice the step in
+            the same loop, refinement in chunks of similar cost): several times faster
+            per design; a design's result then depends, within its estimate, on the
+            others of its chunk. False: every design its own clock, its results
+            bit-identical to a run of it alone. True: lockstep for any batch.
 
     Returns:
         A ``Solution``; failures are reported in ``status`` (``raise_if_failed()``
@@ -121,7 +137,32 @@ def simulate(
     """
     system = to_system(model, n_modes)
     check_input(system)
-    controller = make_controller(rtol=rtol, dt=dt, dt0=dt0, dt_min=dt_min, dt_max=dt_max)
+    if lockstep is not None:
+        checks.switch("lockstep", lockstep)
     saveat = SaveAt(n=n_samples, every=save_every)
+    batched = _lockstep_batch(system, lockstep, estimate, dt, saveat, t_end)
+    if rtol is None:
+        rtol = LOCKSTEP_RTOL if batched else DEFAULT_RTOL
+    controller = make_controller(rtol=rtol, dt=dt, dt0=dt0, dt_min=dt_min, dt_max=dt_max)
     return solve(system, t_end=t_end, scheme=make_scheme(scheme, cubic), controller=controller, saveat=saveat,
-                 max_steps=max_steps, estimate=estimate, accuracy=accuracy, refine=refine)  # fmt: skip
+                 max_steps=max_steps, estimate=estimate, accuracy=accuracy, refine=refine,
+                 lockstep=LOCKSTEP_BLOCK if batched else 0)  # fmt: skip
+
+
+LOCKSTEP_BLOCK = 32  # lockstep batches: free-phase steps per controller decision (as maps)
+
+
+def _lockstep_batch(system: System, lockstep, estimate, dt, saveat: SaveAt, t_end) -> bool:
+    """Whether ``simulate`` runs this system in lockstep chunks (see its ``lockstep``)."""
+    import jax
+
+    traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(system))
+    if lockstep is False:
+        return False
+    possible = dt is None and not traced and not saveat.count(checks.positive("t_end", t_end))
+    if lockstep is True:
+        if not possible:
+            raise ValueError("simulate: lockstep=True needs an adaptive run (no dt) with no time series, outside "
+                             "jax transformations")  # fmt: skip
+        return True
+    return possible and bool(estimate is True) and int(np.prod(batch_shape(system))) >= 2

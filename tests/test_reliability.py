@@ -245,8 +245,14 @@ def test_bad_input_is_a_clear_value_error(what, call, needle):
 
 
 def test_results_agree_across_batch_layouts():
-    """Same design alone or inside a batch: equal to round-off (reduction order in
-    XLA's vectorised kernels), documented as 1e-12 relative."""
+    """Same design alone or inside a batch on its own clock (lockstep=False): equal to
+    round-off (reduction order in XLA's vectorised kernels), documented as 1e-12
+    relative; in a lockstep batch (the default for a batch) within both estimates."""
     alone = simulate(Params(alpha=900.0, xs=0.1), t_end=3.0)
-    batch = simulate(Params(alpha=np.array([300.0, 900.0, 1500.0]), xs=0.1), t_end=3.0)
+    designs = Params(alpha=np.array([300.0, 900.0, 1500.0]), xs=0.1)
+    batch = simulate(designs, t_end=3.0, lockstep=False)
     assert float(batch.e_nes[1]) == pytest.approx(float(alone.e_nes), rel=1e-12)
+    lock = simulate(designs, t_end=3.0)
+    assert np.all(np.asarray(lock.status) == 0)
+    bound = 2 * (float(lock.error_estimate[1]) + float(alone.error_estimate))
+    assert abs(float(lock.e_nes[1]) - float(alone.e_nes)) <= bound

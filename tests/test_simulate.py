@@ -168,7 +168,7 @@ def test_nan_parameters_error_or_status():
 
 def test_vmapped_lane_equals_single_run():
     alphas = np.array([300.0, 900.0])
-    batch = simulate(Params(alpha=alphas), t_end=3.0)
+    batch = simulate(Params(alpha=alphas), t_end=3.0, lockstep=False)
     for i, a in enumerate(alphas):
         single = simulate(Params(alpha=float(a)), t_end=3.0)
         assert float(batch.e_nes[i]) == pytest.approx(float(single.e_nes), rel=1e-12)

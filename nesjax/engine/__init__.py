@@ -9,8 +9,15 @@ static)`` runs any chunk of it (``lane_bucket``: the padded chunk sizes). ``flow
 is the fixed-step flow of shooting methods (fep). Nothing outside the engine imports
 a name this module does not export."""
 
-from nesjax.engine.controller import DEFAULT_RTOL, EnesController, FixedStep, make_controller
+from nesjax.engine.controller import (
+    DEFAULT_RTOL,
+    LOCKSTEP_RTOL,
+    EnesController,
+    FixedStep,
+    make_controller,
+)
 from nesjax.engine.flow import FlowMap, flow_map
+from nesjax.engine.lockstep import REFINE_BLOCK
 from nesjax.engine.refine import (
     COARSE_FACTOR,
     DEFAULT_ACCURACY,
@@ -41,6 +48,7 @@ from nesjax.engine.solution import (
     describe_status,
 )
 from nesjax.engine.solve import (
+    BATCH_CHUNK,
     Options,
     Static,
     lane_bucket,
@@ -54,7 +62,7 @@ from nesjax.engine.solve import (
 __all__ = [
     "DEFAULT_RTOL", "EnesController", "FixedStep", "make_controller", "SaveAt", "Newmark", "Scheme", "Yoshida4", "BAD_BASIS",
     "DT_MIN", "FAILED", "INACCURATE", "MAX_STEPS", "NEWTON_FAILED", "NO_INPUT", "NONFINITE", "OK",
-    "STATUS_NAMES", "Samples", "Solution", "describe_status", "COARSE_FACTOR", "DEFAULT_ACCURACY", "HONESTY",
+    "STATUS_NAMES", "Samples", "Solution", "describe_status", "COARSE_FACTOR", "LOCKSTEP_RTOL", "BATCH_CHUNK", "REFINE_BLOCK", "DEFAULT_ACCURACY", "HONESTY",
     "MAX_REFINE", "SENSITIVE", "final_status", "refine_paired", "refine_runs", "solve", "FlowMap", "flow_map", "Forward", "Reverse", "make_scheme", "plan", "SAMPLE_META", "Options", "Static", "lane_bucket", "make_options",
     "make_static", "solve_lanes",
 ]  # fmt: skip

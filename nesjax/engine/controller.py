@@ -17,6 +17,8 @@ from nesjax import checks
 from nesjax.engine.stepper import StepState, StepSystem, msum
 
 DEFAULT_RTOL = 1.1e-3  # tuned on the 64 reference points: E_NES error <= 6.1e-4 there
+# lockstep runs (maps, batches): every lane is stepped at least as finely as its own error asks
+LOCKSTEP_RTOL = 3e-3
 
 
 

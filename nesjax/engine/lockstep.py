@@ -46,6 +46,7 @@ from nesjax.physics.loads import DENSE_SEARCH, next_break
 
 EXPERIMENT: dict = {}
 MAX_BLOCK = 4096  # most steps per controller decision (a block is one unrolled scan of that length)
+REFINE_BLOCK = 128  # lockstep refinement rounds: few lanes and many steps, so a decision costs several steps
 
 
 class LockLoop(NamedTuple):

@@ -25,7 +25,8 @@ from nesjax.engine.solution import FAILED, INACCURATE
 COARSE_FACTOR = 4.0  # an estimate's companion run: rtol x 4 (adaptive) or dt x 2 (fixed)
 DEFAULT_ACCURACY = 1e-3  # E_NES error bounds above it set INACCURATE
 HONESTY = 2.0  # a run's error bound: HONESTY x its estimate (true <= 2 x estimate, measured)
-MAX_REFINE = 3  # refinement rounds of a run whose bound exceeds the accuracy
+MAX_REFINE = 2  # refinement rounds of a run whose bound exceeds the accuracy (deeper rounds mostly flag
+# hypersensitive points at many times the cost: a round at rtol / 64 takes ~6x the steps)
 SENSITIVE = 5.0  # a first error bound above this many accuracies marks a sensitive point (refine_paired)
 
 

@@ -30,9 +30,16 @@ import numpy as np
 from nesjax import checks
 from nesjax.engine.controller import EnesController, FixedStep
 from nesjax.engine.layout import Layout, make_layout
-from nesjax.engine.lockstep import MAX_BLOCK, run_lockstep, structure_shared
+from nesjax.engine.lockstep import MAX_BLOCK, REFINE_BLOCK, run_lockstep, structure_shared
 from nesjax.engine.modal import ModalSystem, analyse_structures, modal_lanes
-from nesjax.engine.refine import COARSE_FACTOR, DEFAULT_ACCURACY, final_status, flag, refine_runs
+from nesjax.engine.refine import (
+    COARSE_FACTOR,
+    DEFAULT_ACCURACY,
+    final_status,
+    flag,
+    refine_paired,
+    refine_runs,
+)
 from nesjax.engine.saving import (
     SaveAt,
     empty_buffers,
@@ -458,29 +465,73 @@ def _take_lanes(tree, lanes: np.ndarray, n_pad: int):
 
 
 def refine_lanes(sol: Solution, flat: System, controller, opts: Options, static: Static, accuracy: float,
-                 rounds: int) -> Solution:  # fmt: skip
-    """``refine_runs`` over the lanes of a flat run: the unverified lanes rerun together
-    (padded to a ``lane_bucket``, so a few refined lanes compile a small program)."""
+                 rounds: int, run_lanes=None) -> Solution:  # fmt: skip
+    """Refinement over the lanes of a flat run: the unverified lanes rerun together
+    (padded to a ``lane_bucket``, so a few refined lanes compile a small program);
+    ``refine_paired`` when the runs carry a companion (``static.companion``), else
+    ``refine_runs``. ``run_lanes(lanes, controller) -> Solution`` (lanes first) runs
+    a subset when the caller chunks them itself."""
     paths, treedef = jax.tree_util.tree_flatten_with_path(sol)
     names = [jax.tree_util.keystr(p) for p, _ in paths]
-    results = {k: np.asarray(v) for k, (_, v) in zip(names, paths, strict=True)}
-    results["e_nes"], results["status"] = results.pop(".e_nes"), results.pop(".status")
+    plain = {".e_nes": "e_nes", ".status": "status", ".e_nes_companion": "e_nes_companion"}
+
+    def as_dict(leaves, n=None):
+        return {plain.get(k, k): np.asarray(v)[:n] if n is not None else np.asarray(v)
+                for k, v in zip(names, leaves, strict=True)}  # fmt: skip
 
     def run(lanes, ctl):
-        sub = _take_lanes(flat, lanes, lane_bucket(lanes.size) - lanes.size)
-        rerun = solve_lanes(sub, ctl, opts, static)
+        if run_lanes is not None:
+            rerun = run_lanes(lanes, ctl)
+        else:
+            rerun = solve_lanes(_take_lanes(flat, lanes, lane_bucket(lanes.size) - lanes.size), ctl, opts, static)
         rerun = dataclasses.replace(rerun, refinements=np.zeros(np.shape(rerun.e_nes), np.int32))
-        leaves = jax.tree_util.tree_leaves(rerun)
-        out = {k: np.asarray(v)[: lanes.size] for k, v in zip(names, leaves, strict=True)}
-        out["e_nes"], out["status"] = out.pop(".e_nes"), out.pop(".status")
-        return out
+        return as_dict(jax.tree_util.tree_leaves(rerun), lanes.size)
 
-    done = refine_runs(results, np.asarray(sol.error_estimate), run, controller, accuracy, rounds)
-    res = dict(done.results)
-    res[".e_nes"], res[".status"] = res.pop("e_nes"), final_status(res.pop("status"), done.err, done.unsettled,
-                                                                    accuracy)  # fmt: skip
+    paired = bool(static.companion)
+    done = (refine_paired if paired else refine_runs)(as_dict([v for _, v in paths]), np.asarray(sol.error_estimate),
+                                                      run, controller, accuracy, rounds)  # fmt: skip
+    res = {k: done.results[plain.get(k, k)] for k in names}
+    res[".status"] = final_status(res[".status"], done.err, done.unsettled, accuracy, res[".e_nes"])
     out = jax.tree_util.tree_unflatten(treedef, [res[k] for k in names])
     return dataclasses.replace(out, error_estimate=done.err, refinements=done.refinements)
+
+
+BATCH_CHUNK = 64  # lockstep batches of solve/simulate: lanes per chunk (as a map's default chunk)
+
+
+def _run_chunks(flat: System, lanes: np.ndarray, controller, opts: Options, static: Static, chunk: int) -> Solution:
+    """``solve_lanes`` of those lanes in lockstep chunks of ``chunk`` (each padded to a
+    ``lane_bucket``); the results lanes-first, as NumPy arrays."""
+    pieces = []
+    for i in range(0, lanes.size, chunk):
+        idx = lanes[i : i + chunk]
+        sol = solve_lanes(_take_lanes(flat, idx, lane_bucket(idx.size) - idx.size), controller, opts, static)
+        pieces.append(jax.tree_util.tree_map(lambda a, k=idx.size: np.asarray(a)[:k], sol))
+    return jax.tree_util.tree_map(lambda *a: np.concatenate(a), *pieces)
+
+
+def _paired_batch(flat: System, n: int, controller, opts: Options, static: Static, accuracy: float, rounds: int,
+                  chunk: int = BATCH_CHUNK) -> Solution:  # fmt: skip
+    """A batch in lockstep chunks, each lane with its companion at twice the step (the
+    estimate) and the unverified lanes refined in chunks of similar cost: what a map
+    does with a list of designs."""
+    sol = _run_chunks(flat, np.arange(n), controller, opts, static, chunk)
+    err = np.abs(sol.e_nes - sol.e_nes_companion)
+    sol = dataclasses.replace(sol, error_estimate=err, status=flag(err, sol.status, accuracy, sol.e_nes),
+                              refinements=np.zeros(n, np.int32))  # fmt: skip
+    if not rounds:
+        return sol
+    wanted = np.asarray(sol.n_wanted)
+
+    fine_static = static._replace(block=REFINE_BLOCK)
+
+    def run_lanes(lanes, ctl):
+        by_cost = np.argsort(wanted[lanes], kind="stable")
+        out = _run_chunks(flat, lanes[by_cost], ctl, opts, fine_static, chunk)
+        back = np.argsort(by_cost)
+        return jax.tree_util.tree_map(lambda a: a[back], out)
+
+    return refine_lanes(sol, flat, controller, opts, static, accuracy, rounds, run_lanes)
 
 
 def solve(
@@ -521,11 +572,14 @@ def solve(
         adjoint: ``Forward(wrt)`` or ``Reverse(wrt)`` (``nesjax.engine``): also the
             derivatives of E_NES along the leaf paths ``wrt``, in
             ``Solution.gradients`` (no estimate then).
-        lockstep: > 0: the whole batch shares one step-size sequence, set by the
-            design that needs the finest steps, with this many free-phase steps per
-            controller decision (``nesjax.engine.lockstep``; a map's chunks run so);
-            no time series, adjoint or tracing then. 0 (default): every design its
-            own steps.
+        lockstep: > 0: the batch runs in chunks of ``BATCH_CHUNK`` designs, each
+            chunk on one step-size sequence set by the design that needs the finest
+            steps, with this many free-phase steps per controller decision
+            (``nesjax.engine.lockstep``; a map's chunks run so); with ``estimate``,
+            each design's estimate comes from its companion at twice the step in the
+            same loop and ``refine`` rounds follow ``refine_paired``. A design's result
+            then depends (within its estimate) on the others of its chunk. No time
+            series, adjoint or tracing. 0 (default): every design its own steps.
 
     Returns:
         A ``Solution`` with the system's batch shape.
@@ -550,7 +604,15 @@ def solve(
     if adjoint is not None:
         return _solve_with_adjoint(system, adjoint, t_end, scheme, controller, saveat, max_steps, estimate)
     flat, shape, controller, opts, static = plan(system, t_end=t_end, scheme=scheme, controller=controller,
-                                                 saveat=saveat, max_steps=max_steps, lockstep_block=block)  # fmt: skip
+                                                 saveat=saveat, max_steps=max_steps, lockstep_block=block,
+                                                 pad=not block)  # fmt: skip
+    if block:  # lockstep chunks; with an estimate each lane carries its companion at twice the step
+        n = int(np.prod(shape))
+        if estimate:
+            sol = _paired_batch(flat, n, controller, opts, static._replace(companion=(2,)), accuracy, rounds)
+        else:
+            sol = _run_chunks(flat, np.arange(n), controller, opts, static, BATCH_CHUNK)
+        return squeeze_single(unflatten(sol, shape), static.layout)
     traced = _traced(flat)
     solve_fn = differentiable_solve if traced else solve_lanes
     sol = solve_fn(flat, controller, opts, static)

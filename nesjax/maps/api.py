@@ -16,7 +16,9 @@ from nesjax.engine import (
     COARSE_FACTOR,
     DEFAULT_ACCURACY,
     DEFAULT_RTOL,
+    LOCKSTEP_RTOL,
     MAX_REFINE,
+    REFINE_BLOCK,
     final_status,
     lane_bucket,
     make_controller,
@@ -38,7 +40,7 @@ from nesjax.physics.tree import named_leaves
 DEFAULT_CHUNK = 64
 MAX_CHUNK = 1 << 20  # lanes of one compiled call  # lockstep chunks sorted by cost: small enough that chunk mates want similar steps
 
-LOCKSTEP_RTOL = 3e-3  # lockstep maps: E_NES error <= 7.3e-4 at the 64 reference points, estimate honest at all
+
 LOCKSTEP_BLOCK = 32  # lockstep free phase: steps per controller decision
 
 
@@ -177,6 +179,8 @@ def efficiency_map(
         if name.startswith("refine"):  # a few points: a small program (one per power of two) of as many lanes
             size = min(chunk, n_dev * lane_bucket(math.ceil(order.size / n_dev)))
         run_static = static if companion else static._replace(companion=())
+        if name.startswith("refine") and static.lockstep:  # few lanes, many steps: fewer decisions pay
+            run_static = run_static._replace(block=REFINE_BLOCK)
         return run_sweep(name, grid.points, order, ctl, opts, run_static, size, st, progress, timeout, (me, n_share))
 
     run_passes = _paired_passes if paired else _passes
