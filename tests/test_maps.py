@@ -314,3 +314,34 @@ def test_two_jax_distributed_processes_share_a_map_through_one_store():
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     assert "map identical to the single-process one" in r.stdout
     assert r.stdout.count("2 processes shared") == 2
+
+
+@pytest.mark.slow
+def test_a_map_gives_the_same_numbers_on_one_device_and_on_two(tmp_path):
+    """Lockstep groups are consecutive points of a chunk_size per device: the same on
+    any number of devices, so the map (estimate and refinement included) takes the
+    same steps and refines the same points, its numbers equal to round-off (the
+    per-device program of a two-device call is compiled apart); a call of fewer points
+    pads the other device."""
+    code = """
+        import sys, jax
+        jax.config.update("jax_num_cpu_devices", int(sys.argv[1]))
+        import numpy as np, nesjax as nj
+        axes = {"alpha": np.geomspace(300, 1500, 5), "xs": np.linspace(-0.5, 0.5, 7)}
+        ds = nj.efficiency_map(axes=axes, t_end=3.0, chunk_size=8, rtol=1e-2, progress=False)
+        assert len(jax.devices()) == int(sys.argv[1])
+        np.savez(sys.argv[2], e=ds.e_nes.values, est=ds.error_estimate.values, st=ds.status.values,
+                 n=ds.n_steps.values, r=ds.refinements.values)
+    """
+    out = {}
+    for n_dev in (1, 2):
+        path = tmp_path / f"d{n_dev}.npz"
+        r = subprocess.run([sys.executable, "-c", textwrap.dedent(code), str(n_dev), str(path)], capture_output=True,
+                           text=True, timeout=600, cwd=ROOT)  # fmt: skip
+        assert r.returncode == 0, r.stderr[-2000:]
+        out[n_dev] = np.load(path)
+    assert out[1]["r"].sum() > 0  # refinement ran too
+    for key in ("st", "n", "r"):
+        np.testing.assert_array_equal(out[1][key], out[2][key])
+    np.testing.assert_allclose(out[1]["e"], out[2]["e"], rtol=1e-10)
+    np.testing.assert_allclose(out[1]["est"], out[2]["est"], rtol=1e-6, atol=1e-12)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import os
 import time
 from collections.abc import Callable, Mapping
@@ -37,8 +36,11 @@ from nesjax.physics.inputs import check_input
 from nesjax.physics.system import paper_labels, paper_values, resolve
 from nesjax.physics.tree import named_leaves
 
+# Lanes per device per compiled call: a lockstep group (points that share a clock). Small
+# enough that group mates want similar steps, large enough that a step's kernels are
+# not all overhead; the groups do not depend on the number of devices.
 DEFAULT_CHUNK = 64
-MAX_CHUNK = 1 << 20  # lanes of one compiled call  # lockstep chunks sorted by cost: small enough that chunk mates want similar steps
+MAX_CHUNK = 1 << 20
 
 
 LOCKSTEP_BLOCK = 32  # lockstep free phase: steps per controller decision
@@ -84,8 +86,10 @@ def efficiency_map(
         t_end: final time.
         rule: ``"fig5"`` or a function deriving other parameters per point (it gets
             and returns flat arrays: ``Params -> Params``, or ``System -> System``).
-        chunk_size: lanes per compiled call (memory is bounded by it, not by the
-            grid size); split over all local devices.
+        chunk_size: lanes per device per compiled call (memory is bounded by it, not
+            by the grid size): a lockstep group of consecutive points, the same
+            whatever the number of devices, so a map gives the same numbers on one
+            device or several.
         store: a directory where every finished chunk is kept, verified on load
             (resume by calling again with the same arguments).
         progress: a progress bar per pass (the whole map's, across processes).
@@ -149,8 +153,10 @@ def efficiency_map(
     check_input(grid.points)
     opts = make_options(t_end, controller, max_steps)
     n_dev = len(jax.local_devices())
-    chunk = n_dev * math.ceil(int(chunk_size) / n_dev)  # every device gets the same number of lanes
-    chunk = min(chunk, n_dev * math.ceil(grid.n / n_dev))
+    # one group of lanes per device and call: consecutive points of the run's order,
+    # the same groups whatever the number of devices (a call of fewer points pads)
+    group = min(int(chunk_size), lane_bucket(grid.n))
+    chunk = n_dev * group
     static = make_static(grid.points, grid.n, template(grid.points), scheme_obj, controller,
                          lockstep_block=LOCKSTEP_BLOCK if lockstep else 0)  # fmt: skip
     # the estimate rides along in lockstep: the same run at twice the step, in the same loop
@@ -177,7 +183,7 @@ def efficiency_map(
     def sweep(name, order, ctl, companion=True):
         size = chunk
         if name.startswith("refine"):  # a few points: a small program (one per power of two) of as many lanes
-            size = min(chunk, n_dev * lane_bucket(math.ceil(order.size / n_dev)))
+            size = n_dev * min(group, lane_bucket(order.size))
         run_static = static if companion else static._replace(companion=())
         if name.startswith("refine") and static.lockstep:  # few lanes, many steps: fewer decisions pay
             run_static = run_static._replace(block=REFINE_BLOCK)

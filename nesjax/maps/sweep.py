@@ -44,11 +44,16 @@ def _runner(static: Static) -> tuple[Callable, Any]:
     return _RUNNERS[key]
 
 
-def _run_chunk(points: System, idx: np.ndarray, controller, opts: Options, static: Static, chunk: int) -> dict:
+def _launch_chunk(points: System, idx: np.ndarray, controller, opts: Options, static: Static, chunk: int):
+    """Start a chunk on the devices (JAX dispatches asynchronously): its result handle."""
     fn, sharding = _runner(static)
     pad = np.concatenate([idx, np.full(chunk - idx.size, idx[-1])])  # repeat the last point
     sub = jax.tree_util.tree_map(lambda v: jax.device_put(jnp.asarray(np.asarray(v)[pad]), sharding), points)
-    sol = fn(sub, controller, opts)
+    return fn(sub, controller, opts)
+
+
+def _collect(sol, idx: np.ndarray) -> dict:
+    """A launched chunk's results on the host (waits for it)."""
     if sol.n_wanted is None:  # per-lane clocks: every lane took what it wanted
         sol = dataclasses.replace(sol, n_wanted=sol.n_steps.astype(np.float64))
     if sol.e_nes_companion is None:
@@ -56,6 +61,10 @@ def _run_chunk(points: System, idx: np.ndarray, controller, opts: Options, stati
     out = {name: np.asarray(getattr(sol, name))[: idx.size] for name in RESULT_FIELDS}
     out["index"] = idx
     return out
+
+
+def _run_chunk(points: System, idx: np.ndarray, controller, opts: Options, static: Static, chunk: int) -> dict:
+    return _collect(_launch_chunk(points, idx, controller, opts, static, chunk), idx)
 
 
 def _wait_for(store: Store, name: str, n_chunks: int, timeout: float, tick=None) -> None:
@@ -106,15 +115,24 @@ def run_sweep(name, points, order, controller, opts, static, chunk, store, progr
             bar.refresh()
 
     seconds = 0.0
+    t0 = time.perf_counter()
     try:
-        for i in todo:
-            idx = order[i * chunk : (i + 1) * chunk]
-            t0 = time.perf_counter()
-            pieces[i] = _run_chunk(points, idx, controller, opts, static, chunk)
-            seconds += time.perf_counter() - t0
-            if store is not None:
-                store.save(name, i, pieces[i])
-            show_progress()
+        # One chunk in flight ahead of the one being collected: a device that finishes
+        # its group early starts on the next chunk instead of waiting for the others.
+        flying = None
+        for i in [*todo, None]:
+            launched = None
+            if i is not None:
+                idx = order[i * chunk : (i + 1) * chunk]
+                launched = (i, idx, _launch_chunk(points, idx, controller, opts, static, chunk))
+            if flying is not None:
+                j, jdx, sol = flying
+                pieces[j] = _collect(sol, jdx)
+                if store is not None:
+                    store.save(name, j, pieces[j])
+                show_progress()
+            flying = launched
+        seconds = time.perf_counter() - t0
         if n_proc > 1:
             _wait_for(store, name, n_chunks, timeout, show_progress)
             show_progress()
