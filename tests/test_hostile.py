@@ -12,7 +12,7 @@ import pytest
 import nesjax as nj
 from nesjax import frc
 from nesjax.cli import main
-from nesjax.engine import MAX_STEPS, FixedStep
+from nesjax.engine import INACCURATE, MAX_STEPS, FixedStep
 from nesjax.physics.serialize import load_system, save_system
 from nesjax.reference import reference_solution
 
@@ -304,3 +304,24 @@ def test_bistable_e_nes_is_bounded_by_the_energy_its_wells_release():
     assert float(sol.nes_dissipation) <= float(sol.input_work) + d_v + 1e-9
     ref = reference_solution(system, t_end=300.0, rtol=1e-10, atol=1e-14)
     assert abs(float(sol.e_nes) - ref["e_nes"]) < 1e-3 * float(sol.e_nes) or int(sol.status)
+
+
+# -- an estimate that vouches for nothing -----------------------------------------------------
+
+
+def test_an_exactly_zero_estimate_of_pinned_steps_is_flagged_not_accurate():
+    """A Sampled load whose samples are closer than the steps the controller wants pins
+    every step to a sample time: the companion takes the very same steps and the
+    estimate is exactly 0. That vouches for nothing: the run is INACCURATE (and not
+    rerun: a finer tolerance pins the same steps)."""
+    t = np.linspace(0.0, 0.2, 2001)
+    system = nj.System(structure=nj.Oscillator(mass=1.0, stiffness=1.0, damping=0.05),
+                       nes=[nj.NES(mass=0.05, alpha=1.0, damping=0.01, at="x")],
+                       loads=[nj.Sampled(t=t, f=np.sin(40 * t), at="x")])  # fmt: skip
+    sol = nj.simulate(system, t_end=0.2)
+    assert float(sol.error_estimate) == 0.0 and int(sol.n_steps) == 2000
+    assert int(sol.status) & INACCURATE
+    assert int(sol.refinements) == 0
+    # an estimate of zero for a zero E_NES (no NES damper: nothing dissipated) is exact
+    quiet = system.replace(**{"nes[0].damping": 0.0})
+    assert int(nj.simulate(quiet, t_end=0.2).status) == 0

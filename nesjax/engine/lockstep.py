@@ -34,6 +34,7 @@ Newton) is retired with its status bit, and the chunk goes on without it.
 
 from __future__ import annotations
 
+import math
 from typing import Any, NamedTuple
 
 import jax
@@ -103,6 +104,11 @@ def run_lockstep(flat, controller, opts, static, run):
                               lambda c: _body(c, run, controller, opts, static, None, t_end, False), out)
 
 
+def _factor(f) -> tuple[int, int]:
+    """A companion's step as a fraction (p, q) of the run's: an integer m, or (p, q)."""
+    return (int(f), 1) if isinstance(f, int) else (int(f[0]), int(f[1]))
+
+
 def _props(run, layout, h, fractions):
     """One stored ``Propagator`` per distinct substep size of a step of size h."""
     return {f: propagator(run.system, run.drive, layout, f * h, store=True) for f in dict.fromkeys(fractions)}
@@ -159,9 +165,9 @@ def _body(c: LockLoop, run, controller, opts, static, breaks, t_stop, forced: bo
     so one decision per block saves the embedded substep and the control work."""
     layout, scheme = static.layout, static.scheme
     block = 1 if forced else max(int(static.block), 1)
-    if static.companion:  # a companion at m h takes one step per m of the block's
-        m = max(static.companion)
-        block = m if forced else m * max(block // m, 1)
+    if static.companion:  # a companion at (p / q) h takes q steps per p of the block's
+        p = math.lcm(*(_factor(f)[0] for f in static.companion))
+        block = p if forced else p * max(block // p, 1)
     fractions = scheme.adaptive_fractions
     t0 = c.t
     h, hits, t_new = _block_step(c, block, breaks, t_stop, forced)
@@ -189,10 +195,11 @@ def _body(c: LockLoop, run, controller, opts, static, breaks, t_stop, forced: bo
             fine, companions = states
             fine, ok = _rest_of_block(run, layout, scheme, fine, props, fractions, block - 1, pieces)
             out = []
-            for m, companion in zip(static.companion, companions):  # m times the step, from its own state
-                props_m = _props(run, layout, float(m) * h, fractions)
-                companion, ok_m = _rest_of_block(run, layout, scheme, companion, props_m, fractions, block // m,
-                                                 pieces)  # fmt: skip
+            for f, companion in zip(static.companion, companions):  # p/q times the step, from its own state
+                p_f, q_f = _factor(f)
+                props_m = _props(run, layout, (p_f / q_f) * h, fractions)
+                companion, ok_m = _rest_of_block(run, layout, scheme, companion, props_m, fractions,
+                                                 block * q_f // p_f, pieces)  # fmt: skip
                 ok = ok & ok_m & jnp.all(jnp.isfinite(companion.y), axis=0)
                 out.append(companion)
             return (fine, tuple(out)), ok

@@ -27,6 +27,7 @@ DEFAULT_ACCURACY = 1e-3  # E_NES error bounds above it set INACCURATE
 HONESTY = 2.0  # a run's error bound: HONESTY x its estimate (true <= 2 x estimate, measured)
 MAX_REFINE = 2  # refinement rounds of a run whose bound exceeds the accuracy (deeper rounds mostly flag
 # hypersensitive points at many times the cost: a round at rtol / 64 takes ~6x the steps)
+PAIRED_LADDER = (4.0, 16.0, 64.0)  # refine_paired: round k runs at rtol / PAIRED_LADDER[k - 1]
 SENSITIVE = 5.0  # a first error bound above this many accuracies marks a sensitive point (refine_paired)
 
 
@@ -107,7 +108,12 @@ def refine_runs(results: dict, err: np.ndarray, run: Callable, controller, accur
     n = err.shape[0]
     refinements = np.zeros(n, np.int32)
     unsettled = np.zeros(n, bool)
-    todo = np.flatnonzero(unverified(err, results["status"], accuracy))
+    # an estimate that is exactly zero (every step pinned to a load's sample times, so
+    # the companion took the very same steps): a finer tolerance pins them again, so
+    # such lanes are flagged without rerunning
+    pinned = (err == 0) & (np.asarray(results["e_nes"]) != 0)
+    todo = np.flatnonzero(unverified(err, results["status"], accuracy, results["e_nes"]) & ~pinned)
+    unsettled[pinned] = True
     for k in range(1, rounds + 1):
         if not todo.size:
             break
@@ -120,7 +126,7 @@ def refine_runs(results: dict, err: np.ndarray, run: Callable, controller, accur
         for f, v in res.items():
             results[f][keep] = v
         refinements[keep] = k
-        settled = (k >= 2) & (HONESTY * diff <= accuracy)
+        settled = (k >= 2) & (HONESTY * diff <= accuracy) & ~((diff == 0) & (res["e_nes"] != 0))
         todo = keep[~settled]
     unsettled[todo] = True
     return Refined(results, err, refinements, unsettled)
@@ -170,7 +176,7 @@ def refine_paired(results: dict, err: np.ndarray, run: Callable, controller, acc
     for k in range(1, rounds + 1):
         if not todo.size:
             break
-        res = run(todo, controller.coarse(COARSE_FACTOR**-k))
+        res = run(todo, controller.coarse(1.0 / PAIRED_LADDER[min(k, len(PAIRED_LADDER)) - 1]))
         good = (np.asarray(res["status"]) & FAILED) == 0
         unsettled[todo[~good]] = True
         keep, res = todo[good], {f: np.asarray(v)[good] for f, v in res.items()}

@@ -454,7 +454,7 @@ def with_estimate(fine: Solution, coarse: Solution, accuracy: float) -> Solution
     xp = jnp if any(isinstance(a, jax.core.Tracer) for a in leaves) else np  # no eager device ops
     e_fine, e_coarse, status = (xp.asarray(a) for a in leaves)
     err = xp.abs(e_fine - e_coarse)
-    return dataclasses.replace(fine, error_estimate=err, status=flag(err, status, accuracy),
+    return dataclasses.replace(fine, error_estimate=err, status=flag(err, status, accuracy, e_fine),
                                refinements=xp.zeros(err.shape, xp.int32))  # fmt: skip
 
 

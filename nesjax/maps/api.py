@@ -44,6 +44,7 @@ MAX_CHUNK = 1 << 20
 
 
 LOCKSTEP_BLOCK = 32  # lockstep free phase: steps per controller decision
+COMPANION = 2  # the estimate's companion: the same run at this multiple of the step ((p, q): p / q)
 
 
 def efficiency_map(
@@ -161,7 +162,7 @@ def efficiency_map(
                          lockstep_block=LOCKSTEP_BLOCK if lockstep else 0)  # fmt: skip
     # the estimate rides along in lockstep: the same run at twice the step, in the same loop
     paired = bool(estimate and lockstep and controller.adaptive)
-    static = static._replace(companion=(2,) if paired else ())
+    static = static._replace(companion=(COMPANION,) if paired else ())
     record = {
         "axes": {k: v.tolist() for k, v in grid.axes.items()}, "rule": getattr(rule, "__name__", rule),
         **grid.description, "options": {**{k: float(v) for k, v in opts._asdict().items()},
