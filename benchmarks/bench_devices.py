@@ -2,7 +2,7 @@
 in-process CPU devices (``jax_num_cpu_devices=2``, the chunks sharded over them), and
 ``workers=2`` (two processes sharing the chunks through a store). Each configuration
 runs in its own process (the device count is fixed when the backend starts), in
-interleaved rounds; each process compiles on a small map first, then times the full one.
+interleaved rounds; each process runs the map once to compile, then times it.
 
     python benchmarks/bench_devices.py   # 32 x 32 map, t_end 20, with estimates (~3 min)
 
@@ -31,11 +31,12 @@ def child(n_devices: int, workers: int) -> None:
     def run(axes):
         store = tempfile.mkdtemp() if workers > 1 else None
         t = time.perf_counter()
-        ds = nesjax.efficiency_map(axes=axes, chunk_size=64, progress=False, workers=workers, store=store)
+        ds = nesjax.efficiency_map(axes=axes, progress=False, workers=workers, store=store)
         return ds, time.perf_counter() - t
 
-    run({"alpha": np.geomspace(50, 2000, 8), "xs": np.linspace(-0.5, 0.5, 8)})  # compile
-    ds, sec = run({"alpha": np.geomspace(50, 2000, 32), "xs": np.linspace(-0.5, 0.5, 32)})
+    axes = {"alpha": np.geomspace(50, 2000, 32), "xs": np.linspace(-0.5, 0.5, 32)}
+    run(axes)  # compile every program of the map (its refinement rounds' lane counts included)
+    ds, sec = run(axes)
     ok = int(np.sum((ds["status"].values & ~16) == 0))  # bit 16: estimate above accuracy, not a failure
     print(f"RESULT {ds.e_nes.size / sec:.1f} {sec:.2f} {float(ds.e_nes.mean()):.9f} {ok}/{ds.e_nes.size}", flush=True)
 
@@ -56,8 +57,8 @@ def main() -> None:
     print("\n| configuration | points/s (best of 3) | vs 1 process, 1 device |\n|---|---|---|")
     for (n_devices, workers), rates in results.items():
         print(f"| {n_devices} CPU device(s), {workers} process(es) | {max(rates):.1f} | {max(rates) / base:.2f}x |")
-    # Lockstep chunks: each device's lanes share a clock of their own, so the maps agree
-    # within their error estimates, not to the last digit.
+    # Lockstep groups are chunk_size consecutive points per device whatever the number
+    # of devices: the maps take the same steps and agree to round-off.
     print(f"\nMean E_NES per run: {sorted(means)}")
 
 

@@ -123,6 +123,39 @@ def loop_kernels(static_kwargs: dict, n_alpha: int = 4, n_xs: int = 4) -> tuple[
     return plain(body), kernels(body) - plain(body)
 
 
+PLAIN = "plain dense vmapped Newmark scan, dt 2e-4 (anchors/plain_scan.py)"
+FIXED = "fixed-schedule modal Yoshida kernel, no control, no estimate (anchors/fixed_schedule.py)"
+
+
+def honesty_over_the_grid(last: dict) -> None:
+    """Every point of the 16 x 16 grid against its DOP853 reference
+    (``reference_grid.json``, ``make_grid_reference.py``)."""
+    import make_grid_reference
+
+    ref, agree = make_grid_reference.load()
+    say(f"## Honesty over all 256 points (DOP853 at rtol 1e-9 and 1e-10, {int(agree.sum())} of 256 agreeing to 1e-5)")
+    say()
+    say("| run | points off by > 1e-3 without a flag | flagged | refined | worst unflagged | median error | "
+        "honest (true <= 2 x estimate) | true / estimate: median, 90th percentile |")
+    say("|---|---|---|---|---|---|---|---|")
+    rows = (("efficiency_map at its defaults", last["map"]), ("simulate of the 256 as one batch, defaults",
+                                                             last["batch_defaults"]),
+            ("efficiency_map(estimate=False)", last["map_fine"]), ("simulate batch, estimate=False", last["batch"]))
+    for label, run in rows:
+        e = np.asarray(run.e_nes).ravel()
+        st = np.asarray(run.status).ravel()
+        est = np.asarray(run.error_estimate).ravel()
+        refined = np.asarray(run.refinements).ravel() if run.refinements is not None else np.zeros(e.size)
+        err = np.abs(e - ref)
+        has_est = np.all(np.isfinite(est))
+        ratio = err / est if has_est else None
+        say(f"| {label} | {int(np.sum((err > 1e-3) & (st == 0)))} | {100 * np.mean(st != 0):.1f} % | "
+            f"{100 * np.mean(refined > 0):.1f} % | {err[st == 0].max():.1e} | {np.median(err):.1e} | "
+            + (f"{100 * np.mean(err <= 2 * est):.0f} % | {np.median(ratio):.2f}, {np.percentile(ratio, 90):.2f} |"
+               if has_est else "no estimate | - |"))
+    say()
+
+
 def main() -> None:
     nesjax.configure(cpu_devices=1)
     say("# Map throughput (t_end = 20, N = 7)")
@@ -149,20 +182,21 @@ def main() -> None:
         return run
 
     methods = {
-        "efficiency_map at its defaults (lockstep, estimate, refinement, flags)":
+        PLAIN: lambda: f_plain(ga, gs),
+        FIXED: lambda: f_fixed(fa),
+        "efficiency_map at its defaults (lockstep, companion estimate, refinement, flags)":
             keep("map", lambda: efficiency_map(axes=axes, progress=False)),
-        "efficiency_map, lockstep, no estimate": keep("map_fine", lambda: efficiency_map(axes=axes, progress=False,
-                                                                                         estimate=False)),
+        "efficiency_map(estimate=False): one pass": keep("map_fine", lambda: efficiency_map(axes=axes, progress=False,
+                                                                                           estimate=False)),
+        "simulate of the designs as one batch, at its defaults (lockstep chunks, companion, refinement)":
+            keep("batch_defaults", lambda: nesjax.simulate(batch)),
+        "simulate of the designs as one batch, estimate=False (every design its own clock)":
+            keep("batch", lambda: nesjax.simulate(batch, estimate=False)),
         "efficiency_map, per-lane clocks (lockstep=False), estimate and refinement":
             keep("map_lanes", lambda: efficiency_map(axes=axes, progress=False, lockstep=False)),
-        "simulate of the designs as one batch (per-lane clocks, no estimate)":
-            keep("batch", lambda: nesjax.simulate(batch, estimate=False)),
-        "plain dense vmapped Newmark scan, dt 2e-4 (anchors/plain_scan.py)": lambda: f_plain(ga, gs),
-        "fixed-schedule modal Yoshida kernel, no control, no estimate (anchors/fixed_schedule.py)":
-            lambda: f_fixed(fa),
     }  # fmt: skip
     med = interleaved(methods)
-    plain = n / med["plain dense vmapped Newmark scan, dt 2e-4 (anchors/plain_scan.py)"]
+    plain = n / med[PLAIN]
     say(f"## {n_alpha} x {n_xs} grid, side by side (median of {ROUNDS} interleaved calls after compile)")
     say()
     say("| method | points/s | vs the plain scan |")
@@ -171,16 +205,19 @@ def main() -> None:
         say(f"| {name} | {n / sec:.1f} | {n / sec / plain:.2f} |")
     say()
     ds = last["map"]
-    say(f"The default map: {ds.attrs['n_refined']} of {n} points refined ({100 * ds.attrs['n_refined'] / n:.1f} %), "
-        f"{ds.attrs['n_unsettled']} unsettled, {ds.attrs['n_flagged']} flagged; seconds per pass: coarse "
-        f"{ds.attrs.get('coarse_seconds', 0):.2f}, fine {ds.attrs.get('fine_seconds', 0):.2f}, refinement "
-        f"{ds.attrs.get('refine_seconds', 0):.2f}; lane efficiency {ds.attrs['lane_efficiency']:.2f} "
-        f"(wanted / paid lane-steps); mean steps per point {float(ds.n_steps.mean()):.0f} (wanted "
-        f"{float(ds.n_wanted.mean()):.0f}). Plain scan: {plain_steps} steps; fixed schedule: "
-        f"{fixed_schedule.nsteps(fixed_schedule.BEST)} substeps.")
-    say(f"Largest difference between the default map and the per-lane map: "
-        f"{float(np.max(np.abs(ds.e_nes - last['map_lanes'].e_nes))):.1e}.")
+    rounds = np.bincount(ds.refinements.values.ravel(), minlength=3)
+    say(f"The default map: {ds.attrs['n_refined']} of {n} points refined ({100 * ds.attrs['n_refined'] / n:.1f} %: "
+        + ", ".join(f"{c} in {k} round{'s' if k > 1 else ''}" for k, c in enumerate(rounds) if k and c)
+        + f"), {ds.attrs['n_unsettled']} unsettled, {ds.attrs['n_flagged']} flagged; seconds: first pass (with the "
+        f"companion) {ds.attrs.get('fine_seconds', 0):.2f}, refinement {ds.attrs.get('refine_seconds', 0):.2f}; "
+        f"lane efficiency {ds.attrs['lane_efficiency']:.2f} (wanted / paid lane-steps); mean steps per point "
+        f"{float(ds.n_steps.mean()):.0f} (wanted {float(ds.n_wanted.mean()):.0f}). Plain scan: {plain_steps} steps; "
+        f"fixed schedule: {fixed_schedule.nsteps(fixed_schedule.BEST)} substeps. The batch simulate and the map "
+        f"differ by at most {float(np.max(np.abs(ds.e_nes.values.ravel() - np.asarray(last['batch_defaults'].e_nes)))):.1e}; "
+        f"the default map and the per-lane map by {float(np.max(np.abs(ds.e_nes - last['map_lanes'].e_nes))):.1e}.")
     say()
+    if not QUICK:
+        honesty_over_the_grid(last)
 
     say("## Accuracy at the 64 reference points (DOP853 rtol 1e-12)")
     say()

@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
+import re
 import subprocess
 import sys
 import tempfile
@@ -80,12 +81,12 @@ CASES: list[tuple[str, str, tuple]] = [
      (E, "progress")),
     ("frc.response_curve of Params", "frc.response_curve(nj.Params(), omega=(5, 10))", (E, "System")),
     ("frc.response_curve of None", "frc.response_curve(None, omega=(5, 10))", (E, "System")),
-    ("frc.response_curve no load", "frc.response_curve(duffing().replace(loads=[]), omega=(0.5, 2))",
-     (E, "Harmonic")),
+    ("frc.response_curve no load", "frc.response_curve(duffing(force=0.0).__class__(structure=duffing().structure), "
+     "omega=(0.5, 2))", (E, "Harmonic")),
     ("frc.response_curve impulse load", "frc.response_curve(lo_nes(), omega=(0.5, 2))", (E, "Harmonic")),
     ("frc.response_curve harmonic with duration",
-     "frc.response_curve(duffing().replace(loads=[nj.Harmonic(0.05, 1.0, 'x', duration=5.0)]), omega=(0.5, 2))",
-     (E, "duration")),
+     "frc.response_curve(nj.System(structure=duffing().structure, springs=duffing().springs, "
+     "loads=[nj.Harmonic(0.05, 1.0, 'x', duration=5.0)]), omega=(0.5, 2))", (E, "duration")),
     ("frc.response_curve batch", "frc.response_curve(duffing().replace(**{'structure.damping': np.array([0.05, 0.1])}), omega=(0.5, 2))",
      (E, "one design")),
     ("frc.response_curve zero stiffness",
@@ -280,7 +281,8 @@ CASES: list[tuple[str, str, tuple]] = [
     ("cli map --mat .txt", "out = cli(['map', '--axis', 'alpha=100:200:2', '--mat', str(TMP / 'x.txt')])",
      (R, "out == 2")),
     ("cli frc two harmonics",
-     "two = duffing().replace(loads=[nj.Harmonic(0.05, 1.0, 'x'), nj.Harmonic(0.02, 1.0, 'x')])\n"
+     "two = nj.System(structure=duffing().structure, springs=duffing().springs, "
+     "loads=[nj.Harmonic(0.05, 1.0, 'x'), nj.Harmonic(0.02, 1.0, 'x')])\n"
      "out = cli(['frc', '--system', write(two), '--omega', '0.8:1.2'])", (R, "out == 2")),
     ("cli frc --output bogus", "out = cli(['frc', '--system', write(duffing()), '--omega', '0.8:1.2', '--output', 'bogus'])",
      (R, "out == 2")),
@@ -313,7 +315,9 @@ def run_case(case, timeout: float) -> dict:
         return dict(name=name, outcome="hang", seconds=timeout, detail="")
     seconds = time.perf_counter() - t0
     err = p.stderr.strip().splitlines()
-    last = err[-1] if err else ""
+    # the exception's own line (JAX may append a note after it)
+    pattern = re.compile(r"^[A-Za-z_][\w.]*(Error|Exception|Warning)\b:?")
+    last = next((line for line in reversed(err) if pattern.match(line)), err[-1] if err else "")
     if kind == E:
         if p.returncode == 0:
             return dict(name=name, outcome="silent", seconds=seconds, detail="no error")

@@ -640,7 +640,11 @@ def _map_parser(sub) -> None:
     _add_run_flags(p)
     p.add_argument("--accuracy", type=float, default=1e-3,
                    help="flag points whose E_NES error estimate exceeds this (default 1e-3)")
-    p.add_argument("--chunk-size", type=int, default=256, help="points per compiled call (default 256)")
+    from nesjax.maps.api import DEFAULT_CHUNK
+
+    p.add_argument("--chunk-size", type=int, default=DEFAULT_CHUNK,
+                   help=f"points per device per compiled call: one lockstep group (default {DEFAULT_CHUNK}, as "
+                        "nesjax.efficiency_map)")  # fmt: skip
     p.add_argument("--store", metavar="DIR", help="keep finished chunks here; rerun to resume")
     p.add_argument("--workers", type=int, default=None,
                    help="worker processes sharing the chunks through the store (default 1: the map is "

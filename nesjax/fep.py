@@ -222,6 +222,7 @@ ENERGY_LIMITS = (1e-30, 1e30)  # conservative energies a backbone may span
 
 
 MIN_MAX_POINTS = 200  # the default max_points of a coarse branch (small n_points)
+MAX_POINTS = 100_000  # n_points beyond this would take days: refused
 
 
 def check_energy_range(energy_range) -> tuple[float, float]:
@@ -283,7 +284,8 @@ def backbone(
     lo, hi = check_energy_range(energy)
     c = conservative(system)
     _check_branch_args(c, mode, n_points, steps_per_period)
-    max_points = max(6 * int(n_points), MIN_MAX_POINTS) if max_points is None else checks.count("max_points", max_points, 2)
+    max_points = max(6 * int(n_points), MIN_MAX_POINTS) if max_points is None else \
+        checks.count("max_points", max_points, 2, 6 * MAX_POINTS)  # fmt: skip
     n_tol = checks.threshold("n_tol", n_tol, 0.0, 1.0)
     checks.switch("progress", progress)
     start = _first_orbit(c, mode, lo, int(steps_per_period), n_tol)
@@ -296,7 +298,7 @@ def _check_branch_args(c: Conservative, mode, n_points, steps_per_period) -> Non
     n_modes = c.omega.size
     if isinstance(mode, bool) or not isinstance(mode, int | np.integer) or not 1 <= mode <= n_modes:
         raise ValueError(f"mode must be an integer in 1..{n_modes} (the structure's linear modes), got {mode!r}")
-    checks.count("n_points", n_points, 2)
+    checks.count("n_points", n_points, 2, MAX_POINTS)
     if float(c.omega[mode - 1]) <= 0:
         raise ValueError(f"mode {mode} has zero frequency (a rigid-body mode): no backbone")
     if isinstance(steps_per_period, bool) or not isinstance(steps_per_period, int | np.integer) \

@@ -57,6 +57,7 @@ STEPS_PER_PERIOD = 128  # RK4 steps per period to start with (doubled where the 
 MAX_STEPS_PER_PERIOD = 8192
 EVENT_KINDS = ("fold", "PD", "NS")
 MIN_MAX_POINTS = 200  # the default max_points of a coarse curve (small n_points)
+MAX_POINTS = 100_000  # n_points beyond this would take days: refused
 
 
 def _frequencies(name: str, omega) -> np.ndarray:
@@ -430,8 +431,9 @@ def response_curve(
     index = _harmonic_index(system)
     system.check_stable_rest("frc.response_curve")
     lo, hi = check_range("omega", omega)
-    n_points = checks.count("n_points", n_points, 2)
-    max_points = max(6 * n_points, MIN_MAX_POINTS) if max_points is None else checks.count("max_points", max_points, 2)
+    n_points = checks.count("n_points", n_points, 2, MAX_POINTS)
+    max_points = max(6 * n_points, MIN_MAX_POINTS) if max_points is None else \
+        checks.count("max_points", max_points, 2, 6 * MAX_POINTS)  # fmt: skip
     n_steps = checks.count("steps_per_period", steps_per_period, 16)
     n_tol = checks.threshold("n_tol", n_tol, 0.0, 1.0)
     checks.switch("progress", progress)

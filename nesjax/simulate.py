@@ -105,18 +105,21 @@ def simulate(
             or "newmark" (plain trapezoidal steps).
         cubic: "discrete_gradient" (exact discrete energy balance, default) or
             "textbook" (the cubic force averaged over the step's ends).
-        estimate: run a coarser companion too (rtol x 4 and dt_max x 1.74, or dt x
-            2) and report ``error_estimate`` = |difference of E_NES|, an estimate of
-            the E_NES error in E_NES units (about 60 % of another run). False: one
-            run, no estimate, no refinement (for inner loops that need speed; such
-            a run cannot vouch for its E_NES).
+        estimate: run a companion too and report ``error_estimate`` = |difference of
+            E_NES|, an estimate of the E_NES error in E_NES units: in a lockstep
+            batch the same run at twice the step in the same loop (about half a run
+            more), otherwise a coarser run (rtol x 4 and dt_max x 1.74, or dt x 2;
+            about 60 % of another run). False: one run, no estimate, no refinement
+            (for inner loops that need speed; such a run cannot vouch for its E_NES).
         accuracy: the E_NES accuracy wanted: a run whose error bound (twice its
             estimate) exceeds it is refined, and flagged INACCURATE if refinement
             does not settle it (or is off).
-        refine: most refinement rounds of such a run: reruns at rtol / 4, / 16, ...
-            (dt_max / 1.74 each), all such runs of a batch together, until two
-            successive refinements agree within accuracy / 2; the finest run is
-            returned and ``refinements`` counts the rounds. 0: flag only. Adaptive
+        refine: most refinement rounds of such a run: reruns at rtol / 4, / 16
+            (dt_max / 1.74 each), all such runs of a batch together, until the
+            refined run is vouched for (lockstep batches: by its own companion and
+            the run before it; otherwise two successive refinements agree within
+            accuracy / 2); the finest run is returned and ``refinements`` counts the
+            rounds. 0: flag only. Adaptive
             runs outside JAX transformations only (under ``jit``/``grad`` the
             decision needs concrete values; fixed steps are the caller's choice).
         lockstep: how a batch runs. None (default): a batch of two or more designs

@@ -325,3 +325,30 @@ def test_an_exactly_zero_estimate_of_pinned_steps_is_flagged_not_accurate():
     # an estimate of zero for a zero E_NES (no NES damper: nothing dissipated) is exact
     quiet = system.replace(**{"nes[0].damping": 0.0})
     assert int(nj.simulate(quiet, t_end=0.2).status) == 0
+
+
+def test_cli_map_and_python_map_share_one_chunk_default(tmp_path, capsys):
+    """One default chunk size, in one place: the CLI's map is the Python map, number
+    for number (lockstep results depend on the chunking)."""
+    import xarray as xr
+
+    out = tmp_path / "m.nc"
+    assert main(["map", "--axis", "alpha=300:900:3", "--axis", "xs=-0.5:0.5:3", "--t-end", "1", "--out", str(out),
+                 "--quiet", "--json"]) == 0  # fmt: skip
+    json.loads(capsys.readouterr().out)
+    cli = xr.open_dataset(out)
+    py = nj.efficiency_map(axes={"alpha": np.linspace(300, 900, 3), "xs": np.linspace(-0.5, 0.5, 3)}, t_end=1.0,
+                           progress=False)  # fmt: skip
+    assert cli.attrs["chunk_size"] == py.attrs["chunk_size"]
+    np.testing.assert_array_equal(cli.e_nes.values, py.e_nes.values)
+
+
+def test_counts_that_would_run_for_days_and_positions_that_are_not_numbers_are_refused():
+    with pytest.raises(ValueError, match="n_points must be an integer >= 2 and <= 100000"):
+        frc.response_curve(lo_harmonic(), omega=(0.5, 2.0), n_points=10**12)
+    with pytest.raises(ValueError, match="n_points"):
+        nj.fep.backbone(nj.System(structure=nj.Oscillator(), nes=[nj.NES(mass=0.05, alpha=1.0, at="x")]), mode=1,
+                        energy=(1e-4, 1.0), n_points=10**9)  # fmt: skip
+    for at in (float("nan"), float("inf"), None):
+        with pytest.raises(ValueError, match="NES.at"):
+            nj.NES(at=at)

@@ -11,17 +11,16 @@ chunk), each chunk split over all local devices with ``shard_map`` (every device
 its own ``while_loop`` on its lanes: no per-step synchronisation), and returns an
 ``xarray.Dataset`` with one dimension per axis.
 
-Per-point error estimate: every point is run twice, at the requested ``rtol`` and at
-``COARSE_FACTOR`` times it. The estimate is |E_NES(rtol) - E_NES(coarse)|: with the
-controller's error roughly proportional to rtol, this exceeds the fine run's own error
-by a wide margin where the error is regular, and it flags the hypersensitive points
-where it is not. Points whose error bound (twice the estimate, ``HONESTY``) exceeds
-``accuracy`` are refined, and flagged INACCURATE if refinement does not settle them.
+Per-point error estimate: in lockstep (the default) every lane carries a companion,
+the same run at twice the step in the same loop, and the estimate is |E_NES -
+E_NES(companion)| (with per-lane clocks, a coarse pass at ``COARSE_FACTOR`` times the
+rtol). Points whose error bound (twice the estimate, ``HONESTY``) exceeds
+``accuracy`` are refined (``nesjax.engine.refine_paired``), and flagged INACCURATE if
+refinement does not settle them.
 
-Lanes of a vmapped or batched ``while_loop`` all run until the slowest one finishes.
-The coarse pass tells us each point's cost (its step count), so the fine pass runs the
-points sorted by it: chunks hold points of similar cost. ``lane_efficiency`` in the
-attributes is useful lane-steps / lane-steps paid.
+Lockstep groups are ``chunk_size`` consecutive points per device, the same on any
+number of devices; ``lane_efficiency`` in the attributes is useful lane-steps /
+lane-steps paid.
 
 With ``store=DIR`` every finished chunk is written atomically (``os.replace``) as a
 small ``.npz`` next to a manifest that fingerprints every point's parameters and the

@@ -97,19 +97,25 @@ def efficiency_map(
         accuracy: points whose error bound (twice the estimate) exceeds it are
             refined (``refine``) and, if the answer still does not settle, flagged
             INACCURATE.
-        estimate: run the coarse pass that gives the per-point error estimate (and
-            the cost used to sort points into chunks).
-        sort: run the fine pass in chunks of similar cost (needs ``estimate``).
+        estimate: the per-point error estimate: in lockstep each lane's companion,
+            the same run at twice the step in the same loop (``e_nes_coarse``);
+            with per-lane clocks a coarse pass at 4 x rtol, which also sorts the fine
+            pass by cost.
+        sort: run the refinement rounds (and, with per-lane clocks, the fine pass)
+            in chunks of similar cost.
         lockstep: the lanes of a chunk share one step-size sequence, set by the
             lane that needs the finest steps (``nesjax.engine.lockstep``: several
             times faster per point); False gives every point its own steps, the same
             as ``simulate`` of that point.
         refine: rounds of refinement (``nesjax.engine.refine``): a point whose
             error bound exceeds ``accuracy`` is rerun at rtol / 4 and dt_max /
-            4^(1/2.5) (all such points batched), then / 16, ..., until two successive
-            refinements agree within ``accuracy / 2``; the finest run is kept, its
-            ``error_estimate`` is that last difference, ``refinements`` counts the
-            rounds, and a point that never settles keeps INACCURATE. 0: none.
+            4^(1/2.5) (all such points batched), then / 16. In lockstep a refined run
+            settles when its own companion and the run before it both agree with it
+            within ``accuracy / 2`` (``refine_paired``; two rounds for a point whose
+            first bound exceeded ``SENSITIVE`` accuracies), with per-lane clocks when
+            two successive refinements agree; the finest run is kept, ``refinements``
+            counts the rounds, and a point that does not settle keeps INACCURATE.
+            0: none.
         workers: worker processes sharing the chunks through the store (on CPU,
             in-process devices, ``nesjax.configure(cpu_devices=...)``, are faster).
         share: (i, n): this process's share under ``jax.distributed``.
@@ -295,8 +301,8 @@ def _grid(model, system: System, axes, rule, n_modes: int) -> Grid:
 
 
 def _passes(sweep, n, controller, estimate, sort, refine, accuracy, chunk, n_dev) -> Passes:
-    """The coarse pass (the estimate and each point's cost), the fine pass in cost order,
-    and the refinement rounds."""
+    """Per-lane clocks (or no estimate): the coarse pass (the estimate and each point's
+    cost), the fine pass in cost order, and the refinement rounds."""
     natural = np.arange(n)
     timings, coarse = {}, None
     if estimate:

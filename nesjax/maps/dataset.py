@@ -17,10 +17,12 @@ def annotate(ds) -> None:
     meta = {
         "e_nes": ("NES efficiency E_d / W_in at t_end", "1"),
         "e_nes_upper": ("(E_d + stored) / W_in at t_end: upper end of E_NES(infinity)", "1"),
-        "e_nes_coarse": (f"E_NES of the coarse companion run (rtol x {COARSE_FACTOR:g})", "1"),
-        "refinements": ("refinement rounds (rtol / 4 each) until two successive runs agreed; 0: none needed", "1"),
+        "e_nes_coarse": ("E_NES of the companion run (lockstep: the same run at twice the step; per-lane clocks: "
+                         f"rtol x {COARSE_FACTOR:g})", "1"),
+        "refinements": ("refinement rounds (rtol / 4 each) until the refined run was vouched for; 0: none needed", "1"),
         "n_wanted": ("steps the point alone would have taken (lockstep chunks step as their finest lane)", "1"),
-        "error_estimate": (f"|E_NES(rtol) - E_NES({COARSE_FACTOR:g} rtol)|, the E_NES error estimate", "1"),
+        "error_estimate": ("|E_NES - E_NES(companion)| (after refinement: the larger of the refined run's own and "
+                           "its difference from the run before), the E_NES error estimate", "1"),
         "status": ("status bits (0 ok; 16: error estimate above accuracy; see nesjax.describe_status)", "1"),
         "n_steps": ("accepted steps", "1"), "n_rejected": ("rejected steps", "1"),
         "input_work": ("input work W_in at t_end", "EI / L"), "stored_energy": ("energy stored at t_end", "EI / L"),

@@ -215,6 +215,8 @@ class Element:
 def _check_at(label: str, at) -> None:
     if at is None:
         raise ValueError(f"{label}.at must name a point or give a position, got None")
+    if not isinstance(at, str):
+        check_real(label, "at", at)
 
 
 @physics_dataclass
