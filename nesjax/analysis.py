@@ -382,8 +382,7 @@ def masked_emd(
         imf = emd.sift.mask_sift(xe, mask_amp=amps, mask_amp_mode=mask_amp_mode, mask_freqs=freqs,
                                  max_imfs=len(masks), nphases=nphases, imf_opts=imf_opts)
     else:
-        imf, freqs = emd.sift.iterated_mask_sift(xe, max_imfs=max_imfs, ret_mask_freq=True, seed=0,
-                                                 imf_opts=imf_opts)
+        imf, freqs = _iterated_sift(emd, xe, max_imfs, imf_opts)
         amps = np.full(len(freqs), np.nan)
     imf = np.asarray(imf)[off: off + n]
     residual = x - imf.sum(axis=1)
@@ -392,6 +391,20 @@ def masked_emd(
     return EMDResult(imfs=imf, residual=residual, mask_omegas=2 * np.pi * np.asarray(freqs) / dt,
                      mask_amps=np.asarray(amps), residual_energy=residual_energy,
                      orthogonality_index=io, orthogonality_matrix=pair)
+
+
+def _iterated_sift(emd, x, max_imfs: int, imf_opts):
+    """emd's automatic (iterated) mask sift with as many IMFs as the signal holds: a
+    signal with too few oscillations for ``max_imfs`` makes emd's sift fail on
+    non-finite masks, so fewer are tried, down to one."""
+    last = None
+    for k in range(int(max_imfs), 0, -1):
+        try:
+            return emd.sift.iterated_mask_sift(x, max_imfs=k, ret_mask_freq=True, seed=0, imf_opts=imf_opts)
+        except (ValueError, FloatingPointError, np.linalg.LinAlgError) as e:
+            last = e
+    raise ValueError(f"masked_emd: emd's automatic mask sift found no IMF in this signal ({last}); give masks "
+                     "explicitly") from None
 
 
 # -- Hilbert spectra -------------------------------------------------------------------
@@ -495,9 +508,14 @@ SIGNALS = {"relative": "delta", "edge": "w_left", "nes": "w_s"}
 
 def response_signal(samples, which: str = "relative") -> np.ndarray:
     """``relative``: w(xs) - w_s (the NES stretch, paper Fig. 7), ``edge``: the beam at
-    x = -1/2, ``nes``: the NES displacement."""
+    x = -1/2 (another structure: its first named point), ``nes``: the NES displacement."""
     if which not in SIGNALS:
         raise ValueError(f"signal must be one of {sorted(SIGNALS)}, got {which!r}")
+    if which == "edge" and "x1" not in getattr(samples, "point_names", ("x1",)):
+        names = [n for n in samples.point_names if n]
+        if not names:
+            raise ValueError("signal 'edge': the structure has no named point to follow")
+        return np.asarray(samples.at(names[0]))
     return np.asarray(getattr(samples, SIGNALS[which]))
 
 

@@ -205,14 +205,19 @@ def _cmd_analyze(args) -> int:
     from nesjax.linear import natural_frequencies
     from nesjax.simulate import simulate
 
-    params = _params_from(args)
+    params = _model_from(args)
+    paper = isinstance(params, Params)
     if args.n_samples < 256:
         raise ValueError("--n-samples must be >= 256 for a time-frequency analysis")
+    if not paper and len(params.nes) != 1:
+        raise ValueError(f"--system: the analysis follows one NES; {args.system!r} has {len(params.nes)}")
+    masks = _parse_masks(args.masks)
+    if masks is None and not paper:  # the paper's Table 3 masks fit the paper's beam only
+        masks = "auto"
     sol = simulate(params, t_end=args.t_end, n_samples=args.n_samples)
     sol.raise_if_failed()
-    masks = _parse_masks(args.masks)
     beam_masks = analysis.TABLE3_BEAM if masks is None else (None if masks == "auto" else masks)
-    nes_masks = analysis.TABLE3_NES if args.masks is None else (None if masks == "auto" else masks)
+    nes_masks = analysis.TABLE3_NES if masks is None else (None if masks == "auto" else masks)
     omega_lin = np.asarray(natural_frequencies(params))
     report = analysis.analyze_response(sol.samples, omega_lin, signal=args.signal,
                                        masks_beam=beam_masks, masks_nes=nes_masks)
@@ -235,7 +240,7 @@ def _cmd_analyze(args) -> int:
         "mask_omegas": {"beam": report["emd_beam"].mask_omegas.tolist(),
                         "nes": report["emd_nes"].mask_omegas.tolist()},
         "e_nes": float(sol.e_nes),
-        "params": params.to_floats(),
+        "params" if paper else "system": _describe(params),
     }
     if args.json:
         _print_json(summary)
@@ -359,6 +364,13 @@ def _cmd_optimize(args) -> int:
         design = system_design(as_system(params, args.n_modes))
     else:
         design = tuple(n.strip() for n in args.design.split(",") if n.strip())
+        known = set(as_system(params, args.n_modes).leaf_names()) | (set(PARAM_NAMES) if isinstance(params, Params)
+                                                                     else set())  # fmt: skip
+        unknown = [n for n in design if n not in known]
+        if unknown or not design:
+            raise ValueError(f"--design: unknown name {unknown[0]!r}; give parameter names (" +
+                             (", ".join(PARAM_NAMES) if isinstance(params, Params) else "leaf paths, e.g. "
+                              "nes[0].alpha") + ")" if unknown else "--design: give at least one name")  # fmt: skip
     bounds = parse_bounds(args.bounds)
     opts = dict(t_end=args.t_end, n_modes=args.n_modes)
     if args.rtol is not None:
@@ -611,11 +623,13 @@ def _analyze_parser(sub) -> None:
                        description="Time-frequency analysis of a shock response: band-split Morlet "
                                    "WT, masked EMD (paper Table 3 masks by default) and instantaneous "
                                    "frequencies. Defaults: the paper's Fig. 6 case.")
+    _add_system_flag(p)
     _add_param_flags(p)
     p.add_argument("--t-end", type=float, default=20.0, help="final time (default 20)")
     p.add_argument("--n-samples", type=int, default=20001, help="uniform samples (default 20001)")
     p.add_argument("--signal", choices=["relative", "edge", "nes"], default="relative",
-                   help="signal for the WT of Fig. 7 (default: w(xs) - w_s)")
+                   help="signal for the WT of Fig. 7 (default: w(xs) - w_s; edge: the beam at x = -1/2, or a "
+                        "system's first point)")  # fmt: skip
     p.add_argument("--masks", default=None, metavar="X:V,...",
                    help="masking signals x_m:v_m per IMF for both EMDs, or 'auto' (default: Table 3)")
     p.add_argument("--plot-dir", metavar="DIR", help="write Fig. 7, 8, 9 as PNG files here")
@@ -744,7 +758,9 @@ def _reproduce_parser(sub) -> None:
     mode.add_argument("--quick", action="store_true", help="reduced map resolution (default; a few minutes)")
     mode.add_argument("--full", action="store_true", help="the paper's resolution (64 x 41 maps)")
     p.add_argument("--out", default="nesjax-reproduce", help="output folder (default nesjax-reproduce)")
-    p.add_argument("--only", metavar="NAMES", help="comma-separated subset: table1,table2,fig3,...,fig9,design")
+    from nesjax.reproduce import ARTEFACTS
+
+    p.add_argument("--only", metavar="NAMES", help=f"comma-separated subset of: {','.join(ARTEFACTS)}")
     p.add_argument("--workers", type=int, default=None, help="worker processes for the maps (default 1: maps shard over in-process CPU devices)")
     p.add_argument("--quiet", action="store_true", help="no progress display (the summary is still printed)")
     p.set_defaults(func=_cmd_reproduce)

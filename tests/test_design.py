@@ -176,7 +176,7 @@ def test_robust_objective_is_the_mean_over_amplitudes():
     res = optimize(Params(), design=("alpha",), objective="robust", amplitudes=amps, starts=[[570.0]],
                    steps=1, t_end=3.0, progress=False)  # fmt: skip
     e = np.asarray(res.history["e_nes"].values)  # (iteration, start, amplitude)
-    direct = np.asarray(simulate(Params().replace(A=amps), t_end=3.0).e_nes)
+    direct = np.asarray(simulate(Params().replace(A=amps), t_end=3.0, lockstep=False).e_nes)
     np.testing.assert_allclose(e[0, 0], direct, rtol=1e-10)
     np.testing.assert_allclose(res.history["objective"].values[0, 0], direct.mean(), rtol=1e-10)
 

@@ -352,3 +352,20 @@ def test_counts_that_would_run_for_days_and_positions_that_are_not_numbers_are_r
     for at in (float("nan"), float("inf"), None):
         with pytest.raises(ValueError, match="NES.at"):
             nj.NES(at=at)
+
+
+@pytest.mark.slow
+def test_cli_analyze_takes_a_system_file(tmp_path, capsys):
+    """``analyze --system``: a one-dof oscillator with an NES (no paper masks fit it:
+    automatic masks, as many IMFs as the signal holds); its dominant frequency is the
+    oscillator's."""
+    lo = nj.System(structure=nj.Oscillator(mass=1.0, stiffness=1.0, damping=0.01),
+                   nes=[nj.NES(mass=0.05, alpha=1.0, damping=0.002, at="x")], loads=[nj.Impulse(1.0, "x")])  # fmt: skip
+    path = _write(tmp_path, lo)
+    assert main(["analyze", "--system", path, "--t-end", "100", "--n-samples", "4001", "--signal", "edge",
+                 "--json"]) == 0  # fmt: skip
+    out = json.loads(capsys.readouterr().out)
+    assert out["linear_frequencies"] == pytest.approx([1.0])
+    assert min(abs(w - 1.0) for w in out["dominant_frequencies"]) < 0.1
+    assert "system" in out and out["imf_mean_frequencies"]["beam"]
+    assert main(["analyze", "--system", path, "--alpha", "3"]) == 2  # a file and a paper flag

@@ -76,7 +76,7 @@ def test_chunk_size_does_not_change_the_map():
 @pytest.mark.slow
 def test_one_and_two_cpu_devices_give_identical_maps(tmp_path):
     one = efficiency_map(axes=SMALL, t_end=T_END, chunk_size=8, progress=False, lockstep=False)
-    one_lock = efficiency_map(axes=SMALL, t_end=T_END, chunk_size=8, progress=False)
+    one_lock = efficiency_map(axes=SMALL, t_end=T_END, chunk_size=8, progress=False, rtol=1e-2)
     out, out_lock = tmp_path / "two.nc", tmp_path / "two_lock.nc"
     r = _run_python(f"""
         import jax
@@ -87,15 +87,19 @@ def test_one_and_two_cpu_devices_give_identical_maps(tmp_path):
         ds = nesjax.efficiency_map(axes=axes, t_end={T_END}, chunk_size=8, progress=False, lockstep=False)
         assert ds.attrs["n_devices"] == 2
         nesjax.save_map(ds, {str(out)!r})
-        nesjax.save_map(nesjax.efficiency_map(axes=axes, t_end={T_END}, chunk_size=8, progress=False),
+        nesjax.save_map(nesjax.efficiency_map(axes=axes, t_end={T_END}, chunk_size=8, progress=False, rtol=1e-2),
                         {str(out_lock)!r})
     """)
     assert r.returncode == 0, r.stderr[-2000:]
-    # lockstep: each device's lanes share a clock of their own, so the step sequences
-    # differ from one device's; the values agree within the estimates
+    # lockstep: the groups are chunk_size consecutive points per device whatever the
+    # number of devices, so the same steps and the same refinements (a call of fewer
+    # points pads the other device); the values equal to round-off (below)
     two_lock = xr.open_dataset(out_lock, engine="scipy")
-    assert np.all(np.abs(two_lock.e_nes - one_lock.e_nes)
-                  <= 2 * np.maximum(two_lock.error_estimate, one_lock.error_estimate) + 1e-9)
+    assert int(one_lock.refinements.sum()) > 0  # refinement ran too
+    for name in ("n_steps", "status", "refinements"):
+        np.testing.assert_array_equal(two_lock[name], one_lock[name])
+    np.testing.assert_allclose(two_lock.e_nes, one_lock.e_nes, rtol=1e-10)
+    np.testing.assert_allclose(two_lock.error_estimate, one_lock.error_estimate, rtol=1e-6, atol=1e-12)
     two = xr.open_dataset(out, engine="scipy")
     # Not bitwise: each device's kernels see another lane count, so XLA's vectorised
     # arithmetic may round differently (seen: up to 8.8e-12 relative). Documented bound:
@@ -163,7 +167,7 @@ def test_resume_after_sigkill_gives_identical_dataset(tmp_path):
     xr.testing.assert_identical(resumed.drop_attrs(), fresh.drop_attrs())
     # a rerun of a finished store computes nothing
     again = efficiency_map(axes=axes, t_end=6.0, chunk_size=2, store=store, progress=False)
-    assert again.attrs["fine_seconds"] == 0.0 and again.attrs["coarse_seconds"] == 0.0
+    assert again.attrs["fine_seconds"] == 0.0 and again.attrs.get("refine_seconds", 0.0) == 0.0
     xr.testing.assert_identical(again.drop_attrs(), fresh.drop_attrs())
 
 
@@ -314,34 +318,3 @@ def test_two_jax_distributed_processes_share_a_map_through_one_store():
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     assert "map identical to the single-process one" in r.stdout
     assert r.stdout.count("2 processes shared") == 2
-
-
-@pytest.mark.slow
-def test_a_map_gives_the_same_numbers_on_one_device_and_on_two(tmp_path):
-    """Lockstep groups are consecutive points of a chunk_size per device: the same on
-    any number of devices, so the map (estimate and refinement included) takes the
-    same steps and refines the same points, its numbers equal to round-off (the
-    per-device program of a two-device call is compiled apart); a call of fewer points
-    pads the other device."""
-    code = """
-        import sys, jax
-        jax.config.update("jax_num_cpu_devices", int(sys.argv[1]))
-        import numpy as np, nesjax as nj
-        axes = {"alpha": np.geomspace(300, 1500, 5), "xs": np.linspace(-0.5, 0.5, 7)}
-        ds = nj.efficiency_map(axes=axes, t_end=3.0, chunk_size=8, rtol=1e-2, progress=False)
-        assert len(jax.devices()) == int(sys.argv[1])
-        np.savez(sys.argv[2], e=ds.e_nes.values, est=ds.error_estimate.values, st=ds.status.values,
-                 n=ds.n_steps.values, r=ds.refinements.values)
-    """
-    out = {}
-    for n_dev in (1, 2):
-        path = tmp_path / f"d{n_dev}.npz"
-        r = subprocess.run([sys.executable, "-c", textwrap.dedent(code), str(n_dev), str(path)], capture_output=True,
-                           text=True, timeout=600, cwd=ROOT)  # fmt: skip
-        assert r.returncode == 0, r.stderr[-2000:]
-        out[n_dev] = np.load(path)
-    assert out[1]["r"].sum() > 0  # refinement ran too
-    for key in ("st", "n", "r"):
-        np.testing.assert_array_equal(out[1][key], out[2][key])
-    np.testing.assert_allclose(out[1]["e"], out[2]["e"], rtol=1e-10)
-    np.testing.assert_allclose(out[1]["est"], out[2]["est"], rtol=1e-6, atol=1e-12)

@@ -132,7 +132,7 @@ def run_sweep(name, points, order, controller, opts, static, chunk, store, progr
                     store.save(name, j, pieces[j])
                 show_progress()
             flying = launched
-        seconds = time.perf_counter() - t0
+        seconds = time.perf_counter() - t0 if todo else 0.0
         if n_proc > 1:
             _wait_for(store, name, n_chunks, timeout, show_progress)
             show_progress()
