@@ -102,7 +102,10 @@ __all__ = [
 __version__ = "0.1.0"
 
 # Imported on first use: the optimiser stack (optax) is not needed to simulate.
-_LAZY = {"e_nes_and_grad": "nesjax.design", "optimize": "nesjax.design", "solve_and_grad": "nesjax.design"}
+_LAZY = {"e_nes_and_grad": "nesjax.design", "optimize": "nesjax.design", "solve_and_grad": "nesjax.design",
+         # figures (matplotlib's object API: importing them picks no backend)
+         **{name: "nesjax.plots" for name in ("plot_map", "plot_frc", "plot_fep", "plot_response", "plot_optimization",
+                                              "plot_mode_shapes")}}  # fmt: skip
 
 
 # Submodules reachable as attributes after a plain ``import nesjax as nj`` (``nj.fep``, ``nj.frc``).

@@ -1,21 +1,42 @@
-"""Matplotlib figures in the style of the paper (saved to PNG/PDF, never shown)."""
+"""Matplotlib figures in the style of the paper.
+
+Every ``plot_*`` function returns its ``matplotlib.figure.Figure`` (a notebook shows it
+inline) and saves it when given a ``path``; the one-panel ones draw into an ``ax`` when
+given one. The figures are made with matplotlib's object API, not ``pyplot``: nothing
+here picks a backend or opens a window, so importing nesjax leaves a notebook's
+backend alone.
+"""
 
 from __future__ import annotations
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import numpy as np
+from matplotlib.figure import Figure
 
 
-def plot_mode_shapes(omega, x, shapes, path) -> None:
+def _new(nrows: int = 1, ncols: int = 1, *, figsize, ax=None, **kwargs):
+    """(figure, axes): a new figure of that size, or the figure of ``ax``."""
+    if ax is not None:
+        return ax.figure, ax
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(nrows, ncols, **kwargs)
+
+
+def _done(fig, path, dpi: int = 130, layout: bool = True) -> Figure:
+    """Lay out (a figure of our own) and save it when a path is given."""
+    if layout:
+        fig.tight_layout()
+    if path is not None:
+        fig.savefig(path, dpi=dpi)
+    return fig
+
+
+def plot_mode_shapes(omega, x, shapes, path=None) -> Figure:
     """Paper Fig. 3: the first linear mode shapes of the beam on its springs."""
     omega, x, shapes = np.asarray(omega), np.asarray(x), np.asarray(shapes)
     n = shapes.shape[0]
     cols = 3 if n > 3 else n
     rows = int(np.ceil(n / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(3.3 * cols, 2.4 * rows), sharex=True, squeeze=False)
+    fig, axes = _new(rows, cols, figsize=(3.3 * cols, 2.4 * rows), sharex=True, squeeze=False)
     for j, ax in enumerate(axes.flat):
         if j >= n:
             ax.axis("off")
@@ -31,15 +52,13 @@ def plot_mode_shapes(omega, x, shapes, path) -> None:
         if j >= n - cols:
             ax.set_xlabel("x / L")
     fig.suptitle("Linear modes of the beam on spring supports (no NES)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    return _done(fig, path, 130, layout=True)
 
 
-def plot_response(samples, samples_bare, path, *, title: str | None = None) -> None:
+def plot_response(samples, samples_bare=None, path=None, *, title: str | None = None) -> Figure:
     """Paper Fig. 6: (a) deflection at the attachment point with and without the NES,
     (b) D(t), the share of the stored energy held by the NES, in percent."""
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    fig, (ax1, ax2) = _new(2, 1, figsize=(8, 6), sharex=True)
     t = np.asarray(samples.t)
     if samples_bare is not None:
         ax1.plot(np.asarray(samples_bare.t), np.asarray(samples_bare.w_attach), color="0.6", lw=0.9, label="without NES")
@@ -54,9 +73,7 @@ def plot_response(samples, samples_bare, path, *, title: str | None = None) -> N
     ax2.set_title("(b) instantaneous share of the total energy in the NES")
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    return _done(fig, path, 130, layout=True)
 
 
 def _wt_panel(ax, wt, omega_linear=None, *, ymax=None, cmap="viridis", band_edges: bool = True):
@@ -80,27 +97,26 @@ def _wt_panel(ax, wt, omega_linear=None, *, ymax=None, cmap="viridis", band_edge
     return mesh
 
 
-def plot_fig7(report, path) -> None:
+def plot_fig7(report, path=None, *, ax=None) -> Figure:
     """Paper Fig. 7: WT of w(xs) - w_s with the linear frequencies (red lines)."""
     wt = report["wt"]
-    fig, ax = plt.subplots(figsize=(9, 4.8))
+    own = ax is None
+    fig, ax = _new(figsize=(9, 4.8), ax=ax)
     m = _wt_panel(ax, wt, report.get("omega_linear"))
     ax.set_xlabel("$\\bar t$")
     ax.set_title("WT of $\\bar w(x_s) - \\bar w_s$ (red: linear frequencies, Table 1)")
     fig.colorbar(m, ax=ax, label="amplitude (sinusoid amplitude on the ridge)")
     ax.legend(loc="upper right", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    return _done(fig, path, 130, layout=own)
 
 
-def plot_fig8(report, t, path, *, n_beam: int = 5, n_nes: int = 3) -> None:
+def plot_fig8(report, t, path=None, *, n_beam: int = 5, n_nes: int = 3) -> Figure:
     """Paper Fig. 8: the dominant IMFs of (a) the beam edge and (b) the NES."""
     beam, nes = report["emd_beam"].imfs, report["emd_nes"].imfs
     hb, hn = report["hilbert_beam"], report["hilbert_nes"]
     nb, nn = min(n_beam, beam.shape[1]), min(n_nes, nes.shape[1])
     rows = max(nb, nn)
-    fig, axes = plt.subplots(rows, 2, figsize=(10, 1.6 * rows + 0.8), sharex=True, squeeze=False)
+    fig, axes = _new(rows, 2, figsize=(10, 1.6 * rows + 0.8), sharex=True, squeeze=False)
     for j in range(rows):
         for col, (imfs, h, n, who) in enumerate(((beam, hb, nb, "beam"), (nes, hn, nn, "NES"))):
             ax = axes[j, col]
@@ -114,18 +130,16 @@ def plot_fig8(report, t, path, *, n_beam: int = 5, n_nes: int = 3) -> None:
     axes[-1, 1].set_xlabel("$\\bar t$")
     fig.suptitle(f"(a) beam edge, IO {report['emd_beam'].orthogonality_index:.3f}   "
                  f"(b) NES, IO {report['emd_nes'].orthogonality_index:.3f}", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    return _done(fig, path, 130, layout=True)
 
 
-def plot_fig9(report, samples, path) -> None:
+def plot_fig9(report, samples, path=None) -> Figure:
     """Paper Fig. 9: instantaneous frequencies of the IMFs over the WT of the beam
     edge (left) and the NES (right)."""
     from nesjax.analysis import cwt, response_signal
 
     dt = report["dt"]
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.8))
+    fig, axes = _new(1, 2, figsize=(12, 4.8))
     for ax, which, h, title in ((axes[0], "edge", report["hilbert_beam"], "beam edge"),
                                 (axes[1], "nes", report["hilbert_nes"], "NES")):
         wt = cwt(response_signal(samples, which), dt, n_per_band=40)
@@ -140,9 +154,7 @@ def plot_fig9(report, samples, path) -> None:
         ax.set_title(f"{title}: IMF instantaneous frequencies over the WT")
         ax.set_xlabel("$\\bar t$")
         ax.legend(fontsize=7, loc="upper right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    return _done(fig, path, 120, layout=True)
 
 
 AXIS_LABELS = {
@@ -159,19 +171,28 @@ def _is_geometric(v) -> bool:
     return v.size > 2 and np.all(v > 0) and np.allclose(np.diff(np.log(v)), np.log(v[1] / v[0]), rtol=1e-6)
 
 
-def plot_map(ds, path, *, title: str | None = None, paths=None) -> None:
+def plot_map(ds, path=None, *, title: str | None = None, paths=None, ax=None) -> Figure:
     """Contour map of E_NES in the style of the paper's Fig. 4/5 (2-D maps) or a line
     with error bars (1-D). Points flagged in ``status`` are marked: x for an error
-    estimate above the requested accuracy, red o for a failed run. ``paths``: optional
-    list of (x, y) arrays drawn on top (optimisation paths)."""
+    estimate above the requested accuracy, red o for a failed run.
+
+    Args:
+        ds: an ``efficiency_map`` Dataset.
+        path: the image file to save it to (default: not saved).
+        title: the title.
+        paths: optional list of (x, y) arrays drawn on top (optimisation paths).
+        ax: a matplotlib ``Axes`` to draw into (default: a new figure).
+
+    Returns:
+        The ``matplotlib.figure.Figure``.
+    """
     dims = list(ds["e_nes"].dims)
-    fig, ax = plt.subplots(figsize=(6.4, 4.0) if len(dims) == 1 else (6.8, 5.0))
+    own = ax is None
+    fig, ax = _new(figsize=(6.4, 4.0) if len(dims) == 1 else (6.8, 5.0), ax=ax)
     draw_map(fig, ax, ds, paths=paths)
     n_flag = int(np.count_nonzero(np.asarray(ds["status"].values)))
     ax.set_title(title or f"NES efficiency ({ds['e_nes'].size} points, {n_flag} flagged)", fontsize=11)
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    return _done(fig, path, 130, layout=own)
 
 
 def draw_map(fig, ax, ds, *, paths=None) -> None:
@@ -224,12 +245,12 @@ def draw_map(fig, ax, ds, *, paths=None) -> None:
 
 
 
-def plot_optimization(result, path, *, map_ds=None, title: str | None = None) -> None:
+def plot_optimization(result, path=None, *, map_ds=None, title: str | None = None) -> Figure:
     """Optimisation paths over an (alpha, xs) E_NES map (when ``map_ds`` is given and
     both are design variables) beside the objective of every start per iteration."""
     h = result.history
     with_map = map_ds is not None and {"alpha", "xs"} <= set(result.design)
-    fig, axes = plt.subplots(1, 2 if with_map else 1, figsize=(12.5, 5.0) if with_map else (6.4, 4.4))
+    fig, axes = _new(1, 2 if with_map else 1, figsize=(12.5, 5.0) if with_map else (6.4, 4.4))
     axes = np.atleast_1d(axes)
     if with_map:
         dims = list(map_ds["e_nes"].dims)
@@ -251,16 +272,15 @@ def plot_optimization(result, path, *, map_ds=None, title: str | None = None) ->
     ax.legend(fontsize=7, ncol=2)
     ax.set_title(title or f"{obj.shape[1]} starts, {result.n_simulations} simulations, best {result.objective:.4f}",
                  fontsize=11)
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    return _done(fig, path, 130, layout=True)
 
 
-def plot_off_design(amplitudes, e_nominal, e_robust, nominal: dict, robust: dict, objective_range, path,
-                    *, a_nominal: float = 70.0) -> None:  # fmt: skip
+def plot_off_design(amplitudes, e_nominal, e_robust, nominal: dict, robust: dict, objective_range, path=None,
+                    *, a_nominal: float = 70.0, ax=None) -> Figure:  # fmt: skip
     """E_NES of the nominal and the robust optimum over shock amplitudes (designs given
     as dicts with ``alpha`` and ``xs``), with the robust objective's range shaded."""
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    own = ax is None
+    fig, ax = _new(figsize=(6.4, 4.2), ax=ax)
     same = np.allclose([nominal["alpha"], nominal["xs"]], [robust["alpha"], robust["xs"]], rtol=1e-6, atol=1e-9)
     for e, d, style, name in ((e_nominal, nominal, "-o", "nominal"), (e_robust, robust, "--s", "robust")):
         label = f"{name} optimum (alpha {d['alpha']:.0f}, x_s {d['xs']:.2f})"
@@ -274,17 +294,16 @@ def plot_off_design(amplitudes, e_nominal, e_robust, nominal: dict, robust: dict
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title("Nominal and robust NES designs off-design", fontsize=11)
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    return _done(fig, path, 130, layout=own)
 
 
-def plot_fep(branches, path, *, overlay=None, title: str | None = None, linear=None) -> None:
+def plot_fep(branches, path=None, *, overlay=None, title: str | None = None, linear=None, ax=None) -> Figure:
     """Frequency-energy plot: frequency against log10 energy of each branch
     (``nesjax.fep.backbone`` Datasets), stable parts solid, unstable parts dashed;
     ``overlay``: (t, ridge frequency, energy) of a damped run (``fep.response_ridge``)
     drawn on top, coloured by time; ``linear``: linear frequencies marked on the right."""
-    fig, ax = plt.subplots(figsize=(7.5, 5))
+    own = ax is None
+    fig, ax = _new(figsize=(7.5, 5), ax=ax)
     for k, b in enumerate(branches):
         e, w, st = np.asarray(b["energy"]), np.asarray(b["frequency"]), np.asarray(b["stable"], bool)
         _stability_lines(ax, np.log10(e), w, st, f"C{k}", (1.6, 1.0), label=f"mode {b.attrs['mode']} backbone")
@@ -297,28 +316,34 @@ def plot_fep(branches, path, *, overlay=None, title: str | None = None, linear=N
         sc = ax.scatter(np.log10(energy[keep])[::20], ridge[keep][::20], c=t[keep][::20], s=3, cmap="viridis",
                         zorder=3, label="WT ridge of the damped response")  # fmt: skip
         fig.colorbar(sc, ax=ax, label="time of the damped response")
-    _finish_stability_plot(fig, ax, path, "log10 (conservative energy)", r"$\bar\omega$ (angular frequency)",
-                           title or "Frequency-energy plot", (1.6, 1.0))  # fmt: skip
+    return _finish_stability_plot(fig, ax, path, "log10 (conservative energy)", r"$\bar\omega$ (angular frequency)",
+                                  title or "Frequency-energy plot", (1.6, 1.0), own)  # fmt: skip
 
 
-def plot_frc(curve, path, *, output: str | None = None, sweeps=(), title: str | None = None) -> None:
+def plot_frc(curve, path=None, *, output: str | None = None, sweeps=(), title: str | None = None,
+             ax=None) -> Figure:
     """Frequency-response curve: amplitude against omega at one output, stable parts
     solid, unstable parts dashed, events marked (fold, PD, NS), sweeps overlaid as
     points and their modulated responses as the envelope's min-max range.
 
     Args:
         curve: a ``nesjax.frc.response_curve`` Dataset.
-        path: the image file (PNG, PDF, SVG).
+        path: the image file (PNG, PDF, SVG) to save it to (default: not saved).
         output: the output drawn (default: the curve's first).
         sweeps: ``nesjax.frc.sweep`` Datasets to overlay.
         title: the title.
+        ax: a matplotlib ``Axes`` to draw into (default: a new figure).
+
+    Returns:
+        The ``matplotlib.figure.Figure``.
     """
     names = list(curve["output"].values)
     name = output or names[0]
     om = np.asarray(curve["omega"])
     amp = np.asarray(curve["amplitude"].sel(output=name))
     st = np.asarray(curve["stable"], bool)
-    fig, ax = plt.subplots(figsize=(7.5, 4.8))
+    own = ax is None
+    fig, ax = _new(figsize=(7.5, 4.8), ax=ax)
     _stability_lines(ax, om, amp, st, "C0", (1.8, 1.1))
     markers = {"fold": ("o", "C3"), "PD": ("s", "C2"), "NS": ("D", "C1")}
     kinds = np.asarray(curve["event_kind"]).astype(str)
@@ -337,8 +362,8 @@ def plot_frc(curve, path, *, output: str | None = None, sweeps=(), title: str | 
             o = np.asarray(sw["omega"])[mod]
             lo, hi = np.asarray(sw["envelope_min"])[mod], np.asarray(sw["envelope_max"])[mod]
             ax.vlines(o, lo, hi, color=f"C{4 + k}", lw=2.5, alpha=0.6, label=f"sweep {direction}: modulated (envelope)")
-    _finish_stability_plot(fig, ax, path, r"forcing frequency $\omega$", f"amplitude at {name}",
-                           title or "Frequency-response curve", (1.8, 1.1))  # fmt: skip
+    return _finish_stability_plot(fig, ax, path, r"forcing frequency $\omega$", f"amplitude at {name}",
+                                  title or "Frequency-response curve", (1.8, 1.1), own)  # fmt: skip
 
 
 def _stability_lines(ax, x, y, stable, color, widths, label=None) -> None:
@@ -353,7 +378,7 @@ def _stability_lines(ax, x, y, stable, color, widths, label=None) -> None:
             start = i
 
 
-def _finish_stability_plot(fig, ax, path, xlabel, ylabel, title, widths) -> None:
+def _finish_stability_plot(fig, ax, path, xlabel, ylabel, title, widths, own: bool = True) -> Figure:
     """Legend entries for the line styles, labels, grid; save and close."""
     ax.plot([], [], "k-", lw=widths[0], label="stable")
     ax.plot([], [], "k--", lw=widths[1], label="unstable")
@@ -362,6 +387,4 @@ def _finish_stability_plot(fig, ax, path, xlabel, ylabel, title, widths) -> None
     ax.set_title(title, fontsize=11)
     ax.legend(fontsize=7, loc="best")
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    return _done(fig, path, 130, layout=own)

@@ -498,10 +498,6 @@ def _report(ctx: Context, done: list[Artefact], total_seconds: float) -> str:
 def run(out="nesjax-reproduce", *, quick: bool = True, only: Sequence[str] | None = None, workers: int | None = None,
         progress: bool = True) -> list[Artefact]:  # fmt: skip
     """Run the artefacts (all, or ``only``) into folder ``out`` and write ``report.md``."""
-
-    import matplotlib
-
-    matplotlib.use("Agg")
     from tqdm.auto import tqdm
 
     names = list(ARTEFACTS) if only is None else list(only)

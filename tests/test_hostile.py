@@ -369,3 +369,45 @@ def test_cli_analyze_takes_a_system_file(tmp_path, capsys):
     assert min(abs(w - 1.0) for w in out["dominant_frequencies"]) < 0.1
     assert "system" in out and out["imf_mean_frequencies"]["beam"]
     assert main(["analyze", "--system", path, "--alpha", "3"]) == 2  # a file and a paper flag
+
+
+def test_matlab_names_and_a_zarr_map_that_reads_back(tmp_path):
+    import scipy.io
+    import xarray as xr
+
+    from nesjax.maps import save_map, save_mat
+    from nesjax.maps.dataset import matlab_name
+
+    system = nj.System(structure=nj.Oscillator(mass=1.0, stiffness=1.0, damping=0.05),
+                       nes=[nj.NES(mass=0.05, alpha=1.0, damping=0.01, at="x")], loads=[nj.Impulse(1.0, "x")])  # fmt: skip
+    ds = nj.efficiency_map(system, {"nes[0].alpha": [0.5, 1.0]}, t_end=20.0, progress=False)
+    save_mat(ds, tmp_path / "m.mat")
+    mat = scipy.io.loadmat(tmp_path / "m.mat")
+    names = [k for k in mat if not k.startswith("__")]
+    assert all(__import__("re").fullmatch(r"[A-Za-z][A-Za-z0-9_]{0,62}", k) for k in names), names
+    assert "axis_nes_0_alpha" in names and matlab_name("nes[0].alpha") == "nes_0_alpha"
+    np.testing.assert_array_equal(mat["axis_nes_0_alpha"].ravel(), [0.5, 1.0])
+    save_map(ds, tmp_path / "m.zarr")
+    back = xr.open_zarr(tmp_path / "m.zarr").load()
+    np.testing.assert_array_equal(back.e_nes.values, ds.e_nes.values)
+
+
+def test_plots_leave_the_backend_alone_return_figures_and_draw_into_an_axes(tmp_path):
+    """Importing nesjax (and its plots) in a notebook kernel must not switch the
+    process's matplotlib backend; every plot returns its Figure, saves only when given
+    a path, and the one-panel ones draw into a given Axes."""
+    code = ("import matplotlib; matplotlib.use('svg'); import nesjax, nesjax.plots; import matplotlib as m; "
+            "print(m.get_backend())")
+    r = __import__("subprocess").run([__import__("sys").executable, "-c", code], capture_output=True, text=True,
+                                     timeout=300)  # fmt: skip
+    assert r.stdout.strip().lower() == "svg", r.stderr[-500:]
+    from matplotlib.figure import Figure
+
+    ds = nj.efficiency_map(axes={"alpha": [300.0, 600.0, 900.0]}, t_end=1.0, progress=False)
+    fig = nj.plot_map(ds)
+    assert isinstance(fig, Figure) and not list(tmp_path.iterdir())
+    fig = nj.plot_map(ds, tmp_path / "m.png")
+    assert (tmp_path / "m.png").stat().st_size > 1000
+    outer = Figure()
+    ax = outer.subplots()
+    assert nj.plot_map(ds, ax=ax) is outer and ax.lines

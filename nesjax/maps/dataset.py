@@ -56,8 +56,21 @@ def save_map(ds, path) -> pathlib.Path:
     return save_dataset(ds, path)
 
 
+def matlab_name(name: str) -> str:
+    """A valid MATLAB variable name for a nesjax name (``nes[0].alpha`` ->
+    ``nes_0_alpha``): letters, digits and underscores, starting with a letter, at most
+    63 characters."""
+    import re
+
+    out = re.sub(r"[^A-Za-z0-9_]+", "_", str(name)).strip("_") or "v"
+    if not out[0].isalpha():
+        out = "v_" + out
+    return out[:63]
+
+
 def save_mat(ds, path) -> pathlib.Path:
-    """MATLAB export: every variable and axis as an array (axes in dimension order).
+    """MATLAB export: every variable and axis as an array (axes in dimension order),
+    named for MATLAB (``matlab_name``; the struct ``names`` maps them back).
 
     Args:
         ds: the ``xarray.Dataset`` of ``efficiency_map``.
@@ -74,11 +87,13 @@ def save_mat(ds, path) -> pathlib.Path:
     path = pathlib.Path(path)
     if path.suffix != ".mat":
         raise ValueError(f"--mat needs a .mat file name, got {str(path)!r}")
-    out = {name: np.asarray(ds[name].values, dtype=float) for name in ds.data_vars}
+    out = {matlab_name(name): np.asarray(ds[name].values, dtype=float) for name in ds.data_vars}
     for name in ds.dims:
-        out[f"axis_{name}"] = np.asarray(ds[name].values, dtype=float)
+        out[matlab_name(f"axis_{name}")] = np.asarray(ds[name].values, dtype=float)
     out["axis_names"] = np.array(list(ds.dims), dtype=object)
-    out["attrs"] = {k: v for k, v in ds.attrs.items()}
+    # the names as nesjax gives them (leaf paths such as nes[0].alpha), by MATLAB name
+    out["names"] = {matlab_name(n): n for n in [*ds.data_vars, *(f"axis_{d}" for d in ds.dims)]}
+    out["attrs"] = {matlab_name(k): v for k, v in ds.attrs.items()}
     path, tmp = atomic_path(path)
     try:
         scipy.io.savemat(tmp, out, do_compression=True)
