@@ -613,7 +613,7 @@ def _simulate_parser(sub) -> None:
     p.add_argument("--n-samples", type=int, default=20001, help="time-series samples for --plot/--save")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.add_argument("--plot", metavar="FILE", help="draw paper Fig. 6 (response with/without NES, D(t))")
-    p.add_argument("--save", metavar="FILE", help="write the time series (.nc NetCDF or .npz)")
+    p.add_argument("--save", metavar="FILE", help="write the time series (.nc NetCDF, .npz, or .csv: a row per sample)")
     p.set_defaults(func=_cmd_simulate)
 
 
@@ -663,7 +663,7 @@ def _map_parser(sub) -> None:
     p.add_argument("--workers", type=int, default=None,
                    help="worker processes sharing the chunks through the store (default 1: the map is "
                         "already sharded over one in-process CPU device per core)")
-    p.add_argument("--out", metavar="FILE", help="write the map (.nc NetCDF or .zarr)")
+    p.add_argument("--out", metavar="FILE", help="write the map (.nc NetCDF, .zarr, or .csv: a row per point)")
     p.add_argument("--plot", metavar="FILE", help="contour plot (paper Fig. 4/5 style)")
     p.add_argument("--mat", metavar="FILE", help="MATLAB export (.mat)")
     p.add_argument("--json", action="store_true", help="print a summary as JSON")
@@ -691,7 +691,7 @@ def _optimize_parser(sub) -> None:
     p.add_argument("--softmin", type=float, default=None, metavar="TAU",
                    help="with --robust: a soft minimum over the amplitudes instead of the mean")
     _add_run_flags(p)
-    p.add_argument("--out", metavar="FILE", help="write the history (.nc)")
+    p.add_argument("--out", metavar="FILE", help="write the history (.nc, or .csv: a row per iteration and start)")
     p.add_argument("--checkpoint", metavar="FILE", help="save after every iteration (.npz); rerun to resume")
     p.add_argument("--plot", metavar="FILE", help="paths over the (alpha, xs) map and E_NES per iteration")
     p.add_argument("--map-grid", default="24:17", metavar="NA:NX",
@@ -717,7 +717,7 @@ def _fep_parser(sub) -> None:
     p.add_argument("--overlay", action="store_true", help="draw the WT ridge of the damped response on the plot")
     p.add_argument("--t-end", type=float, default=20.0, help="duration of the damped run of --overlay (default 20)")
     p.add_argument("--plot", metavar="FILE", help="the frequency-energy plot (PNG/PDF/SVG)")
-    p.add_argument("--out", metavar="FILE", help="the branches (.nc)")
+    p.add_argument("--out", metavar="FILE", help="the branches (.nc, or .csv: a row per point)")
     p.add_argument("--json", action="store_true", help="print the branches as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress lines (results are still printed)")
     p.set_defaults(func=_cmd_fep)
@@ -743,7 +743,7 @@ def _frc_parser(sub) -> None:
     p.add_argument("--output", default=None, help="the output plotted and summarised (default: the first point)")
     p.add_argument("--sweep", type=int, default=None, metavar="N", help="also sweep N frequencies up and down")
     p.add_argument("--plot", metavar="FILE", help="the FRC plot (PNG/PDF/SVG)")
-    p.add_argument("--out", metavar="FILE", help="the curve (.nc)")
+    p.add_argument("--out", metavar="FILE", help="the curve (.nc, or .csv: a row per point)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=_cmd_frc)
@@ -811,12 +811,12 @@ PLOT_FORMATS = (".png", ".pdf", ".svg", ".eps", ".jpg", ".jpeg")
 # Per command, its output options and the formats each takes (None: a directory).
 OUTPUTS: dict[str, dict[str, tuple[str, ...] | None]] = {
     "modes": {"plot": PLOT_FORMATS},
-    "simulate": {"plot": PLOT_FORMATS, "save": (".nc", ".npz")},
+    "simulate": {"plot": PLOT_FORMATS, "save": (".nc", ".npz", ".csv")},
     "analyze": {"plot_dir": None},
-    "map": {"plot": PLOT_FORMATS, "out": (".nc", ".zarr"), "mat": (".mat",), "store": None},
-    "optimize": {"plot": PLOT_FORMATS, "out": (".nc",), "checkpoint": (".npz",)},
-    "fep": {"plot": PLOT_FORMATS, "out": (".nc",)},
-    "frc": {"plot": PLOT_FORMATS, "out": (".nc",)},
+    "map": {"plot": PLOT_FORMATS, "out": (".nc", ".zarr", ".csv"), "mat": (".mat",), "store": None},
+    "optimize": {"plot": PLOT_FORMATS, "out": (".nc", ".csv"), "checkpoint": (".npz",)},
+    "fep": {"plot": PLOT_FORMATS, "out": (".nc", ".csv")},
+    "frc": {"plot": PLOT_FORMATS, "out": (".nc", ".csv")},
     "reproduce": {"out": None},
 }
 

@@ -660,7 +660,17 @@ def _engine_options(simulate_options) -> dict:
 
 
 def _check_run(system: System, t_end, simulate_options) -> None:
-    """The run's input and options, validated on the host (``ValueError`` naming them)."""
+    """The run's input and options, validated on the host (``ValueError`` naming them;
+    a keyword ``solve_and_grad`` does not take, or one ``optimize`` sets itself, is a
+    ``TypeError`` naming it)."""
+    import inspect
+
+    taken = set(inspect.signature(solve_and_grad).parameters) - {"params", "wrt", "t_end"}
+    unknown = sorted(set(simulate_options) - taken)
+    if unknown:
+        hint = " (the names to optimise are design=)" if "wrt" in unknown else ""
+        raise TypeError(f"optimize: unknown option {unknown[0]!r}{hint}; the run's options are "
+                        f"{', '.join(sorted(taken))}")  # fmt: skip
     check_input(system)
     plan(system, t_end=t_end, saveat=SaveAt(), **_engine_options(simulate_options))
 

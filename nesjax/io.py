@@ -1,4 +1,5 @@
-"""Writing results: time series to NetCDF (xarray, scipy engine) or .npz, atomically."""
+"""Writing results atomically: Datasets to NetCDF (xarray, scipy engine), Zarr or CSV,
+time series also to .npz."""
 
 from __future__ import annotations
 
@@ -54,25 +55,91 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> pathlib.Path:
     return atomic_write_bytes(path, text.encode())
 
 
+DATASET_FORMATS = (".nc", ".zarr", ".csv")
+
+
+def row_dims(ds) -> tuple[str, ...]:
+    """The dimensions a table of ``ds`` has one row per combination of: those that at
+    least half of its data variables have (a map's axes, a series' ``t``, a curve's
+    ``point``, a history's ``iteration`` and ``start``)."""
+    names = [n for n in ds.data_vars if ds[n].ndim]
+    count = {d: sum(d in ds[n].dims for n in names) for d in ds.dims}
+    return tuple(d for d in ds.dims if names and count[d] * 2 >= len(names))
+
+
+def dataset_table(ds, rows: tuple[str, ...] | None = None):
+    """An ``xarray.Dataset`` as one ``pandas.DataFrame``: one row per combination of the
+    ``rows`` dimensions (default ``row_dims``), one column per coordinate and variable
+    along them; a variable with further dimensions gets one column per label
+    (``q[theta]``, ``amplitude[x]``, ``multiplier_abs[0]``). Variables without every
+    row dimension are left out (``left_out`` in the frame's ``attrs``).
+
+    Returns:
+        The DataFrame (its ``attrs``: the Dataset's, ``column_units`` and ``left_out``).
+    """
+    import itertools
+
+    import pandas as pd
+
+    rows = row_dims(ds) if rows is None else tuple(rows)
+    labels = [np.asarray(ds[d].values) if d in ds.coords else np.arange(ds.sizes[d]) for d in rows]
+    index = pd.MultiIndex.from_product(labels, names=rows) if len(rows) > 1 else pd.Index(labels[0], name=rows[0])
+    columns, units, left_out = {}, {}, []
+    for name in [*(c for c in ds.coords if c not in ds.dims), *ds.data_vars]:
+        da = ds[name]
+        if not set(rows) <= set(da.dims) and not (set(da.dims) <= set(rows) and da.ndim):
+            left_out.append(str(name))
+            continue
+        extra = [d for d in da.dims if d not in rows]
+        da = da.broadcast_like(ds[list(rows)]) if not extra and set(da.dims) < set(rows) else da
+        values = np.asarray(da.transpose(*rows, *extra).values).reshape(len(index), -1)
+        tags = itertools.product(*[[str(v) for v in (ds[d].values if d in ds.coords else range(ds.sizes[d]))]
+                                   for d in extra])  # fmt: skip
+        for j, tag in enumerate(tags):
+            col = f"{name}[{','.join(tag)}]" if extra else str(name)
+            columns[col] = values[:, j]
+            if "units" in da.attrs:
+                units[col] = str(da.attrs["units"])
+    frame = pd.DataFrame(columns, index=index)
+    frame.attrs = {**{str(k): v for k, v in ds.attrs.items()}, "column_units": units, "left_out": left_out}
+    return frame
+
+
+def _csv_text(ds) -> str:
+    """The CSV of ``dataset_table``: ``#`` lines first (attributes, units, what is left
+    out; ``pandas.read_csv(path, comment="#")`` skips them), then the table."""
+    frame = dataset_table(ds)
+    head = [f"# {k}: {v}" for k, v in frame.attrs.items() if k not in ("column_units", "left_out")]
+    if frame.attrs["column_units"]:
+        head.append("# column units: " + "; ".join(f"{c} in {u}" for c, u in frame.attrs["column_units"].items()))
+    if frame.attrs["left_out"]:
+        head.append("# not in this table (other dimensions; see the .nc file): " + ", ".join(frame.attrs["left_out"]))
+    head = [line.replace("\n", " ") for line in head]
+    return "\n".join(head) + "\n" + frame.to_csv()
+
+
 def save_dataset(ds, path) -> pathlib.Path:
-    """Write an ``xarray.Dataset`` atomically: ``.nc`` (NetCDF3 through scipy) or ``.zarr``
-    (a directory). Maps (``save_map``), curves and histories are written by it.
+    """Write an ``xarray.Dataset`` atomically: ``.nc`` (NetCDF3 through scipy), ``.zarr``
+    (a directory) or ``.csv`` (``dataset_table``: one row per point, sample or
+    iteration). Maps (``save_map``), curves and histories are written by it.
 
     Args:
         ds: the Dataset.
-        path: the file (``.nc``) or directory (``.zarr``) to write.
+        path: the file (``.nc``, ``.csv``) or directory (``.zarr``) to write.
 
     Returns:
         The path written.
 
     Raises:
-        ValueError: the suffix is neither ``.nc`` nor ``.zarr``.
+        ValueError: the suffix is none of ``.nc``, ``.zarr``, ``.csv``.
     """
     import shutil
 
     path = pathlib.Path(path)
-    if path.suffix not in (".nc", ".zarr"):
-        raise ValueError(f"output must end in .nc or .zarr, got {str(path)!r}")
+    if path.suffix not in DATASET_FORMATS:
+        raise ValueError(f"output must end in .nc, .zarr or .csv, got {str(path)!r}")
+    if path.suffix == ".csv":
+        return atomic_write_text(path, _csv_text(ds))
     path, tmp = atomic_path(path)
     try:
         if path.suffix == ".nc":
@@ -109,6 +176,7 @@ def samples_dataset(solution, model=None):
     import xarray as xr
 
     from nesjax.engine import SAMPLE_META
+    from nesjax.engine.solution import unit_of
     from nesjax.params import as_system
     from nesjax.physics.system import paper_values
 
@@ -122,27 +190,30 @@ def samples_dataset(solution, model=None):
             continue
         val = np.asarray(getattr(s, f.name))
         data[f.name] = (dims.get(f.name, ("t", "nes") if val.ndim == 2 else ("t",)), val)
-    attrs = {f"param_{k}": v for k, v in (paper_values(as_system(model)) or {}).items()}
+    system = as_system(model)
+    units = system.structure.units
+    attrs = {f"param_{k}": v for k, v in (paper_values(system) or {}).items()}
     summary = solution.summary()
     attrs.update({k: float(np.asarray(v)) for k, v in summary.items() if k != "status_text" and np.ndim(v) == 0})
     attrs["status_text"] = summary["status_text"] or ""
-    attrs["units"] = "non-dimensional (paper eq. 14): length L, time t0 = sqrt(m L^4 / EI), energy EI / L"
+    attrs["units"] = units["summary"]
     coords = {"t": np.asarray(s.t), "dof": list(s.dof_names), "point": list(s.point_names)}
     ds = xr.Dataset(data, coords=coords, attrs=attrs)
-    for name, (long_name, units) in SAMPLE_META.items():
+    for name, (long_name, kind) in SAMPLE_META.items():
         if name in ds.variables:
-            ds[name].attrs.update(long_name=long_name, units=units)
+            ds[name].attrs.update(long_name=long_name, units=unit_of(kind, units))
     ds["dof"].attrs.update(long_name="generalised coordinate")
     ds["point"].attrs.update(long_name="point of the structure")
     return ds
 
 
 def save_samples(solution, model, path) -> pathlib.Path:
-    """Write the time series to ``.nc`` (NetCDF3 via scipy) or ``.npz``, atomically.
+    """Write the time series to ``.nc`` (NetCDF3 via scipy), ``.npz`` or ``.csv`` (one row
+    per sample), atomically.
 
     Args:
         solution: a ``Solution`` with samples. model: the ``Params`` or ``System``.
-        path: a ``.nc`` or ``.npz`` file.
+        path: a ``.nc``, ``.npz`` or ``.csv`` file.
 
     Returns:
         The path written.
@@ -151,6 +222,8 @@ def save_samples(solution, model, path) -> pathlib.Path:
         ValueError: no time series, or an unknown suffix.
     """
     ds = samples_dataset(solution, model)
+    if pathlib.Path(path).suffix == ".csv":
+        return atomic_write_text(path, _csv_text(ds))
     path, tmp = atomic_path(path)
     try:
         if path.suffix == ".npz":
@@ -159,7 +232,7 @@ def save_samples(solution, model, path) -> pathlib.Path:
         elif path.suffix in (".nc",):
             ds.to_netcdf(tmp, engine="scipy")  # NetCDF3 through scipy: no HDF5 needed
         else:
-            raise ValueError(f"--save: unknown format {path.suffix!r} (use .nc or .npz)")
+            raise ValueError(f"--save: unknown format {path.suffix!r} (use .nc, .npz or .csv)")
         commit(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)

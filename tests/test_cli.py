@@ -108,7 +108,7 @@ def test_map_fig5_rule_cli(tmp_path, capsys):
         (["map", "--axis", "alpha=0:2:3:log"], "log axis"),
         (["map", "--axis", "beta=1:2:3"], "unknown axis 'beta'"),
         (["map", "--axis", "alpha=1:2:0"], "--axis"),
-        (["map", "--axis", "alpha=100,200", "--out", "x.csv"], "give one of .nc, .zarr"),
+        (["map", "--axis", "alpha=100,200", "--out", "x.xlsx"], "give one of .nc, .zarr, .csv"),
         (["map", "--axis", "alpha=100,200", "--rule", "fig9"], "invalid choice"),
     ],
 )

@@ -154,7 +154,7 @@ def test_save_system_takes_params_and_refuses_tracers(tmp_path):
                                           (["simulate", "--system", "/nonexistent/x.json"], "--system: no such file"),
                                           (["map", "--system", "/", "--axis", "nes[0].alpha=1:2:2"],
                                            "--system: '/' is a directory"),
-                                          (["simulate", "--save", "out.csv"], "--save: unknown format '.csv'"),
+                                          (["simulate", "--save", "out.xlsx"], "--save: unknown format '.xlsx'"),
                                           (["simulate", "--plot", "out.txt"], "--plot: unknown format '.txt'"),
                                           (["map", "--axis", "alpha=1:2:2", "--mat", "m.txt"], "--mat"),
                                           (["fep", "--out", "/proc/x.nc"], "--out: cannot write")])  # fmt: skip
@@ -411,3 +411,81 @@ def test_plots_leave_the_backend_alone_return_figures_and_draw_into_an_axes(tmp_
     outer = Figure()
     ax = outer.subplots()
     assert nj.plot_map(ds, ax=ax) is outer and ax.lines
+
+
+# -- CSV, units, module entry -------------------------------------------------------------------
+
+
+def _lo_nes():
+    return nj.System(structure=nj.Oscillator(mass=1.0, stiffness=1.0, damping=0.05),
+                     nes=[nj.NES(mass=0.05, alpha=1.0, damping=0.01, at="x")], loads=[nj.Impulse(1.0, "x")])  # fmt: skip
+
+
+def test_cli_writes_csv_a_row_per_sample_point_and_iteration(tmp_path, capsys):
+    """A spreadsheet user's CSV: one row per sample (simulate), per point (map, frc)
+    and per iteration and start (optimize), each value the one in the .nc file."""
+    import pandas as pd
+    import xarray as xr
+
+    lo = _write(tmp_path, _lo_nes())
+    assert main(["simulate", "--system", lo, "--t-end", "5", "--n-samples", "51", "--save",
+                 str(tmp_path / "s.csv"), "--json"]) == 0  # fmt: skip
+    s = pd.read_csv(tmp_path / "s.csv", comment="#")
+    assert len(s) == 51 and {"t", "q[x]", "w_s", "input_work", "D"} <= set(s.columns)
+    sol = nj.simulate(_lo_nes(), t_end=5.0, n_samples=51)
+    np.testing.assert_allclose(s["q[x]"], np.asarray(sol.samples.q)[:, 0], rtol=1e-12, atol=1e-15)
+
+    args = ["map", "--system", lo, "--axis", "nes[0].alpha=0.5:1.0:3", "--axis", "nes[0].damping=0.01:0.02:2",
+            "--t-end", "5"]  # fmt: skip
+    assert main([*args, "--out", str(tmp_path / "m.csv")]) == 0
+    assert main([*args, "--out", str(tmp_path / "m.nc")]) == 0
+    m = pd.read_csv(tmp_path / "m.csv", comment="#")
+    nc = xr.open_dataset(tmp_path / "m.nc").load()
+    assert len(m) == 6 and list(m.columns[:2]) == ["nes[0].alpha", "nes[0].damping"]
+    np.testing.assert_array_equal(m["e_nes"].to_numpy(), nc["e_nes"].values.ravel())
+    np.testing.assert_array_equal(m["status"].to_numpy(), nc["status"].values.ravel())
+
+    duff = _write(tmp_path, lo_harmonic(), "duff.json")
+    assert main(["frc", "--system", duff, "--omega", "0.8:1.2", "--out", str(tmp_path / "f.csv"), "--quiet"]) == 0
+    f = pd.read_csv(tmp_path / "f.csv", comment="#")
+    curve = frc.response_curve(lo_harmonic(), omega=(0.8, 1.2))
+    np.testing.assert_allclose(f["omega"], curve["omega"].values, rtol=1e-12)
+    np.testing.assert_allclose(f["amplitude[x]"], curve["amplitude"].values[:, 0], rtol=1e-12)
+
+    assert main(["optimize", "--system", lo, "--design", "nes[0].alpha,nes[0].damping", "--bounds",
+                 "nes[0].alpha=0.5:2,nes[0].damping=0.005:0.05", "--steps", "2", "--starts", "2", "--t-end", "5",
+                 "--out", str(tmp_path / "o.csv"), "--quiet"]) == 0  # fmt: skip
+    o = pd.read_csv(tmp_path / "o.csv", comment="#")
+    assert len(o) == 3 * 2 and {"iteration", "start", "e_nes", "grad_unit[nes[0].alpha]"} <= set(o.columns)
+
+
+def test_results_of_a_general_system_are_in_its_own_units(tmp_path):
+    """The paper's scales (EI / L, t0) label the beams' results only."""
+    import xarray as xr
+
+    from nesjax.io import save_samples
+
+    sol = nj.simulate(_lo_nes(), t_end=2.0, n_samples=11)
+    save_samples(sol, _lo_nes(), tmp_path / "lo.nc")
+    lo = xr.open_dataset(tmp_path / "lo.nc")
+    assert "system's own units" in lo.attrs["units"] and "EI" not in lo["input_work"].attrs["units"]
+    assert "EI" not in lo["t"].attrs["units"]
+    beam = nj.simulate(nj.Params(), t_end=1.0, n_samples=11)
+    save_samples(beam, nj.Params(), tmp_path / "beam.nc")
+    b = xr.open_dataset(tmp_path / "beam.nc")
+    assert b["input_work"].attrs["units"] == "EI / L" and "paper eq. 14" in b.attrs["units"]
+    ds = nj.efficiency_map(_lo_nes(), {"nes[0].alpha": [0.5, 1.0]}, t_end=2.0, progress=False)
+    assert "EI" not in ds["input_work"].attrs["units"] and "system's own units" in ds.attrs["units"]
+
+
+def test_python_m_nesjax_is_the_command():
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "nesjax", "--help"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and "simulate" in r.stdout
+
+
+def test_optimize_names_an_option_it_does_not_take():
+    with pytest.raises(TypeError, match=r"unknown option 'wrt' \(the names to optimise are design=\)"):
+        nj.optimize(_lo_nes(), wrt=("nes[0].alpha",), bounds={"nes[0].alpha": (0.5, 2.0)})

@@ -295,8 +295,8 @@ def test_list_of_designs_and_writers(tmp_path):
     save_mat(ds, tmp_path / "m.mat")
     mat = scipy.io.loadmat(tmp_path / "m.mat")
     np.testing.assert_allclose(mat["e_nes"].ravel(), ds.e_nes.values)
-    with pytest.raises(ValueError, match=".nc or .zarr"):
-        save_map(ds, tmp_path / "m.csv")
+    with pytest.raises(ValueError, match=".nc, .zarr or .csv"):
+        save_map(ds, tmp_path / "m.xlsx")
 
 
 @pytest.mark.slow

@@ -128,22 +128,29 @@ class Samples:
                 f"fields: t, q, v, w_attach, w_s, delta, points, energies, D)")
 
 
-# Units and long names of the sampled series (for files and plots).
+# Long names of the sampled series and the kind of their units (for files and plots):
+# a structure's ``units`` says what a kind is in (the beams: the paper's scales).
 SAMPLE_META = {
-    "t": ("time", "t0 = sqrt(m L^4 / EI)"),
-    "q": ("generalised coordinates", "L (rotations: rad)"),
-    "v": ("generalised velocities", "L / t0 (rotations: rad / t0)"),
-    "w_attach": ("structure deflection at the NES attachment point", "L"),
-    "w_s": ("NES displacement", "L"),
-    "delta": ("NES stretch w(at) - w_s", "L"),
-    "points": ("deflections at the system's points", "L"),
-    "input_work": ("input work W_in(t)", "EI / L"),
-    "nes_dissipation": ("energy dissipated by the NES dampers E_d(t)", "EI / L"),
-    "support_dissipation": ("energy dissipated by the structure's dampers (the supports)", "EI / L"),
-    "stored_energy": ("kinetic + elastic + attachment spring energy", "EI / L"),
-    "nes_energy": ("kinetic + spring energy of the NES", "EI / L"),
-    "D": ("share of the stored energy held by the NES (paper eq. 13)", "1 (fraction)"),
+    "t": ("time", "time"),
+    "q": ("generalised coordinates", "length"),
+    "v": ("generalised velocities", "velocity"),
+    "w_attach": ("structure deflection at the NES attachment point", "length"),
+    "w_s": ("NES displacement", "length"),
+    "delta": ("NES stretch w(at) - w_s", "length"),
+    "points": ("deflections at the system's points", "length"),
+    "input_work": ("input work W_in(t)", "energy"),
+    "nes_dissipation": ("energy dissipated by the NES dampers E_d(t)", "energy"),
+    "support_dissipation": ("energy dissipated by the structure's dampers (the supports)", "energy"),
+    "stored_energy": ("kinetic + elastic + attachment spring energy", "energy"),
+    "nes_energy": ("kinetic + spring energy of the NES", "energy"),
+    "D": ("share of the stored energy held by the NES (paper eq. 13)", "1"),
 }
+
+
+def unit_of(kind: str, units: dict) -> str:
+    """The unit of a quantity of ``kind`` (a ``SAMPLE_META`` kind: time, length, velocity,
+    energy, or "1") in a structure's ``units`` table."""
+    return units.get(kind, "1 (fraction)" if kind == "1" else kind)
 
 
 @jax.tree_util.register_dataclass

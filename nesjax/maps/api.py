@@ -364,5 +364,5 @@ def _dataset(grid: Grid, passes: Passes, attrs: dict, accuracy: float, wall0: fl
              "n_unsettled": int(np.count_nonzero(passes.unsettled)),
              **{k: float(v) for k, v in passes.timings.items()}, "wall_seconds": time.perf_counter() - wall0}  # fmt: skip
     ds = xr.Dataset(data, coords={name: (name, v) for name, v in grid.axes.items()}, attrs=attrs)
-    annotate(ds)
+    annotate(ds, grid.points.structure.units)
     return ds

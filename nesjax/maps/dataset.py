@@ -12,8 +12,12 @@ from nesjax.engine import (
 from nesjax.io import atomic_path, commit, save_dataset
 
 
-def annotate(ds) -> None:
-    """Long names and units of a map's variables."""
+def annotate(ds, units: dict | None = None) -> None:
+    """Long names and units of a map's variables (``units``: the structure's table, by
+    kind; the paper's scales when None)."""
+    from nesjax.physics.structures import BEAM_UNITS
+
+    energy = (units or BEAM_UNITS)["energy"]
     meta = {
         "e_nes": ("NES efficiency E_d / W_in at t_end", "1"),
         "e_nes_upper": ("(E_d + stored) / W_in at t_end: upper end of E_NES(infinity)", "1"),
@@ -25,12 +29,13 @@ def annotate(ds) -> None:
                            "its difference from the run before), the E_NES error estimate", "1"),
         "status": ("status bits (0 ok; 16: error estimate above accuracy; see nesjax.describe_status)", "1"),
         "n_steps": ("accepted steps", "1"), "n_rejected": ("rejected steps", "1"),
-        "input_work": ("input work W_in at t_end", "EI / L"), "stored_energy": ("energy stored at t_end", "EI / L"),
-        "energy_residual": ("W_in - stored - dissipated (discrete energy balance)", "EI / L"),
+        "input_work": ("input work W_in at t_end", energy), "stored_energy": ("energy stored at t_end", energy),
+        "energy_residual": ("W_in - stored - dissipated (discrete energy balance)", energy),
     }  # fmt: skip
-    for name, (long_name, units) in meta.items():
+    for name, (long_name, unit) in meta.items():
         if name in ds:
-            ds[name].attrs.update(long_name=long_name, units=units)
+            ds[name].attrs.update(long_name=long_name, units=unit)
+    ds.attrs["units"] = (units or BEAM_UNITS)["summary"]
 
 
 def points_per_second(ds) -> float:

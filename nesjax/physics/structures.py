@@ -36,6 +36,20 @@ from nesjax.modes import (
 from nesjax.physics.tree import check_real, concrete, physics_dataclass, static
 
 
+# The units results carry, by kind of quantity. A structure given in its own units
+# (an Oscillator, a Chain, matrices) says so; the beams are in the paper's scales.
+SYSTEM_UNITS = {
+    "summary": "in the system's own units (those of its masses, stiffnesses, dampings and loads)",
+    "time": "the system's time unit", "length": "the system's length unit",
+    "velocity": "length unit / time unit", "energy": "the system's energy unit (force unit x length unit)",
+}  # fmt: skip
+BEAM_UNITS = {
+    "summary": "non-dimensional (paper eq. 14): length L, time t0 = sqrt(m L^4 / EI), energy EI / L",
+    "time": "t0 = sqrt(m L^4 / EI)", "length": "L (rotations: rad)", "velocity": "L / t0 (rotations: rad / t0)",
+    "energy": "EI / L",
+}  # fmt: skip
+
+
 class Structure:
     """The interface of a linear structure: what the engine asks of one.
 
@@ -48,6 +62,7 @@ class Structure:
 
     name = "structure"
     domain: tuple[float, float] | None = None  # beams: the positions a number may give (x)
+    units = SYSTEM_UNITS  # what the results' numbers are in, by kind (time, length, velocity, energy)
 
     @property
     def n_dof(self) -> int:
@@ -152,6 +167,7 @@ class _Beam(Structure):
 
     _ends = {"x1": -0.5, "x2": 0.5}
     domain = (-0.5, 0.5)
+    units = BEAM_UNITS
 
     def check_point(self, at, what: str) -> None:
         if isinstance(at, str):
