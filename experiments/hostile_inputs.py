@@ -274,8 +274,11 @@ CASES: list[tuple[str, str, tuple]] = [
     # -- the command line --------------------------------------------------------------------
     ("cli simulate --system ''", "out = cli(['simulate', '--system', ''])", (R, "out == 2")),
     ("cli simulate --system missing", "out = cli(['simulate', '--system', '/nonexistent.json'])", (R, "out == 2")),
-    ("cli simulate --save .csv", "out = cli(['simulate', '--save', str(TMP / 'x.csv'), '--t-end', '0.1'])",
+    ("cli simulate --save .xlsx", "out = cli(['simulate', '--save', str(TMP / 'x.xlsx'), '--t-end', '0.1'])",
      (R, "out == 2")),
+    ("cli simulate --save .csv", "out = cli(['simulate', '--save', str(TMP / 'x.csv'), '--t-end', '0.1', "
+     "'--n-samples', '11'])\nimport pandas as pd\nrows = pd.read_csv(TMP / 'x.csv', comment='#')",
+     (R, "out == 0 and len(rows) == 11 and abs(rows['t'].iloc[-1] - 0.1) < 1e-12")),
     ("cli simulate --plot .txt", "out = cli(['simulate', '--plot', str(TMP / 'x.txt'), '--t-end', '0.1'])",
      (R, "out == 2")),
     ("cli map --mat .txt", "out = cli(['map', '--axis', 'alpha=100:200:2', '--mat', str(TMP / 'x.txt')])",

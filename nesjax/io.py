@@ -175,8 +175,7 @@ def samples_dataset(solution, model=None):
     """
     import xarray as xr
 
-    from nesjax.engine import SAMPLE_META
-    from nesjax.engine.solution import unit_of
+    from nesjax.engine import SAMPLE_META, unit_of
     from nesjax.params import as_system
     from nesjax.physics.system import paper_values
 

@@ -34,16 +34,29 @@ def free_free_roots(n: int) -> np.ndarray:
     Raises:
         ValueError: for a negative ``n``.
     """
-    from scipy.optimize import brentq  # here: scipy.optimize costs 0.4 s to import
-
     if n < 0:
         raise ValueError(f"n must be >= 0, got {n}")
     # cos b - sech b changes sign once on each [j pi, (j+1) pi], j >= 1.
     f = lambda b: math.cos(b) - 1.0 / math.cosh(b)  # noqa: E731
-    roots = [
-        brentq(f, j * math.pi, (j + 1) * math.pi, xtol=1e-14, rtol=1e-15) for j in range(1, n + 1)
-    ]
-    return np.array(roots, dtype=np.float64)
+    return np.array([_bisect(f, j * math.pi, (j + 1) * math.pi) for j in range(1, n + 1)], dtype=np.float64)
+
+
+def _bisect(f, a: float, b: float) -> float:
+    """The root of ``f`` in [a, b] (one sign change), to the last bit: bisection until
+    the bracket holds no float between its ends. Plain Python: scipy.optimize would
+    cost a second to import on a first run."""
+    fa = f(a)
+    while True:
+        m = 0.5 * (a + b)
+        if m <= a or m >= b:
+            return a if abs(fa) <= abs(f(b)) else b
+        fm = f(m)
+        if fm == 0.0:
+            return m
+        if (fm < 0) == (fa < 0):
+            a, fa = m, fm
+        else:
+            b = m
 
 
 @functools.cache
@@ -136,12 +149,10 @@ def pinned_roots(n: int) -> np.ndarray:
 @functools.cache
 def cantilever_roots(n: int) -> np.ndarray:
     """The first ``n`` positive roots of cos(b) cosh(b) = -1 (b_1 = 1.8751...)."""
-    from scipy.optimize import brentq
-
     f = lambda b: math.cos(b) + 1.0 / math.cosh(b)  # noqa: E731
     # cos b + sech b changes sign once on each [(j - 1) pi, j pi], j >= 1
     brackets = [(0.5, math.pi)] + [((j - 1) * math.pi, j * math.pi) for j in range(2, n + 1)]
-    return np.array([brentq(f, a, b, xtol=1e-14, rtol=1e-15) for a, b in brackets], dtype=np.float64)
+    return np.array([_bisect(f, a, b) for a, b in brackets], dtype=np.float64)
 
 
 @functools.cache

@@ -18,6 +18,7 @@ from nesjax.engine.controller import (
 )
 from nesjax.engine.flow import FlowMap, flow_map
 from nesjax.engine.lockstep import REFINE_BLOCK
+from nesjax.engine.programs import compiler_options, jit
 from nesjax.engine.refine import (
     COARSE_FACTOR,
     DEFAULT_ACCURACY,
@@ -46,6 +47,7 @@ from nesjax.engine.solution import (
     Samples,
     Solution,
     describe_status,
+    unit_of,
 )
 from nesjax.engine.solve import (
     BATCH_CHUNK,
@@ -63,6 +65,6 @@ __all__ = [
     "DEFAULT_RTOL", "EnesController", "FixedStep", "make_controller", "SaveAt", "Newmark", "Scheme", "Yoshida4", "BAD_BASIS",
     "DT_MIN", "FAILED", "INACCURATE", "MAX_STEPS", "NEWTON_FAILED", "NO_INPUT", "NONFINITE", "OK",
     "STATUS_NAMES", "Samples", "Solution", "describe_status", "COARSE_FACTOR", "LOCKSTEP_RTOL", "BATCH_CHUNK", "REFINE_BLOCK", "DEFAULT_ACCURACY", "HONESTY",
-    "MAX_REFINE", "SENSITIVE", "final_status", "refine_paired", "refine_runs", "solve", "FlowMap", "flow_map", "Forward", "Reverse", "make_scheme", "plan", "SAMPLE_META", "Options", "Static", "lane_bucket", "make_options",
+    "MAX_REFINE", "SENSITIVE", "jit", "compiler_options", "final_status", "refine_paired", "refine_runs", "solve", "FlowMap", "flow_map", "Forward", "Reverse", "make_scheme", "plan", "SAMPLE_META", "unit_of", "Options", "Static", "lane_bucket", "make_options",
     "make_static", "solve_lanes",
 ]  # fmt: skip

@@ -29,6 +29,7 @@ import numpy as np
 
 from nesjax import checks
 from nesjax.engine.modal import ModalSystem, modal_lanes
+from nesjax.engine.programs import jit
 from nesjax.engine.schemes import YOSHIDA_G1, Newmark, Yoshida4
 from nesjax.engine.solve import (
     Loop,
@@ -140,7 +141,7 @@ def with_leaf_values(flat: System, values: dict[str, Any]) -> System:
 # -- generic forward mode: jvp through the loop -------------------------------------
 
 
-@functools.partial(jax.jit, static_argnames=("wrt", "static"))
+@functools.partial(jit, static_argnames=("wrt", "static"))
 def jvp_gradients(flat: System, wrt: tuple[str, ...], controller, opts: Options, static: Static):
     """Solution and dE_NES/d(leaf) for every path in ``wrt`` (lanes are independent,
     so one all-ones tangent per leaf gives every lane's derivative)."""
@@ -426,7 +427,7 @@ class TangentHooks:
         return out._replace(tangents=tans)
 
 
-@functools.partial(jax.jit, static_argnames=("wrt", "static", "group_size"))
+@functools.partial(jit, static_argnames=("wrt", "static", "group_size"))
 def written_out_gradients(flat: System, wrt: tuple[str, ...], controller, opts: Options, static: Static,
                           group_size: int = 0):  # fmt: skip
     """Forward mode for a single NES's design, written out (see the module docstring).
@@ -567,7 +568,7 @@ def _walk_back(tape, rows, t_forced, static: Static, modal, drive, sub0: dict, l
     return c[1:]
 
 
-@functools.partial(jax.jit, static_argnames=("wrt", "static", "n_tape"))
+@functools.partial(jit, static_argnames=("wrt", "static", "n_tape"))
 def reverse_gradients(flat: System, wrt: tuple[str, ...], controller, opts: Options, static: Static, n_tape: int):
     """Reverse mode: the run records the start state and dt of every accepted step;
     a second loop walks it backwards with the step's vjp, accumulating the cotangents

@@ -32,6 +32,7 @@ from nesjax.engine.controller import EnesController, FixedStep
 from nesjax.engine.layout import Layout, make_layout
 from nesjax.engine.lockstep import MAX_BLOCK, REFINE_BLOCK, run_lockstep, structure_shared
 from nesjax.engine.modal import ModalSystem, analyse_structures, modal_lanes
+from nesjax.engine.programs import jit
 from nesjax.engine.refine import (
     COARSE_FACTOR,
     DEFAULT_ACCURACY,
@@ -335,7 +336,7 @@ def _final_bits(e_nes, modal: ModalSystem, n_steps, work):
     return jnp.where(no_input, NO_INPUT, 0) | jnp.where(bad, NONFINITE, 0) | jnp.where(ill, BAD_BASIS, 0)
 
 
-@functools.partial(jax.jit, static_argnames=("static",))
+@functools.partial(jit, static_argnames=("static",))
 def solve_lanes(flat: System, controller, opts: Options, static: Static) -> Solution:
     """Integrate a flat (lanes-first) batch of designs (per-lane clocks, or one
     shared clock with ``static.lockstep``)."""
@@ -682,7 +683,7 @@ def _differentiable_solve_jvp(controller, opts, static, primals, tangents):
     return sol, jax.tree_util.tree_map(push, sol, jac)
 
 
-@functools.partial(jax.jit, static_argnames=("static",))
+@functools.partial(jit, static_argnames=("static",))
 def _solve_jacobian(flat: System, controller, opts: Options, static: Static):
     """The solution and d(every float output)/d(every scalar entry of every leaf, per
     lane), the basis directions stacked first."""

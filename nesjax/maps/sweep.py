@@ -16,6 +16,7 @@ import numpy as np
 from nesjax.engine import (
     Options,
     Static,
+    jit,
     refine_paired,
     refine_runs,
     solve_lanes,
@@ -40,7 +41,7 @@ def _runner(static: Static) -> tuple[Callable, Any]:
             lambda p, c, o: solve_lanes(p, c, o, static),
             mesh=mesh, in_specs=(P("lanes"), P(), P()), out_specs=P("lanes"), check_vma=False,
         )  # fmt: skip
-        _RUNNERS[key] = (jax.jit(fn), NamedSharding(mesh, P("lanes")))
+        _RUNNERS[key] = (jit(fn), NamedSharding(mesh, P("lanes")))
     return _RUNNERS[key]
 
 

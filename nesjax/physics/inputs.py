@@ -20,9 +20,7 @@ def _motionless(system: System, ld):
     point: its influence row is zero), so the load does no work; None if traced."""
     if _has_tracer((ld.at, system.structure)):
         return None  # traced: not checkable here
-    with jax.ensure_compile_time_eval():  # concrete values, also inside a caller's jit
-        row = np.asarray(system.structure.point_row(ld.at))
-    return ~np.any(row != 0, axis=-1)
+    return ~np.asarray(system.structure.can_move(ld.at))
 
 
 def check_input(system: System) -> None:

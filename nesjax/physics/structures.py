@@ -35,7 +35,6 @@ from nesjax.modes import (
 )
 from nesjax.physics.tree import check_real, concrete, physics_dataclass, static
 
-
 # The units results carry, by kind of quantity. A structure given in its own units
 # (an Oscillator, a Chain, matrices) says so; the beams are in the paper's scales.
 SYSTEM_UNITS = {
@@ -98,6 +97,22 @@ class Structure:
             A ``(n,)`` JAX array.
         """
         raise NotImplementedError
+
+    def can_move(self, at):
+        """Whether the point ``at`` can move (per design): its influence row is not zero
+        (False at a pinned or clamped point, where a force does no work). A host-side
+        check on concrete values; structures whose points always move say so without
+        evaluating the row (no JAX work before the run's one compile).
+
+        Args:
+            at: a point name or (beams) a position.
+
+        Returns:
+            A NumPy bool, or an array of them over the batch.
+        """
+        with jax.ensure_compile_time_eval():  # concrete values, also inside a caller's jit
+            row = np.asarray(self.point_row(at))
+        return np.any(row != 0, axis=-1)
 
     def dampers(self):
         """The discrete dampers, C = sum_i c_i r_i r_i^T plus any distributed part, so
@@ -233,6 +248,9 @@ class FreeFreeBeam(_Beam):
     def point_row(self, at):
         x = jnp.asarray(self._position(at), jnp.float64)
         return jnp.concatenate([jnp.stack([-x, jnp.ones_like(x)], axis=-1), phi(x, self.n_modes)], axis=-1)
+
+    def can_move(self, at):
+        return np.True_  # every row holds the rigid translation's 1
 
     def matrices(self):
         n = self.n_dof
@@ -412,6 +430,9 @@ class Oscillator(Structure):
     def point_row(self, at):
         return jnp.ones(1)
 
+    def can_move(self, at):
+        return np.True_
+
     def matrices(self):
         one = lambda v: jnp.reshape(jnp.asarray(v, jnp.float64), (1, 1))  # noqa: E731
         return one(self.mass), one(self.damping), one(self.stiffness)
@@ -486,6 +507,9 @@ class Chain(Structure):
 
     def point_row(self, at):
         return jnp.zeros(self.n_dof).at[self.point_names.index(at)].set(1.0)
+
+    def can_move(self, at):
+        return np.True_  # a unit row
 
     def _spring_rows(self):
         n = self.n_dof
@@ -590,6 +614,9 @@ class MatrixStructure(Structure):
 
     def point_row(self, at):
         return jnp.asarray(self.rows[self.names.index(at)], jnp.float64)
+
+    def can_move(self, at):
+        return np.any(np.asarray(self.rows[self.names.index(at)]) != 0, axis=-1)
 
     def matrices(self):
         return (jnp.asarray(self.M, jnp.float64), jnp.asarray(self.C, jnp.float64), jnp.asarray(self.K, jnp.float64))
