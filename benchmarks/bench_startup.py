@@ -1,8 +1,10 @@
-"""Start-up: the first simulate, map chunk and gradient of a fresh Python process,
-with an empty compilation cache (cold) and with the cache the cold run filled (warm),
-each in its own process; optionally the test suite's time, run twice with one fresh
-$HOME (the second run finds what the first left in the user's compilation cache, as
-every later run on a machine, from any clone, does).
+"""Start-up: the first simulate, map chunk and gradient of a fresh Python process
+after ``import nesjax; nesjax.configure()``, with an empty compilation cache (cold) and
+with the cache a cold run filled (warm); best of 3 fresh processes each. The import is
+split into JAX's own (``import jax``) and nesjax's on top of it. Optionally the test
+suite's time, run twice with one fresh $HOME (the second run finds what the first left
+in the user's compilation cache, as every later run on a machine, from any clone,
+does).
 
     python benchmarks/bench_startup.py [--suite]   # writes results_startup.md
 """
@@ -25,11 +27,13 @@ sys.path.insert(0, str(HERE))
 from points import machine  # noqa: E402
 
 ROOT = HERE.parent
+REPEATS = 3  # fresh processes per figure; the best is reported
 
 CODE = """
 import json, sys, time
-t0 = time.perf_counter()
+t = time.perf_counter()
 import jax, numpy as np
+t0 = time.perf_counter()
 import nesjax as nj
 t1 = time.perf_counter()
 nj.configure(compilation_cache=sys.argv[2])
@@ -41,7 +45,7 @@ elif what == "map":
 else:
     nj.e_nes_and_grad(nj.Params())
 t2 = time.perf_counter()
-print("RESULT" + json.dumps({"import": t1 - t0, "first": t2 - t1}))
+print("RESULT" + json.dumps({"jax": t0 - t, "import": t1 - t0, "first": t2 - t1}))
 """
 
 
@@ -67,16 +71,22 @@ def suite(tree: pathlib.Path, home: str) -> tuple[float, str]:
 def main(argv) -> None:
     lines = ["# Start-up and compile", "",
              f"machine: {machine()}; command: `python benchmarks/bench_startup.py"
-             f"{' --suite' if '--suite' in argv else ''}` (the test-suite table: with `--suite`); each figure a "
-             "fresh process", "",
-             "| first call | import | cold (empty cache) | warm (cache filled) |", "|---|---|---|---|"]  # fmt: skip
+             f"{' --suite' if '--suite' in argv else ''}` (the test-suite table: with `--suite`); each figure the "
+             f"best of {REPEATS} fresh processes, the cold ones each with an empty cache", "",
+             "| first call | `import jax` | `import nesjax` after it | cold (empty cache) | warm (cache filled) |",
+             "|---|---|---|---|---|"]  # fmt: skip
     for what in ("simulate", "map", "gradient"):
-        with tempfile.TemporaryDirectory() as cache:
-            cold = first_call(what, cache)
-            warm = first_call(what, cache)
-        label = {"simulate": "`simulate(Params())`", "map": "`efficiency_map` of 16 points (both passes)",
+        cold, warm = [], []
+        for _ in range(REPEATS):
+            with tempfile.TemporaryDirectory() as cache:
+                cold.append(first_call(what, cache))
+                warm.append(first_call(what, cache))
+        best = lambda runs, key: min(r[key] for r in runs)  # noqa: E731
+        label = {"simulate": "`simulate()` (the paper's point; estimate and refinement)",
+                 "map": "`efficiency_map` of 16 points (estimate and refinement)",
                  "gradient": "`e_nes_and_grad(Params())` (4 derivatives)"}[what]  # fmt: skip
-        lines.append(f"| {label} | {cold['import']:.2f} s | {cold['first']:.2f} s | {warm['first']:.2f} s |")
+        lines.append(f"| {label} | {best(cold + warm, 'jax'):.2f} s | {best(cold + warm, 'import'):.2f} s | "
+                     f"{best(cold, 'first'):.2f} s | {best(warm, 'first'):.2f} s |")
         print(lines[-1], flush=True)
     old = (HERE / "results_startup.md").read_text() if (HERE / "results_startup.md").exists() else ""
     if "--suite" not in argv and "| test suite |" in old:  # keep the last measured suite table

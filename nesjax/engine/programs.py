@@ -3,15 +3,20 @@ nesjax's own (per program, never the process's ``XLA_FLAGS``: a user's own JAX
 programs are left as they are).
 
 On CPU, XLA's newer fusion emitters compile nesjax's long loop bodies about twice as
-slowly as its classic emitters and run them no faster (measured on the 16 x 16 map and
-the default ``simulate``: ``benchmarks/bench_startup.py``), so nesjax's programs ask
-for the classic ones (``xla_cpu_use_fusion_emitters=False``). An XLA that no longer
-knows the option compiles them with its defaults.
+slowly as its classic emitters (the first default ``simulate``: 12.3 s against 5.2 s
+on one core, ``benchmarks/bench_startup.py``), so nesjax's programs ask for the classic
+ones (``xla_cpu_use_fusion_emitters=False``). The exception is the lockstep programs
+(a map's chunks, a batch through ``simulate``), whose runtime is the product: there the
+fusion emitters ran 8-12 % faster, and they keep XLA's defaults (so a batch and a map
+of the same points run the same compiled kernel, to the last digit). An XLA that no longer
+knows the option compiles them with its defaults, and ``NESJAX_COMPILER_OPTIONS=none``
+in the environment asks for XLA's defaults everywhere.
 """
 
 from __future__ import annotations
 
 import functools
+import os
 from typing import Any
 
 import jax
@@ -24,7 +29,7 @@ def compiler_options() -> dict[str, Any] | None:
     """The options nesjax's programs are compiled with on this backend (None: XLA's
     defaults). Decided at the first compile (the backend must not start at import:
     ``nesjax.configure`` comes first)."""
-    if jax.default_backend() != "cpu":
+    if jax.default_backend() != "cpu" or os.environ.get("NESJAX_COMPILER_OPTIONS", "").lower() == "none":
         return None
     try:
         jax.jit(lambda x: x + 1.0, compiler_options=CPU_OPTIONS).lower(1.0).compile()
@@ -46,11 +51,13 @@ def _top_level(args) -> bool:
 
 class _Program:
     """A function ``jax.jit``-ed at its first use with ``compiler_options()`` (called
-    inside another transformation: a plain ``jax.jit``, part of that program)."""
+    inside another transformation, or where ``xla_defaults(args, kwargs)`` says so: a
+    plain ``jax.jit``)."""
 
-    def __init__(self, fun, kwargs: dict):
+    def __init__(self, fun, kwargs: dict, xla_defaults=None):
         functools.update_wrapper(self, fun)
         self._fun, self._kwargs, self._jitted, self._nested = fun, kwargs, None, None
+        self._xla_defaults = xla_defaults
 
     def _get(self):
         if self._jitted is None:
@@ -58,7 +65,7 @@ class _Program:
         return self._jitted
 
     def __call__(self, *args, **kwargs):
-        if _top_level((args, kwargs)):
+        if _top_level((args, kwargs)) and not (self._xla_defaults and self._xla_defaults(args, kwargs)):
             return self._get()(*args, **kwargs)
         if self._nested is None:
             self._nested = jax.jit(self._fun, **self._kwargs)
@@ -71,9 +78,11 @@ class _Program:
         return self._get().trace(*args, **kwargs)
 
 
-def jit(fun=None, **kwargs):
+def jit(fun=None, *, xla_defaults=None, **kwargs):
     """``jax.jit`` (same arguments) with nesjax's ``compiler_options()``; usable as
-    ``@jit`` and ``@functools.partial(jit, static_argnames=...)``."""
+    ``@jit`` and ``@functools.partial(jit, static_argnames=...)``. ``xla_defaults``: a
+    predicate of a call's ``(args, kwargs)`` for the calls compiled with XLA's defaults
+    instead (the lockstep programs of maps and batches: their runtime is the product)."""
     if fun is None:
-        return functools.partial(jit, **kwargs)
-    return _Program(fun, kwargs)
+        return functools.partial(jit, xla_defaults=xla_defaults, **kwargs)
+    return _Program(fun, kwargs, xla_defaults)

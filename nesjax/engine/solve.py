@@ -336,7 +336,12 @@ def _final_bits(e_nes, modal: ModalSystem, n_steps, work):
     return jnp.where(no_input, NO_INPUT, 0) | jnp.where(bad, NONFINITE, 0) | jnp.where(ill, BAD_BASIS, 0)
 
 
-@functools.partial(jit, static_argnames=("static",))
+def _lockstep_call(args, kwargs) -> bool:
+    static = kwargs.get("static", args[3] if len(args) > 3 else None)
+    return bool(getattr(static, "lockstep", False))
+
+
+@functools.partial(jit, static_argnames=("static",), xla_defaults=_lockstep_call)
 def solve_lanes(flat: System, controller, opts: Options, static: Static) -> Solution:
     """Integrate a flat (lanes-first) batch of designs (per-lane clocks, or one
     shared clock with ``static.lockstep``)."""

@@ -16,7 +16,6 @@ import numpy as np
 from nesjax.engine import (
     Options,
     Static,
-    jit,
     refine_paired,
     refine_runs,
     solve_lanes,
@@ -41,7 +40,9 @@ def _runner(static: Static) -> tuple[Callable, Any]:
             lambda p, c, o: solve_lanes(p, c, o, static),
             mesh=mesh, in_specs=(P("lanes"), P(), P()), out_specs=P("lanes"), check_vma=False,
         )  # fmt: skip
-        _RUNNERS[key] = (jit(fn), NamedSharding(mesh, P("lanes")))
+        # XLA's default emitters, not nesjax.engine.jit's: a map's runtime is its product,
+        # and on these chunk programs they ran 8-12 % faster (and compiled 2x slower)
+        _RUNNERS[key] = (jax.jit(fn), NamedSharding(mesh, P("lanes")))
     return _RUNNERS[key]
 
 
