@@ -3,14 +3,14 @@ nesjax's own (per program, never the process's ``XLA_FLAGS``: a user's own JAX
 programs are left as they are).
 
 On CPU, XLA's newer fusion emitters compile nesjax's long loop bodies about twice as
-slowly as its classic emitters (the first default ``simulate``: 12.3 s against 5.2 s
-on one core, ``benchmarks/bench_startup.py``), so nesjax's programs ask for the classic
-ones (``xla_cpu_use_fusion_emitters=False``). The exception is the lockstep programs
-(a map's chunks, a batch through ``simulate``), whose runtime is the product: there the
-fusion emitters ran 8-12 % faster, and they keep XLA's defaults (so a batch and a map
-of the same points run the same compiled kernel, to the last digit). An XLA that no longer
-knows the option compiles them with its defaults, and ``NESJAX_COMPILER_OPTIONS=none``
-in the environment asks for XLA's defaults everywhere.
+slowly as its classic emitters, so the gradient and shooting programs (the adjoints,
+FEP, FRC) ask for the classic ones (``xla_cpu_use_fusion_emitters=False``): there they
+ran as fast (the E_NES gradient of the paper's point: 74 ms either way). The integrator's own
+program (``solve_lanes``: ``simulate``, maps, batches) keeps XLA's defaults: its runtime
+is the product, and the classic emitters ran the default ``simulate`` 40 % slower and a
+map's chunks 8-12 % slower. An XLA that no longer knows the option compiles with its
+defaults, and ``NESJAX_COMPILER_OPTIONS=none`` in the environment asks for XLA's
+defaults everywhere.
 """
 
 from __future__ import annotations

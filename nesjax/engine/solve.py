@@ -336,12 +336,10 @@ def _final_bits(e_nes, modal: ModalSystem, n_steps, work):
     return jnp.where(no_input, NO_INPUT, 0) | jnp.where(bad, NONFINITE, 0) | jnp.where(ill, BAD_BASIS, 0)
 
 
-def _lockstep_call(args, kwargs) -> bool:
-    static = kwargs.get("static", args[3] if len(args) > 3 else None)
-    return bool(getattr(static, "lockstep", False))
-
-
-@functools.partial(jit, static_argnames=("static",), xla_defaults=_lockstep_call)
+# XLA's default emitters (a plain jax.jit), not nesjax.engine.jit's: a run's runtime is
+# the product here, and the classic emitters ran the default simulate 40 % slower
+# (280 ms against 200 ms) and the lockstep map chunks 8-12 % slower, for half the compile.
+@functools.partial(jax.jit, static_argnames=("static",))
 def solve_lanes(flat: System, controller, opts: Options, static: Static) -> Solution:
     """Integrate a flat (lanes-first) batch of designs (per-lane clocks, or one
     shared clock with ``static.lockstep``)."""
