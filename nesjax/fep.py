@@ -52,7 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nesjax import checks
-from nesjax.engine import FlowMap, flow_map, jit
+from nesjax.engine import FlowMap, flow_map
 from nesjax.params import Params, as_system
 from nesjax.physics import check_range
 from nesjax.physics.system import System, batch_shape, linear_modes
@@ -101,7 +101,7 @@ def conservative(system: System) -> Conservative:
         flow_ = flow_map(cons)
     except ValueError as e:
         raise ValueError(f"fep: {e} (their orbits are not periodic)") from None
-    M, _, K = (np.asarray(a) for a in jit(lambda s: s.matrices())(cons))
+    M, _, K = (np.asarray(a) for a in jax.jit(lambda s: s.matrices())(cons))
     ns = cons.structure.n_dof
     Ms, Ks = M[:ns, :ns], K[:ns, :ns]
     omega, shapes = (np.asarray(a) for a in linear_modes(Ms, Ks))  # the NES held at rest
@@ -132,10 +132,10 @@ def _shooting_residual(c: Conservative, u, n_steps, phase: int, t0):
     return jnp.concatenate([per, xi[n + phase][None], e[None]])
 
 
-_residual = jit(_shooting_residual, static_argnames=("phase",))
+_residual = jax.jit(_shooting_residual, static_argnames=("phase",))
 
 
-@functools.partial(jit, static_argnames=("phase",))
+@functools.partial(jax.jit, static_argnames=("phase",))
 def _residual_and_jacobian(c: Conservative, u, n_steps, phase: int, t0):
     """The residual and its Jacobian (``jax.jacfwd``)."""
 
@@ -154,7 +154,7 @@ def _periodicity(c: Conservative, u, n_steps, t0) -> float:
     return float(np.linalg.norm(np.concatenate([q1, v1]) - x0) / max(np.linalg.norm(x0), 1e-300))
 
 
-_flow_jit = jit(flow)
+_flow_jit = jax.jit(flow)
 
 
 def _lstsq(A, b):

@@ -45,7 +45,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from nesjax import checks
-from nesjax.engine import jit
 from nesjax.physics import System, check_range
 from nesjax.physics.loads import Harmonic
 from nesjax.physics.system import batch_shape
@@ -116,7 +115,7 @@ def _check_held(system: System) -> None:
         return
     if system.springs:  # a grounded spring's nonlinear terms may hold the mode
         return
-    _, _, K = (np.asarray(a) for a in jit(lambda st: st.matrices())(system.structure))
+    _, _, K = (np.asarray(a) for a in jax.jit(lambda st: st.matrices())(system.structure))
     sv = np.linalg.svd(K, compute_uv=False)
     if sv.size and sv.min() <= 1e-12 * max(sv.max(), 1e-300):
         raise ValueError(f"structure: {type(system.structure).__name__} has a mode that no stiffness holds (K is "
@@ -226,7 +225,7 @@ def _residual_and_jacobian_impl(system, index, u, scale, n_steps):
     return fun(u), jax.jacfwd(fun)(u)
 
 
-_residual_and_jacobian = jit(_residual_and_jacobian_impl, static_argnames=("index",))
+_residual_and_jacobian = jax.jit(_residual_and_jacobian_impl, static_argnames=("index",))
 
 
 def _orbit_impl(system, index, x0, omega, n_steps):
@@ -235,7 +234,7 @@ def _orbit_impl(system, index, x0, omega, n_steps):
     return x1, e_d, w_in, states, f.out
 
 
-_orbit = jit(_orbit_impl, static_argnames=("index", "n_steps"))
+_orbit = jax.jit(_orbit_impl, static_argnames=("index", "n_steps"))
 
 
 def _peak(states, out, n_dof: int, omega, n_steps: int) -> np.ndarray:
@@ -290,7 +289,7 @@ def _residual_impl(system, index, u, scale, n_steps):
     return _shooting(system, index, u, scale, n_steps)
 
 
-_residual = jit(_residual_impl, static_argnames=("index",))
+_residual = jax.jit(_residual_impl, static_argnames=("index",))
 
 
 def _chord(system, index, u, scale, n_steps, J0, tangent, u_pred, fixed_omega, tol, max_iter=8):
@@ -535,7 +534,7 @@ def _period_map_impl(system, index, x0, omega, n_steps):
     return _flow(system, _forced(system, index), x0, omega, n_steps)[0]
 
 
-_period_map = jit(_period_map_impl, static_argnames=("index",))
+_period_map = jax.jit(_period_map_impl, static_argnames=("index",))
 
 
 def _discretization(system, index, u, scale, n_steps) -> float:
@@ -697,7 +696,7 @@ def _sweep_impl(system, index, omegas, x_start, n_transient: int, n_measure: int
     return w, dw  # (n_omega, samples, n_out) each
 
 
-_sweep_program = jit(_sweep_impl, static_argnames=("index", "n_transient", "n_measure", "n_steps"))
+_sweep_program = jax.jit(_sweep_impl, static_argnames=("index", "n_transient", "n_measure", "n_steps"))
 
 
 def sweep(
@@ -882,7 +881,7 @@ def _amplitude(system, index, omega, j, guess, n_steps):
     return _peak_of_orbit(system, omega, x_star, A, index=index, j=j, n_steps=int(n_steps))
 
 
-@functools.partial(jit, static_argnames=("index", "j", "n_steps"))
+@functools.partial(jax.jit, static_argnames=("index", "j", "n_steps"))
 def _peak_of_orbit(system, omega, x_star, A, *, index: int, j: int, n_steps: int):
     """The differentiable part of ``amplitude`` (compiled, not dispatched op by op):
     one Newton step from the host's orbit with its Jacobian held fixed (the

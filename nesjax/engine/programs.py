@@ -3,9 +3,12 @@ nesjax's own (per program, never the process's ``XLA_FLAGS``: a user's own JAX
 programs are left as they are).
 
 On CPU, XLA's newer fusion emitters compile nesjax's long loop bodies about twice as
-slowly as its classic emitters, so the gradient and shooting programs (the adjoints,
-FEP, FRC) ask for the classic ones (``xla_cpu_use_fusion_emitters=False``): there they
-ran as fast (the E_NES gradient of the paper's point: 74 ms either way). The integrator's own
+slowly as its classic emitters, so the gradient programs (the adjoints) ask for the
+classic ones (``xla_cpu_use_fusion_emitters=False``): there they ran as fast (the
+E_NES gradient of the paper's point: 74 ms either way) and the first gradient's cold
+call halved (15.7 s -> 8.4 s). The shooting programs (FRC, FEP) keep XLA's defaults:
+the FRC benchmark's tuned-absorber curve took 11.9 s with the classic emitters, 8.3 s
+without. The integrator's own
 program (``solve_lanes``: ``simulate``, maps, batches) keeps XLA's defaults: its runtime
 is the product, and the classic emitters ran the default ``simulate`` 40 % slower and a
 map's chunks 8-12 % slower. An XLA that no longer knows the option compiles with its
