@@ -76,12 +76,23 @@ def dataset_table(ds, rows: tuple[str, ...] | None = None):
 
     Returns:
         The DataFrame (its ``attrs``: the Dataset's, ``column_units`` and ``left_out``).
+
+    Raises:
+        TypeError: ``ds`` is not a Dataset.
+        ValueError: ``rows`` names a dimension ``ds`` does not have, or there are none.
     """
     import itertools
 
     import pandas as pd
 
+    from nesjax import checks
+
+    checks.dataset("ds", ds, (), "nesjax (a map, a curve, a history, a time series)")
     rows = row_dims(ds) if rows is None else tuple(rows)
+    unknown = [d for d in rows if d not in ds.dims]
+    if not rows or unknown:
+        raise ValueError(f"rows: {'unknown dimension ' + repr(unknown[0]) if unknown else 'no dimension to make rows of'}"
+                         f"; the Dataset's dimensions are {', '.join(map(str, ds.dims)) or 'none'}")  # fmt: skip
     labels = [np.asarray(ds[d].values) if d in ds.coords else np.arange(ds.sizes[d]) for d in rows]
     index = pd.MultiIndex.from_product(labels, names=rows) if len(rows) > 1 else pd.Index(labels[0], name=rows[0])
     columns, units, left_out = {}, {}, []

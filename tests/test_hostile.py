@@ -489,3 +489,32 @@ def test_python_m_nesjax_is_the_command():
 def test_optimize_names_an_option_it_does_not_take():
     with pytest.raises(TypeError, match=r"unknown option 'wrt' \(the names to optimise are design=\)"):
         nj.optimize(_lo_nes(), wrt=("nes[0].alpha",), bounds={"nes[0].alpha": (0.5, 2.0)})
+
+
+def test_a_table_of_what_is_not_a_dataset_or_of_unknown_rows_is_named():
+    import xarray as xr
+
+    from nesjax.io import dataset_table
+
+    for bad in (None, {"e_nes": [1.0]}):
+        with pytest.raises(TypeError, match="ds must be the xarray.Dataset"):
+            dataset_table(bad)
+    with pytest.raises(ValueError, match="rows: no dimension"):
+        dataset_table(xr.Dataset())
+    ds = xr.Dataset({"e": (("a",), np.arange(3.0))}, coords={"a": [1, 2, 3]})
+    with pytest.raises(ValueError, match="rows: unknown dimension 'b'"):
+        dataset_table(ds, rows=("b",))
+    assert list(dataset_table(ds)["e"]) == [0.0, 1.0, 2.0]
+
+
+def test_an_unknown_compiler_options_setting_is_named(monkeypatch):
+    from nesjax.engine import programs
+
+    monkeypatch.setenv("NESJAX_COMPILER_OPTIONS", "fast")
+    programs.compiler_options.cache_clear()
+    try:
+        with pytest.raises(ValueError, match="NESJAX_COMPILER_OPTIONS must be unset or 'none'"):
+            programs.compiler_options()
+    finally:
+        monkeypatch.delenv("NESJAX_COMPILER_OPTIONS")
+        programs.compiler_options.cache_clear()

@@ -32,7 +32,10 @@ def compiler_options() -> dict[str, Any] | None:
     """The options nesjax's programs are compiled with on this backend (None: XLA's
     defaults). Decided at the first compile (the backend must not start at import:
     ``nesjax.configure`` comes first)."""
-    if jax.default_backend() != "cpu" or os.environ.get("NESJAX_COMPILER_OPTIONS", "").lower() == "none":
+    choice = os.environ.get("NESJAX_COMPILER_OPTIONS", "").strip().lower()
+    if choice not in ("", "none"):
+        raise ValueError(f"NESJAX_COMPILER_OPTIONS must be unset or 'none', got {choice!r}")
+    if jax.default_backend() != "cpu" or choice == "none":
         return None
     try:
         jax.jit(lambda x: x + 1.0, compiler_options=CPU_OPTIONS).lower(1.0).compile()
@@ -54,13 +57,11 @@ def _top_level(args) -> bool:
 
 class _Program:
     """A function ``jax.jit``-ed at its first use with ``compiler_options()`` (called
-    inside another transformation, or where ``xla_defaults(args, kwargs)`` says so: a
-    plain ``jax.jit``)."""
+    inside another transformation: a plain ``jax.jit``, part of that program)."""
 
-    def __init__(self, fun, kwargs: dict, xla_defaults=None):
+    def __init__(self, fun, kwargs: dict):
         functools.update_wrapper(self, fun)
         self._fun, self._kwargs, self._jitted, self._nested = fun, kwargs, None, None
-        self._xla_defaults = xla_defaults
 
     def _get(self):
         if self._jitted is None:
@@ -68,7 +69,7 @@ class _Program:
         return self._jitted
 
     def __call__(self, *args, **kwargs):
-        if _top_level((args, kwargs)) and not (self._xla_defaults and self._xla_defaults(args, kwargs)):
+        if _top_level((args, kwargs)):
             return self._get()(*args, **kwargs)
         if self._nested is None:
             self._nested = jax.jit(self._fun, **self._kwargs)
@@ -81,11 +82,9 @@ class _Program:
         return self._get().trace(*args, **kwargs)
 
 
-def jit(fun=None, *, xla_defaults=None, **kwargs):
+def jit(fun=None, **kwargs):
     """``jax.jit`` (same arguments) with nesjax's ``compiler_options()``; usable as
-    ``@jit`` and ``@functools.partial(jit, static_argnames=...)``. ``xla_defaults``: a
-    predicate of a call's ``(args, kwargs)`` for the calls compiled with XLA's defaults
-    instead (the lockstep programs of maps and batches: their runtime is the product)."""
+    ``@jit`` and ``@functools.partial(jit, static_argnames=...)``."""
     if fun is None:
-        return functools.partial(jit, xla_defaults=xla_defaults, **kwargs)
-    return _Program(fun, kwargs, xla_defaults)
+        return functools.partial(jit, **kwargs)
+    return _Program(fun, kwargs)
