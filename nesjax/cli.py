@@ -282,6 +282,27 @@ def parse_axis(text: str) -> tuple[str, np.ndarray]:
         raise ValueError(f"--axis: expected NAME=LO:HI:N[:log] or NAME=V1,V2,..., got {text!r}") from None
 
 
+def _cluster_options(args) -> dict:
+    """``client=`` / ``workers=`` from --scheduler and --dask-workers (--workers: the same)."""
+    workers = args.dask_workers if args.dask_workers is not None else args.workers
+    if args.scheduler is not None and workers is not None:
+        raise ValueError("give either --scheduler (an existing cluster) or --dask-workers (a local one), not both")
+    if args.scheduler is not None:
+        if not args.scheduler.strip():
+            raise ValueError("--scheduler: expected a Dask scheduler address such as tcp://host:8786")
+        return {"client": args.scheduler}
+    return {"workers": 1 if workers is None else workers}  # 1: in-process devices share the cores
+
+
+def _add_cluster_flags(p, what: str) -> None:
+    p.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                   help=f"run {what} on an existing Dask cluster (tcp://host:8786); needs nesjax[dask]")
+    p.add_argument("--dask-workers", type=int, default=None, metavar="N",
+                   help=f"run {what} on a local Dask cluster of N worker processes (default: none, the "
+                        "in-process devices; on one CPU machine they cost less)")  # fmt: skip
+    p.add_argument("--workers", type=int, default=None, help=argparse.SUPPRESS)  # the old name of --dask-workers
+
+
 def _cmd_map(args) -> int:
     from nesjax.maps import efficiency_map, points_per_second, save_map, save_mat
 
@@ -294,9 +315,8 @@ def _cmd_map(args) -> int:
     opts = dict(t_end=args.t_end, n_modes=args.n_modes)
     if args.rtol is not None:
         opts["rtol"] = args.rtol
-    workers = 1 if args.workers is None else args.workers  # in-process devices share the cores
     ds = efficiency_map(params, axes, rule=args.rule, chunk_size=args.chunk_size, store=args.store,
-                        progress=not args.quiet, accuracy=args.accuracy, workers=workers, **opts)
+                        progress=not args.quiet, accuracy=args.accuracy, **_cluster_options(args), **opts)
     if args.out:
         save_map(ds, args.out)
     if args.mat:
@@ -314,7 +334,7 @@ def _cmd_map(args) -> int:
                  for i, name in enumerate(ds["e_nes"].dims)},
         "max_error_estimate": float(np.nanmax(ds["error_estimate"].values)),
         "points_per_second": points_per_second(ds), "n_devices": int(ds.attrs["n_devices"]),
-        "lane_efficiency": float(ds.attrs["lane_efficiency"]), "out": args.out, "mat": args.mat, "plot": args.plot,
+        "n_processes": int(ds.attrs["n_processes"]), "lane_efficiency": float(ds.attrs["lane_efficiency"]), "out": args.out, "mat": args.mat, "plot": args.plot,
     }  # fmt: skip
     if args.json:
         _print_json(summary)
@@ -569,7 +589,7 @@ def _cmd_reproduce(args) -> int:
     from nesjax.reproduce import run
 
     only = None if args.only is None else [n.strip() for n in args.only.split(",") if n.strip()]
-    done = run(args.out, quick=not args.full, only=only, workers=args.workers, progress=not args.quiet)
+    done = run(args.out, quick=not args.full, only=only, progress=not args.quiet, **_cluster_options(args))
     if True:  # results are printed even with --quiet (it silences progress only)
         print(f"{len(done)} artefacts in {sum(a.seconds for a in done):.0f} s; report: "
               f"{pathlib.Path(args.out) / 'report.md'}")
@@ -660,9 +680,7 @@ def _map_parser(sub) -> None:
                    help=f"points per device per compiled call: one lockstep group (default {DEFAULT_CHUNK}, as "
                         "nesjax.efficiency_map)")  # fmt: skip
     p.add_argument("--store", metavar="DIR", help="keep finished chunks here; rerun to resume")
-    p.add_argument("--workers", type=int, default=None,
-                   help="worker processes sharing the chunks through the store (default 1: the map is "
-                        "already sharded over one in-process CPU device per core)")
+    _add_cluster_flags(p, "the map's chunks")
     p.add_argument("--out", metavar="FILE", help="write the map (.nc NetCDF, .zarr, or .csv: a row per point)")
     p.add_argument("--plot", metavar="FILE", help="contour plot (paper Fig. 4/5 style)")
     p.add_argument("--mat", metavar="FILE", help="MATLAB export (.mat)")
@@ -761,7 +779,7 @@ def _reproduce_parser(sub) -> None:
     from nesjax.reproduce import ARTEFACTS
 
     p.add_argument("--only", metavar="NAMES", help=f"comma-separated subset of: {','.join(ARTEFACTS)}")
-    p.add_argument("--workers", type=int, default=None, help="worker processes for the maps (default 1: maps shard over in-process CPU devices)")
+    _add_cluster_flags(p, "the maps and the optimisations' starts")
     p.add_argument("--quiet", action="store_true", help="no progress display (the summary is still printed)")
     p.set_defaults(func=_cmd_reproduce)
 
@@ -802,7 +820,12 @@ def main(argv: list[str] | None = None) -> int:
         with warnings.catch_warnings():
             warnings.showwarning = show
             return args.func(args)
-    except (ValueError, TypeError, OSError) as exc:  # bad input or a file that cannot be read or written
+    except (ValueError, TypeError, OSError, TimeoutError) as exc:  # bad input, a file, a cluster that fails
+        print(f"nesjax {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except ImportError as exc:
+        if "nesjax[dask]" not in str(exc):
+            raise
         print(f"nesjax {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

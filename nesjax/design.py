@@ -516,6 +516,7 @@ def optimize(
     t_end: float = 20.0,
     progress: bool = True,
     checkpoint: str | os.PathLike | None = None,
+    client=None,
     **simulate_options,
 ) -> OptimizeResult:
     """Maximise E_NES (or a robust version) over the NES design, from several starts.
@@ -545,7 +546,11 @@ def optimize(
         progress: a progress bar.
         checkpoint: a file (.npz) written atomically after every iteration; rerunning
             with the same arguments resumes from it (and refuses one made with other
-            settings).
+            settings). Not with ``client``.
+        client: a ``distributed.Client`` or a scheduler address: each start is a task
+            on that cluster (``nesjax.cluster``), its whole descent on one worker;
+            the same result as without a client (every start's lanes have their own
+            clock, so a start's numbers do not depend on the others).
         **simulate_options: ``solve_and_grad``'s (rtol, dt, n_modes, ...).
 
     Returns:
@@ -574,8 +579,6 @@ def optimize(
     opt = optax.chain(default_optimizer(steps) if optimizer is None else optimizer, project_unit_box())
     _check_run(system, t_end, simulate_options)  # everything validated before any compile
     n_amp = 1 if amps is None else amps.size
-    lanes_for = _lanes(system, box, amps, n_starts)
-
     state = jax.vmap(opt.init)(jnp.asarray(u))
     rec = {key: [] for key in ("u", "x", "e", "obj", "grad", "status")}
     elapsed, save = 0.0, None
@@ -585,11 +588,14 @@ def optimize(
             u, state, rec, elapsed = _load_checkpoint(checkpoint, ckpt_key, state)
         save = functools.partial(_save_checkpoint, checkpoint, ckpt_key)
 
-    def evaluate(x):
-        return _evaluate(lanes_for(x), x, box, amps, softmin, n_starts, t_end, simulate_options)
-
-    wall = _iterate(u, state, rec, elapsed, steps, box, evaluate, jax.jit(jax.vmap(opt.update)), save, progress)
-    H = {key: np.stack(val) for key, val in rec.items()}  # (iteration, start, ...)
+    if client is not None:
+        if checkpoint is not None:
+            raise ValueError("checkpoint: not with client= (each start runs whole on one worker); drop one of them")
+        H, wall = _starts_on_cluster(client, system, box, amps, softmin, opt, steps, u, t_end, simulate_options,
+                                     progress)  # fmt: skip
+    else:
+        H, wall = descend(system, box, amps, softmin, opt, steps, u, t_end, simulate_options, progress,
+                          state=state, rec=rec, elapsed=elapsed, save=save)  # fmt: skip
     best_it, best_start, best_system, e_best = _best(H, system, box, amps, t_end, simulate_options)
     history = _history(H, box, amps, objective, softmin, seed)
     return OptimizeResult(
@@ -604,6 +610,43 @@ def optimize(
         design=box.names,
         box=box,
     )
+
+
+def descend(system: System, box: Box, amps, softmin, opt, steps: int, u: np.ndarray, t_end, simulate_options,
+            progress: bool = False, *, state=None, rec=None, elapsed: float = 0.0, save=None) -> tuple[dict, float]:  # fmt: skip
+    """The descent of the starts ``u`` (unit box, (starts, k)), all as lanes of one
+    solve per iteration: the history {u, x, e, obj, grad, status} as arrays
+    (iteration, start, ...) and the wall time (a cluster task: one start's)."""
+    n_starts = u.shape[0]
+    lanes_for = _lanes(system, box, amps, n_starts)
+    if state is None:
+        state = jax.vmap(opt.init)(jnp.asarray(u))
+    if rec is None:
+        rec = {key: [] for key in ("u", "x", "e", "obj", "grad", "status")}
+
+    def evaluate(x):
+        return _evaluate(lanes_for(x), x, box, amps, softmin, n_starts, t_end, simulate_options)
+
+    wall = _iterate(u, state, rec, elapsed, steps, box, evaluate, jax.jit(jax.vmap(opt.update)), save, progress)
+    return {key: np.stack(val) for key, val in rec.items()}, wall
+
+
+def _starts_on_cluster(client, system, box, amps, softmin, opt, steps, u, t_end, simulate_options, progress):
+    """Every start's descent as a task (``nesjax.cluster.run_tasks``), the histories
+    joined along the start axis; the wall time of the whole."""
+    from tqdm.auto import tqdm
+
+    from nesjax.cluster import client_for, run_tasks
+
+    t0 = time.perf_counter()
+    bar = tqdm(total=u.shape[0], desc="optimize (starts)", unit="start", disable=not progress)
+    with client_for(client) as c:
+        parts = run_tasks(c, descend, ((system, box, amps, softmin, opt, steps, u[i : i + 1], t_end, simulate_options)
+                                       for i in range(u.shape[0])),
+                          name="optimize", on_result=lambda i, _: bar.update())  # fmt: skip
+    bar.close()
+    H = {key: np.concatenate([h[key] for h, _ in parts], axis=1) for key in parts[0][0]}
+    return H, time.perf_counter() - t0
 
 
 def _iterate(u, state, rec: dict, elapsed: float, steps: int, box: Box, evaluate, update, save, progress: bool) -> float:

@@ -392,13 +392,15 @@ def response_curve(
     steps_per_period: int = STEPS_PER_PERIOD,
     n_tol: float = 1e-8,
     progress: bool = False,
+    client=None,
 ):
     """The frequency-response curve: periodic orbits continued in omega through folds,
     with their Floquet multipliers, stability and the events on the branch.
 
     Args:
         system: a ``System`` whose only load is one ``Harmonic`` (its ``omega`` is the
-            continuation parameter; ``duration`` must be None).
+            continuation parameter; ``duration`` must be None); or a list of them,
+            for a list of curves (every system checked before any work).
         omega: (low, high) forcing frequencies (angular); the branch starts at low
             from the linear response and ends when it passes high.
         n_points: the resolution: arclength steps start at 2 / n_points (omega
@@ -410,7 +412,9 @@ def response_curve(
             while an orbit computed with twice as many steps differs by more than
             ``n_tol`` (relative).
         n_tol: the discretization tolerance.
-        progress: print a line per point.
+        progress: print a line per point (a list: a progress bar over the curves).
+        client: a ``distributed.Client`` or a scheduler address: with a list of
+            systems, each curve is a task on that cluster (``nesjax.cluster``).
 
     Returns:
         An ``xarray.Dataset`` along ``point``: ``omega``, ``amplitude`` (point,
@@ -420,12 +424,54 @@ def response_curve(
         ``x0`` (point, state: the orbit's state at t = 0), ``newton_iterations``,
         ``residual``, ``steps_per_period``, ``discretization``; the events along
         ``event`` (``event_kind``, ``event_omega``, ``event_amplitude``; see
-        ``events``); attributes ``stop_reason`` and ``n_unstable``.
+        ``events``); attributes ``stop_reason`` and ``n_unstable``. For a list of
+        systems, the list of their curves, in order.
 
     Raises:
         ValueError: no Harmonic load, two of them, another load, a Harmonic with a
             duration, a reversed or non-positive omega range, bad counts.
     """
+    if isinstance(system, (list, tuple)):
+        return _curves(list(system), client, progress, dict(omega=omega, n_points=n_points, max_points=max_points,
+                                                              steps_per_period=steps_per_period, n_tol=n_tol))
+    if client is not None:
+        raise ValueError("client: one curve runs here; pass a list of systems to run the curves on the cluster")
+    return _curve(system, omega, n_points, max_points, steps_per_period, n_tol, progress)
+
+
+def _curves(systems: list, client, progress, options: dict) -> list:
+    """A list of curves: each system checked first, then the curves here (in order) or
+    as tasks on a cluster."""
+    if not systems:
+        raise ValueError("system: an empty list of systems")
+    checks.switch("progress", progress)
+    for i, s in enumerate(systems):
+        if not isinstance(s, System):
+            raise TypeError(f"system[{i}]: expected a System, got {type(s).__name__}")
+        _harmonic_index(s)
+        s.check_stable_rest(f"frc.response_curve: system[{i}]")
+    check_range("omega", options["omega"])
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=len(systems), desc="frc curves", unit="curve", disable=not progress, file=sys.stderr)
+    argsets = ((s, *options.values(), False) for s in systems)
+    try:
+        if client is None:
+            out = []
+            for args in argsets:
+                out.append(_curve(*args))
+                bar.update()
+            return out
+        from nesjax.cluster import client_for, run_tasks
+
+        with client_for(client) as c:
+            return run_tasks(c, _curve, argsets, name="frc", on_result=lambda i, _: bar.update())
+    finally:
+        bar.close()
+
+
+def _curve(system: System, omega, n_points, max_points, steps_per_period, n_tol, progress):
+    """One system's curve (``response_curve``)."""
     import xarray as xr
 
     index = _harmonic_index(system)

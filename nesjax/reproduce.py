@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from nesjax.cluster import client_for
 from nesjax.io import atomic_write_text
 from nesjax.params import Params
 from nesjax.simulate import DEFAULT_RTOL
@@ -41,7 +42,7 @@ class Context:
 
     out: pathlib.Path
     quick: bool = True
-    workers: int = 1
+    client: Any = None  # a Dask client for the maps and the optimisations' starts (nesjax.cluster)
     progress: bool = False
     shared: dict = dataclasses.field(default_factory=dict)
 
@@ -149,7 +150,7 @@ def _map(ctx: Context, name: str, axes: dict, rule=None):
     from nesjax.maps import efficiency_map, save_map
 
     rtol = DEFAULT_RTOL if ctx.quick else 3e-4
-    ds = efficiency_map(Params(), axes, rule=rule, rtol=rtol, workers=ctx.workers, progress=ctx.progress,
+    ds = efficiency_map(Params(), axes, rule=rule, rtol=rtol, client=ctx.client, progress=ctx.progress,
                         store=ctx.out / f".{name}_store")  # fmt: skip
     save_map(ds, ctx.out / f"{name}_map.nc")
     return ds
@@ -375,7 +376,7 @@ def design(ctx: Context) -> Artefact:
     bg = ctx.shared.get("fig4_ds")
     if bg is None:
         axes = {"alpha": np.geomspace(50, 2000, 24), "xs": np.linspace(-0.5, 0.5, 17)}
-        bg = efficiency_map(Params(), axes, workers=ctx.workers, progress=ctx.progress, estimate=False)
+        bg = efficiency_map(Params(), axes, client=ctx.client, progress=ctx.progress, estimate=False)
     plot_optimization(nom, ctx.out / "design_paths.png", map_ds=bg)
     check = np.linspace(10.0, 140.0, 27)
     e_nom = np.asarray(simulate(nom.params.replace(A=check)).e_nes)
@@ -496,9 +497,10 @@ def _report(ctx: Context, done: list[Artefact], total_seconds: float) -> str:
 
 
 def run(out="nesjax-reproduce", *, quick: bool = True, only: Sequence[str] | None = None, workers: int | None = None,
-        progress: bool = True) -> list[Artefact]:  # fmt: skip
-    """Run the artefacts (all, or ``only``) into folder ``out`` and write ``report.md``."""
-    from tqdm.auto import tqdm
+        client=None, progress: bool = True) -> list[Artefact]:  # fmt: skip
+    """Run the artefacts (all, or ``only``) into folder ``out`` and write ``report.md``;
+    the maps and the optimisations' starts on a Dask cluster: ``client`` (a client or
+    a scheduler address), or ``workers`` > 1 worker processes here."""
 
     names = list(ARTEFACTS) if only is None else list(only)
     unknown = [n for n in names if n not in ARTEFACTS]
@@ -507,7 +509,14 @@ def run(out="nesjax-reproduce", *, quick: bool = True, only: Sequence[str] | Non
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     workers = 1 if workers is None else int(workers)
-    ctx = Context(out=out, quick=quick, workers=workers, progress=False)
+    with client_for(client, workers) as cluster:
+        return _run(Context(out=out, quick=quick, client=cluster, progress=False), names, progress)
+
+
+def _run(ctx: Context, names: list[str], progress: bool) -> list[Artefact]:
+    from tqdm.auto import tqdm
+
+    out = ctx.out
     done: list[Artefact] = []
     t_all = time.perf_counter()
     bar = tqdm(names, desc="reproduce", unit="artefact", disable=not progress)

@@ -11,7 +11,7 @@ import pytest
 
 import nesjax as nj
 from nesjax.reference import reference_solution
-from nesjax.simulate import FAILED, NO_INPUT, OK
+from nesjax.simulate import NO_INPUT, OK
 
 
 def _lo_nes(**loads):
@@ -233,12 +233,3 @@ def test_configure_reports_its_settings_and_refuses_late_devices():
         configure(cpu_devices=len(jax.devices("cpu")) + 1)
     with pytest.raises((ValueError, TypeError)):
         configure(cpu_devices="many")
-
-
-@pytest.mark.slow
-def test_workers_without_a_store_give_the_single_process_map():
-    axes = {"alpha": np.array([300.0, 900.0]), "xs": np.array([-0.3, 0.2])}
-    two = nj.efficiency_map(axes=axes, t_end=1.0, chunk_size=2, progress=False, workers=2)
-    one = nj.efficiency_map(axes=axes, t_end=1.0, chunk_size=2, progress=False)
-    np.testing.assert_array_equal(two.e_nes.values, one.e_nes.values)
-    assert int(two.attrs["n_processes"]) == 2 and not np.any(two.status.values & FAILED)

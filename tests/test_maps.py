@@ -136,14 +136,6 @@ def test_batched_gradients_and_two_device_maps_do_not_deadlock():
     assert r.returncode == 0 and "done" in r.stdout, r.stderr[-2000:]
 
 @pytest.mark.slow
-def test_two_worker_processes_give_the_same_map(tmp_path):
-    one = efficiency_map(axes=SMALL, t_end=T_END, chunk_size=4, progress=False)
-    two = efficiency_map(axes=SMALL, t_end=T_END, chunk_size=4, progress=False, workers=2, store=tmp_path / "s")
-    xr.testing.assert_allclose(one, two, rtol=1e-12)
-    assert two.attrs["n_processes"] == 2
-
-
-@pytest.mark.slow
 def test_resume_after_sigkill_gives_identical_dataset(tmp_path):
     store = tmp_path / "store"
     axes = {"alpha": np.geomspace(100, 2000, 4), "xs": np.array([-0.5, 0.0, 0.3])}
@@ -306,15 +298,3 @@ def test_plot_map_2d(tmp_path):
     ds = efficiency_map(axes=SMALL, t_end=T_END, progress=False)
     plot_map(ds, tmp_path / "map.png")
     assert (tmp_path / "map.png").stat().st_size > 10_000
-
-
-@pytest.mark.slow
-def test_two_jax_distributed_processes_share_a_map_through_one_store():
-    """``benchmarks/distributed_map.py``: two local processes joined by
-    ``jax.distributed`` (loopback) build one map through a shared store; the result
-    must be identical to a single-process map (the script asserts it)."""
-    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "distributed_map.py")], capture_output=True,
-                       text=True, timeout=900)  # fmt: skip
-    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
-    assert "map identical to the single-process one" in r.stdout
-    assert r.stdout.count("2 processes shared") == 2

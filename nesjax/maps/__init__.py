@@ -1,8 +1,8 @@
 """Efficiency maps: E_NES over a grid of parameters, batched, sharded, resumable.
 
 The package: ``axes`` (the grid and the rules), ``store`` (chunk files, manifest,
-resume), ``sweep`` (chunks over the devices, refinement rounds), ``workers`` (worker
-processes), ``dataset`` (the ``xarray`` result and its files) and ``api``
+resume), ``sweep`` (chunks over the devices or a Dask cluster, refinement rounds),
+``dataset`` (the ``xarray`` result and its files) and ``api``
 (``efficiency_map``).
 
 ``efficiency_map(params, {"alpha": ..., "xs": ...})`` flattens the grid, runs it in
@@ -25,8 +25,9 @@ lane-steps paid.
 With ``store=DIR`` every finished chunk is written atomically (``os.replace``) as a
 small ``.npz`` next to a manifest that fingerprints every point's parameters and the
 options; a rerun skips finished chunks, and a store made for another map is refused.
-Under ``jax.distributed`` (several processes), process p takes chunks p, p + P, ...,
-and all of them meet at the store (a shared directory) before assembling the result.
+With ``client=`` (a Dask cluster, ``nesjax.cluster``) every chunk of every pass is a
+task, handed to the workers as they free up and rerun elsewhere when a worker dies;
+the caller writes each finished chunk to the store, so a stopped map resumes there.
 """
 
 from nesjax.maps.api import (
@@ -39,10 +40,9 @@ from nesjax.maps.api import (
 from nesjax.maps.axes import AXIS_ALIASES, RULES, expand_axes, fig5_rule, grid_points
 from nesjax.maps.dataset import points_per_second, save_map, save_mat
 from nesjax.maps.store import CHUNK_FORMAT, StoreWarning
-from nesjax.maps.workers import worker_entry
 
 __all__ = [
     "efficiency_map", "fig5_rule", "grid_points", "expand_axes", "save_map", "save_mat", "points_per_second",
-    "StoreWarning", "worker_entry", "DEFAULT_CHUNK", "LOCKSTEP_BLOCK", "LOCKSTEP_RTOL", "RESULT_FIELDS",
+    "StoreWarning", "DEFAULT_CHUNK", "LOCKSTEP_BLOCK", "LOCKSTEP_RTOL", "RESULT_FIELDS",
     "AXIS_ALIASES", "RULES", "CHUNK_FORMAT",
 ]  # fmt: skip

@@ -11,6 +11,7 @@ import jax
 import numpy as np
 
 from nesjax import checks
+from nesjax.cluster import client_for, devices_per_worker
 from nesjax.engine import (
     COARSE_FACTOR,
     DEFAULT_ACCURACY,
@@ -29,7 +30,6 @@ from nesjax.maps.axes import system_grid
 from nesjax.maps.dataset import annotate
 from nesjax.maps.store import RESULT_FIELDS, Store, fingerprint
 from nesjax.maps.sweep import in_point_order, lane_efficiency, refine_points, run_sweep, template
-from nesjax.maps.workers import start_workers, stop_workers, worker_failure
 from nesjax.params import Params, as_system, in_form_of, system_function
 from nesjax.physics import System
 from nesjax.physics.inputs import check_input
@@ -60,6 +60,7 @@ def efficiency_map(
     estimate: bool = True,
     sort: bool = True,
     workers: int = 1,
+    client: Any = None,
     share: tuple[int, int] | None = None,
     timeout: float = 3600.0,
     n_modes: int = 7,
@@ -116,10 +117,19 @@ def efficiency_map(
             two successive refinements agree; the finest run is kept, ``refinements``
             counts the rounds, and a point that does not settle keeps INACCURATE.
             0: none.
-        workers: worker processes sharing the chunks through the store (on CPU,
-            in-process devices, ``nesjax.configure(cpu_devices=...)``, are faster).
-        share: (i, n): this process's share under ``jax.distributed``.
-        timeout: seconds to wait for other processes' chunks.
+        workers: > 1: run on a Dask cluster of that many worker processes on this
+            machine (``nesjax.cluster.local_cluster``; needs ``nesjax[dask]``). On
+            CPU, in-process devices (``nesjax.configure(cpu_devices=...)``) cost
+            less: no second compile, no transfers.
+        client: a ``distributed.Client`` or a scheduler address: every chunk of
+            every pass is a task on that cluster, handed to workers as they free up
+            and rerun elsewhere if a worker dies (``nesjax.cluster``); a task is one
+            lockstep group per device of the largest worker, so the numbers are
+            those of the same map without a client on as many devices. Results
+            come back here and into ``store`` as they finish.
+        share: retired (the ``jax.distributed`` round robin); use ``client``.
+        timeout: with a cluster, seconds without any task finishing before the
+            map gives up with a ``TimeoutError`` (no workers, or all stuck).
         n_modes: as for ``simulate`` (``Params`` only).
         rtol: as for ``simulate`` (default: 3e-3 in lockstep, where every lane is
             stepped at least as finely as its own error asks; 1.1e-3 otherwise).
@@ -144,14 +154,10 @@ def efficiency_map(
     """
     wall0 = time.perf_counter()
     # as given: what worker processes are started with
-    call = dict(params=params, axes=axes, t_end=t_end, rule=rule, chunk_size=chunk_size, store=store, progress=False,
-                accuracy=accuracy, estimate=estimate, sort=sort, timeout=timeout, n_modes=n_modes, rtol=rtol, dt=dt,
-                dt0=dt0, dt_min=dt_min, dt_max=dt_max, max_steps=max_steps, scheme=scheme, cubic=cubic,
-                lockstep=lockstep, refine=refine)  # fmt: skip
     params = Params() if params is None else params
     system = as_system(params, n_modes)  # the model given, as the System the map runs
-    me, n_share = _check_options(chunk_size, accuracy, workers, share, store, lockstep, refine, estimate, sort,
-                                 progress, timeout)
+    _check_options(chunk_size, accuracy, workers, client, share, store, lockstep, refine, estimate, sort, progress,
+                   timeout)  # fmt: skip
     if rtol is None:
         rtol = LOCKSTEP_RTOL if lockstep else DEFAULT_RTOL
     controller = make_controller(rtol=rtol, dt=dt, dt0=dt0, dt_min=dt_min, dt_max=dt_max)
@@ -159,72 +165,47 @@ def efficiency_map(
     grid = _grid(params, system, axes, rule, n_modes)
     check_input(grid.points)
     opts = make_options(t_end, controller, max_steps)
-    n_dev = len(jax.local_devices())
-    # one group of lanes per device and call: consecutive points of the run's order,
-    # the same groups whatever the number of devices (a call of fewer points pads)
-    group = min(int(chunk_size), lane_bucket(grid.n))
-    chunk = n_dev * group
-    static = make_static(grid.points, grid.n, template(grid.points), scheme_obj, controller,
-                         lockstep_block=LOCKSTEP_BLOCK if lockstep else 0)  # fmt: skip
-    # the estimate rides along in lockstep: the same run at twice the step, in the same loop
-    paired = bool(estimate and lockstep and controller.adaptive)
-    static = static._replace(companion=(COMPANION,) if paired else ())
-    record = {
-        "axes": {k: v.tolist() for k, v in grid.axes.items()}, "rule": getattr(rule, "__name__", rule),
-        **grid.description, "options": {**{k: float(v) for k, v in opts._asdict().items()},
-                                        **{k: float(v) for k, v in named_leaves(controller).items()}},
-        "static": repr(static), "chunk": chunk, "estimate": bool(estimate), "sort": bool(sort),
-        "coarse_factor": COARSE_FACTOR, "refine": int(refine), "accuracy": float(accuracy),
-    }  # fmt: skip
-    tmp_store = None
-    if workers > 1 and n_share == 1:  # this process is worker 0 of a local share
-        if store is None:
-            import tempfile
+    with client_for(client, workers, timeout) as cluster:
+        n_dev = len(jax.local_devices()) if cluster is None else devices_per_worker(cluster)
+        n_proc = 1 if cluster is None else len(cluster.nthreads())
+        # one group of lanes per device and call: consecutive points of the run's order,
+        # the same groups whatever the number of devices (a call of fewer points pads)
+        group = min(int(chunk_size), lane_bucket(grid.n))
+        chunk = n_dev * group
+        static = make_static(grid.points, grid.n, template(grid.points), scheme_obj, controller,
+                             lockstep_block=LOCKSTEP_BLOCK if lockstep else 0)  # fmt: skip
+        # the estimate rides along in lockstep: the same run at twice the step, in the same loop
+        paired = bool(estimate and lockstep and controller.adaptive)
+        static = static._replace(companion=(COMPANION,) if paired else ())
+        record = {
+            "axes": {k: v.tolist() for k, v in grid.axes.items()}, "rule": getattr(rule, "__name__", rule),
+            **grid.description, "options": {**{k: float(v) for k, v in opts._asdict().items()},
+                                            **{k: float(v) for k, v in named_leaves(controller).items()}},
+            "static": repr(static), "chunk": chunk, "estimate": bool(estimate), "sort": bool(sort),
+            "coarse_factor": COARSE_FACTOR, "refine": int(refine), "accuracy": float(accuracy),
+        }  # fmt: skip
+        st = Store(store, fingerprint(grid.points, record), record) if store is not None else None
 
-            tmp_store = tempfile.TemporaryDirectory(prefix="nesjax-map-")
-            store = call["store"] = tmp_store.name
-        me, n_share = 0, workers
-    st = Store(store, fingerprint(grid.points, record), record) if store is not None else None
-    procs = start_workers(call, workers, store) if workers > 1 and me == 0 and n_share == workers else []
+        def sweep(name, order, ctl, companion=True):
+            g = group
+            if name.startswith("refine"):  # a few points: a small program (one per power of two) of as many lanes
+                g = min(group, lane_bucket(order.size))
+            run_static = static if companion else static._replace(companion=())
+            if name.startswith("refine") and static.lockstep:  # few lanes, many steps: fewer decisions pay
+                run_static = run_static._replace(block=REFINE_BLOCK)
+            return run_sweep(name, grid.points, order, ctl, opts, run_static, g, n_dev, st, progress, cluster, timeout)
 
-    def sweep(name, order, ctl, companion=True):
-        size = chunk
-        if name.startswith("refine"):  # a few points: a small program (one per power of two) of as many lanes
-            size = n_dev * min(group, lane_bucket(order.size))
-        run_static = static if companion else static._replace(companion=())
-        if name.startswith("refine") and static.lockstep:  # few lanes, many steps: fewer decisions pay
-            run_static = run_static._replace(block=REFINE_BLOCK)
-        return run_sweep(name, grid.points, order, ctl, opts, run_static, size, st, progress, timeout, (me, n_share))
-
-    run_passes = _paired_passes if paired else _passes
-    passes = _with_workers(procs, lambda: run_passes(sweep, grid.n, controller, estimate, sort, refine, accuracy,
-                                                     chunk, n_dev))  # fmt: skip
-    if tmp_store is not None:
-        tmp_store.cleanup()
+        run_passes = _paired_passes if paired else _passes
+        passes = run_passes(sweep, grid.n, controller, estimate, sort, refine, accuracy, chunk, n_dev)
     attrs = dict(
         t_end=float(opts.t_end), rtol=float(controller.rtol) if controller.adaptive else 0.0,
         n_modes=int(getattr(system.structure, "n_modes", 0)), structure=static.layout.structure,
         scheme=scheme_obj.name, cubic=scheme_obj.cubic,
         fixed_dt=float(controller.dt) if not controller.adaptive else 0.0, rule=str(record["rule"] or ""),
         accuracy=float(accuracy), coarse_factor=COARSE_FACTOR if estimate else 0.0, chunk_size=chunk,
-        n_devices=n_dev, n_processes=n_share, lockstep=int(lockstep),
+        n_devices=n_dev, n_processes=n_proc, lockstep=int(lockstep),
     )  # fmt: skip
     return _dataset(grid, passes, attrs, accuracy, wall0)
-
-
-def _with_workers(procs, run):
-    """``run()``, then the worker processes stopped (killed if it raised); a
-    ``RuntimeError`` with its output when one of them failed."""
-    try:
-        out = run()
-    except BaseException:
-        stop_workers(procs, kill=True)
-        raise
-    stop_workers(procs)
-    for proc in procs:
-        if proc.returncode != 0:
-            raise RuntimeError(worker_failure(proc))
-    return out
 
 
 class Grid(NamedTuple):
@@ -252,9 +233,9 @@ class Passes(NamedTuple):
     timings: dict
 
 
-def _check_options(chunk_size, accuracy, workers, share, store, lockstep, refine, estimate, sort, progress, timeout):
-    """(this process's index, processes sharing the map); ``ValueError`` naming a bad
-    option."""
+def _check_options(chunk_size, accuracy, workers, client, share, store, lockstep, refine, estimate, sort, progress,
+                   timeout) -> None:  # fmt: skip
+    """``ValueError`` (``TypeError``, ``ImportError``) naming a bad option."""
     checks.count("chunk_size", chunk_size, 1, MAX_CHUNK)
     checks.positive("accuracy", accuracy)
     checks.count("workers", workers, 1, 256)
@@ -262,19 +243,23 @@ def _check_options(chunk_size, accuracy, workers, share, store, lockstep, refine
     for name, value in (("lockstep", lockstep), ("estimate", estimate), ("sort", sort), ("progress", progress)):
         checks.switch(name, value)
     checks.positive("timeout", timeout)
-    if share is None:
-        share = (jax.process_index(), jax.process_count())
-    try:
-        me, n_share = (checks.count("share[0]", share[0], 0), checks.count("share[1]", share[1], 1))
-    except (TypeError, IndexError, KeyError):
-        raise ValueError(f"share must be (i, n) with 0 <= i < n, got {share!r}") from None
-    if not 0 <= me < n_share:
-        raise ValueError(f"share must be (i, n) with 0 <= i < n, got {share!r}")
-    if n_share > 1 and store is None:
-        raise ValueError("several processes (workers, jax.distributed) need a shared store= directory")
+    if share is not None:
+        raise ValueError("share: the jax.distributed round robin is retired; run the map on a Dask cluster "
+                         "with client= (nesjax.cluster, docs: Running on a cluster)")  # fmt: skip
+    if client is not None and workers > 1:
+        raise ValueError("give either client= (a cluster) or workers= (a local one), not both")
+    if client is not None or workers > 1:
+        from nesjax.cluster import _distributed
+
+        _distributed()  # ImportError with the install hint, before any work
+    if client is not None and not isinstance(client, str):
+        from nesjax.cluster import _is_client
+
+        if not _is_client(client):
+            raise TypeError(f"client must be a distributed.Client or a scheduler address string, "
+                            f"got {type(client).__name__}")  # fmt: skip
     if store is not None:
         checks.output_path("store", store, directory=True)
-    return me, n_share
 
 
 def _grid(model, system: System, axes, rule, n_modes: int) -> Grid:

@@ -1,5 +1,5 @@
-"""Sweeps of a map: chunks over the local devices (``shard_map``), in a cost order, and the
-refinement rounds; results back in point order."""
+"""Sweeps of a map: chunks over the local devices (``shard_map``) or as tasks on a Dask
+cluster, in a cost order, and the refinement rounds; results back in point order."""
 
 from __future__ import annotations
 
@@ -20,8 +20,7 @@ from nesjax.engine import (
     refine_runs,
     solve_lanes,
 )
-from nesjax.maps.store import RESULT_FIELDS, Store
-from nesjax.maps.workers import WORKERS, worker_failure
+from nesjax.maps.store import RESULT_FIELDS
 from nesjax.physics import System
 
 _RUNNERS: dict[tuple, Callable] = {}
@@ -69,87 +68,88 @@ def _run_chunk(points: System, idx: np.ndarray, controller, opts: Options, stati
     return _collect(_launch_chunk(points, idx, controller, opts, static, chunk), idx)
 
 
-def _wait_for(store: Store, name: str, n_chunks: int, timeout: float, tick=None) -> None:
-    """Multi-process: wait until every process has written its chunks of a pass."""
-    deadline = time.monotonic() + timeout
-    while not all(store.chunk_path(name, i).exists() for i in range(n_chunks)):
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"waited {timeout:.0f} s for the other processes' chunks in {store.path}")
-        if tick is not None:
-            tick()
-        for proc in WORKERS:
-            if proc.poll() not in (None, 0):
-                raise RuntimeError(worker_failure(proc))
-        time.sleep(0.2)
+def _subset(points: System, idx: np.ndarray) -> System:
+    return jax.tree_util.tree_map(lambda v: np.asarray(v)[idx], points)
 
 
-def run_sweep(name, points, order, controller, opts, static, chunk, store, progress, timeout, share) -> tuple[dict, float]:
-    """Run the points ``order`` (indices into ``points``) in chunks; returns the results
+def chunk_task(sub: System, controller, opts: Options, static: Static, group: int) -> dict:
+    """A cluster task (``nesjax.cluster``): the points of one chunk, run on this
+    worker's devices in calls of one lockstep group of ``group`` lanes per device (the
+    groups, so the numbers, are the caller's whatever the worker's devices)."""
+    n = int(np.shape(jax.tree_util.tree_leaves(sub)[0])[0])
+    size = len(jax.local_devices()) * group
+    pieces = [_run_chunk(sub, np.arange(s, min(n, s + size)), controller, opts, static, size)
+              for s in range(0, n, size)]  # fmt: skip
+    return {f: np.concatenate([p[f] for p in pieces]) for f in RESULT_FIELDS}
+
+
+def run_sweep(name, points, order, controller, opts, static, group: int, per_call: int, store, progress,
+              client=None, timeout: float = 3600.0) -> tuple[dict, float]:  # fmt: skip
+    """Run the points ``order`` (indices into ``points``) in chunks of ``per_call``
+    lockstep groups of ``group`` points, here or (``client``) as tasks on a Dask
+    cluster; each finished chunk goes to the store as it arrives. Returns the results
     aligned with ``order`` and the wall time spent computing."""
+    chunk = per_call * group
     n = order.size
     n_chunks = math.ceil(n / chunk)
     pieces = [None] * n_chunks
-    me, n_proc = share
     todo = []
     for i in range(n_chunks):
         loaded = store.load(name, i, order[i * chunk : (i + 1) * chunk]) if store is not None else None
         if loaded is not None:
             pieces[i] = loaded
-        elif i % n_proc == me:
+        else:
             todo.append(i)
-    sizes = [min(chunk, n - i * chunk) for i in range(n_chunks)]
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
         done = sum(p["index"].size for p in pieces if p is not None)
-        label = f"{name} pass" + (f" ({n_proc} processes)" if n_proc > 1 else "")
+        label = f"{name} pass" + (f" ({len(client.nthreads())} workers)" if client is not None else "")
         bar = tqdm(total=n, initial=done, desc=label, unit="pt", smoothing=0.3)
 
-    def show_progress():  # the whole map's: chunks written by every process count
-        if bar is None:
-            return
-        if n_proc > 1:
-            bar.n = sum(s for i, s in enumerate(sizes) if pieces[i] is not None or store.chunk_path(name, i).exists())
-            bar.refresh()
-        else:
-            bar.n = sum(s for i, s in enumerate(sizes) if pieces[i] is not None)
-            bar.refresh()
+    def finished(i: int, piece: dict) -> None:
+        pieces[i] = piece
+        if store is not None:
+            store.save(name, i, piece)
+        if bar is not None:
+            bar.update(piece["index"].size)
 
-    seconds = 0.0
     t0 = time.perf_counter()
     try:
-        # One chunk in flight ahead of the one being collected: a device that finishes
-        # its group early starts on the next chunk instead of waiting for the others.
-        flying = None
-        for i in [*todo, None]:
-            launched = None
-            if i is not None:
-                idx = order[i * chunk : (i + 1) * chunk]
-                launched = (i, idx, _launch_chunk(points, idx, controller, opts, static, chunk))
-            if flying is not None:
-                j, jdx, sol = flying
-                pieces[j] = _collect(sol, jdx)
-                if store is not None:
-                    store.save(name, j, pieces[j])
-                show_progress()
-            flying = launched
-        seconds = time.perf_counter() - t0 if todo else 0.0
-        if n_proc > 1:
-            _wait_for(store, name, n_chunks, timeout, show_progress)
-            show_progress()
+        if client is None:
+            _sweep_here(points, order, todo, chunk, controller, opts, static, finished)
+        else:
+            from nesjax.cluster import run_tasks
+
+            def with_index(j: int, res: dict) -> None:
+                i = todo[j]
+                finished(i, {**res, "index": order[i * chunk : (i + 1) * chunk]})
+
+            argsets = ((_subset(points, order[i * chunk : (i + 1) * chunk]), controller, opts, static, group)
+                       for i in todo)  # fmt: skip
+            run_tasks(client, chunk_task, argsets, name=f"map-{name}", timeout=timeout, on_result=with_index)
     finally:
         if bar is not None:
             bar.close()
-    if n_proc > 1:
-        for i, p in enumerate(pieces):
-            if p is None:
-                idx = order[i * chunk : (i + 1) * chunk]
-                pieces[i] = store.load(name, i, idx)
-                if pieces[i] is None:  # another process's chunk failed its check: redo it here
-                    pieces[i] = _run_chunk(points, idx, controller, opts, static, chunk)
-                    store.save(name, i, pieces[i])
+    seconds = time.perf_counter() - t0 if todo else 0.0
     return {f: np.concatenate([p[f] for p in pieces]) for f in RESULT_FIELDS}, seconds
+
+
+def _sweep_here(points, order, todo, chunk, controller, opts, static, finished) -> None:
+    """The chunks ``todo`` on this process's devices: one chunk in flight ahead of the
+    one being collected, so a device that finishes its group early starts on the next
+    chunk instead of waiting for the others."""
+    flying = None
+    for i in [*todo, None]:
+        launched = None
+        if i is not None:
+            idx = order[i * chunk : (i + 1) * chunk]
+            launched = (i, idx, _launch_chunk(points, idx, controller, opts, static, chunk))
+        if flying is not None:
+            j, jdx, sol = flying
+            finished(j, _collect(sol, jdx))
+        flying = launched
 
 
 def lane_efficiency(wanted_in_order: np.ndarray, steps_in_order: np.ndarray, chunk: int, n_dev: int) -> float:
