@@ -41,6 +41,7 @@ nav:
   - Any structure: systems.md
   - The integrator: integrator.md
   - Efficiency maps: maps.md
+  - Running on a cluster: cluster.md
   - Design and gradients: design.md
   - Time-frequency analysis: analysis.md
   - Frequency-energy plots: fep.md

@@ -1,6 +1,6 @@
 """CPU cores for maps, side by side: one process on one CPU device, one process on two
-in-process CPU devices (``jax_num_cpu_devices=2``, the chunks sharded over them), and
-``workers=2`` (two processes sharing the chunks through a store). Each configuration
+in-process CPU devices (``jax_num_cpu_devices=2``, the chunks sharded over them).
+Worker processes (a Dask cluster) are measured by ``bench_cluster.py``. Each configuration
 runs in its own process (the device count is fixed when the backend starts), in
 interleaved rounds; each process runs the map once to compile, then times it.
 
@@ -13,10 +13,9 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import tempfile
 import time
 
-CONFIGS = [(1, 1), (2, 1), (1, 2)]  # (in-process CPU devices, worker processes)
+CONFIGS = [(1, 1), (2, 1)]  # (in-process CPU devices, processes)
 ROUNDS = 3
 
 
@@ -29,9 +28,8 @@ def child(n_devices: int, workers: int) -> None:
     import nesjax
 
     def run(axes):
-        store = tempfile.mkdtemp() if workers > 1 else None
         t = time.perf_counter()
-        ds = nesjax.efficiency_map(axes=axes, progress=False, workers=workers, store=store)
+        ds = nesjax.efficiency_map(axes=axes, progress=False)
         return ds, time.perf_counter() - t
 
     axes = {"alpha": np.geomspace(50, 2000, 32), "xs": np.linspace(-0.5, 0.5, 32)}

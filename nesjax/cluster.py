@@ -124,7 +124,8 @@ def _call(fn: Callable, cache_dir: str | None, args: tuple) -> Any:
     return fn(*args)
 
 
-def _device_count() -> int:
+def _device_count(cache_dir: str | None) -> int:
+    _prepare(cache_dir)  # before the backend starts: configure's settings apply
     import jax
 
     return len(jax.local_devices())
@@ -132,7 +133,9 @@ def _device_count() -> int:
 
 def devices_per_worker(client) -> int:
     """The most JAX devices any worker of ``client`` has (1 when none is up yet)."""
-    counts = client.run(_device_count)
+    import jax
+
+    counts = client.run(_device_count, jax.config.jax_compilation_cache_dir or None)
     return max(counts.values(), default=1)
 
 

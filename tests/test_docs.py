@@ -116,3 +116,18 @@ def test_public_api_docstrings_have_args_and_returns():
             problems.append(f"{name}: no Returns section")
     assert not problems, "\n".join(problems)
     assert len(list(_public_callables())) > 100  # the walk reaches the methods
+
+
+@pytest.mark.slow
+def test_cluster_page_local_example_runs_as_written(tmp_path):
+    """The "Running on a cluster" page's LocalCluster example, as a plain script."""
+    pytest.importorskip("distributed")
+    text = (ROOT / "docs" / "cluster.md").read_text()
+    snippet = re.findall(r"```python\n(.*?)```", text, flags=re.S)[0]
+    assert "local_cluster" in snippet and "efficiency_map" in snippet
+    (tmp_path / "cluster_example.py").write_text(snippet)
+    r = subprocess.run([sys.executable, "cluster_example.py"], cwd=tmp_path, capture_output=True, text=True,
+                       timeout=600)  # fmt: skip
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    assert r.stdout.strip().endswith("2 workers")
+    assert (tmp_path / "map-store" / "manifest.json").exists()
