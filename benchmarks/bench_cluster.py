@@ -33,7 +33,7 @@ import numpy as np
 import nesjax
 from nesjax.cluster import local_cluster
 
-ROUNDS = 3
+ROUNDS = 5
 CLUSTERS = {"1 worker": 1, "2 workers": 2}
 AXES = {"alpha": np.geomspace(100, 2000, 32), "xs": np.linspace(-0.5, 0.5, 32)}
 

@@ -26,7 +26,7 @@ from typing import Any
 INSTALL_HINT = 'pip install "nesjax[dask]"'
 
 
-def _distributed():
+def require_distributed():
     try:
         import distributed
     except ImportError:
@@ -38,7 +38,7 @@ def connect(client, timeout: float = 30.0) -> Any:
     """A ``distributed.Client`` from a client, or a scheduler address string
     (``"tcp://host:8786"``, given ``timeout`` seconds, at most 10, to answer); ``TypeError`` for
     anything else."""
-    distributed = _distributed()
+    distributed = require_distributed()
     if isinstance(client, distributed.Client):
         return client
     if isinstance(client, str) and client.strip():
@@ -58,7 +58,7 @@ def local_cluster(n_workers: int, *, threads_per_worker: int = 1) -> Iterator[An
     from nesjax import checks
 
     checks.count("n_workers", n_workers, 1, 1024)
-    distributed = _distributed()
+    distributed = require_distributed()
     from distributed.deploy.subprocess import SubprocessCluster
 
     cluster = SubprocessCluster(n_workers=int(n_workers), threads_per_worker=int(threads_per_worker),
@@ -80,7 +80,7 @@ def client_for(client=None, workers: int = 1, timeout: float = 30.0) -> Iterator
     if client is not None:
         if workers > 1:
             raise ValueError("give either client= or workers=, not both")
-        owned = not _is_client(client)
+        owned = not is_client(client)
         c = connect(client, timeout)
         try:
             yield c
@@ -94,7 +94,7 @@ def client_for(client=None, workers: int = 1, timeout: float = 30.0) -> Iterator
         yield None
 
 
-def _is_client(obj) -> bool:
+def is_client(obj) -> bool:
     try:
         import distributed
     except ImportError:
@@ -119,8 +119,14 @@ def _prepare(cache_dir: str | None) -> None:
     _PREPARED["settings"] = configure(compilation_cache=cache_dir if cache_dir else False)
 
 
-def _call(fn: Callable, cache_dir: str | None, args: tuple) -> Any:
+def _call(cache_dir: str | None, payload: bytes) -> Any:
+    """A task on a worker: ``fn(*args)`` from the pickled ``(fn, args)``. The task's
+    arguments travel as one opaque blob, so the scheduler neither unpickles them
+    (nor imports nesjax and JAX to do so) nor spends time on them."""
+    import cloudpickle
+
     _prepare(cache_dir)
+    fn, args = cloudpickle.loads(payload)
     return fn(*args)
 
 
@@ -160,7 +166,8 @@ def run_tasks(client, fn: Callable, argsets: Iterable[tuple], *, name: str = "ta
         TimeoutError: no task finished for ``timeout`` seconds (no workers, or all
             of them stuck).
     """
-    distributed = _distributed()
+    distributed = require_distributed()
+    import cloudpickle
     import jax
 
     cache_dir = jax.config.jax_compilation_cache_dir or None
@@ -174,7 +181,8 @@ def run_tasks(client, fn: Callable, argsets: Iterable[tuple], *, name: str = "ta
 
     def submit(n: int) -> None:
         for i, args in itertools.islice(pending, n):
-            fut = client.submit(_call, fn, cache_dir, tuple(args), key=f"nesjax-{name}-{token}-{i}", pure=False)
+            payload = cloudpickle.dumps((fn, tuple(args)))
+            fut = client.submit(_call, cache_dir, payload, key=f"nesjax-{name}-{token}-{i}", pure=False)
             flying[fut] = i
 
     try:

@@ -249,13 +249,13 @@ def _check_options(chunk_size, accuracy, workers, client, share, store, lockstep
     if client is not None and workers > 1:
         raise ValueError("give either client= (a cluster) or workers= (a local one), not both")
     if client is not None or workers > 1:
-        from nesjax.cluster import _distributed
+        from nesjax.cluster import require_distributed
 
-        _distributed()  # ImportError with the install hint, before any work
+        require_distributed()  # ImportError with the install hint, before any work
     if client is not None and not isinstance(client, str):
-        from nesjax.cluster import _is_client
+        from nesjax.cluster import is_client
 
-        if not _is_client(client):
+        if not is_client(client):
             raise TypeError(f"client must be a distributed.Client or a scheduler address string, "
                             f"got {type(client).__name__}")  # fmt: skip
     if store is not None:
