@@ -155,8 +155,8 @@ def run_tasks(client, fn: Callable, argsets: Iterable[tuple], *, name: str = "ta
     """``[fn(*args) for args in argsets]``, each call a task on the cluster of ``client``.
 
     ``fn`` must be importable by the workers (a module-level function of an installed
-    module). At most ``window`` tasks are queued at once (default: twice the
-    cluster's threads, counted again as workers come and go), so the caller holds
+    module). At most ``window`` tasks are out at once (default: one per thread of
+    the cluster, counted again as workers come and go), so the caller holds
     only the arguments in flight and a long list streams through; ``argsets`` is
     consumed lazily in order. ``on_result(i, value)`` is called in the caller as
     each task finishes (in finishing order). A task whose worker dies is rerun by
@@ -177,7 +177,9 @@ def run_tasks(client, fn: Callable, argsets: Iterable[tuple], *, name: str = "ta
     flying: dict[Any, int] = {}
 
     def size() -> int:
-        return window or max(2, 2 * sum(client.nthreads().values()))
+        # one task per worker thread: a task queued on a busy worker (Dask sends up to
+        # 1.1 x threads, rounded up) would wait there while another worker idles
+        return window or max(1, sum(client.nthreads().values()))
 
     def submit(n: int) -> None:
         for i, args in itertools.islice(pending, n):
