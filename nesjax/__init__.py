@@ -99,7 +99,7 @@ __all__ = [
     "optimize",
 ]
 
-__version__ = "0.1.0"
+from nesjax.version import __version__  # noqa: E402, F401 - the package's version
 
 # Imported on first use: the optimiser stack (optax) is not needed to simulate.
 _LAZY = {"e_nes_and_grad": "nesjax.design", "optimize": "nesjax.design", "solve_and_grad": "nesjax.design",

@@ -801,7 +801,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _version() -> str:
-    from nesjax import __version__
+    from nesjax.version import __version__
 
     return f"nesjax {__version__}"
 

@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from nesjax.atomic import atomic_write_bytes
 from nesjax.engine import (
     DEFAULT_ACCURACY,
     DEFAULT_RTOL,
@@ -54,7 +55,6 @@ from nesjax.engine import (
     plan,
     solve,
 )
-from nesjax.io import atomic_write_bytes
 from nesjax.params import PARAM_NAMES, Params, as_system, in_form_of
 from nesjax.physics import System
 from nesjax.physics.inputs import check_input

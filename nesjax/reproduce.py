@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from nesjax.atomic import atomic_write_text
 from nesjax.cluster import client_for
-from nesjax.io import atomic_write_text
 from nesjax.params import Params
 from nesjax.simulate import DEFAULT_RTOL
 

@@ -7,6 +7,7 @@ export."""
 import ast
 import pathlib
 
+import nesjax
 import nesjax.engine
 
 ROOT = pathlib.Path(__file__).resolve().parents[1] / "nesjax"
@@ -107,3 +108,72 @@ def test_only_the_preset_and_the_cli_tell_params_from_a_system():
     found = list(_branches_on_params())
     assert any(m == "nesjax.params" for m, _ in found)  # the check sees the one that must exist
     assert [(m, line) for m, line in found if m not in ("nesjax.params", "nesjax.cli")] == []
+
+
+def _import_graph() -> dict[str, set[str]]:
+    """{module: nesjax modules it imports} (lazy imports included; a submodule's import
+    of its own package, which Python makes anyway, left out)."""
+    modules = {_module(p) for p in ROOT.rglob("*.py")}
+
+    def known(name: str) -> str:
+        while name and name not in modules:
+            name = name.rsplit(".", 1)[0] if "." in name else ""
+        return name
+
+    graph: dict[str, set[str]] = {m: set() for m in modules}
+    for m, t, names in IMPORTS:
+        if not t.startswith("nesjax"):
+            continue
+        targets = {f"{t}.{n}" for n in names or [] if f"{t}.{n}" in modules} | {known(t)}
+        graph[m] |= {x for x in targets if x and x != m and not m.startswith(x + ".")}
+    return graph
+
+
+def test_no_import_circles():
+    """No module reaches itself through nesjax imports, lazy ones included (Tarjan's
+    strongly connected components of the import graph)."""
+    graph = _import_graph()
+    index, low, stack, on_stack, circles = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                circles.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    assert not circles
+
+
+def test_the_engine_names_no_structure_class():
+    """A structure says what the engine needs (``diagonal_mass``, its rows); the engine
+    imports no structure class beyond the ``Structure`` interface."""
+    bad = [(m, names) for m, t, names in IMPORTS if _under(m, "nesjax.engine") and t == "nesjax.physics.structures"
+           and set(names or ["*"]) - {"Structure"}]  # fmt: skip
+    assert not bad
+
+
+def test_the_version_is_pyprojects():
+    import tomllib
+
+    from nesjax.version import __version__
+
+    project = tomllib.loads((ROOT.parent / "pyproject.toml").read_text())["project"]
+    assert nesjax.__version__ == __version__ == project["version"]

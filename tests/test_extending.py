@@ -183,3 +183,44 @@ def test_a_new_structure_runs_like_the_chain_it_equals_and_matches_the_reference
     assert float(a.e_nes) == pytest.approx(float(b.e_nes), abs=1e-10)
     ref = reference_solution(frame, t_end=40.0, rtol=1e-12)
     assert abs(float(a.e_nes) - ref["e_nes"]) < 1e-8
+
+
+class CentralDifference(nj.engine.Adjoint):
+    """An adjoint of one's own: dE_NES/d leaf by central differences of whole runs
+    (two per leaf), through the engine's lanes."""
+
+    name = "central-difference"
+
+    def __init__(self, wrt, h=1e-6):
+        self.wrt, self.h = tuple(wrt), h
+
+    def gradients(self, wrt, flat, controller, opts, static, numeric_at):
+        from nesjax.engine import solve_lanes
+        from nesjax.physics.tree import named_leaves
+
+        def e_nes(system):
+            return np.asarray(solve_lanes(system, controller, opts, static).e_nes)
+
+        leaves = named_leaves(flat)
+        grads = {}
+        for path in wrt:
+            step = self.h * np.maximum(np.abs(np.asarray(leaves[path])), 1.0)
+            up, down = (flat.replace(**{path: np.asarray(leaves[path]) + s * step}) for s in (1, -1))
+            grads[path] = (e_nes(up) - e_nes(down)) / (2 * step)
+        return solve_lanes(flat, controller, opts, static), grads
+
+
+@pytest.mark.slow
+def test_an_adjoint_of_ones_own_runs_through_solve_and_matches_forward_mode():
+    system = nj.Params(alpha=700.0, xs=0.2).to_system()
+    wrt = ("nes[0].alpha", "nes[0].damping", "structure.k1")
+    options = dict(t_end=2.0, controller=nj.FixedStep(dt=1e-3))
+    mine = nj.engine.solve(system, adjoint=CentralDifference(wrt), **options)
+    theirs = nj.engine.solve(system, adjoint=nj.engine.Forward(wrt), **options)
+    assert float(mine.e_nes) == pytest.approx(float(theirs.e_nes), rel=1e-13)
+    for path in wrt:
+        np.testing.assert_allclose(mine.gradients[path], theirs.gradients[path], rtol=1e-5, err_msg=path)
+    with pytest.raises(TypeError, match="adjoint must be Forward"):
+        nj.engine.solve(system, adjoint=object(), **options)
+    with pytest.raises(TypeError, match="controller must be EnesController"):
+        nj.engine.solve(system, t_end=1.0, controller=object())

@@ -9,9 +9,11 @@ static)`` runs any chunk of it (``lane_bucket``: the padded chunk sizes). ``flow
 is the fixed-step flow of shooting methods (fep). Nothing outside the engine imports
 a name this module does not export."""
 
+from nesjax.engine.adjoint import Adjoint
 from nesjax.engine.controller import (
     DEFAULT_RTOL,
     LOCKSTEP_RTOL,
+    Controller,
     EnesController,
     FixedStep,
     make_controller,
@@ -62,9 +64,9 @@ from nesjax.engine.solve import (
 )
 
 __all__ = [
-    "DEFAULT_RTOL", "EnesController", "FixedStep", "make_controller", "SaveAt", "Newmark", "Scheme", "Yoshida4", "BAD_BASIS",
+    "DEFAULT_RTOL", "Controller", "EnesController", "FixedStep", "make_controller", "SaveAt", "Newmark", "Scheme", "Yoshida4", "BAD_BASIS",
     "DT_MIN", "FAILED", "INACCURATE", "MAX_STEPS", "NEWTON_FAILED", "NO_INPUT", "NONFINITE", "OK",
     "STATUS_NAMES", "Samples", "Solution", "describe_status", "COARSE_FACTOR", "LOCKSTEP_RTOL", "BATCH_CHUNK", "REFINE_BLOCK", "DEFAULT_ACCURACY", "HONESTY",
-    "MAX_REFINE", "SENSITIVE", "jit", "compiler_options", "final_status", "refine_paired", "refine_runs", "solve", "FlowMap", "flow_map", "Forward", "Reverse", "make_scheme", "plan", "SAMPLE_META", "unit_of", "Options", "Static", "lane_bucket", "make_options",
+    "MAX_REFINE", "SENSITIVE", "jit", "compiler_options", "final_status", "refine_paired", "refine_runs", "solve", "FlowMap", "flow_map", "Adjoint", "Forward", "Reverse", "make_scheme", "plan", "SAMPLE_META", "unit_of", "Options", "Static", "lane_bucket", "make_options",
     "make_static", "solve_lanes",
 ]  # fmt: skip

@@ -21,12 +21,43 @@ DEFAULT_RTOL = 1.1e-3  # tuned on the 64 reference points: E_NES error <= 6.1e-4
 LOCKSTEP_RTOL = 3e-3
 
 
+class Controller:
+    """The contract of a step-size controller (``solve(..., controller=...)``).
+
+    A controller is a frozen dataclass registered as a pytree: tolerances and step
+    sizes are leaves (traced: changing them does not recompile), shape constants
+    static fields. Every controller gives ``adaptive``, ``checked``, ``coarse`` and
+    ``dt_max``; an adaptive one (``adaptive = True``) also ``dt0``, ``dt_min``,
+    ``rtol``, ``error_ratio`` and ``next_step``, a fixed one (``adaptive = False``)
+    ``dt``. ``EnesController`` and ``FixedStep`` are the two nesjax ships.
+    """
+
+    adaptive: bool = True
+
+    def checked(self) -> Controller:
+        """The controller validated on the host, before any compile (``ValueError``
+        naming a bad value)."""
+        raise NotImplementedError
+
+    def coarse(self, factor: float) -> Controller:
+        """The companion of an error estimate: the same controller ``factor`` times
+        looser."""
+        raise NotImplementedError
+
+    def error_ratio(self, system: StepSystem, drive, layout, high: StepState, low: StepState, h, w_ref):
+        """(error / allowed, local error per unit energy) per lane: accept where the
+        ratio <= 1 (adaptive controllers)."""
+        raise NotImplementedError
+
+    def next_step(self, ratio, accept, h):
+        """The next step size per lane (adaptive controllers)."""
+        raise NotImplementedError
 
 
 @jax.tree_util.register_dataclass
 @checks.keywords
 @dataclasses.dataclass(frozen=True)
-class EnesController:
+class EnesController(Controller):
     """Adaptive steps with a local error measure tied to E_NES.
 
     The measure: the difference between the step and its embedded lower-order step,
@@ -151,7 +182,7 @@ class EnesController:
 @jax.tree_util.register_dataclass
 @checks.keywords
 @dataclasses.dataclass(frozen=True)
-class FixedStep:
+class FixedStep(Controller):
     """Constant steps of size ``dt`` (pulse ends and other load breaks are still step
     boundaries: a step before one is shortened to land on it).
 

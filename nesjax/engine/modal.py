@@ -195,15 +195,7 @@ def linear_input_energy(system: System, layout: Layout, mu, P, weight, B, t_end)
 
 
 def _is_diagonal(system: System) -> bool:
-    from nesjax.physics.structures import (
-        CantileverBeam,
-        Chain,
-        FreeFreeBeam,
-        Oscillator,
-        PinnedBeam,
-    )
-
-    return isinstance(system.structure, FreeFreeBeam | PinnedBeam | CantileverBeam | Oscillator | Chain)
+    return bool(getattr(system.structure, "diagonal_mass", False))
 
 
 def modal_lanes(flat: System, layout: Layout, t_end=jnp.inf, shared: bool = False) -> ModalSystem:

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nesjax import checks
+from nesjax.engine.adjoint import Adjoint
 from nesjax.engine.modal import ModalSystem, modal_lanes
 from nesjax.engine.programs import jit
 from nesjax.engine.schemes import YOSHIDA_G1, Newmark, Yoshida4
@@ -58,7 +59,7 @@ from nesjax.physics.tree import path_name
 
 @checks.keywords
 @dataclasses.dataclass(frozen=True)
-class Forward:
+class Forward(Adjoint):
     """Forward-mode sensitivities of E_NES (the ``adjoint`` of ``solve``).
 
     Args:
@@ -72,10 +73,13 @@ class Forward:
 
     name = "forward"
 
+    def gradients(self, wrt, flat, controller, opts, static, numeric_at):
+        return gradients(dataclasses.replace(self, wrt=tuple(wrt)), flat, controller, opts, static, numeric_at)
+
 
 @checks.keywords
 @dataclasses.dataclass(frozen=True)
-class Reverse:
+class Reverse(Adjoint):
     """Reverse-mode sensitivities: a tape of the accepted steps walked backwards. On
     CPU it costs several times the forward mode's; worth it for many leaves. Forward
     mode runs instead under a JAX transformation or when the tape would exceed
@@ -90,6 +94,9 @@ class Reverse:
     max_tape_bytes: float = 1.5 * 2**30
 
     name = "reverse"
+
+    def gradients(self, wrt, flat, controller, opts, static, numeric_at):
+        return gradients(dataclasses.replace(self, wrt=tuple(wrt)), flat, controller, opts, static, numeric_at)
 
 
 def gradients(adjoint: Forward | Reverse, flat: System, controller, opts: Options, static: Static,

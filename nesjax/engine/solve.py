@@ -28,7 +28,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from nesjax import checks
-from nesjax.engine.controller import EnesController, FixedStep
+from nesjax.engine.adjoint import Adjoint
+from nesjax.engine.controller import Controller, EnesController
 from nesjax.engine.layout import Layout, make_layout
 from nesjax.engine.lockstep import MAX_BLOCK, REFINE_BLOCK, run_lockstep, structure_shared
 from nesjax.engine.modal import ModalSystem, analyse_structures, modal_lanes
@@ -412,6 +413,9 @@ def plan(system: System, *, t_end: float, scheme: Scheme, controller, saveat: Sa
     compile."""
     if not isinstance(system, System):
         raise TypeError(f"expected a nesjax.System, got {type(system).__name__}")
+    if not isinstance(controller, Controller):
+        raise TypeError(f"controller must be EnesController(...), FixedStep(dt) or another "
+                        f"nesjax.engine.Controller, got {type(controller).__name__}")  # fmt: skip
     controller = controller.checked()
     opts = make_options(t_end, controller, max_steps)
     shape = batch_shape(system)
@@ -543,7 +547,7 @@ def solve(
     *,
     t_end: float = 20.0,
     scheme: Scheme | None = None,
-    controller: EnesController | FixedStep | None = None,
+    controller: Controller | None = None,
     saveat: SaveAt | None = None,
     max_steps: int | None = None,
     estimate: bool = False,
@@ -630,10 +634,9 @@ def solve(
 
 
 def _solve_with_adjoint(system, adjoint, t_end, scheme, controller, saveat, max_steps, estimate) -> Solution:
-    from nesjax.engine.sensitivities import Forward, Reverse, gradients
-
-    if not isinstance(adjoint, Forward | Reverse):
-        raise TypeError(f"adjoint must be Forward(wrt) or Reverse(wrt), got {type(adjoint).__name__}")
+    if not isinstance(adjoint, Adjoint):
+        raise TypeError(f"adjoint must be Forward(wrt), Reverse(wrt) or another nesjax.engine.Adjoint, "
+                        f"got {type(adjoint).__name__}")  # fmt: skip
     if estimate:
         raise ValueError("solve: an adjoint run has no error estimate; give estimate=False")
     if saveat.count(t_end):
@@ -648,7 +651,7 @@ def _solve_with_adjoint(system, adjoint, t_end, scheme, controller, saveat, max_
     flat, shape, controller, opts, static = plan(system, t_end=t_end, scheme=scheme, controller=controller,
                                                  saveat=saveat, max_steps=max_steps, keep=wrt)  # fmt: skip
     numeric_at = len(system.nes) == 1 and not isinstance(system.nes[0].at, str)
-    sol, grads = gradients(dataclasses.replace(adjoint, wrt=wrt), flat, controller, opts, static, numeric_at)
+    sol, grads = adjoint.gradients(wrt, flat, controller, opts, static, numeric_at)
     sol = dataclasses.replace(sol, gradients=grads)
     return squeeze_single(unflatten(sol, shape), static.layout)
 

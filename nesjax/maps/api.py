@@ -35,6 +35,7 @@ from nesjax.physics import System
 from nesjax.physics.inputs import check_input
 from nesjax.physics.system import paper_labels, paper_values, resolve
 from nesjax.physics.tree import named_leaves
+from nesjax.version import __version__
 
 # Lanes per device per compiled call: a lockstep group (points that share a clock). Small
 # enough that group mates want similar steps, large enough that a step's kernels are
@@ -328,8 +329,6 @@ def _dataset(grid: Grid, passes: Passes, attrs: dict, accuracy: float, wall0: fl
     """The map as an ``xarray.Dataset`` (one dimension per axis)."""
     import xarray as xr
 
-    import nesjax
-
     shape = tuple(v.size for v in grid.axes.values())
     dims = tuple(grid.axes)
     fine, coarse = passes.fine, passes.coarse
@@ -343,7 +342,7 @@ def _dataset(grid: Grid, passes: Passes, attrs: dict, accuracy: float, wall0: fl
         data["e_nes_coarse"] = (dims, coarse["e_nes"].reshape(shape))
     for name, v in grid.derived.items():
         data[name] = (dims, v.reshape(shape))
-    attrs = {**grid.base_attrs, "nesjax_version": nesjax.__version__, **attrs, "n_points": grid.n,
+    attrs = {**grid.base_attrs, "nesjax_version": __version__, **attrs, "n_points": grid.n,
              "n_flagged": int(np.count_nonzero(status)), "lane_efficiency": passes.efficiency,
              "n_refined": int(np.count_nonzero(passes.refinements)),
              "n_unsettled": int(np.count_nonzero(passes.unsettled)),

@@ -11,7 +11,7 @@ from collections.abc import Mapping
 import jax
 import numpy as np
 
-from nesjax.io import atomic_write_bytes
+from nesjax.atomic import atomic_write_bytes
 from nesjax.physics import System
 from nesjax.physics.tree import named_leaves
 

@@ -18,94 +18,21 @@ system is built.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import pathlib
 from typing import Any
 
-import numpy as np
-
 from nesjax import checks
-from nesjax.physics import elements, loads, structures
+from nesjax.physics.plain import FORMAT, part_from_dict, part_to_dict, parts_to_dict, system_parts
 from nesjax.physics.system import System
 
-FORMAT = "nesjax-system/1"
-
-_TYPES = {cls.__name__: cls for cls in (*structures.STRUCTURES, *elements.ELEMENTS,
-                                        loads.HalfSine, loads.Rectangular, loads.Harmonic, loads.Sampled,
-                                        loads.Impulse, loads.InitialConditions)}  # fmt: skip
-
-
-def _plain(value):
-    if isinstance(value, str | bool | int | float) or value is None:
-        return value
-    arr = np.asarray(value)
-    if arr.dtype.kind not in "iuf":
-        raise TypeError(f"cannot write {type(value).__name__} values to a system file")
-    return arr.astype(float).tolist()
-
-
-def part_to_dict(part) -> dict[str, Any]:
-    """One structure, attachment or load as ``{"type": class name, field: value}``.
-
-    Args:
-        part: a nesjax structure, ``NES``, ``CubicSpring`` or load.
-
-    Returns:
-        A dict of plain values (floats, lists, strings).
-
-    Raises:
-        TypeError: a part of a kind the format does not know, or traced values.
-    """
-    name = type(part).__name__
-    if name not in _TYPES:
-        raise TypeError(f"a system file cannot hold a {name}")
-    if isinstance(part, structures.MatrixStructure):
-        return {"type": name, "M": _plain(part.M), "C": _plain(part.C), "K": _plain(part.K),
-                "points": {n: _plain(r) for n, r in zip(part.names, part.rows)}}  # fmt: skip
-    return {"type": name, **{f.name: _plain(getattr(part, f.name)) for f in dataclasses.fields(part)}}
-
-
-def part_from_dict(data: dict[str, Any], where: str):
-    """The part a ``part_to_dict`` dict describes.
-
-    Args:
-        data: the dict.
-        where: its place in the system, for messages (``"nes[0]"``).
-
-    Returns:
-        The part.
-
-    Raises:
-        ValueError: no or an unknown type, unknown fields, bad values (named).
-    """
-    if not isinstance(data, dict) or "type" not in data:
-        raise ValueError(f"{where}: expected a dict with a 'type', got {data!r}")
-    kind = data["type"]
-    if kind not in _TYPES:
-        raise ValueError(f"{where}: unknown type {kind!r}; known: {', '.join(sorted(_TYPES))}")
-    cls = _TYPES[kind]
-    fields = {k: v for k, v in data.items() if k != "type"}
-    if cls is structures.MatrixStructure:
-        unknown = set(fields) - {"M", "C", "K", "points"}
-        if unknown:
-            raise ValueError(f"{where}: unknown field(s) {sorted(unknown)} of MatrixStructure")
-        return cls(fields.get("M"), fields.get("C"), fields.get("K"), fields.get("points") or {})
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(fields) - known
-    if unknown:
-        raise ValueError(f"{where}: unknown field(s) {sorted(unknown)} of {kind}; its fields are {sorted(known)}")
-    try:
-        return cls(**fields)
-    except ValueError as e:
-        raise ValueError(f"{where}: {e}") from None
+__all__ = ["FORMAT", "part_to_dict", "part_from_dict", "system_to_dict", "system_from_dict", "save_system",
+           "load_system", "MAX_FILE_BYTES"]  # fmt: skip
 
 
 def system_to_dict(system: System) -> dict[str, Any]:
     """A system as plain data (see the module docstring); ``System.to_dict``."""
-    return {"format": FORMAT, "structure": part_to_dict(system.structure),
-            "nes": [part_to_dict(p) for p in system.nes], "springs": [part_to_dict(p) for p in system.springs],
-            "loads": [part_to_dict(p) for p in system.loads]}  # fmt: skip
+    return parts_to_dict(system)
 
 
 def system_from_dict(data: dict[str, Any]) -> System:
@@ -115,23 +42,7 @@ def system_from_dict(data: dict[str, Any]) -> System:
         ValueError: another format or version, a missing structure, unknown parts or
             fields, bad values (each named by its place).
     """
-    if not isinstance(data, dict):
-        raise ValueError(f"a system description must be a dict, got {type(data).__name__}")
-    fmt = data.get("format")
-    if fmt != FORMAT:
-        raise ValueError(f"system format {fmt!r} is not {FORMAT!r} (this nesjax reads that one)")
-    unknown = set(data) - {"format", "structure", "nes", "springs", "loads"}
-    if unknown:
-        raise ValueError(f"unknown key(s) {sorted(unknown)} in the system description")
-    if "structure" not in data:
-        raise ValueError("the system description has no 'structure'")
-    parts = {}
-    for key in ("nes", "springs", "loads"):
-        items = data.get(key, [])
-        if not isinstance(items, list):
-            raise ValueError(f"{key} must be a list, got {type(items).__name__}")
-        parts[key] = [part_from_dict(d, f"{key}[{i}]") for i, d in enumerate(items)]
-    return System(structure=part_from_dict(data["structure"], "structure"), **parts)
+    return System(**system_parts(data))
 
 
 def save_system(system: System, path) -> pathlib.Path:
@@ -149,7 +60,7 @@ def save_system(system: System, path) -> pathlib.Path:
         TypeError: not a system.
         ValueError: another suffix, or traced values (inside ``jax.jit``).
     """
-    from nesjax.io import atomic_write_text
+    from nesjax.atomic import atomic_write_text
 
     if not isinstance(system, System) and callable(getattr(system, "to_system", None)):
         system = system.to_system()

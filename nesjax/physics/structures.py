@@ -62,6 +62,9 @@ class Structure:
     name = "structure"
     domain: tuple[float, float] | None = None  # beams: the positions a number may give (x)
     units = SYSTEM_UNITS  # what the results' numbers are in, by kind (time, length, velocity, energy)
+    # M is diagonal (lumped or modal masses): the engine scales by 1 / diag(M) instead
+    # of solving with M. A structure says so; the engine lists no structure classes.
+    diagonal_mass = False
 
     @property
     def n_dof(self) -> int:
@@ -183,6 +186,7 @@ class _Beam(Structure):
     _ends = {"x1": -0.5, "x2": 0.5}
     domain = (-0.5, 0.5)
     units = BEAM_UNITS
+    diagonal_mass = True  # modal coordinates of orthonormal eigenfunctions
 
     def check_point(self, at, what: str) -> None:
         if isinstance(at, str):
@@ -403,6 +407,8 @@ class Oscillator(Structure):
         damping: c.
     """
 
+    diagonal_mass = True  # lumped masses
+
     mass: Any = 1.0
     stiffness: Any = 1.0
     damping: Any = 0.0
@@ -463,6 +469,8 @@ class Chain(Structure):
             scalar for all).
         grounded: static.
     """
+
+    diagonal_mass = True  # lumped masses
 
     masses: Any = (1.0, 1.0)
     stiffnesses: Any = (1.0, 1.0)

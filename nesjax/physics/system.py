@@ -137,14 +137,14 @@ class System:
     # -- plain data -----------------------------------------------------------------
     def to_dict(self) -> dict:
         """The system as plain data (the ``nesjax-system/1`` format of
-        ``nesjax.physics.serialize``; JSON-ready).
+        ``nesjax.physics.plain``; JSON-ready).
 
         Returns:
             ``{"format", "structure", "nes", "springs", "loads"}``.
         """
-        from nesjax.physics.serialize import system_to_dict
+        from nesjax.physics.plain import parts_to_dict
 
-        return system_to_dict(self)
+        return parts_to_dict(self)
 
     @staticmethod
     def from_dict(data: dict) -> System:
@@ -159,9 +159,9 @@ class System:
         Raises:
             ValueError: another format, unknown parts or fields, bad values (named).
         """
-        from nesjax.physics.serialize import system_from_dict
+        from nesjax.physics.plain import system_parts
 
-        return system_from_dict(data)
+        return System(**system_parts(data))
 
     # -- coordinates ----------------------------------------------------------------
     @property
