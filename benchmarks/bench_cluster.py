@@ -20,6 +20,7 @@ Its output is kept in benchmarks/results_cluster.md.
 from __future__ import annotations
 
 import argparse
+import pathlib
 import resource
 import statistics
 import sys
@@ -31,9 +32,18 @@ import jax
 import numpy as np
 
 import nesjax
+from nesjax.atomic import atomic_write_text
 from nesjax.cluster import local_cluster
 
 ROUNDS = 5
+OUT = pathlib.Path(__file__).resolve().parent / "results_cluster.md"
+LINES: list[str] = []
+
+
+def say(line: str = "") -> None:
+    """Print a line and keep it for the results file."""
+    print(line, flush=True)
+    LINES.append(line)
 CLUSTERS = {"1 worker": 1, "2 workers": 2}
 AXES = {"alpha": np.geomspace(100, 2000, 32), "xs": np.linspace(-0.5, 0.5, 32)}
 
@@ -89,9 +99,9 @@ def _grid_mib(axes) -> float:
 def big_maps(client) -> None:
     """A 1e4- and a 1e5-point map at t_end 2 through ``client``: the caller's growth
     against its arrays, and every worker's peak memory."""
-    print("\n| map (t_end 2, 2 workers) | wall | points/s | flagged | caller: start / peak | caller's growth | "
+    say("\n| map (t_end 2, 2 workers) | wall | points/s | flagged | caller: start / peak | caller's growth | "
           "its grid + result arrays | workers' peak memory |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|")
+    say("|---|---|---|---|---|---|---|---|")
     for n_alpha, n_xs in ((100, 100), (400, 250)):
         axes = {"alpha": np.geomspace(100, 2000, n_alpha), "xs": np.linspace(-0.5, 0.5, n_xs)}
         n = n_alpha * n_xs
@@ -101,15 +111,18 @@ def big_maps(client) -> None:
             sec = time.perf_counter() - t
         workers = client.run(_peak_rss_mib)
         arrays = _grid_mib(axes) + sum(v.nbytes for v in ds.data_vars.values()) / 2**20
-        print(f"| {n} points | {sec:.1f} s | {n / sec:.0f} | {int(ds.attrs['n_flagged'])} | "
+        say(f"| {n} points | {sec:.1f} s | {n / sec:.0f} | {int(ds.attrs['n_flagged'])} | "
               f"{mem.start / 2**20:.0f} / {mem.peak / 2**20:.0f} MiB | {(mem.peak - mem.start) / 2**20:.0f} MiB | "
-              f"{arrays:.0f} MiB | {', '.join(f'{v:.0f}' for v in workers.values())} MiB |", flush=True)  # fmt: skip
+              f"{arrays:.0f} MiB | {', '.join(f'{v:.0f}' for v in workers.values())} MiB |")  # fmt: skip
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--no-big", action="store_true", help="skip the 1e5-point memory map")
     args = ap.parse_args()
+    say("# Maps on a Dask cluster\n")
+    say("`python benchmarks/bench_cluster.py` on this 2-core x86-64 CPU: a `LocalCluster` "
+        "(`nesjax.cluster.local_cluster`) of 1 and of 2 single-threaded worker processes.\n")
     cache = tempfile.mkdtemp(prefix="nesjax-bench-cluster-")
     nesjax.configure(compilation_cache=cache)  # empty: round 1's first calls compile; the workers share it
     here, t_compile = _timed()
@@ -126,25 +139,28 @@ def main() -> None:
                 ds, sec = _timed(client=client)
                 _same(ds, here, name)
                 times[name].append(sec)
-            print(f"round {r + 1}: {name}: first call {first[name][-1]:.1f} s, timed call {sec:.2f} s", flush=True)
+            say(f"- round {r + 1}: {name}: first call {first[name][-1]:.1f} s, timed call {sec:.2f} s")
     med = {name: statistics.median(v) for name, v in times.items()}
-    print(f"\n32 x 32 map at the defaults (t_end 20), median of {ROUNDS} interleaved rounds, each on a fresh "
+    say(f"\n32 x 32 map at the defaults (t_end 20), median of {ROUNDS} interleaved rounds, each on a fresh "
           "cluster; numbers identical to the map without a client (checked on every call). Compile: this "
           "process's first call, into an empty compilation cache, less its timed call; a fresh cluster's "
           "first call, less its timed call, is what its workers spend loading the programs from that cache "
           "and tracing them\n")  # fmt: skip
-    print("| configuration | compile, or load on a fresh cluster | timed call | points/s | vs 1 worker |")
-    print("|---|---|---|---|---|")
-    print(f"| no client, this process, 1 CPU device | {t_compile - t_here:.1f} s (compile) | {t_here:.2f} s | "
+    say("| configuration | compile, or load on a fresh cluster | timed call | points/s | vs 1 worker |")
+    say("|---|---|---|---|---|")
+    say(f"| no client, this process, 1 CPU device | {t_compile - t_here:.1f} s (compile) | {t_here:.2f} s | "
           f"{n / t_here:.1f} | {med['1 worker'] / t_here:.2f}x |")  # fmt: skip
     for name in times:
         load = statistics.median(f - t for f, t in zip(first[name], times[name]))
-        print(f"| LocalCluster, {name}, 1 thread each | {load:.1f} s (load) | {med[name]:.2f} s | "
+        say(f"| LocalCluster, {name}, 1 thread each | {load:.1f} s (load) | {med[name]:.2f} s | "
               f"{n / med[name]:.1f} | {med['1 worker'] / med[name]:.2f}x |")  # fmt: skip
     if not args.no_big:
         with local_cluster(2) as client:
             big_maps(client)
-    print(f"\n(python {sys.version.split()[0]}, nesjax {nesjax.__version__})")
+    say(f"\n(python {sys.version.split()[0]}, jax {jax.__version__}, nesjax {nesjax.__version__}, "
+        f"distributed {__import__('distributed').__version__})")
+    if not args.no_big:
+        atomic_write_text(OUT, "\n".join(LINES) + "\n")
 
 
 if __name__ == "__main__":
