@@ -13,6 +13,7 @@ import sys
 import numpy as np
 
 import nesjax
+from nesjax.engine import DEFAULT_RTOL
 
 REF = pathlib.Path(__file__).with_name("reference_points.json")
 
@@ -22,7 +23,7 @@ def load_references():
 
 
 def main(argv):
-    rtols = [float(a) for a in argv] or [nesjax.simulate.__globals__["DEFAULT_RTOL"]]
+    rtols = [float(a) for a in argv] or [DEFAULT_RTOL]
     refs = load_references()
     print(f"{'point':36s} " + " ".join(f"{'rtol ' + format(r, 'g'):>20s}" for r in rtols))
     worst = {r: 0.0 for r in rtols}

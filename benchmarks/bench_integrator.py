@@ -20,8 +20,8 @@ sys.path.insert(0, str(pathlib.Path(__file__).parent))
 from accuracy import load_references  # noqa: E402
 
 import nesjax  # noqa: E402
+from nesjax.engine import DEFAULT_RTOL  # noqa: E402
 from nesjax.reference import reference_solution  # noqa: E402
-from nesjax.simulate import DEFAULT_RTOL  # noqa: E402
 
 TIGHT = 1e-5
 

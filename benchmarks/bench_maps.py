@@ -80,11 +80,11 @@ def interleaved(methods: dict, rounds: int = ROUNDS) -> dict:
 def loop_kernels(static_kwargs: dict, n_alpha: int = 4, n_xs: int = 4) -> tuple[int, int]:
     """(kernels of the free-phase loop body, kernels of a lockstep block's plain steps)
     of the compiled map program (XLA:CPU fusions and other non-trivial instructions)."""
+    from nesjax.engine import make_controller
     from nesjax.engine.schemes import Yoshida4
     from nesjax.engine.solve import make_options, make_static, solve_lanes
     from nesjax.maps import grid_points
     from nesjax.physics.system import flatten_batch
-    from nesjax.simulate import make_controller
 
     _, pts = grid_points(Params(), grid_axes(n_alpha, n_xs))
     flat, _ = flatten_batch(pts.to_system(n_modes=7))

@@ -27,8 +27,8 @@ import numpy as np
 
 from nesjax.atomic import atomic_write_text
 from nesjax.cluster import client_for
+from nesjax.engine import DEFAULT_RTOL
 from nesjax.params import Params
-from nesjax.simulate import DEFAULT_RTOL
 
 # The paper's values (Tables 1 and 2), to compare with.
 PAPER_TABLE1 = [8.74, 25.20, 42.12, 72.01, 126.16, 202.98]

@@ -8,26 +8,12 @@ import numpy as np
 
 from nesjax import checks
 from nesjax.engine import (
-    BAD_BASIS,
-    COARSE_FACTOR,
     DEFAULT_ACCURACY,
     DEFAULT_RTOL,
-    DT_MIN,
-    FAILED,
-    INACCURATE,
     LOCKSTEP_RTOL,
     MAX_REFINE,
-    MAX_STEPS,
-    NEWTON_FAILED,
-    NO_INPUT,
-    NONFINITE,
-    OK,
-    SAMPLE_META,
-    STATUS_NAMES,
-    Samples,
     SaveAt,
     Solution,
-    describe_status,
     make_controller,
     make_scheme,
     solve,
@@ -37,11 +23,7 @@ from nesjax.physics import System
 from nesjax.physics.inputs import check_input
 from nesjax.physics.system import batch_shape
 
-__all__ = [
-    "simulate", "to_system", "check_input", "make_controller", "Solution", "Samples", "describe_status",
-    "SAMPLE_META", "DEFAULT_RTOL", "DEFAULT_ACCURACY", "COARSE_FACTOR", "OK", "MAX_STEPS", "DT_MIN",
-    "NEWTON_FAILED", "NONFINITE", "INACCURATE", "NO_INPUT", "BAD_BASIS", "FAILED", "STATUS_NAMES",
-]  # fmt: skip
+__all__ = ["simulate", "to_system"]  # a face: the engine's names are nesjax.engine's
 
 
 def to_system(model: Params | System | None, n_modes: int = 7) -> System:

@@ -296,10 +296,10 @@ def test_reverse_mode_grows_a_short_tape(monkeypatch):
 def test_written_out_sensitivities_equal_jvp(options):
     """The default forward mode for the design parameters carries hand-written step
     sensitivities; they must equal jax.jvp through the same loop."""
+    from nesjax.engine import make_controller
     from nesjax.engine.schemes import make_scheme
     from nesjax.engine.sensitivities import FAST, jvp_gradients, written_out_gradients
     from nesjax.engine.solve import SaveAt, plan
-    from nesjax.simulate import make_controller
 
     batch = _batch(SMOOTH[:3])
     opts = dict(options)

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 import nesjax as nj
+from nesjax.engine import NO_INPUT, OK
 from nesjax.reference import reference_solution
-from nesjax.simulate import NO_INPUT, OK
 
 
 def _lo_nes(**loads):

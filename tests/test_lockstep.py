@@ -6,10 +6,10 @@ import pytest
 
 import nesjax as nj
 from nesjax import Params, efficiency_map, simulate
+from nesjax.engine import MAX_STEPS
 from nesjax.engine.lockstep import structure_shared
 from nesjax.physics.system import flatten_batch
 from nesjax.reference import reference_solution
-from nesjax.simulate import MAX_STEPS
 
 
 def test_lanes_with_their_own_pulses_and_supports_share_a_clock():

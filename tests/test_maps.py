@@ -16,9 +16,8 @@ import xarray as xr
 
 import nesjax
 from nesjax import Params, efficiency_map, simulate
-from nesjax.engine import HONESTY, SENSITIVE
+from nesjax.engine import HONESTY, INACCURATE, SENSITIVE
 from nesjax.maps import fig5_rule, save_map, save_mat
-from nesjax.simulate import INACCURATE
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SMALL = {"alpha": np.array([200.0, 900.0, 1800.0]), "xs": np.array([-0.5, -0.2, 0.1, 0.4])}

@@ -13,8 +13,8 @@ import xarray as xr
 
 import nesjax
 from nesjax import Params, analysis, efficiency_map, simulate
+from nesjax.engine import DT_MIN, INACCURATE, NO_INPUT, NONFINITE, OK
 from nesjax.maps import StoreWarning
-from nesjax.simulate import DT_MIN, INACCURATE, NO_INPUT, NONFINITE, OK
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 

@@ -6,9 +6,9 @@ import scipy.linalg
 
 import nesjax
 from nesjax import Params, simulate
+from nesjax.engine import DT_MIN, MAX_STEPS, NONFINITE, OK
 from nesjax.model import assemble
 from nesjax.reference import reference_solution
-from nesjax.simulate import DT_MIN, MAX_STEPS, NONFINITE, OK
 
 
 @pytest.mark.slow
