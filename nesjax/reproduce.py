@@ -345,7 +345,7 @@ def fig9(ctx: Context) -> Artefact:
 # -- the optimised designs ----------------------------------------------------------------
 
 
-def design(ctx: Context) -> Artefact:
+def optimised_designs(ctx: Context) -> Artefact:
 
     from nesjax.design import make_box, optimize, start_points
     from nesjax.maps import efficiency_map, save_map
@@ -467,7 +467,7 @@ def fep_artefact(ctx: Context) -> Artefact:
 
 ARTEFACTS: dict[str, Callable[[Context], Artefact]] = {
     "table1": table1, "table2": table2, "fig3": fig3, "fig4": fig4, "fig5": fig5, "fig6": fig6,
-    "fig7": fig7, "fig8": fig8, "fig9": fig9, "design": design, "fep": fep_artefact,
+    "fig7": fig7, "fig8": fig8, "fig9": fig9, "design": optimised_designs, "fep": fep_artefact,
 }  # fmt: skip
 
 
