@@ -52,6 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nesjax import checks
+from nesjax.continuation import Branch, Corrected, StepRule, continue_branch
 from nesjax.engine import FlowMap, flow_map
 from nesjax.params import Params, as_system
 from nesjax.physics import check_range
@@ -371,54 +372,61 @@ class _Branch:
 
 
 def _continue(branch: _Branch, start: _Start, lo, hi, n_points, max_points, n_tol) -> tuple[bool, str]:
-    """Pseudo-arclength continuation in (xi, T, log E) from the first orbit: predict
-    along the tangent, correct, double the steps per period where the orbit needs
-    them, shorten the step where the corrector struggles. Returns (reached the top
-    energy, why it stopped)."""
-    c, phase, t0 = branch.c, start.phase, start.t0
-    u, n_steps = start.u, start.n_steps
+    """Pseudo-arclength continuation (``nesjax.continuation``) in (xi, T, log E) from the
+    first orbit: predict along the tangent, correct, double the steps per period where
+    the orbit needs them (correcting the point again), shorten the step where the
+    corrector struggles or the tangent turns sharply. Returns (reached the top energy,
+    why it stopped)."""
     lam_lo, lam_hi = math.log(lo), math.log(hi)
     ds0 = (lam_hi - lam_lo) / (n_points - 1)
-    ds, ds_max = ds0, 1.25 * ds0
+    rule = StepRule(ds0=ds0, ds_max=1.25 * ds0, easy=3, hard=7, grow=1.4, shrink=0.6, recorrect=True,
+                    jump_iterations=7, jump_cos=0.9, jump_floor=1e-3)  # fmt: skip
     tangent = _null_vector(start.J)
     if tangent[-1] < 0:
         tangent = -tangent
-    branch.record(u, start.it, start.res, start.J, n_steps, start.disc)
-    while len(branch.records) < max_points:
-        u_pred = u + ds * tangent
-        u_new, it, res, J = _correct(c, u_pred, n_steps, phase, t0, tangent=tangent, u_pred=u_pred)
-        if not (np.isfinite(res) and res <= 1e-10):
-            ds *= 0.5
-            if ds < 1e-6 * ds0:
-                return False, "the corrector failed at the smallest step"
-            continue
-        # steps per period: check the orbit against twice as many steps
-        disc = _periodicity(c, u_new, 2 * n_steps, t0)
-        if disc > n_tol and n_steps < MAX_STEPS_PER_PERIOD:
-            n_steps *= 2
-            u_new, it, res, J = _correct(c, u_new, n_steps, phase, t0, tangent=tangent, u_pred=u_pred)
-            if not (np.isfinite(res) and res <= 1e-10):
-                ds *= 0.5
-                continue
-            disc = _periodicity(c, u_new, 2 * n_steps, t0)
-        t_new = _null_vector(J, tangent)
-        if t_new @ tangent < 0:
-            t_new = -t_new
-        # a corrector that had to work hard, or a tangent that turned sharply, may have
-        # jumped to another part of the curve: take a shorter step instead
-        if (it >= 7 or t_new @ tangent < 0.9) and ds > 1e-3 * ds0:
-            ds *= 0.5
-            continue
-        u, tangent = u_new, t_new
-        branch.record(u, it, res, J, n_steps, disc)
-        if u[-1] >= lam_hi:
-            return True, "reached the top energy"
-        if u[-1] < lam_lo - 2.0:
-            return False, "turned back below the start energy"
-        if branch.stalled():
-            return False, "stalled: no progress in energy or frequency (a fold or a tongue's tip)"
-        ds = min(ds * (1.4 if it <= 3 else (0.6 if it >= 7 else 1.0)), ds_max)
-    return False, f"max_points ({max_points}) reached"
+    branch.record(start.u, start.it, start.res, start.J, start.n_steps, start.disc)
+    why = continue_branch(_Backbone(branch, start, lam_lo, lam_hi, n_tol), start.u, tangent, start.n_steps, rule,
+                          max_points)  # fmt: skip
+    return why == TOP, why
+
+
+TOP = "reached the top energy"
+
+
+class _Backbone(Branch):
+    """A backbone for ``continue_branch``: u = (xi, T / t0, log E), the orbits of the
+    conservative system with the ``phase`` dof's velocity zero at t = 0."""
+
+    max_steps = MAX_STEPS_PER_PERIOD
+
+    def __init__(self, branch: _Branch, start: _Start, lam_lo: float, lam_hi: float, n_tol: float):
+        self.branch, self.c, self.phase, self.t0 = branch, branch.c, start.phase, start.t0
+        self.lam_lo, self.lam_hi, self.n_tol = lam_lo, lam_hi, n_tol
+
+    def correct(self, start, last, tangent, u_pred, n_steps) -> Corrected:
+        return Corrected(*_correct(self.c, start, n_steps, self.phase, self.t0, tangent=tangent, u_pred=u_pred))
+
+    def discretization(self, u, n_steps) -> float:
+        return _periodicity(self.c, u, 2 * n_steps, self.t0)  # against twice as many steps
+
+    def tangent(self, c: Corrected, previous, last) -> np.ndarray:
+        t = _null_vector(c.J, previous)
+        return -t if t @ previous < 0 else t
+
+    def record(self, c: Corrected, tangent, n_steps, disc) -> None:
+        self.branch.record(c.u, c.iterations, c.residual, c.J, n_steps, disc)
+
+    def stop(self, u) -> str | None:
+        if u[-1] >= self.lam_hi:
+            return TOP
+        if u[-1] < self.lam_lo - 2.0:
+            return "turned back below the start energy"
+        if self.branch.stalled():
+            return "stalled: no progress in energy or frequency (a fold or a tongue's tip)"
+        return None
+
+    def n_points(self) -> int:
+        return len(self.branch.records)
 
 
 def _branch_dataset(records, c: Conservative, mode, omega0, phase, reached, stop_reason, lo, hi):

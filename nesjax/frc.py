@@ -45,6 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nesjax import checks
+from nesjax.continuation import Branch, Corrected, StepRule, continue_branch
 from nesjax.physics import System, check_range
 from nesjax.physics.loads import Harmonic
 from nesjax.physics.system import batch_shape
@@ -522,48 +523,65 @@ def _first_orbit(system, index, x_lin, lo: float, scale: float, n_steps: int, n_
 
 def _continue(system, index, first: _Point, scale: float, n_tol: float, omega_range, ds0: float, max_points: int,
               metric, progress: bool) -> tuple[list[_Point], str]:  # fmt: skip
-    """Pseudo-arclength continuation from ``first`` until omega leaves the range, the
-    corrector fails at the smallest step or ``max_points``: (points, why it stopped).
-    A point whose discretisation error exceeds ``n_tol`` is redone with twice the
-    steps per period."""
-    lo, hi = omega_range
-    span, n_steps = hi - lo, first.n_steps
-    ds, ds_max = ds0, 8 * ds0
-    points = [first]
-    stop_reason = f"max_points ({max_points}) reached"
-    while len(points) < max_points:
-        last = points[-1]
-        m = metric(last.u)
-        u_pred = last.u + ds * last.tangent
-        u_new, it, res, J = _correct(system, index, u_pred, scale, n_steps, tangent=last.tangent * m * m,
-                                     u_pred=u_pred, chord=True)  # fmt: skip
-        if not (np.isfinite(res) and res <= 1e-10) or u_new[-1] <= 0:
-            ds *= 0.5
-            if ds < 1e-6 * ds0:
-                stop_reason = "the corrector failed at the smallest step"
-                break
-            continue
-        disc = _discretization(system, index, u_new, scale, n_steps)
-        if disc > n_tol and n_steps < MAX_STEPS_PER_PERIOD:
-            n_steps *= 2  # the orbit asks for finer steps: redo this point with them
-            continue
-        if u_new[-1] > hi > last.u[-1]:  # past the end: land on it (omega fixed at hi)
-            landed = _land(system, index, last.u, u_new, hi, scale, n_steps)
+    """Pseudo-arclength continuation (``nesjax.continuation``) from ``first`` until omega
+    leaves the range, the corrector fails at the smallest step or ``max_points``:
+    (points, why it stopped). A point whose discretisation error exceeds ``n_tol`` is
+    predicted again with twice the steps per period."""
+    curve = _Curve(system, index, first, scale, n_tol, omega_range, metric, progress)
+    why = continue_branch(curve, first.u, first.tangent, first.n_steps, StepRule(ds0=ds0, ds_max=8 * ds0),
+                          max_points)  # fmt: skip
+    return curve.points, why
+
+
+class _Curve(Branch):
+    """A forced-response curve for ``continue_branch``: u = (x0 / scale, omega), the
+    arclength measured in ``metric`` (relative changes of the orbit and of omega)."""
+
+    max_steps = MAX_STEPS_PER_PERIOD
+
+    def __init__(self, system, index, first: _Point, scale, n_tol, omega_range, metric, progress):
+        self.system, self.index, self.scale, self.n_tol = system, index, scale, n_tol
+        self.lo, self.hi = omega_range
+        self.metric, self.progress = metric, progress
+        self.points = [first]
+
+    def correct(self, start, last, tangent, u_pred, n_steps) -> Corrected:
+        m = self.metric(last)
+        return Corrected(*_correct(self.system, self.index, start, self.scale, n_steps, tangent=tangent * m * m,
+                                   u_pred=u_pred, chord=True))  # fmt: skip
+
+    def converged(self, c: Corrected) -> bool:
+        return super().converged(c) and c.u[-1] > 0
+
+    def discretization(self, u, n_steps) -> float:
+        return _discretization(self.system, self.index, u, self.scale, n_steps)
+
+    def land(self, last, c: Corrected, n_steps) -> Corrected | None:
+        if c.u[-1] > self.hi > last[-1]:  # past the end: land on it (omega fixed at hi)
+            landed = _land(self.system, self.index, last, c.u, self.hi, self.scale, n_steps)
             if landed is not None:
-                u_new, it, res, J = landed
-        t_new = _unit(_tangent(J, last.tangent * m * m), metric(u_new))
-        points.append(_Point(u_new, J, t_new, it, res, n_steps, disc))
-        if progress:
-            print(f"point {len(points):4d}: omega {u_new[-1]:.6g}, {it} iterations, {n_steps} steps/period",
-                  file=sys.stderr, flush=True)  # fmt: skip
-        ds = min(ds * (1.5 if it <= 3 else 0.7 if it >= 6 else 1.0), ds_max)
-        if u_new[-1] >= hi:
-            stop_reason = "reached the top omega"
-            break
-        if u_new[-1] < lo - 1e-12 * span:
-            stop_reason = "turned back below the low omega"
-            break
-    return points, stop_reason
+                return Corrected(*landed)
+        return None
+
+    def tangent(self, c: Corrected, previous, last) -> np.ndarray:
+        m = self.metric(last)
+        return _unit(_tangent(c.J, previous * m * m), self.metric(c.u))
+
+    def record(self, c: Corrected, tangent, n_steps, disc) -> None:
+        self.points.append(_Point(c.u, c.J, tangent, c.iterations, c.residual, n_steps, disc))
+        if self.progress:
+            print(f"point {len(self.points):4d}: omega {c.u[-1]:.6g}, {c.iterations} iterations, {n_steps} "
+                  "steps/period", file=sys.stderr, flush=True)  # fmt: skip
+
+    def stop(self, u) -> str | None:
+        if u[-1] >= self.hi:
+            return "reached the top omega"
+        if u[-1] < self.lo - 1e-12 * (self.hi - self.lo):
+            return "turned back below the low omega"
+        return None
+
+    def n_points(self) -> int:
+        return len(self.points)
 
 
 def _land(system, index, u0, u1, omega, scale, n_steps):
