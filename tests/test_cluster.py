@@ -75,14 +75,14 @@ def test_a_worker_killed_mid_map_costs_only_its_chunks(reference, cluster, tmp_p
 @pytest.mark.slow
 def test_a_stopped_cluster_map_resumes_from_its_store(reference, tmp_path):
     store = tmp_path / "store"
-    with local_cluster(2) as client:
+    with local_cluster(1) as client:  # one worker is enough to stop and start again
         stopper = _when_chunks(store, 2, lambda: client.cluster.close())
         with pytest.raises(Exception):  # noqa: B017 - whatever the client raises when its cluster goes
             _map(client=client, store=store)
         stopper.join()
     kept = {p.name: p.stat().st_mtime_ns for p in store.glob("fine-*.npz")}
     assert 2 <= len(kept) < 8, kept
-    with local_cluster(2) as client:
+    with local_cluster(1) as client:
         ds = _map(client=client, store=store)
     _same(ds, reference)
     assert {p.name: p.stat().st_mtime_ns for p in store.glob("fine-*.npz") if p.name in kept} == kept
@@ -122,13 +122,6 @@ def test_a_list_of_frc_curves_on_a_cluster(cluster):
         nj.frc.response_curve([systems[0], "duffing"], client=cluster)
 
 
-@pytest.mark.slow
-def test_workers_run_a_local_cluster(reference):
-    ds = _map(workers=2)
-    _same(ds, reference)
-    assert ds.attrs["n_processes"] == 2
-
-
 def _fails(x):
     raise ValueError(f"task {x} failed")
 
@@ -163,7 +156,9 @@ def test_map_cluster_options_are_checked_before_any_work(monkeypatch):
 
 
 @pytest.mark.slow
-def test_cli_map_on_a_local_dask_cluster(tmp_path, capsys):
+def test_cli_map_on_a_local_dask_cluster(reference, tmp_path, capsys):
+    """``--dask-workers 2`` (``efficiency_map(workers=2)``: a local cluster for the call)
+    gives the map of one process, digit for digit."""
     argv = ["map", "--axis", "alpha=150:1800:8:log", "--axis", "xs=-0.45:0.4:4", "--t-end", str(T_END),
             "--chunk-size", str(CHUNK), "--json", "--quiet"]  # fmt: skip
     assert main([*argv, "--out", str(tmp_path / "here.nc")]) == 0
@@ -174,7 +169,8 @@ def test_cli_map_on_a_local_dask_cluster(tmp_path, capsys):
     assert {k: there[k] for k in same} == {k: here[k] for k in same}
     assert (here["n_processes"], there["n_processes"]) == (1, 2)
     a, b = (xr.open_dataset(tmp_path / f) for f in ("here.nc", "there.nc"))
-    np.testing.assert_array_equal(a["e_nes"].values, b["e_nes"].values)
+    _same(a, reference)
+    _same(b, reference)
 
 
 @pytest.mark.parametrize("extra, needle", [
