@@ -46,9 +46,11 @@ from nesjax.engine import (
     DEFAULT_RTOL,
     INACCURATE,
     MAX_REFINE,
+    Controller,
     Forward,
     Reverse,
     SaveAt,
+    Scheme,
     Solution,
     make_controller,
     make_scheme,
@@ -128,11 +130,12 @@ def solve_and_grad(
     dt_min: float = 1e-9,
     dt_max: float = 0.05,
     max_steps: int | None = None,
-    scheme: str = "yoshida4",
-    cubic: str = "discrete_gradient",
+    scheme: str | Scheme = "yoshida4",
+    cubic: str | None = None,
     group_size: int = 0,
     n_samples: int | None = None,
     save_every: float | None = None,
+    controller: Controller | None = None,
 ) -> tuple[Solution, dict[str, Any]]:
     """The full ``Solution`` (status included) and {name: dE_NES/dname}.
 
@@ -162,6 +165,7 @@ def solve_and_grad(
         cubic: as for ``simulate``.
         n_samples: refused (no time series here).
         save_every: refused.
+        controller: as for ``simulate`` (instead of rtol, dt, dt0, dt_min, dt_max).
 
     Returns:
         (Solution, {name: derivative of E_NES}) with the batch shape.
@@ -176,7 +180,7 @@ def solve_and_grad(
     wrt = _check_wrt(wrt, system)
     if mode not in GRAD_MODES:
         raise ValueError(f"mode must be one of {GRAD_MODES}, got {mode!r}")
-    controller = make_controller(rtol=rtol, dt=dt, dt0=dt0, dt_min=dt_min, dt_max=dt_max)
+    controller = make_controller(rtol=rtol, dt=dt, dt0=dt0, dt_min=dt_min, dt_max=dt_max, controller=controller)
     paths = {name: resolve(system, name) for name in wrt}
     leaves = tuple(dict.fromkeys(p for ps in paths.values() for p in ps))  # distinct leaf paths
     adjoint = Forward(leaves, int(group_size)) if mode == "forward" else Reverse(leaves)
@@ -695,10 +699,9 @@ def _best(H: dict, system: System, box: Box, amps, t_end, simulate_options):
 
 def _engine_options(simulate_options) -> dict:
     """``solve``'s scheme, controller and max_steps from ``simulate``'s options."""
-    return dict(scheme=make_scheme(simulate_options.get("scheme", "yoshida4"),
-                                   simulate_options.get("cubic", "discrete_gradient")),
+    return dict(scheme=make_scheme(simulate_options.get("scheme", "yoshida4"), simulate_options.get("cubic")),
                 controller=make_controller(**{k: v for k, v in simulate_options.items()
-                                              if k in ("rtol", "dt", "dt0", "dt_min", "dt_max")}),
+                                              if k in ("rtol", "dt", "dt0", "dt_min", "dt_max", "controller")}),
                 max_steps=simulate_options.get("max_steps"))  # fmt: skip
 
 

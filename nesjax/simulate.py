@@ -12,7 +12,9 @@ from nesjax.engine import (
     DEFAULT_RTOL,
     LOCKSTEP_RTOL,
     MAX_REFINE,
+    Controller,
     SaveAt,
+    Scheme,
     Solution,
     make_controller,
     make_scheme,
@@ -49,12 +51,13 @@ def simulate(
     max_steps: int | None = None,
     n_samples: int | None = None,
     save_every: float | None = None,
-    scheme: str = "yoshida4",
-    cubic: str = "discrete_gradient",
+    scheme: str | Scheme = "yoshida4",
+    cubic: str | None = None,
     estimate: bool = True,
     accuracy: float = DEFAULT_ACCURACY,
     refine: int = MAX_REFINE,
     lockstep: bool | None = None,
+    controller: Controller | None = None,
 ) -> Solution:
     """Integrate a system from its initial state (rest, unless it has initial
     conditions) under its loads.
@@ -84,9 +87,10 @@ def simulate(
             (interpolated inside steps).
         save_every: their spacing instead (must divide t_end).
         scheme: "yoshida4" (4th-order composition of trapezoidal steps, default)
-            or "newmark" (plain trapezoidal steps).
-        cubic: "discrete_gradient" (exact discrete energy balance, default) or
-            "textbook" (the cubic force averaged over the step's ends).
+            or "newmark" (plain trapezoidal steps), or a ``Scheme`` instance.
+        cubic: "discrete_gradient" (exact discrete energy balance, the default) or
+            "textbook" (the cubic force averaged over the step's ends); None: the
+            default, or a ``Scheme`` instance's own.
         estimate: run a companion too and report ``error_estimate`` = |difference of
             E_NES|, an estimate of the E_NES error in E_NES units: in a lockstep
             batch the same run at twice the step in the same loop (about half a run
@@ -111,6 +115,9 @@ def simulate(
             per design; a design's result then depends, within its estimate, on the
             others of its chunk. False: every design its own clock, its results
             bit-identical to a run of it alone. True: lockstep for any batch.
+        controller: a step-size controller (``nj.EnesController(...)``,
+            ``nj.FixedStep(dt)`` or another ``nesjax.engine.Controller``) instead of
+            the keywords rtol, dt, dt0, dt_min, dt_max (which are its shortcut).
 
     Returns:
         A ``Solution``; failures are reported in ``status`` (``raise_if_failed()``
@@ -125,10 +132,11 @@ def simulate(
     if lockstep is not None:
         checks.switch("lockstep", lockstep)
     saveat = SaveAt(n=n_samples, every=save_every)
-    batched = _lockstep_batch(system, lockstep, estimate, dt, saveat, t_end)
-    if rtol is None:
+    fixed = dt is not None or (controller is not None and not getattr(controller, "adaptive", True))
+    batched = _lockstep_batch(system, lockstep, estimate, fixed, saveat, t_end)
+    if rtol is None and controller is None:
         rtol = LOCKSTEP_RTOL if batched else DEFAULT_RTOL
-    controller = make_controller(rtol=rtol, dt=dt, dt0=dt0, dt_min=dt_min, dt_max=dt_max)
+    controller = make_controller(rtol=rtol, dt=dt, dt0=dt0, dt_min=dt_min, dt_max=dt_max, controller=controller)
     return solve(system, t_end=t_end, scheme=make_scheme(scheme, cubic), controller=controller, saveat=saveat,
                  max_steps=max_steps, estimate=estimate, accuracy=accuracy, refine=refine,
                  lockstep=LOCKSTEP_BLOCK if batched else 0)  # fmt: skip
@@ -137,14 +145,14 @@ def simulate(
 LOCKSTEP_BLOCK = 32  # lockstep batches: free-phase steps per controller decision (as maps)
 
 
-def _lockstep_batch(system: System, lockstep, estimate, dt, saveat: SaveAt, t_end) -> bool:
+def _lockstep_batch(system: System, lockstep, estimate, fixed: bool, saveat: SaveAt, t_end) -> bool:
     """Whether ``simulate`` runs this system in lockstep chunks (see its ``lockstep``)."""
     import jax
 
     traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(system))
     if lockstep is False:
         return False
-    possible = dt is None and not traced and not saveat.count(checks.positive("t_end", t_end))
+    possible = not fixed and not traced and not saveat.count(checks.positive("t_end", t_end))
     if lockstep is True:
         if not possible:
             raise ValueError("simulate: lockstep=True needs an adaptive run (no dt) with no time series, outside "

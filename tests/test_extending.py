@@ -224,3 +224,29 @@ def test_an_adjoint_of_ones_own_runs_through_solve_and_matches_forward_mode():
         nj.engine.solve(system, adjoint=object(), **options)
     with pytest.raises(TypeError, match="controller must be EnesController"):
         nj.engine.solve(system, t_end=1.0, controller=object())
+
+
+@pytest.mark.slow
+def test_the_faces_take_controller_and_scheme_objects_for_their_keywords():
+    """``controller=`` / ``scheme=`` objects give the runs their keywords give (the
+    keywords are the objects' shortcut), and the two together are refused by name."""
+    p = nj.Params(alpha=700.0, xs=0.2)
+    a = nj.simulate(p, t_end=2.0, dt=1e-3, cubic="textbook", estimate=False)
+    b = nj.simulate(p, t_end=2.0, controller=nj.FixedStep(dt=1e-3), scheme=nj.Yoshida4(cubic="textbook"),
+                    estimate=False)  # fmt: skip
+    assert float(a.e_nes) == float(b.e_nes)
+    c = nj.simulate(p, t_end=2.0, controller=nj.FixedStep(dt=1e-3), estimate=False)  # the default cubic form
+    assert float(c.e_nes) != float(a.e_nes)
+    e1, g1 = nj.e_nes_and_grad(p, ("alpha",), t_end=2.0, dt=1e-3)
+    e2, g2 = nj.e_nes_and_grad(p, ("alpha",), t_end=2.0, controller=nj.FixedStep(dt=1e-3))
+    assert float(e1) == float(e2) and float(g1["alpha"]) == float(g2["alpha"])
+    axes = {"alpha": np.array([300.0, 900.0])}
+    m1 = nj.efficiency_map(p, axes, t_end=1.0, progress=False, rtol=2e-3)
+    m2 = nj.efficiency_map(p, axes, t_end=1.0, progress=False, controller=nj.EnesController(rtol=2e-3))
+    np.testing.assert_array_equal(m1["e_nes"].values, m2["e_nes"].values)
+    with pytest.raises(ValueError, match="either controller= or dt="):
+        nj.simulate(p, controller=nj.FixedStep(dt=1e-3), dt=1e-3)
+    with pytest.raises(ValueError, match="either controller= or rtol="):
+        nj.efficiency_map(p, axes, controller=nj.EnesController(), rtol=1e-3)
+    with pytest.raises(TypeError, match="controller must be"):
+        nj.e_nes_and_grad(p, controller="adaptive")

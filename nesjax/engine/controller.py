@@ -221,12 +221,29 @@ class FixedStep(Controller):
         return self.dt
 
 
-def make_controller(*, rtol=DEFAULT_RTOL, dt=None, dt0=None, dt_min=1e-9, dt_max=0.05):
-    """``FixedStep(dt)`` when ``dt`` is given, else ``EnesController``, validated.
+def make_controller(*, rtol=DEFAULT_RTOL, dt=None, dt0=None, dt_min=1e-9, dt_max=0.05, controller=None):
+    """The run's controller: ``controller`` as given (a ``Controller``), else
+    ``FixedStep(dt)`` when ``dt`` is given, else ``EnesController`` (``rtol`` None:
+    ``DEFAULT_RTOL``); validated. The faces' keywords are this shortcut, written once.
 
     Raises:
-        ValueError: a bad tolerance or step size, named.
+        TypeError: ``controller`` is not a ``Controller``.
+        ValueError: a bad tolerance or step size, named; ``controller`` together with
+            one of the keywords it replaces.
     """
+    if controller is not None:
+        if not isinstance(controller, Controller):
+            raise TypeError(f"controller must be EnesController(...), FixedStep(dt) or another "
+                            f"nesjax.engine.Controller, got {type(controller).__name__}")  # fmt: skip
+        given = [name for name, value, default in (("rtol", rtol, DEFAULT_RTOL), ("dt", dt, None), ("dt0", dt0, None),
+                                                   ("dt_min", dt_min, 1e-9), ("dt_max", dt_max, 0.05))
+                 if value is not None and value != default]  # fmt: skip
+        if given:
+            raise ValueError(f"give either controller= or {given[0]}=, not both (the controller holds its "
+                             "tolerances and step sizes)")  # fmt: skip
+        return controller.checked()
+    if rtol is None:
+        rtol = DEFAULT_RTOL
     if dt is not None:
         return FixedStep(dt=dt).checked()
     return EnesController(rtol=rtol, dt0=1e-4 if dt0 is None else dt0, dt_min=dt_min, dt_max=dt_max).checked()

@@ -19,6 +19,8 @@ from nesjax.engine import (
     LOCKSTEP_RTOL,
     MAX_REFINE,
     REFINE_BLOCK,
+    Controller,
+    Scheme,
     final_status,
     lane_bucket,
     make_controller,
@@ -71,10 +73,11 @@ def efficiency_map(
     dt_min: float = 1e-9,
     dt_max: float = 0.05,
     max_steps: int | None = None,
-    scheme: str = "yoshida4",
-    cubic: str = "discrete_gradient",
+    scheme: str | Scheme = "yoshida4",
+    cubic: str | None = None,
     lockstep: bool = True,
     refine: int = MAX_REFINE,
+    controller: Controller | None = None,
 ):
     """E_NES over a grid of parameters (or a list of designs), as an ``xarray.Dataset``.
 
@@ -141,6 +144,7 @@ def efficiency_map(
         max_steps: as for ``simulate``.
         scheme: as for ``simulate``.
         cubic: as for ``simulate``.
+        controller: as for ``simulate`` (instead of rtol, dt, dt0, dt_min, dt_max).
 
     Returns:
         A Dataset with one dimension per axis and the variables ``e_nes``,
@@ -159,9 +163,9 @@ def efficiency_map(
     system = as_system(params, n_modes)  # the model given, as the System the map runs
     _check_options(chunk_size, accuracy, workers, client, share, store, lockstep, refine, estimate, sort, progress,
                    timeout)  # fmt: skip
-    if rtol is None:
+    if rtol is None and controller is None:
         rtol = LOCKSTEP_RTOL if lockstep else DEFAULT_RTOL
-    controller = make_controller(rtol=rtol, dt=dt, dt0=dt0, dt_min=dt_min, dt_max=dt_max)
+    controller = make_controller(rtol=rtol, dt=dt, dt0=dt0, dt_min=dt_min, dt_max=dt_max, controller=controller)
     scheme_obj = make_scheme(scheme, cubic)
     grid = _grid(params, system, axes, rule, n_modes)
     check_input(grid.points)
