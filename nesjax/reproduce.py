@@ -360,17 +360,17 @@ def optimised_designs(ctx: Context) -> Artefact:
     box2 = make_box(("alpha", "xs"), bounds)
     x_nom = np.vstack([start_points(box2, starts), [[paper["alpha"], paper["xs"]]]])
     nom = optimize(Params(), design=("alpha", "xs"), bounds=bounds, steps=steps, starts=x_nom,
-                   progress=ctx.progress)  # fmt: skip
+                   progress=ctx.progress, client=ctx.client)  # fmt: skip
     save_map(nom.history, ctx.out / "design_nominal_history.nc")
     box4 = make_box()
     x_full = np.vstack([start_points(box4, starts), [[paper[n] for n in box4.names]]])
-    full = optimize(Params(), steps=steps, starts=x_full, progress=ctx.progress)
+    full = optimize(Params(), steps=steps, starts=x_full, progress=ctx.progress, client=ctx.client)
     save_map(full.history, ctx.out / "design_full_history.nc")
     amps = np.linspace(20.0, 120.0, 4 if ctx.quick else 6)
     best = nom.params.to_floats()
     x0 = np.vstack([start_points(box2, starts, seed=1), [[best["alpha"], best["xs"]]], [[paper["alpha"], paper["xs"]]]])
     rob = optimize(Params(), design=("alpha", "xs"), bounds=bounds, objective="robust", amplitudes=amps,
-                   starts=x0, steps=steps, progress=ctx.progress)  # fmt: skip
+                   starts=x0, steps=steps, progress=ctx.progress, client=ctx.client)  # fmt: skip
     save_map(rob.history, ctx.out / "design_robust_history.nc")
     # background map for the paths (coarse), and the off-design check
     bg = ctx.shared.get("fig4_ds")

@@ -182,3 +182,13 @@ def test_cli_cluster_flags_are_checked(extra, needle, capsys):
     argv = ["map", "--axis", "alpha=100:1000:2:log", "--t-end", "1", "--quiet", *extra]
     assert main(argv) == 2
     assert needle in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_reproduce_runs_its_maps_on_a_cluster(cluster, tmp_path):
+    from nesjax.reproduce import run
+
+    (art,) = run(tmp_path, quick=True, only=["fig4"], client=cluster, progress=False)
+    ds = xr.open_dataset(tmp_path / "fig4_map.nc")
+    assert ds.attrs["n_processes"] == 2 and ds.sizes == {"alpha": 24, "xs": 17}
+    assert (tmp_path / "report.md").exists() and art.name == "fig4"
