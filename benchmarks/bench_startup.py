@@ -88,9 +88,6 @@ def main(argv) -> None:
         lines.append(f"| {label} | {best(cold + warm, 'jax'):.2f} s | {best(cold + warm, 'import'):.2f} s | "
                      f"{best(cold, 'first'):.2f} s | {best(warm, 'first'):.2f} s |")
         print(lines[-1], flush=True)
-    old = (HERE / "results_startup.md").read_text() if (HERE / "results_startup.md").exists() else ""
-    if "--suite" not in argv and "| test suite |" in old:  # keep the last measured suite table
-        lines += ["", *old[old.index("| test suite |"):].strip().splitlines()]
     if "--suite" in argv:
         lines += ["", "| test suite | first run (empty user cache, a fresh machine) | second run | result |",
                   "|---|---|---|---|"]  # fmt: skip
