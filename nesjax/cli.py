@@ -287,6 +287,8 @@ def _cluster_options(args) -> dict:
     workers = args.dask_workers if args.dask_workers is not None else args.workers
     if args.scheduler is not None and workers is not None:
         raise ValueError("give either --scheduler (an existing cluster) or --dask-workers (a local one), not both")
+    if workers is not None:
+        checks.count("--dask-workers", workers, 1, 1024)
     if args.scheduler is not None:
         if not args.scheduler.strip():
             raise ValueError("--scheduler: expected a Dask scheduler address such as tcp://host:8786")

@@ -39,14 +39,26 @@ def connect(client, timeout: float = 30.0) -> Any:
     (``"tcp://host:8786"``, given ``timeout`` seconds, at most 10, to answer); ``TypeError`` for
     anything else."""
     distributed = require_distributed()
+    check_client(client)
     if isinstance(client, distributed.Client):
         return client
-    if isinstance(client, str) and client.strip():
-        try:
-            return distributed.Client(client.strip(), timeout=f"{min(float(timeout), 10.0)}s")
-        except (OSError, TimeoutError) as exc:
-            raise ConnectionError(f"client: no Dask scheduler answered at {client!r} ({exc})") from None
-    raise TypeError(f"client must be a distributed.Client or a scheduler address string, got {type(client).__name__}")
+    try:
+        return distributed.Client(client.strip(), timeout=f"{min(float(timeout), 10.0)}s")
+    except (OSError, TimeoutError) as exc:
+        raise ConnectionError(f"client: no Dask scheduler answered at {client!r} ({exc})") from None
+
+
+def check_client(client) -> None:
+    """``client`` is a ``distributed.Client`` or a non-empty scheduler address (before
+    any work): ``ImportError`` naming the extra without Dask, ``TypeError`` /
+    ``ValueError`` naming ``client``."""
+    distributed = require_distributed()
+    if isinstance(client, str):
+        if not client.strip():
+            raise ValueError("client: an empty scheduler address; give one such as tcp://host:8786")
+    elif not isinstance(client, distributed.Client):
+        raise TypeError(f"client must be a distributed.Client or a scheduler address string, "
+                        f"got {type(client).__name__}")  # fmt: skip
 
 
 @contextlib.contextmanager
@@ -77,6 +89,9 @@ def client_for(client=None, workers: int = 1, timeout: float = 30.0) -> Iterator
     """The client a study runs on: ``client`` (a ``Client`` or an address) as given,
     else a ``local_cluster(workers)`` for ``workers > 1`` (closed on exit), else None
     (run in this process)."""
+    from nesjax import checks
+
+    workers = checks.count("workers", workers, 1, 1024)
     if client is not None:
         if workers > 1:
             raise ValueError("give either client= or workers=, not both")

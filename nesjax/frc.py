@@ -433,16 +433,16 @@ def response_curve(
             duration, a reversed or non-positive omega range, bad counts.
     """
     if isinstance(system, (list, tuple)):
-        return _curves(list(system), client, progress, dict(omega=omega, n_points=n_points, max_points=max_points,
-                                                              steps_per_period=steps_per_period, n_tol=n_tol))
+        return _curves(list(system), client, progress, (omega, n_points, max_points, steps_per_period, n_tol))
     if client is not None:
         raise ValueError("client: one curve runs here; pass a list of systems to run the curves on the cluster")
     return _curve(system, omega, n_points, max_points, steps_per_period, n_tol, progress)
 
 
-def _curves(systems: list, client, progress, options: dict) -> list:
-    """A list of curves: each system checked first, then the curves here (in order) or
-    as tasks on a cluster."""
+def _curves(systems: list, client, progress, options: tuple) -> list:
+    """A list of curves: each system and the options checked first, then the curves
+    here (in order) or as tasks on a cluster; ``options``: ``_curve``'s (omega,
+    n_points, max_points, steps_per_period, n_tol)."""
     if not systems:
         raise ValueError("system: an empty list of systems")
     checks.switch("progress", progress)
@@ -451,11 +451,11 @@ def _curves(systems: list, client, progress, options: dict) -> list:
             raise TypeError(f"system[{i}]: expected a System, got {type(s).__name__}")
         _harmonic_index(s)
         s.check_stable_rest(f"frc.response_curve: system[{i}]")
-    check_range("omega", options["omega"])
+    _curve_options(*options)
     from tqdm.auto import tqdm
 
     bar = tqdm(total=len(systems), desc="frc curves", unit="curve", disable=not progress, file=sys.stderr)
-    argsets = ((s, *options.values(), False) for s in systems)
+    argsets = ((s, *options, False) for s in systems)
     try:
         if client is None:
             out = []
@@ -471,18 +471,25 @@ def _curves(systems: list, client, progress, options: dict) -> list:
         bar.close()
 
 
+def _curve_options(omega, n_points, max_points, steps_per_period, n_tol):
+    """A curve's options, checked (``ValueError`` naming the bad one): ((lo, hi),
+    n_points, max_points, steps per period, n_tol)."""
+    omega = check_range("omega", omega)
+    n_points = checks.count("n_points", n_points, 2, MAX_POINTS)
+    max_points = max(6 * n_points, MIN_MAX_POINTS) if max_points is None else \
+        checks.count("max_points", max_points, 2, 6 * MAX_POINTS)  # fmt: skip
+    n_steps = checks.count("steps_per_period", steps_per_period, 16)
+    return omega, n_points, max_points, n_steps, checks.threshold("n_tol", n_tol, 0.0, 1.0)
+
+
 def _curve(system: System, omega, n_points, max_points, steps_per_period, n_tol, progress):
     """One system's curve (``response_curve``)."""
     import xarray as xr
 
     index = _harmonic_index(system)
     system.check_stable_rest("frc.response_curve")
-    lo, hi = check_range("omega", omega)
-    n_points = checks.count("n_points", n_points, 2, MAX_POINTS)
-    max_points = max(6 * n_points, MIN_MAX_POINTS) if max_points is None else \
-        checks.count("max_points", max_points, 2, 6 * MAX_POINTS)  # fmt: skip
-    n_steps = checks.count("steps_per_period", steps_per_period, 16)
-    n_tol = checks.threshold("n_tol", n_tol, 0.0, 1.0)
+    (lo, hi), n_points, max_points, n_steps, n_tol = _curve_options(omega, n_points, max_points, steps_per_period,
+                                                                    n_tol)  # fmt: skip
     checks.switch("progress", progress)
     n = system.n_dof
     x_lin = _linear_start(system, index, lo)

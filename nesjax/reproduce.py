@@ -507,9 +507,9 @@ def run(out="nesjax-reproduce", *, quick: bool = True, only: Sequence[str] | Non
     if unknown:
         raise ValueError(f"unknown artefact(s) {unknown}; known: {', '.join(ARTEFACTS)}")
     out = pathlib.Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    workers = 1 if workers is None else int(workers)
-    with client_for(client, workers) as cluster:
+    workers = 1 if workers is None else workers
+    with client_for(client, workers) as cluster:  # checks workers and client before the folder is made
+        out.mkdir(parents=True, exist_ok=True)
         return _run(Context(out=out, quick=quick, client=cluster, progress=False), names, progress)
 
 

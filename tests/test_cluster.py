@@ -14,6 +14,7 @@ import pytest
 import xarray as xr
 
 import nesjax as nj
+from nesjax import reproduce
 from nesjax.cli import main
 from nesjax.cluster import local_cluster, run_tasks, worker_pids
 
@@ -141,7 +142,7 @@ def test_run_tasks_raises_a_task_error_and_times_out_without_workers():
             run_tasks(client, abs, [(1,)], timeout=1.0)
 
 
-def test_map_cluster_options_are_checked_before_any_work(monkeypatch):
+def test_map_cluster_options_are_checked_before_any_work(monkeypatch, tmp_path):
     with pytest.raises(TypeError, match="client must be a distributed.Client"):
         _map(client=3)
     with pytest.raises(ValueError, match="share: the jax.distributed round robin is retired"):
@@ -150,6 +151,15 @@ def test_map_cluster_options_are_checked_before_any_work(monkeypatch):
         _map(client="tcp://127.0.0.1:1", workers=2)
     with pytest.raises(ConnectionError, match="no Dask scheduler answered"):
         _map(client="tcp://127.0.0.1:1", timeout=1.0)
+    with pytest.raises(ValueError, match="client: an empty scheduler address"):
+        _map(client=" ")
+    with pytest.raises(ValueError, match="workers must be an integer >= 1"):
+        reproduce.run(tmp_path / "never", only=["table1"], workers=0, progress=False)
+    assert not (tmp_path / "never").exists()
+    duffing = nj.System(structure=nj.Oscillator(), springs=[nj.CubicSpring(alpha=1.0, at="x")],
+                        loads=[nj.Harmonic(amplitude=0.05, omega=1.0, at="x")])  # fmt: skip
+    with pytest.raises(ValueError, match="n_points"):  # a list's options are checked before any curve
+        nj.frc.response_curve([duffing, duffing], n_points=1, client="tcp://127.0.0.1:1")
     monkeypatch.setitem(sys.modules, "distributed", None)
     with pytest.raises(ImportError, match=r'pip install "nesjax\[dask\]"'):
         _map(workers=2)
@@ -176,6 +186,7 @@ def test_cli_map_on_a_local_dask_cluster(reference, tmp_path, capsys):
 @pytest.mark.parametrize("extra, needle", [
     (["--scheduler", "tcp://127.0.0.1:1", "--dask-workers", "2"], "either --scheduler"),
     (["--scheduler", " "], "--scheduler: expected a Dask scheduler address"),
+    (["--dask-workers", "-2"], "--dask-workers must be an integer >= 1"),
     (["--scheduler", "tcp://127.0.0.1:1"], "no Dask scheduler answered"),
 ])  # fmt: skip
 def test_cli_cluster_flags_are_checked(extra, needle, capsys):

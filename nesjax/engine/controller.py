@@ -221,6 +221,13 @@ class FixedStep(Controller):
         return self.dt
 
 
+def check_controller(controller) -> None:
+    """``TypeError`` naming ``controller`` unless it is a ``Controller``."""
+    if not isinstance(controller, Controller):
+        raise TypeError(f"controller must be EnesController(...), FixedStep(dt) or another "
+                        f"nesjax.engine.Controller, got {type(controller).__name__}")  # fmt: skip
+
+
 def make_controller(*, rtol=DEFAULT_RTOL, dt=None, dt0=None, dt_min=1e-9, dt_max=0.05, controller=None):
     """The run's controller: ``controller`` as given (a ``Controller``), else
     ``FixedStep(dt)`` when ``dt`` is given, else ``EnesController`` (``rtol`` None:
@@ -232,9 +239,7 @@ def make_controller(*, rtol=DEFAULT_RTOL, dt=None, dt0=None, dt_min=1e-9, dt_max
             one of the keywords it replaces.
     """
     if controller is not None:
-        if not isinstance(controller, Controller):
-            raise TypeError(f"controller must be EnesController(...), FixedStep(dt) or another "
-                            f"nesjax.engine.Controller, got {type(controller).__name__}")  # fmt: skip
+        check_controller(controller)
         given = [name for name, value, default in (("rtol", rtol, DEFAULT_RTOL), ("dt", dt, None), ("dt0", dt0, None),
                                                    ("dt_min", dt_min, 1e-9), ("dt_max", dt_max, 0.05))
                  if value is not None and value != default]  # fmt: skip

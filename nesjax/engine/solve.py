@@ -29,7 +29,7 @@ import numpy as np
 
 from nesjax import checks
 from nesjax.engine.adjoint import Adjoint
-from nesjax.engine.controller import Controller, EnesController
+from nesjax.engine.controller import Controller, EnesController, check_controller
 from nesjax.engine.layout import Layout, make_layout
 from nesjax.engine.lockstep import MAX_BLOCK, REFINE_BLOCK, run_lockstep, structure_shared
 from nesjax.engine.modal import ModalSystem, analyse_structures, modal_lanes
@@ -413,9 +413,7 @@ def plan(system: System, *, t_end: float, scheme: Scheme, controller, saveat: Sa
     compile."""
     if not isinstance(system, System):
         raise TypeError(f"expected a nesjax.System, got {type(system).__name__}")
-    if not isinstance(controller, Controller):
-        raise TypeError(f"controller must be EnesController(...), FixedStep(dt) or another "
-                        f"nesjax.engine.Controller, got {type(controller).__name__}")  # fmt: skip
+    check_controller(controller)
     controller = controller.checked()
     opts = make_options(t_end, controller, max_steps)
     shape = batch_shape(system)

@@ -11,7 +11,7 @@ import jax
 import numpy as np
 
 from nesjax import checks
-from nesjax.cluster import client_for, devices_per_worker
+from nesjax.cluster import check_client, client_for, devices_per_worker, require_distributed
 from nesjax.engine import (
     COARSE_FACTOR,
     DEFAULT_ACCURACY,
@@ -253,16 +253,10 @@ def _check_options(chunk_size, accuracy, workers, client, share, store, lockstep
                          "with client= (nesjax.cluster, docs: Running on a cluster)")  # fmt: skip
     if client is not None and workers > 1:
         raise ValueError("give either client= (a cluster) or workers= (a local one), not both")
-    if client is not None or workers > 1:
-        from nesjax.cluster import require_distributed
-
+    if client is not None:
+        check_client(client)
+    elif workers > 1:
         require_distributed()  # ImportError with the install hint, before any work
-    if client is not None and not isinstance(client, str):
-        from nesjax.cluster import is_client
-
-        if not is_client(client):
-            raise TypeError(f"client must be a distributed.Client or a scheduler address string, "
-                            f"got {type(client).__name__}")  # fmt: skip
     if store is not None:
         checks.output_path("store", store, directory=True)
 
