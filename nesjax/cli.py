@@ -534,6 +534,16 @@ def _forced_system(args, omega0: float):
                   loads=[Harmonic(amplitude=amplitude, omega=omega0, at=at)])  # fmt: skip
 
 
+def _harmonics_flag(text: str):
+    """``--harmonics``: "auto" or a count (checked by the library)."""
+    if text == "auto":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise ValueError(f"--harmonics must be a count or 'auto', got {text!r}") from None
+
+
 def _cmd_frc(args) -> int:
     from nesjax import frc
     from nesjax.physics import check_range
@@ -547,7 +557,11 @@ def _cmd_frc(args) -> int:
     names = frc.output_names(system)
     if args.output is not None and args.output not in names:
         raise ValueError(f"--output must be one of {', '.join(names)}; got {args.output!r}")
-    curve = frc.response_curve(system, omega, n_points=args.n_points, progress=not args.quiet)
+    harmonics = _harmonics_flag(args.harmonics)
+    if args.method != "hb" and args.harmonics != "auto":
+        raise ValueError("--harmonics is for --method hb (harmonic balance)")
+    curve = frc.response_curve(system, omega, n_points=args.n_points, progress=not args.quiet, method=args.method,
+                               harmonics=harmonics)  # fmt: skip
     sweeps = []
     if args.sweep:
         grid = np.linspace(omega[0], omega[1], args.sweep)
@@ -570,12 +584,14 @@ def _cmd_frc(args) -> int:
         "events": [{"kind": str(k), "omega": float(o)} for k, o in zip(ev["kind"].values, ev["omega"].values)],
         "sweeps": [{"direction": sw.attrs["direction"], "modulated": int(np.sum(sw["regime"].values == "modulated"))}
                    for sw in sweeps],
-        "output": name, "out": args.out, "plot": args.plot,
+        "output": name, "out": args.out, "plot": args.plot, "method": args.method,
+        "harmonics": int(curve.attrs["harmonics"]) if args.method == "hb" else None,
     }  # fmt: skip
     if args.json:
         _print_json(summary)
     else:
-        print(f"{summary['points']} points, {summary['stop_reason']}; peak amplitude at {name} "
+        how = f" (harmonic balance, up to H = {summary['harmonics']})" if args.method == "hb" else ""
+        print(f"{summary['points']} points{how}, {summary['stop_reason']}; peak amplitude at {name} "
               f"{summary['peak_amplitude']:.5g} at omega {summary['peak_omega']:.5g}; {summary['n_unstable']} unstable")
         for e in summary["events"]:
             print(f"  {e['kind']} at omega {e['omega']:.6g}")
@@ -748,7 +764,8 @@ def _frc_parser(sub) -> None:
     p = sub.add_parser("frc", help="frequency-response curve: periodic orbits under a harmonic force, with "
                                    "stability, folds and Neimark-Sacker points",
                        description="The paper's beam with its NES (or the model the flags give) under a harmonic "
-                                   "force at --at: periodic orbits by shooting, continued in omega through folds, "
+                                   "force at --at: periodic orbits by shooting (or --method hb: harmonic balance), "
+                                   "continued in omega through folds, "
                                    "with Floquet stability and events; --sweep adds up and down sweeps. "
                                    "Example: nesjax frc --omega 5:12 --amplitude 1 --plot frc.png --out frc.nc")
     _add_param_flags(p)
@@ -759,6 +776,11 @@ def _frc_parser(sub) -> None:
     p.add_argument("--at", default=None,
                    help="where the force acts: a point name or a position (default x1, or the file's load)")
     p.add_argument("--n-points", type=int, default=100, help="about how many points (default 100)")
+    p.add_argument("--method", choices=("shooting", "hb"), default="shooting",
+                   help="periodic orbits by shooting (default) or harmonic balance")
+    p.add_argument("--harmonics", default="auto", metavar="H",
+                   help="harmonic balance: the number of harmonics, or auto (default: raised until the amplitude "
+                        "changes by less than 1e-6)")
     p.add_argument("--n-modes", type=int, default=7, help="number of elastic modes N (default 7)")
     p.add_argument("--output", default=None, help="the output plotted and summarised (default: the first point)")
     p.add_argument("--sweep", type=int, default=None, metavar="N", help="also sweep N frequencies up and down")

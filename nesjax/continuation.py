@@ -117,6 +117,26 @@ class Branch:
         """The points recorded so far."""
         raise NotImplementedError
 
+    def finer(self, n_steps: int) -> int:
+        """The next, finer discretisation (default: twice the steps per period)."""
+        return 2 * n_steps
+
+    # -- events (``locate_events``) ------------------------------------------------------
+    def test_functions(self, u, J, tangent) -> dict[str, float]:
+        """The events' test functions at a point (u, its Jacobian and tangent): an event
+        of a kind lies between two points where its function changes sign."""
+        raise NotImplementedError
+
+    def crossing(self, kind: str, ga: dict, gb: dict) -> bool:
+        """Whether the test functions ``ga``, ``gb`` of two neighbouring points bracket
+        an event of ``kind`` (default: a sign change)."""
+        return bool(np.sign(ga[kind]) != np.sign(gb[kind]))
+
+    def arclength(self, last: np.ndarray, tangent: np.ndarray, u: np.ndarray) -> float:
+        """The arclength from ``last`` to ``u`` along ``tangent`` (the step the
+        prediction ``last + s tangent`` needs to reach ``u``'s hyperplane)."""
+        return float(tangent @ (u - last))
+
 
 def continue_branch(branch: Branch, u: np.ndarray, tangent: np.ndarray, n_steps: int, rule: StepRule,
                     max_points: int) -> str:  # fmt: skip
@@ -134,7 +154,7 @@ def continue_branch(branch: Branch, u: np.ndarray, tangent: np.ndarray, n_steps:
             continue
         disc = branch.discretization(c.u, n_steps)
         if disc > branch.n_tol and n_steps < branch.max_steps:
-            n_steps *= 2  # the orbit asks for finer steps
+            n_steps = branch.finer(n_steps)  # the orbit asks for a finer discretisation
             if not rule.recorrect:
                 continue  # predict this point afresh with them
             c = branch.correct(c.u, u, tangent, u_pred, n_steps)
@@ -157,3 +177,83 @@ def continue_branch(branch: Branch, u: np.ndarray, tangent: np.ndarray, n_steps:
             return why
         ds = rule.next(ds, c.iterations)
     return f"max_points ({max_points}) reached"
+
+
+def locate_events(branch: Branch, points, kinds: tuple[str, ...], iterations: int = 12, tol: float = 1e-9,
+                  illinois: bool = False, s_tol: float = 1e-9) -> list[dict]:  # fmt: skip
+    """The events between accepted points (each with ``u``, its Jacobian ``J``, unit
+    ``tangent`` and discretisation ``n_steps``): for each pair of neighbours whose test
+    functions bracket an event (``Branch.crossing``), a root search in arclength along
+    the first one's tangent, each trial point corrected onto the branch (residual below
+    ``tol``). The search is bisection (``iterations`` halvings), or with ``illinois``
+    the Illinois variant of regula falsi, which stops when a step moves less than
+    ``s_tol`` of the interval (a handful of corrections where bisection takes a dozen).
+    Returns one dict per event: ``kind``, ``u``, ``J``, ``n_steps``."""
+    found = []
+    for a, b in zip(points[:-1], points[1:]):
+        ga, gb = branch.test_functions(a.u, a.J, a.tangent), branch.test_functions(b.u, b.J, b.tangent)
+        for kind in kinds:
+            if not branch.crossing(kind, ga, gb):
+                continue
+            s_lo, s_hi, g_lo, g_hi = 0.0, branch.arclength(a.u, a.tangent, b.u), ga[kind], gb[kind]
+            best = (b.u, b.J)
+            side, s_prev, width = 0, None, abs(s_hi)
+            for _ in range(iterations):
+                s = 0.5 * (s_lo + s_hi)
+                if illinois and g_hi != g_lo:
+                    t = (s_lo * g_hi - s_hi * g_lo) / (g_hi - g_lo)
+                    if min(s_lo, s_hi) < t < max(s_lo, s_hi):
+                        s = t
+                u_pred = a.u + s * a.tangent
+                c = branch.correct(u_pred, a.u, a.tangent, u_pred, b.n_steps)
+                if not (np.isfinite(c.residual) and c.residual <= tol):
+                    break
+                g = branch.test_functions(c.u, c.J, branch.tangent(c, a.tangent, a.u))[kind]
+                best = (c.u, c.J)
+                if np.sign(g) == np.sign(g_lo):
+                    s_lo, g_lo = s, g
+                    if side == -1:
+                        g_hi *= 0.5  # Illinois: the stale end's value halved
+                    side = -1
+                else:
+                    s_hi, g_hi = s, g
+                    if side == 1:
+                        g_lo *= 0.5
+                    side = 1
+                if illinois and (g == 0 or (s_prev is not None and abs(s - s_prev) <= s_tol * width)):
+                    break
+                s_prev = s
+            found.append(dict(kind=kind, u=best[0], J=best[1], n_steps=b.n_steps))
+    return found
+
+
+def null_tangent(J, previous=None) -> np.ndarray:
+    """The branch direction at a point: the null vector of the (m, m + 1) Jacobian of
+    R, oriented along ``previous`` (or towards a growing parameter), unit length."""
+    A = np.vstack([J, np.ones((1, J.shape[1])) if previous is None else previous[None]])
+    t = np.linalg.solve(A, np.concatenate([np.zeros(J.shape[0]), [1.0]]))
+    t /= np.linalg.norm(t)
+    if previous is None and t[-1] < 0:
+        t = -t
+    return t
+
+
+def floquet_tests(multipliers, tangent_parameter: float, pd: float | None = None) -> dict[str, float]:
+    """The test functions of a periodic orbit's events from its Floquet multipliers:
+    ``fold`` the tangent's parameter component, ``PD`` prod(1 + mu) (``pd`` when the
+    caller has det(monodromy + I) itself), ``NS`` the largest modulus of a complex pair
+    minus 1 (-1 when there is no complex pair)."""
+    mult = np.asarray(multipliers)
+    cplx = np.abs(mult.imag) > 1e-8 * np.maximum(np.abs(mult), 1e-300)
+    if pd is None:
+        pd = float(np.real(np.prod(1.0 + mult)))
+    return {"fold": float(tangent_parameter), "PD": pd,
+            "NS": float(np.abs(mult[cplx]).max() - 1.0) if np.any(cplx) else -1.0}  # fmt: skip
+
+
+def floquet_crossing(kind: str, ga: dict, gb: dict) -> bool:
+    """``Branch.crossing`` for ``floquet_tests``: a sign change, where for NS both
+    points have a complex pair (a pair turning real is no Neimark-Sacker point)."""
+    if kind == "NS" and (ga["NS"] == -1.0 or gb["NS"] == -1.0):
+        return False
+    return bool(np.sign(ga[kind]) != np.sign(gb[kind]))

@@ -45,7 +45,21 @@ import jax.numpy as jnp
 import numpy as np
 
 from nesjax import checks
-from nesjax.continuation import Branch, Corrected, StepRule, continue_branch
+from nesjax.continuation import (
+    Branch,
+    Corrected,
+    StepRule,
+    continue_branch,
+    floquet_crossing,
+    floquet_tests,
+    locate_events,
+)
+from nesjax.continuation import null_tangent as _tangent
+from nesjax.forced import linear_start as _linear_start
+from nesjax.forced import on_host as _on_host
+from nesjax.forced import output_names, output_rows
+from nesjax.hb import check_harmonics, harmonic_curve, peak_point
+from nesjax.hb import peak_amplitude as hb_peak_amplitude
 from nesjax.physics import System, check_range
 from nesjax.physics.loads import Harmonic
 from nesjax.physics.system import batch_shape
@@ -151,23 +165,12 @@ def _forced(system: System, index: int) -> Forced:
     k = len(system.nes)
     s = jnp.stack([system.nes_direction(j) for j in range(k)]) if k else jnp.zeros((0, n))
     c_nes = jnp.stack([jnp.asarray(nes.damping, jnp.float64) for nes in system.nes]) if k else jnp.zeros(0)
-    points = [system.point_row(p) for p in _point_names(system)]
-    out = jnp.stack(points + [s[j] for j in range(k)])
+    out = output_rows(system)
     # the load starts at ``start``: sin(omega (t - start) + phase) = sin(omega t + phase')
     phase = jnp.asarray(ld.phase, jnp.float64)
     return Forced(minv_k=jnp.linalg.solve(M, K), minv_c=jnp.linalg.solve(M, C), minv_b=jnp.linalg.solve(M, b), b=b,
                   force=(jnp.asarray(ld.amplitude, jnp.float64), phase, jnp.asarray(ld.start, jnp.float64)),
                   c_nes=c_nes, s=s, out=out)  # fmt: skip
-
-
-def _point_names(system: System) -> tuple[str, ...]:
-    return tuple(system.structure.point_names)
-
-
-def output_names(system: System) -> tuple[str, ...]:
-    """The ``output`` coordinate of a curve: the structure's named points, then each
-    NES's relative displacement (``"nes[0]"``, ...)."""
-    return _point_names(system) + tuple(f"nes[{j}]" for j in range(len(system.nes)))
 
 
 def _minv_nl(system: System):
@@ -270,22 +273,6 @@ def _stable_steps(system: System, omega: float) -> int:
     return int(2 ** math.ceil(math.log2(max(need, 1.0))))
 
 
-def _linear_start(system: System, index: int, omega: float) -> np.ndarray:
-    """The periodic response of the linear part at omega (the cubic terms off):
-    q(t) = Im(Q e^{i omega (t - start) + i phase}), Q = (K - omega^2 M + i omega C)^-1 b F."""
-    M, C, K = (np.asarray(a) for a in system.matrices())
-    ld = system.loads[index]
-    b = np.asarray(system.point_row(ld.at))
-    try:
-        Q = np.linalg.solve(K - omega**2 * M + 1j * omega * C, b * float(ld.amplitude))
-    except np.linalg.LinAlgError:
-        raise ValueError(f"omega {omega:g} is a resonance of the undamped linear structure (its linear response "
-                         "is unbounded there): start the range off the resonance, or give the structure damping") \
-            from None  # fmt: skip
-    z = Q * np.exp(1j * (float(ld.phase) - omega * float(ld.start)))
-    return np.concatenate([z.imag, (1j * omega * z).imag])
-
-
 def _residual_impl(system, index, u, scale, n_steps):
     return _shooting(system, index, u, scale, n_steps)
 
@@ -342,17 +329,6 @@ def _correct(system, index, u, scale, n_steps, *, tangent=None, u_pred=None, fix
     return u, max_iter + extra, res, J
 
 
-def _tangent(J, previous=None) -> np.ndarray:
-    """The branch direction: the null vector of the (2n, 2n + 1) Jacobian, oriented
-    along ``previous`` (or towards growing omega)."""
-    A = np.vstack([J, np.ones((1, J.shape[1])) if previous is None else previous[None]])
-    t = np.linalg.solve(A, np.concatenate([np.zeros(J.shape[0]), [1.0]]))
-    t /= np.linalg.norm(t)
-    if previous is None and t[-1] < 0:
-        t = -t
-    return t
-
-
 def _unit(t, m) -> np.ndarray:
     return t / np.linalg.norm(t * m)
 
@@ -365,12 +341,8 @@ def _multipliers(J) -> np.ndarray:
 def _test_functions(J, tangent) -> dict[str, float]:
     """Fold: the tangent's omega component; PD: det(monodromy + I); NS: the largest
     modulus of a complex pair minus 1 (-1 when there is none)."""
-    mult = _multipliers(J)
     n2 = J.shape[0]
-    cplx = np.abs(mult.imag) > 1e-8 * np.maximum(np.abs(mult), 1e-300)
-    return {"fold": float(tangent[-1]), "PD": float(np.real(np.linalg.det(J[:, :n2] + 2 * np.eye(n2)))),
-            "NS": float(np.abs(mult[cplx]).max() - 1.0) if np.any(cplx) else -1.0}  # fmt: skip
-
+    return floquet_tests(_multipliers(J), tangent[-1], pd=float(np.real(np.linalg.det(J[:, :n2] + 2 * np.eye(n2)))))
 
 
 @dataclasses.dataclass
@@ -391,12 +363,17 @@ def response_curve(
     n_points: int = 100,
     max_points: int | None = None,
     steps_per_period: int = STEPS_PER_PERIOD,
-    n_tol: float = 1e-8,
+    n_tol: float | None = None,
     progress: bool = False,
     client=None,
+    method: str = "shooting",
+    harmonics: int | str = "auto",
 ):
     """The frequency-response curve: periodic orbits continued in omega through folds,
-    with their Floquet multipliers, stability and the events on the branch.
+    with their Floquet multipliers, stability and the events on the branch, by
+    shooting (RK4 over one period, monodromy by forward differentiation) or by
+    harmonic balance (``method="hb"``: Fourier coefficients, forces by AFT, Hill's
+    method; ``nesjax.hb``).
 
     Args:
         system: a ``System`` whose only load is one ``Harmonic`` (its ``omega`` is the
@@ -409,13 +386,20 @@ def response_curve(
             iterations between half and 8 times that; straight stretches get few
             points, resonances and folds more.
         max_points: most points, >= 2 (default 6 x n_points, at least 200).
-        steps_per_period: RK4 steps per period to start with; doubled (up to 8192)
-            while an orbit computed with twice as many steps differs by more than
-            ``n_tol`` (relative).
-        n_tol: the discretization tolerance.
-        progress: print a line per point (a list: a progress bar over the curves).
+        steps_per_period: shooting: RK4 steps per period to start with; doubled (up
+            to 8192) while an orbit computed with twice as many steps differs by more
+            than ``n_tol`` (relative).
+        n_tol: the discretization tolerance (default: 1e-8 for shooting; for HB,
+            1e-6: the bound on the relative amplitude change that harmonics H + 1 ..
+            2H would bring, which ``harmonics="auto"`` keeps below it).
+        progress: print a line per point to stderr (a list: a progress bar over the
+            curves).
         client: a ``distributed.Client`` or a scheduler address: with a list of
             systems, each curve is a task on that cluster (``nesjax.cluster``).
+        method: ``"shooting"`` or ``"hb"`` (harmonic balance).
+        harmonics: HB only: the number of harmonics H, or ``"auto"`` (start at 3,
+            raise by 2 wherever a point's truncation estimate exceeds ``n_tol``;
+            the H of each point is the ``harmonics`` field).
 
     Returns:
         An ``xarray.Dataset`` along ``point``: ``omega``, ``amplitude`` (point,
@@ -423,26 +407,29 @@ def response_curve(
         of each NES's stretch), ``e_nes`` (NES damper dissipation / input work over
         one period), ``multiplier_re/_im/_abs`` (point, floquet), ``stable``,
         ``x0`` (point, state: the orbit's state at t = 0), ``newton_iterations``,
-        ``residual``, ``steps_per_period``, ``discretization``; the events along
-        ``event`` (``event_kind``, ``event_omega``, ``event_amplitude``; see
-        ``events``); attributes ``stop_reason`` and ``n_unstable``. For a list of
-        systems, the list of their curves, in order.
+        ``residual``, ``steps_per_period`` (shooting) or ``harmonics``,
+        ``coefficients`` (point, term, dof) and ``exponent_re/_im`` (HB),
+        ``discretization``; the events along ``event`` (``event_kind``,
+        ``event_omega``, ``event_amplitude``; see ``events``); attributes
+        ``method``, ``stop_reason`` and ``n_unstable``. For a list of systems, the
+        list of their curves, in order.
 
     Raises:
         ValueError: no Harmonic load, two of them, another load, a Harmonic with a
             duration, a reversed or non-positive omega range, bad counts.
     """
+    options = (omega, n_points, max_points, steps_per_period, n_tol, method, harmonics)
     if isinstance(system, (list, tuple)):
-        return _curves(list(system), client, progress, (omega, n_points, max_points, steps_per_period, n_tol))
+        return _curves(list(system), client, progress, options)
     if client is not None:
         raise ValueError("client: one curve runs here; pass a list of systems to run the curves on the cluster")
-    return _curve(system, omega, n_points, max_points, steps_per_period, n_tol, progress)
+    return _curve(system, *options, progress)
 
 
 def _curves(systems: list, client, progress, options: tuple) -> list:
     """A list of curves: each system and the options checked first, then the curves
     here (in order) or as tasks on a cluster; ``options``: ``_curve``'s (omega,
-    n_points, max_points, steps_per_period, n_tol)."""
+    n_points, max_points, steps_per_period, n_tol, method, harmonics)."""
     if not systems:
         raise ValueError("system: an empty list of systems")
     checks.switch("progress", progress)
@@ -471,26 +458,36 @@ def _curves(systems: list, client, progress, options: tuple) -> list:
         bar.close()
 
 
-def _curve_options(omega, n_points, max_points, steps_per_period, n_tol):
+METHODS = ("shooting", "hb")
+N_TOL = {"shooting": 1e-8, "hb": 1e-6}  # the default discretisation tolerance of each method
+
+
+def _curve_options(omega, n_points, max_points, steps_per_period, n_tol, method="shooting", harmonics="auto"):
     """A curve's options, checked (``ValueError`` naming the bad one): ((lo, hi),
-    n_points, max_points, steps per period, n_tol)."""
+    n_points, max_points, steps per period, n_tol, method, harmonics)."""
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    harmonics = check_harmonics(harmonics)
     omega = check_range("omega", omega)
     n_points = checks.count("n_points", n_points, 2, MAX_POINTS)
     max_points = max(6 * n_points, MIN_MAX_POINTS) if max_points is None else \
         checks.count("max_points", max_points, 2, 6 * MAX_POINTS)  # fmt: skip
     n_steps = checks.count("steps_per_period", steps_per_period, 16)
-    return omega, n_points, max_points, n_steps, checks.threshold("n_tol", n_tol, 0.0, 1.0)
+    n_tol = N_TOL[method] if n_tol is None else checks.threshold("n_tol", n_tol, 0.0, 1.0)
+    return omega, n_points, max_points, n_steps, n_tol, method, harmonics
 
 
-def _curve(system: System, omega, n_points, max_points, steps_per_period, n_tol, progress):
+def _curve(system: System, omega, n_points, max_points, steps_per_period, n_tol, method, harmonics, progress):
     """One system's curve (``response_curve``)."""
     import xarray as xr
 
     index = _harmonic_index(system)
     system.check_stable_rest("frc.response_curve")
-    (lo, hi), n_points, max_points, n_steps, n_tol = _curve_options(omega, n_points, max_points, steps_per_period,
-                                                                    n_tol)  # fmt: skip
+    (lo, hi), n_points, max_points, n_steps, n_tol, method, harmonics = _curve_options(
+        omega, n_points, max_points, steps_per_period, n_tol, method, harmonics)  # fmt: skip
     checks.switch("progress", progress)
+    if method == "hb":
+        return harmonic_curve(system, index, (lo, hi), n_points, max_points, harmonics, n_tol, progress)
     n = system.n_dof
     x_lin = _linear_start(system, index, lo)
     scale = float(max(np.linalg.norm(x_lin), 1e-300))
@@ -502,10 +499,10 @@ def _curve(system: System, omega, n_points, max_points, steps_per_period, n_tol,
         return np.concatenate([np.full(2 * n, 1.0 / max(np.linalg.norm(u[:-1]), 1.0)), [1.0 / span]])
 
     first = _first_orbit(system, index, x_lin, lo, scale, max(n_steps, _stable_steps(system, lo)), n_tol, metric)
-    points, stop_reason = _continue(system, index, first, scale, n_tol, (lo, hi), 2.0 / n_points, max_points,
-                                    metric, progress)  # fmt: skip
-    found = _locate_events(system, index, points, scale, metric)
-    return _dataset(xr, system, index, points, scale, found, stop_reason, (lo, hi))
+    curve, stop_reason = _continue(system, index, first, scale, n_tol, (lo, hi), 2.0 / n_points, max_points,
+                                   metric, progress)  # fmt: skip
+    found = locate_events(curve, curve.points, EVENT_KINDS)
+    return _dataset(xr, system, index, curve.points, scale, found, stop_reason, (lo, hi))
 
 
 def _first_orbit(system, index, x_lin, lo: float, scale: float, n_steps: int, n_tol: float, metric) -> _Point:
@@ -529,15 +526,15 @@ def _first_orbit(system, index, x_lin, lo: float, scale: float, n_steps: int, n_
 
 
 def _continue(system, index, first: _Point, scale: float, n_tol: float, omega_range, ds0: float, max_points: int,
-              metric, progress: bool) -> tuple[list[_Point], str]:  # fmt: skip
+              metric, progress: bool) -> tuple[_Curve, str]:  # fmt: skip
     """Pseudo-arclength continuation (``nesjax.continuation``) from ``first`` until omega
     leaves the range, the corrector fails at the smallest step or ``max_points``:
-    (points, why it stopped). A point whose discretisation error exceeds ``n_tol`` is
+    (the branch with its points, why it stopped). A point whose discretisation error exceeds ``n_tol`` is
     predicted again with twice the steps per period."""
     curve = _Curve(system, index, first, scale, n_tol, omega_range, metric, progress)
     why = continue_branch(curve, first.u, first.tangent, first.n_steps, StepRule(ds0=ds0, ds_max=8 * ds0),
                           max_points)  # fmt: skip
-    return curve.points, why
+    return curve, why
 
 
 class _Curve(Branch):
@@ -590,6 +587,16 @@ class _Curve(Branch):
     def n_points(self) -> int:
         return len(self.points)
 
+    def test_functions(self, u, J, tangent) -> dict[str, float]:
+        return _test_functions(J, tangent)
+
+    def crossing(self, kind: str, ga: dict, gb: dict) -> bool:
+        return floquet_crossing(kind, ga, gb)
+
+    def arclength(self, last, tangent, u) -> float:
+        m = self.metric(last)
+        return float((tangent * m * m) @ (u - last))
+
 
 def _land(system, index, u0, u1, omega, scale, n_steps):
     """The orbit at exactly ``omega``, between the points u0 and u1 that bracket it:
@@ -613,38 +620,6 @@ def _discretization(system, index, u, scale, n_steps) -> float:
     x0 = u[:-1] * scale
     x1 = _period_map(system, index, jnp.asarray(x0), float(u[-1]), 2 * n_steps)
     return float(np.linalg.norm(np.asarray(x1) - x0) / max(np.linalg.norm(x0), 1e-300))
-
-
-def _locate_events(system, index, points, scale, metric, iterations: int = 12) -> list[dict]:
-    """Bisection in arclength between consecutive points whose test function changes
-    sign: (kind, u, J) at each event."""
-    found = []
-    for i in range(len(points) - 1):
-        a, b = points[i], points[i + 1]
-        ga, gb = _test_functions(a.J, a.tangent), _test_functions(b.J, b.tangent)
-        for kind in EVENT_KINDS:
-            if np.sign(ga[kind]) == np.sign(gb[kind]):
-                continue
-            if kind == "NS" and (ga["NS"] == -1.0 or gb["NS"] == -1.0):
-                continue  # no complex pair at one end: a pair became real, not NS
-            m = metric(a.u)
-            w = a.tangent * m * m
-            s_lo, s_hi, g_lo = 0.0, float(w @ (b.u - a.u)), ga[kind]
-            best = (b.u, b.J)
-            for _ in range(iterations):
-                s = 0.5 * (s_lo + s_hi)
-                u_pred = a.u + s * a.tangent
-                u, _, res, J = _correct(system, index, u_pred, scale, b.n_steps, tangent=w, u_pred=u_pred, chord=True)
-                if not (np.isfinite(res) and res <= 1e-9):
-                    break
-                g = _test_functions(J, _tangent(J, w))[kind]
-                best = (u, J)
-                if np.sign(g) == np.sign(g_lo):
-                    s_lo, g_lo = s, g
-                else:
-                    s_hi = s
-            found.append(dict(kind=kind, u=best[0], J=best[1], n_steps=b.n_steps))
-    return found
 
 
 def _dataset(xr, system, index, points, scale, found, stop_reason, omega_range):
@@ -681,7 +656,8 @@ def _dataset(xr, system, index, points, scale, found, stop_reason, omega_range):
                                   "event": np.arange(len(found))})  # fmt: skip
     ds = ds.set_coords("omega")
     ds.attrs.update(stop_reason=stop_reason, n_unstable=int(np.count_nonzero(~stable)), omega_low=omega_range[0],
-                    omega_high=omega_range[1], n_dof=n, method="shooting (RK4), pseudo-arclength")  # fmt: skip
+                    omega_high=omega_range[1], n_dof=n, method="shooting",
+                    method_detail="shooting (RK4), pseudo-arclength")  # fmt: skip
     meta = {"amplitude": "max over the period of |displacement| (structure points) or |stretch| (NES)",
             "e_nes": "NES damper dissipation / input work over one period",
             "stable": "all Floquet multipliers inside the unit circle",
@@ -924,16 +900,6 @@ def _output_index(system: System, output) -> int:
     return 0 if output is None else names.index(output)
 
 
-def _on_host(host, shapes, *args):
-    """``host(*args)`` (a NumPy-side solve that itself runs JAX programs): called directly
-    when the arguments are concrete (plain use, eager ``jax.grad``), through
-    ``jax.pure_callback`` only under ``jit`` / ``vmap``, since JAX run from inside a
-    callback is not safe on every backend."""
-    if not any(isinstance(a, jax.core.Tracer) for a in args):
-        return jax.tree_util.tree_map(lambda v: jnp.asarray(v, jnp.float64), host(*args))
-    return jax.pure_callback(host, shapes, *args)
-
-
 def _amplitude(system, index, omega, j, guess, n_steps):
     """``amplitude`` with omega a (constant) JAX scalar."""
     leaves, treedef = jax.tree_util.tree_flatten(system)
@@ -1022,6 +988,9 @@ def peak(system: System, curve, output: str | None = None) -> Peak:
     j = _output_index(system, output)
     checks.concrete("peak", system)
     _check_curve("curve", curve)
+    if _is_hb(system, curve):
+        omega, a, how = peak_point(system, index, curve, j)[:3]
+        return Peak(omega, a, how)
     amp = curve["amplitude"].values[:, j]
     om = curve["omega"].values
     i = int(np.argmax(amp))
@@ -1051,6 +1020,17 @@ def peak(system: System, curve, output: str | None = None) -> Peak:
     if a < amp[i]:
         return Peak(float(om[i]), float(amp[i]), "point")
     return Peak(found[a], a, "refined")
+
+
+def _is_hb(system: System, curve) -> bool:
+    """Whether ``curve`` is a harmonic-balance curve (then its peak is refined, and
+    differentiated, by HB); ValueError when it is not one of this system's."""
+    if curve.attrs.get("method") != "hb":
+        return False
+    if "coefficients" not in curve or curve.sizes["point"] == 0 or curve.sizes["dof"] != system.n_dof:
+        raise ValueError(f"curve: not a harmonic-balance curve of this system (the system has {system.n_dof} "
+                         "coordinates)")
+    return True
 
 
 def _peak_search(system, index: int, j: int, curve, n_steps: int):
@@ -1085,11 +1065,15 @@ def peak_amplitude(system: System, curve, output: str | None = None, *, steps_pe
     theorem). A peak at a fold (the branch turns there) is not a smooth maximum of
     the amplitude in omega: the derivative holds on the curve's own branch only.
 
+    For a harmonic-balance curve (``method="hb"``) the peak is the largest amplitude
+    along the branch, folds included, and its derivative comes from the
+    implicit-function theorem on the HB equations (``nesjax.hb.peak_amplitude``).
+
     Args:
         system: the curve's system (its leaves may be traced).
         curve: its ``response_curve``.
         output: an output name (default: the first).
-        steps_per_period: RK4 steps per period.
+        steps_per_period: RK4 steps per period (shooting curves).
 
     Returns:
         A scalar (a JAX value).
@@ -1098,6 +1082,8 @@ def peak_amplitude(system: System, curve, output: str | None = None, *, steps_pe
     j = _output_index(system, output)
     n_steps = checks.count("steps_per_period", steps_per_period, 16)
     _check_curve("curve", curve)
+    if _is_hb(system, curve):
+        return hb_peak_amplitude(system, index, curve, j)
     x_guess = curve["x0"].values[int(np.argmax(curve["amplitude"].values[:, j]))] if curve.sizes["point"] else None
     leaves, treedef = jax.tree_util.tree_flatten(system)
 
