@@ -74,7 +74,7 @@ DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
 DEFAULT_BOUNDS |= {"nes[0].mass": DEFAULT_BOUNDS["ms"], "nes[0].alpha": DEFAULT_BOUNDS["alpha"],
                    "nes[0].damping": DEFAULT_BOUNDS["cs"], "nes[0].at": DEFAULT_BOUNDS["xs"]}  # fmt: skip
 LOG_SCALED = frozenset({"alpha"})  # optimised in log space (spans decades); so is every "*.alpha" leaf
-OBJECTIVES = ("e_nes", "robust")
+OBJECTIVES = ("e_nes", "robust", "peak")
 GRAD_MODES = ("forward", "reverse")
 GRADIENT_NAMES = PARAM_NAMES
 
@@ -521,9 +521,13 @@ def optimize(
     progress: bool = True,
     checkpoint: str | os.PathLike | None = None,
     client=None,
+    omega=None,
+    output: str | None = None,
+    harmonics: int | str = 5,
     **simulate_options,
 ) -> OptimizeResult:
-    """Maximise E_NES (or a robust version) over the NES design, from several starts.
+    """Maximise E_NES (or a robust version) over the NES design, from several starts;
+    or (``objective="peak"``) minimise the peak of the forced response over a band.
 
     Args:
         params: the structure and the shock (``Params`` or a ``System``); its design
@@ -534,8 +538,13 @@ def optimize(
             in a system of the paper's form (``Params``), else by path.
         bounds: {name: (min, max)}; defaults ms [0.01, 0.1], alpha [10, 1e4]
             (optimised in log space), cs [0.01, 1], xs [-0.5, 0.5].
-        objective: "e_nes" (E_NES at t_end for the given shock) or "robust": the mean
-            of E_NES over shock ``amplitudes``.
+        objective: "e_nes" (E_NES at t_end for the given shock), "robust": the mean
+            of E_NES over shock ``amplitudes``, or "peak": the largest amplitude of
+            ``output`` along the forced-response curve over the band ``omega`` (the
+            system's one ``Harmonic`` load; harmonic balance with ``harmonics``),
+            minimised; with ``amplitudes`` (forcing amplitudes) its worst case over
+            them (``nesjax.peak_design``). ``objective`` and ``history.objective``
+            then hold the peak itself, ``e_nes`` is NaN.
         amplitudes: the robust objective's shock amplitudes (both edges scaled
             together, their ratio kept; default 5 values from 0.5 to 1.5 times the
             nominal one), all run as lanes of one call.
@@ -555,6 +564,9 @@ def optimize(
             on that cluster (``nesjax.cluster``), its whole descent on one worker;
             the same result as without a client (every start's lanes have their own
             clock, so a start's numbers do not depend on the others).
+        omega: the band (lo, hi) of the "peak" objective.
+        output: the "peak" objective's output (default: the structure's first point).
+        harmonics: the "peak" objective's harmonics (a count, or "auto").
         **simulate_options: ``solve_and_grad``'s (rtol, dt, n_modes, ...).
 
     Returns:
@@ -570,6 +582,11 @@ def optimize(
     if tuple(design) == DESIGN:
         design = system_design(system)
     box = make_box(design, bounds, system)
+    if objective == "peak":
+        return _optimize_peak(params, system, box, amplitudes, optimizer, steps, starts, seed, progress, checkpoint,
+                              client, omega, output, harmonics, simulate_options)  # fmt: skip
+    if omega is not None or output is not None:
+        raise ValueError('omega and output are used only with objective="peak"')
     steps = int(steps)
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
@@ -614,6 +631,44 @@ def optimize(
         design=box.names,
         box=box,
     )
+
+
+def _optimize_peak(params, system, box, amplitudes, optimizer, steps, starts, seed, progress, checkpoint, client,
+                   omega, output, harmonics, simulate_options) -> OptimizeResult:  # fmt: skip
+    """``optimize(objective="peak")``: every option checked first, then the same optax
+    loop in the unit box with ``nesjax.peak_design``'s evaluation."""
+    from nesjax.peak_design import check_peak_objective, peak_evaluator
+
+    band, amps, output, harmonics = check_peak_objective(system, omega, amplitudes, output, harmonics)
+    for what, value in (("checkpoint", checkpoint), ("client", client)):
+        if value is not None:
+            raise ValueError(f'{what}: not with objective="peak" (its curves run here, one start after another)')
+    if simulate_options:
+        raise ValueError(f'objective="peak" takes no simulation options, got {sorted(simulate_options)}')
+    steps = int(steps)
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    u = _starts(box, starts, seed)
+    opt = optax.chain(default_optimizer(steps) if optimizer is None else optimizer, project_unit_box())
+    state = jax.vmap(opt.init)(jnp.asarray(u))
+    rec = {key: [] for key in ("u", "x", "e", "obj", "grad", "status")}
+    evaluate = peak_evaluator(system, box.names, box.chain_factor, band, amps, output, harmonics)
+    wall = _iterate(u, state, rec, 0.0, steps, box, evaluate, jax.jit(jax.vmap(opt.update)), None, progress)
+    H = {key: np.stack(val) for key, val in rec.items()}
+    score = np.where((H["status"] == 0) & np.isfinite(H["obj"]), H["obj"], -np.inf)
+    if not np.isfinite(score).any():
+        raise RuntimeError("optimize: every evaluation failed; see history.status for why")
+    best_it, best_start = np.unravel_index(np.argmax(score), score.shape)
+    best = system.replace(**{n: float(v) for n, v in zip(box.names, H["x"][best_it, best_start])})
+    H["obj"] = -H["obj"]  # the peak itself, minimised
+    history = _history(H, box, None if amps is None else amps, "peak", None, seed)
+    history = history.rename({"e_nes": "peak"}) if "e_nes" in history else history
+    history.attrs.update(omega_low=band[0], omega_high=band[1], output=output, minimised=1)
+    return OptimizeResult(params=in_form_of(params, best), e_nes=float("nan"),
+                          objective=float(H["obj"][best_it, best_start]), history=history,
+                          best_start=int(best_start), best_iteration=int(best_it),
+                          n_simulations=int((steps + 1) * u.shape[0] * (1 if amps is None else amps.size)),
+                          wall_seconds=wall, design=box.names, box=box)  # fmt: skip
 
 
 def descend(system: System, box: Box, amps, softmin, opt, steps: int, u: np.ndarray, t_end, simulate_options,

@@ -55,16 +55,16 @@ from nesjax.continuation import (
     locate_events,
 )
 from nesjax.continuation import null_tangent as _tangent
+from nesjax.forced import check_forced, output_names, output_rows
+from nesjax.forced import harmonic_index as _harmonic_index
 from nesjax.forced import linear_start as _linear_start
 from nesjax.forced import on_host as _on_host
-from nesjax.forced import output_names, output_rows
 from nesjax.hb import check_harmonics, harmonic_curve, peak_point
 from nesjax.hb import peak_amplitude as hb_peak_amplitude
+from nesjax.peak_map import peak_map
 from nesjax.physics import System, check_range
-from nesjax.physics.loads import Harmonic
-from nesjax.physics.system import batch_shape
 
-__all__ = ["response_curve", "events", "sweep", "amplitude", "peak", "Peak", "peak_amplitude", "save_curve", "output_names",
+__all__ = ["response_curve", "peak_map", "events", "sweep", "amplitude", "peak", "Peak", "peak_amplitude", "save_curve", "output_names",
            "check_forced",
            "STEPS_PER_PERIOD"]
 
@@ -87,55 +87,6 @@ def _frequencies(name: str, omega) -> np.ndarray:
 
 
 # -- the forced system ----------------------------------------------------------------------
-
-
-def check_forced(system: System) -> System:
-    """``system`` when it can have a periodic forced response: one ``Harmonic`` load
-    acting for the whole run and no other load, one design, a structure whose
-    periodic orbits are isolated (every mode held by a stiffness and damped).
-
-    Raises:
-        TypeError, ValueError: naming what to change.
-    """
-    _harmonic_index(system)
-    return system
-
-
-def _harmonic_index(system: System) -> int:
-    """The one Harmonic load of a system (ValueError naming ``loads`` otherwise)."""
-    if not isinstance(system, System):
-        raise TypeError(f"expected a nesjax.System, got {type(system).__name__}")
-    harmonic = [i for i, ld in enumerate(system.loads) if isinstance(ld, Harmonic)]
-    others = [i for i, ld in enumerate(system.loads) if not isinstance(ld, Harmonic)]
-    if len(harmonic) != 1:
-        raise ValueError(f"loads: a forced response needs exactly one Harmonic load, got {len(harmonic)}")
-    if others:
-        raise ValueError(f"loads[{others[0]}]: a forced response has the Harmonic as its only load, got "
-                         f"{type(system.loads[others[0]]).__name__} too")  # fmt: skip
-    ld = system.loads[harmonic[0]]
-    if ld.duration is not None:
-        raise ValueError(f"loads[{harmonic[0]}].duration must be None (forcing for the whole run) for a "
-                         "periodic response")  # fmt: skip
-    if batch_shape(system) != ():
-        raise ValueError("a forced response takes one design (no batch axes)")
-    _check_held(system)
-    return harmonic[0]
-
-
-def _check_held(system: System) -> None:
-    """ValueError when the structure has a mode no stiffness holds (a rigid-body mode:
-    its periodic orbits are not isolated, any constant offset is one too) and no
-    grounded spring restores it."""
-    if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(system.structure)):
-        return
-    if system.springs:  # a grounded spring's nonlinear terms may hold the mode
-        return
-    _, _, K = (np.asarray(a) for a in jax.jit(lambda st: st.matrices())(system.structure))
-    sv = np.linalg.svd(K, compute_uv=False)
-    if sv.size and sv.min() <= 1e-12 * max(sv.max(), 1e-300):
-        raise ValueError(f"structure: {type(system.structure).__name__} has a mode that no stiffness holds (K is "
-                         "singular: a rigid-body mode); its forced periodic orbits are not isolated (any constant "
-                         "offset is one too): give the structure a stiffness (supports) for a forced response")
 
 
 class Forced(NamedTuple):

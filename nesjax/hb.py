@@ -753,3 +753,10 @@ def peak_amplitude(system: System, index: int, curve, j: int):
     u = u_star - jnp.linalg.solve(A, jnp.concatenate([r, jnp.zeros(1)]))
     c = u[:-1].reshape(2 * H + 1, system.n_dof) * scale
     return _amplitudes(c, output_rows(system), H=H)[j]
+
+
+# -- the building blocks a vectorised study (``nesjax.peak_map``) runs per lane --------------------------
+forced_parts = _parts
+newton = _newton
+amplitudes = _amplitudes
+truncation_bound = _truncation

@@ -171,21 +171,25 @@ def _is_geometric(v) -> bool:
     return v.size > 2 and np.all(v > 0) and np.allclose(np.diff(np.log(v)), np.log(v[1] / v[0]), rtol=1e-6)
 
 
-def plot_map(ds, path=None, *, title: str | None = None, paths=None, ax=None) -> Figure:
+def plot_map(ds, path=None, *, title: str | None = None, paths=None, ax=None, output: str | None = None) -> Figure:
     """Contour map of E_NES in the style of the paper's Fig. 4/5 (2-D maps) or a line
     with error bars (1-D). Points flagged in ``status`` are marked: x for an error
-    estimate above the requested accuracy, red o for a failed run.
+    estimate above the requested accuracy, red o for a failed run. A peak map
+    (``frc.peak_map``) draws its peak amplitude instead, flagged points marked x.
 
     Args:
-        ds: an ``efficiency_map`` Dataset.
+        ds: an ``efficiency_map`` or ``frc.peak_map`` Dataset.
         path: the image file to save it to (default: not saved).
         title: the title.
         paths: optional list of (x, y) arrays drawn on top (optimisation paths).
         ax: a matplotlib ``Axes`` to draw into (default: a new figure).
+        output: a peak map's output (default: its first).
 
     Returns:
         The ``matplotlib.figure.Figure``.
     """
+    if "peak_amplitude" in ds and "e_nes" not in ds:
+        return _plot_peak_map(ds, path, title=title, ax=ax, output=output)
     dims = list(ds["e_nes"].dims)
     own = ax is None
     fig, ax = _new(figsize=(6.4, 4.0) if len(dims) == 1 else (6.8, 5.0), ax=ax)
@@ -243,6 +247,49 @@ def draw_map(fig, ax, ds, *, paths=None) -> None:
     else:
         raise ValueError(f"plot_map draws 1-D and 2-D maps; this one has dimensions {dims}")
 
+
+
+def _plot_peak_map(ds, path, *, title, ax, output) -> Figure:
+    names = [str(v) for v in ds["output"].values]
+    if output is not None and output not in names:
+        raise ValueError(f"output must be one of {names}, got {output!r}")
+    out = output or names[0]
+    amp = ds["peak_amplitude"].sel(output=out)
+    dims = list(amp.dims)
+    own = ax is None
+    fig, ax = _new(figsize=(6.4, 4.0) if len(dims) == 1 else (6.8, 5.0), ax=ax)
+    flagged = np.asarray(ds["status"].values) != 0
+    a = np.asarray(amp.values, float)
+    if len(dims) == 1:
+        x = np.asarray(ds[dims[0]].values)
+        ax.plot(x, a, "-o", ms=3, lw=1.4, label="peak amplitude")
+        ax.plot(x[flagged], a[flagged], "kx", ms=7, label="flagged (status)")
+        ax.set_xlabel(AXIS_LABELS.get(dims[0], dims[0]))
+        ax.set_ylabel(f"peak amplitude at {out}")
+        if _is_geometric(x):
+            ax.set_xscale("log")
+        ax.legend(fontsize=8)
+    elif len(dims) == 2:
+        x, y = (np.asarray(ds[d].values) for d in dims)
+        X, Y = np.meshgrid(x, y, indexing="ij")
+        cs = ax.contourf(X, Y, a, levels=20, cmap="viridis")
+        ax.contour(X, Y, a, levels=cs.levels[::2], colors="k", linewidths=0.4)
+        fig.colorbar(cs, ax=ax).set_label(f"peak amplitude at {out}")
+        if flagged.any():
+            ax.plot(X[flagged], Y[flagged], "x", color="w", ms=3, mew=0.7, label="flagged (status)")
+            ax.legend(loc="upper left", fontsize=8, framealpha=0.8)
+        ax.set_xlabel(AXIS_LABELS.get(dims[0], dims[0]))
+        ax.set_ylabel(AXIS_LABELS.get(dims[1], dims[1]))
+        if _is_geometric(x):
+            ax.set_xscale("log")
+        if _is_geometric(y):
+            ax.set_yscale("log")
+    else:
+        raise ValueError(f"plot_map draws 1-D and 2-D maps; this one has dimensions {dims}")
+    lo, hi = ds.attrs.get("omega_low"), ds.attrs.get("omega_high")
+    band = f", omega {lo:g}-{hi:g}" if lo is not None else ""
+    ax.set_title(title or f"Peak forced response{band} ({int(flagged.sum())} flagged)", fontsize=11)
+    return _done(fig, path, 130, layout=own)
 
 
 def plot_optimization(result, path=None, *, map_ds=None, title: str | None = None) -> Figure:

@@ -211,3 +211,76 @@ def test_beam_hb_finds_shootings_neimark_sacker_pair_and_flags_unresolved_modes(
     assert ns.size >= 2 and abs(ns[0] - 8.7358) < 1e-3 and abs(ns[-1] - 8.7473) < 1e-3
     # the beam's high modes lie beyond H omega: Hill cannot resolve them, and says so
     assert not c["floquet_resolved"].values.all()
+
+
+def test_peak_map_gives_the_curves_peaks_resumes_from_its_store_and_draws(tmp_path):
+    from nesjax import plots
+
+    axes = {"nes[0].alpha": np.array([0.003, 0.006]), "nes[0].damping": np.array([0.008, 0.013, 0.02])}
+    pm = frc.peak_map(nltva(), axes, omega=(0.8, 1.4), harmonics=5, n_points=150, store=tmp_path / "pm",
+                      progress=False)  # fmt: skip
+    assert pm["peak_amplitude"].dims == ("nes[0].alpha", "nes[0].damping", "output")
+    assert (pm["status"].values == 0).all()
+    for a in axes["nes[0].alpha"]:
+        for d in axes["nes[0].damping"]:
+            system = nltva(alpha=float(a), damping=float(d))
+            curve = frc.response_curve(system, omega=(0.8, 1.4), n_points=100, method="hb", harmonics=5)
+            p = frc.peak(system, curve, "x")
+            got = pm.sel({"nes[0].alpha": a, "nes[0].damping": d, "output": "x"})
+            assert float(got["peak_amplitude"]) == pytest.approx(p.amplitude, rel=1e-3), (a, d)
+            assert float(got["peak_omega"]) == pytest.approx(p.omega, abs=5e-3), (a, d)
+    # an independent check of one: shooting's peak
+    system = nltva(alpha=0.006, damping=0.013)
+    p_sh = frc.peak(system, frc.response_curve(system, omega=(0.8, 1.4), n_points=100), "x")
+    got = float(pm["peak_amplitude"].sel({"nes[0].alpha": 0.006, "nes[0].damping": 0.013, "output": "x"}))
+    assert got == pytest.approx(p_sh.amplitude, rel=1e-3)
+    again = frc.peak_map(nltva(), axes, omega=(0.8, 1.4), harmonics=5, n_points=150, store=tmp_path / "pm",
+                         progress=False)  # fmt: skip
+    np.testing.assert_array_equal(again["peak_amplitude"].values, pm["peak_amplitude"].values)
+    fig = plots.plot_map(pm, tmp_path / "pm.png", output="nes[0]")
+    assert fig is not None and (tmp_path / "pm.png").stat().st_size > 1000
+
+
+def test_peak_map_flags_points_its_harmonics_do_not_resolve():
+    from nesjax.peak_map import TRUNCATED
+
+    pm = frc.peak_map(duffing(force=0.1), {"springs[0].alpha": np.array([0.5, 2.0])}, omega=(0.8, 1.8),
+                      harmonics=1, n_tol=1e-6, progress=False)  # fmt: skip
+    assert np.all(pm["status"].values & TRUNCATED)
+    assert np.all(pm["truncation"].values > 1e-6)
+
+
+@pytest.mark.parametrize("kw, needle", [
+    (dict(harmonics="auto"), "takes a count"),
+    (dict(omega=(1.4, 0.8)), "omega"),
+    (dict(axes={"nes[0].wrong": [1.0]}), "nes\\[0\\].wrong"),
+    (dict(n_points=1), "n_points"),
+])  # fmt: skip
+def test_bad_peak_maps_are_named_before_any_work(kw, needle):
+    args = dict(axes={"nes[0].alpha": [0.004]}, omega=(0.8, 1.4), progress=False) | kw
+    with pytest.raises(ValueError, match=needle):
+        frc.peak_map(nltva(), **args)
+
+
+@pytest.mark.slow
+def test_optimize_peak_lowers_the_nltva_peak_by_a_third_verified_by_shooting():
+    start = {"nes[0].alpha": 0.015, "nes[0].damping": 0.005}
+    r = nj.optimize(nltva(), design=tuple(start), bounds={"nes[0].alpha": (0.001, 0.02), "nes[0].damping": (0.004, 0.04)},
+                    objective="peak", omega=(0.8, 1.4), output="x", starts=np.array([list(start.values())]), steps=10,
+                    progress=False)  # fmt: skip
+    s0 = nltva().replace(**start)
+    p0 = frc.peak(s0, frc.response_curve(s0, omega=(0.8, 1.4), n_points=100), "x")
+    p1 = frc.peak(r.params, frc.response_curve(r.params, omega=(0.8, 1.4), n_points=100), "x")
+    assert p1.amplitude <= 0.7 * p0.amplitude, (p0, p1)
+    assert r.objective == pytest.approx(p1.amplitude, rel=1e-4)  # HB's peak is shooting's
+    assert r.history.attrs["objective"] == "peak" and np.isnan(r.e_nes)
+
+
+def test_optimize_peak_options_are_checked_first():
+    with pytest.raises(ValueError, match="omega"):
+        nj.optimize(nltva(), design=("nes[0].alpha",), bounds={"nes[0].alpha": (0.001, 0.02)}, objective="peak")
+    with pytest.raises(ValueError, match="output must be one of"):
+        nj.optimize(nltva(), design=("nes[0].alpha",), bounds={"nes[0].alpha": (0.001, 0.02)}, objective="peak",
+                    omega=(0.8, 1.4), output="y")  # fmt: skip
+    with pytest.raises(ValueError, match='only with objective="peak"'):
+        nj.optimize(nltva(), design=("nes[0].alpha",), bounds={"nes[0].alpha": (0.001, 0.02)}, omega=(0.8, 1.4))

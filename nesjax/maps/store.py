@@ -58,9 +58,10 @@ class Store:
     ``StoreWarning``.
     """
 
-    def __init__(self, path, key: str, record: dict):
+    def __init__(self, path, key: str, record: dict, fields: tuple[str, ...] = RESULT_FIELDS):
         self.path = pathlib.Path(path)
         self.key = key
+        self.fields = fields
         if self.path.exists() and not self.path.is_dir():
             raise ValueError(f"store {str(self.path)!r} exists and is not a directory")
         try:
@@ -121,7 +122,7 @@ class Store:
                 why = "its contents do not match its digest"
             elif not np.array_equal(data.get("index"), expected_index):
                 why = "its point indices are not this chunk's"
-            elif any(data.get(f) is None or np.shape(data[f]) != expected_index.shape for f in RESULT_FIELDS):
+            elif any(data.get(f) is None or np.shape(data[f])[:1] != expected_index.shape for f in self.fields):
                 why = "a result field is missing or has the wrong size"
         except Exception as exc:  # noqa: BLE001 - any unreadable file is recomputed
             why = f"it is unreadable ({type(exc).__name__}: {str(exc)[:80]})"
