@@ -791,6 +791,88 @@ def _frc_parser(sub) -> None:
     p.set_defaults(func=_cmd_frc)
 
 
+def _peak_map_parser(sub) -> None:
+    """The ``peak-map`` command's flags."""
+    p = sub.add_parser("peak-map", help="peak forced-response amplitude over a band, on a parameter grid "
+                                        "(harmonic balance, vectorised, resumable)",
+                       description="For every point of the --axis grid, the largest amplitude along the "
+                                   "periodic branch over --omega (harmonic balance with --harmonics, through "
+                                   "folds) and its frequency. Example: nesjax peak-map --system nltva.json "
+                                   "--omega 0.8:1.4 --axis nes[0].alpha=0.001:0.02:32:log "
+                                   "--axis nes[0].damping=0.004:0.04:32:log --plot peak.png")  # fmt: skip
+    _add_param_flags(p)
+    _add_system_flag(p)
+    p.add_argument("--omega", required=True, metavar="LO:HI", help="forcing frequency band (angular)")
+    p.add_argument("--axis", action="append", metavar="NAME=LO:HI:N[:log]",
+                   help="a grid axis: a leaf path or paper name, LO:HI:N (add :log for geometric) or V1,V2,...")
+    p.add_argument("--amplitude", type=float, default=None,
+                   help="force amplitude (default 1, or the --system file's Harmonic load)")
+    p.add_argument("--at", default=None, help="where the force acts (default x1, or the file's load)")
+    p.add_argument("--harmonics", type=int, default=5, metavar="H", help="harmonics of every point (default 5)")
+    p.add_argument("--n-points", type=int, default=100, help="resolution along each branch (default 100)")
+    p.add_argument("--n-tol", type=float, default=1e-4,
+                   help="truncation estimate above which a point is flagged (default 1e-4)")
+    p.add_argument("--n-modes", type=int, default=7, help="number of elastic modes N (default 7)")
+    p.add_argument("--output", default=None, help="the output plotted and summarised (default: the first point)")
+    p.add_argument("--store", metavar="DIR", help="keep finished chunks here; rerun to resume")
+    p.add_argument("--plot", metavar="FILE", help="the map (PNG/PDF/SVG)")
+    p.add_argument("--out", metavar="FILE", help="the map (.nc, or .csv: a row per point and output)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_peak_map)
+
+
+def _cmd_peak_map(args) -> int:
+    from nesjax import frc
+    from nesjax.physics import check_range
+
+    omega = check_range("omega", _parse_range("--omega", args.omega))
+    if not args.axis:
+        raise ValueError("give at least one --axis NAME=LO:HI:N[:log]")
+    axes = dict(parse_axis(a) for a in args.axis)
+    if len(axes) != len(args.axis):
+        raise ValueError("the same --axis name was given twice")
+    system = _forced_system(args, omega[0])
+    names = frc.output_names(system)
+    if args.output is not None and args.output not in names:
+        raise ValueError(f"--output must be one of {', '.join(names)}; got {args.output!r}")
+    ds = frc.peak_map(system, axes, omega=omega, harmonics=checks.count("--harmonics", args.harmonics, 1, 64),
+                      n_points=checks.count("--n-points", args.n_points, 2), n_tol=args.n_tol, store=args.store,
+                      progress=not args.quiet)  # fmt: skip
+    if args.out:
+        if args.out.endswith(".csv"):
+            from nesjax.io import atomic_write_text
+
+            atomic_write_text(args.out, ds.to_dataframe().to_csv())
+        else:
+            from nesjax.io import save_dataset
+
+            save_dataset(ds, args.out)
+    name = args.output or names[0]
+    if args.plot:
+        from nesjax.plots import plot_map
+
+        plot_map(ds, args.plot, output=name)
+    amp = ds["peak_amplitude"].sel(output=name).values
+    k = np.unravel_index(np.nanargmin(amp), amp.shape)
+    summary = {
+        "n_points": int(amp.size), "n_flagged": int(ds.attrs["n_flagged"]), "output": name,
+        "peak_min": float(np.nanmin(amp)), "peak_max": float(np.nanmax(amp)),
+        "best": {d: float(ds[d].values[k[i]]) for i, d in enumerate(ds["status"].dims)},
+        "harmonics": int(ds.attrs["harmonics"]), "out": args.out, "plot": args.plot,
+    }  # fmt: skip
+    if args.json:
+        _print_json(summary)
+    else:
+        print(f"{summary['n_points']} points, peak amplitude at {name} in [{summary['peak_min']:.5g}, "
+              f"{summary['peak_max']:.5g}], lowest at " + ", ".join(f"{d} = {v:.4g}" for d, v in summary["best"].items()))
+        print(f"{summary['n_flagged']} flagged (see status)")
+        for what in ("out", "plot"):
+            if summary[what]:
+                print(f"wrote {summary[what]}")
+    return 0
+
+
 def _reproduce_parser(sub) -> None:
     """The ``reproduce`` command's flags."""
     p = sub.add_parser("reproduce", help="regenerate the paper's tables and figures, and our designs, with a report",
@@ -820,6 +902,7 @@ def build_parser() -> argparse.ArgumentParser:
     _optimize_parser(sub)
     _fep_parser(sub)
     _frc_parser(sub)
+    _peak_map_parser(sub)
     _reproduce_parser(sub)
     return parser
 
@@ -864,6 +947,7 @@ OUTPUTS: dict[str, dict[str, tuple[str, ...] | None]] = {
     "optimize": {"plot": PLOT_FORMATS, "out": (".nc", ".csv"), "checkpoint": (".npz",)},
     "fep": {"plot": PLOT_FORMATS, "out": (".nc", ".csv")},
     "frc": {"plot": PLOT_FORMATS, "out": (".nc", ".csv")},
+    "peak-map": {"plot": PLOT_FORMATS, "out": (".nc", ".csv"), "store": None},
     "reproduce": {"out": None},
 }
 

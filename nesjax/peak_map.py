@@ -160,24 +160,17 @@ _RUNNERS: dict = {}
 
 
 def _runner(index: int, lo: float, hi: float, opts: tuple):
-    """(compiled chunk function over the local devices' lanes, input sharding)."""
-    from jax.sharding import Mesh, NamedSharding
-    from jax.sharding import PartitionSpec as P
-
-    devices = jax.local_devices()
-    key = (index, lo, hi, opts, tuple(d.id for d in devices))
+    """The compiled chunk function: a vmap of ``_lane`` over a chunk's designs."""
+    key = (index, lo, hi, opts)
     if key not in _RUNNERS:
         H, N, H2, N2, ds0, max_points, rule, n_tol = opts
-        mesh = Mesh(np.array(devices), ("lanes",))
 
         def lanes(points, out):
             one = lambda p, o: _lane(p, index, o, lo, hi, H=H, N=N, H2=H2, N2=N2, ds0=ds0,  # noqa: E731
                                      max_points=max_points, rule=rule, n_tol=n_tol)
             return jax.vmap(one)(points, out)
 
-        fn = jax.shard_map(lanes, mesh=mesh, in_specs=(P("lanes"), P("lanes")), out_specs=P("lanes"),
-                           check_vma=False)  # fmt: skip
-        _RUNNERS[key] = (jax.jit(fn), NamedSharding(mesh, P("lanes")))
+        _RUNNERS[key] = jax.jit(lanes)
     return _RUNNERS[key]
 
 
@@ -211,7 +204,8 @@ def peak_map(
             2 / n_points and adapt, as ``frc.response_curve``).
         max_points: most points per branch (default 6 x n_points, at least 200).
         n_tol: the truncation estimate above which a point is flagged.
-        chunk_size: lanes per device per compiled call.
+        chunk_size: lanes per compiled call (one call per device at a time; the
+            chunks, so the numbers, do not depend on the number of devices).
         store: a directory that keeps every finished chunk (rerun with the same
             arguments to resume).
         progress: a progress bar over the chunks.
@@ -257,28 +251,41 @@ def peak_map(
     record = {"omega": [lo, hi], "harmonics": H, "n_points": n_points, "max_points": max_points, "n_tol": n_tol,
               "chunk_size": chunk_size, "axes": {k: [float(x) for x in v] for k, v in axes.items()}}  # fmt: skip
     kept = Store(store, fingerprint(flat, record), record, fields=PEAK_FIELDS) if store is not None else None
-    fn, sharding = _runner(index, lo, hi, opts)
-    per_call = chunk_size * len(jax.local_devices())
-    n_chunks = math.ceil(n / per_call)
-    out_rows = jax.jit(jax.vmap(output_rows))(jax.tree_util.tree_map(jnp.asarray, flat))
+    fn = _runner(index, lo, hi, opts)
+    devices = jax.local_devices()
+    n_chunks = math.ceil(n / chunk_size)
+    out_rows = np.asarray(jax.jit(jax.vmap(output_rows))(jax.tree_util.tree_map(jnp.asarray, flat)))
     results = {f: [None] * n_chunks for f in PEAK_FIELDS}
     bar = tqdm(total=n, desc="peak map", unit="pt", disable=not progress)
+
+    def launch(i):  # chunk i on device i mod the devices (dispatch is asynchronous: they run side by side)
+        idx = np.arange(i * chunk_size, min(n, (i + 1) * chunk_size))
+        pad = np.concatenate([idx, np.full(chunk_size - idx.size, idx[-1])])
+        dev = devices[i % len(devices)]
+        sub = jax.tree_util.tree_map(lambda v: jax.device_put(np.asarray(v)[pad], dev), flat)
+        return idx, fn(sub, jax.device_put(out_rows[pad], dev))
+
     try:
-        for i in range(n_chunks):
-            idx = np.arange(i * per_call, min(n, (i + 1) * per_call))
-            piece = kept.load("peak", i, idx) if kept is not None else None
-            if piece is None:
-                pad = np.concatenate([idx, np.full(per_call - idx.size, idx[-1])])
-                sub = jax.tree_util.tree_map(lambda v, pad=pad: jax.device_put(jnp.asarray(np.asarray(v)[pad]),
-                                                                               sharding), flat)  # fmt: skip
-                got = fn(sub, jax.device_put(out_rows[pad], sharding))
+        todo = [i for i in range(n_chunks)]
+        if kept is not None:
+            for i in range(n_chunks):
+                idx = np.arange(i * chunk_size, min(n, (i + 1) * chunk_size))
+                piece = kept.load("peak", i, idx)
+                if piece is not None:
+                    for f in PEAK_FIELDS:
+                        results[f][i] = piece[f]
+                    todo.remove(i)
+                    bar.update(idx.size)
+        for start in range(0, len(todo), len(devices)):
+            flying = [(i, *launch(i)) for i in todo[start : start + len(devices)]]
+            for i, idx, got in flying:
                 piece = {f: np.asarray(v)[: idx.size] for f, v in zip(PEAK_FIELDS, got)}
                 piece["index"] = idx
                 if kept is not None:
                     kept.save("peak", i, piece)
-            for f in PEAK_FIELDS:
-                results[f][i] = piece[f]
-            bar.update(idx.size)
+                for f in PEAK_FIELDS:
+                    results[f][i] = piece[f]
+                bar.update(idx.size)
     finally:
         bar.close()
     shape = tuple(v.size for v in axes.values())

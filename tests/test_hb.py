@@ -284,3 +284,23 @@ def test_optimize_peak_options_are_checked_first():
                     omega=(0.8, 1.4), output="y")  # fmt: skip
     with pytest.raises(ValueError, match='only with objective="peak"'):
         nj.optimize(nltva(), design=("nes[0].alpha",), bounds={"nes[0].alpha": (0.001, 0.02)}, omega=(0.8, 1.4))
+
+
+def test_the_cli_writes_a_peak_map_its_csv_and_plot(tmp_path, capsys):
+    import json
+
+    from nesjax.cli import main
+
+    path = tmp_path / "nltva.json"
+    nj.save_system(nltva(), path)
+    argv = ["peak-map", "--system", str(path), "--omega", "0.8:1.4", "--axis", "nes[0].alpha=0.003,0.006",
+            "--axis", "nes[0].damping=0.008,0.013", "--out", str(tmp_path / "pm.csv"), "--plot",
+            str(tmp_path / "pm.png"), "--json", "--quiet"]  # fmt: skip
+    assert main(argv) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["n_points"] == 4 and summary["harmonics"] == 5
+    rows = (tmp_path / "pm.csv").read_text().splitlines()
+    assert rows[0].startswith("nes[0].alpha,nes[0].damping,output,peak_amplitude") and len(rows) == 1 + 4 * 2
+    assert (tmp_path / "pm.png").stat().st_size > 1000
+    assert main(["peak-map", "--system", str(path), "--omega", "0.8:1.4", "--quiet"]) != 0  # no --axis
+    assert main(argv[:-4] + ["--plot", str(tmp_path / "pm.txt"), "--quiet"]) != 0  # a bad format, before any work
