@@ -561,7 +561,7 @@ def _cmd_frc(args) -> int:
     if args.method != "hb" and args.harmonics != "auto":
         raise ValueError("--harmonics is for --method hb (harmonic balance)")
     curve = frc.response_curve(system, omega, n_points=args.n_points, progress=not args.quiet, method=args.method,
-                               harmonics=harmonics)  # fmt: skip
+                               harmonics=harmonics if args.method == "hb" else None)  # fmt: skip
     sweeps = []
     if args.sweep:
         grid = np.linspace(omega[0], omega[1], args.sweep)

@@ -318,7 +318,7 @@ def response_curve(
     progress: bool = False,
     client=None,
     method: str = "shooting",
-    harmonics: int | str = "auto",
+    harmonics: int | str | None = None,
 ):
     """The frequency-response curve: periodic orbits continued in omega through folds,
     with their Floquet multipliers, stability and the events on the branch, by
@@ -348,9 +348,9 @@ def response_curve(
         client: a ``distributed.Client`` or a scheduler address: with a list of
             systems, each curve is a task on that cluster (``nesjax.cluster``).
         method: ``"shooting"`` or ``"hb"`` (harmonic balance).
-        harmonics: HB only: the number of harmonics H, or ``"auto"`` (start at 3,
-            raise by 2 wherever a point's truncation estimate exceeds ``n_tol``;
-            the H of each point is the ``harmonics`` field).
+        harmonics: HB only: the number of harmonics H, or ``"auto"`` (the default:
+            start at 3, raise by 2 wherever a point's truncation estimate exceeds
+            ``n_tol``; the H of each point is the ``harmonics`` field).
 
     Returns:
         An ``xarray.Dataset`` along ``point``: ``omega``, ``amplitude`` (point,
@@ -413,12 +413,14 @@ METHODS = ("shooting", "hb")
 N_TOL = {"shooting": 1e-8, "hb": 1e-6}  # the default discretisation tolerance of each method
 
 
-def _curve_options(omega, n_points, max_points, steps_per_period, n_tol, method="shooting", harmonics="auto"):
+def _curve_options(omega, n_points, max_points, steps_per_period, n_tol, method="shooting", harmonics=None):
     """A curve's options, checked (``ValueError`` naming the bad one): ((lo, hi),
     n_points, max_points, steps per period, n_tol, method, harmonics)."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    harmonics = check_harmonics(harmonics)
+    if harmonics is not None and method != "hb":
+        raise ValueError(f"harmonics: for method='hb' (harmonic balance); method={method!r} takes steps_per_period")
+    harmonics = check_harmonics("auto" if harmonics is None else harmonics)
     omega = check_range("omega", omega)
     n_points = checks.count("n_points", n_points, 2, MAX_POINTS)
     max_points = max(6 * n_points, MIN_MAX_POINTS) if max_points is None else \

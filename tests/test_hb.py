@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import nesjax as nj
-from nesjax import frc
+from nesjax import frc, hb
 from nesjax.reference import reference_solution
 
 
@@ -185,6 +185,7 @@ def test_hb_curves_save_and_plot(tmp_path, nltva_curves):
     (dict(method="hb", harmonics=2.5), "harmonics must be"),
     (dict(method="hb", harmonics=True), "harmonics must be"),
     (dict(method="hb", n_tol=0.0), "n_tol"),
+    (dict(harmonics=3), "harmonics: for method='hb'"),
 ])  # fmt: skip
 def test_bad_hb_options_are_named_before_any_work(kw, needle):
     with pytest.raises(ValueError, match=needle):
@@ -304,3 +305,32 @@ def test_the_cli_writes_a_peak_map_its_csv_and_plot(tmp_path, capsys):
     assert (tmp_path / "pm.png").stat().st_size > 1000
     assert main(["peak-map", "--system", str(path), "--omega", "0.8:1.4", "--quiet"]) != 0  # no --axis
     assert main(argv[:-4] + ["--plot", str(tmp_path / "pm.txt"), "--quiet"]) != 0  # a bad format, before any work
+
+
+def test_a_quintic_nes_and_two_elements_match_shooting():
+    """A PolynomialNES (degree 5: the AFT samples follow the degree) beside a grounded
+    cubic spring, on a two-point chain."""
+    system = nj.System(structure=nj.Chain(masses=[1.0, 1.0], stiffnesses=[1.0, 1.0], dampings=[0.02, 0.02]),
+                       nes=[nj.PolynomialNES(mass=0.05, k1=0.01, k3=0.05, k5=0.02, damping=0.01, at="x2")],
+                       springs=[nj.CubicSpring(alpha=0.3, at="x1")],
+                       loads=[nj.Harmonic(amplitude=0.05, omega=0.5, at="x1")])  # fmt: skip
+    c = frc.response_curve(system, omega=(0.4, 0.9), n_points=40, method="hb")
+    assert hb.degree(system) == 5 and c.attrs["samples_per_period"] > 6 * c.attrs["harmonics"]
+    for i in np.linspace(0, c.sizes["point"] - 1, 5).astype(int):
+        w = float(c["omega"].values[i])
+        for out in ("x1", "nes[0]"):
+            a = float(frc.amplitude(system, w, out, x0=c["x0"].values[i]))
+            assert c["amplitude"].sel(output=out).values[i] == pytest.approx(a, rel=1e-5), (w, out)
+
+
+def test_optimize_peak_worst_case_over_forcing_amplitudes_is_the_largest_peak():
+    start = np.array([[0.006, 0.013]])
+    r = nj.optimize(nltva(), design=("nes[0].alpha", "nes[0].damping"),
+                    bounds={"nes[0].alpha": (0.001, 0.02), "nes[0].damping": (0.004, 0.04)}, objective="peak",
+                    omega=(0.8, 1.4), amplitudes=[0.06, 0.11], starts=start, steps=1, progress=False)  # fmt: skip
+    peaks = r.history["peak"].isel(iteration=0, start=0).values
+    assert peaks.shape == (2,) and peaks[1] > peaks[0]
+    assert float(r.history["objective"].isel(iteration=0, start=0)) == pytest.approx(peaks.max(), rel=1e-12)
+    s = nltva(alpha=0.006, damping=0.013)
+    p = frc.peak(s, frc.response_curve(s, omega=(0.8, 1.4), n_points=100, method="hb", harmonics=5), "x")
+    assert peaks[1] == pytest.approx(p.amplitude, rel=1e-6)
