@@ -10,11 +10,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from nesjax.continuation import Branch, floquet_crossing
 from nesjax.physics import System
 from nesjax.physics.loads import Harmonic
 from nesjax.physics.system import batch_shape
 
-__all__ = ["check_forced", "harmonic_index", "point_names", "output_names", "output_rows", "linear_start", "on_host"]
+__all__ = ["ForcedBranch", "check_forced", "harmonic_index", "point_names", "output_names", "output_rows", "linear_start", "on_host"]
 
 
 def check_forced(system: System) -> System:
@@ -109,3 +110,26 @@ def on_host(host, shapes, *args):
     if not any(isinstance(a, jax.core.Tracer) for a in args):
         return jax.tree_util.tree_map(lambda v: jnp.asarray(v, jnp.float64), host(*args))
     return jax.pure_callback(host, shapes, *args)
+
+
+class ForcedBranch(Branch):
+    """What a forced-response branch (shooting's or harmonic balance's) does alike: it
+    runs over omega in [``lo``, ``hi``], keeps its accepted ``points`` and brackets
+    the periodic-orbit events (``floquet_crossing``)."""
+
+    lo: float
+    hi: float
+    points: list
+
+    def stop(self, u) -> str | None:
+        if u[-1] >= self.hi:
+            return "reached the top omega"
+        if u[-1] < self.lo - 1e-12 * (self.hi - self.lo):
+            return "turned back below the low omega"
+        return None
+
+    def n_points(self) -> int:
+        return len(self.points)
+
+    def crossing(self, kind: str, ga: dict, gb: dict) -> bool:
+        return floquet_crossing(kind, ga, gb)

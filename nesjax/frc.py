@@ -46,16 +46,14 @@ import numpy as np
 
 from nesjax import checks
 from nesjax.continuation import (
-    Branch,
     Corrected,
     StepRule,
     continue_branch,
-    floquet_crossing,
     floquet_tests,
     locate_events,
 )
 from nesjax.continuation import null_tangent as _tangent
-from nesjax.forced import check_forced, output_names, output_rows
+from nesjax.forced import ForcedBranch, check_forced, output_names, output_rows
 from nesjax.forced import harmonic_index as _harmonic_index
 from nesjax.forced import linear_start as _linear_start
 from nesjax.forced import on_host as _on_host
@@ -490,7 +488,7 @@ def _continue(system, index, first: _Point, scale: float, n_tol: float, omega_ra
     return curve, why
 
 
-class _Curve(Branch):
+class _Curve(ForcedBranch):
     """A forced-response curve for ``continue_branch``: u = (x0 / scale, omega), the
     arclength measured in ``metric`` (relative changes of the orbit and of omega)."""
 
@@ -530,21 +528,8 @@ class _Curve(Branch):
             print(f"point {len(self.points):4d}: omega {c.u[-1]:.6g}, {c.iterations} iterations, {n_steps} "
                   "steps/period", file=sys.stderr, flush=True)  # fmt: skip
 
-    def stop(self, u) -> str | None:
-        if u[-1] >= self.hi:
-            return "reached the top omega"
-        if u[-1] < self.lo - 1e-12 * (self.hi - self.lo):
-            return "turned back below the low omega"
-        return None
-
-    def n_points(self) -> int:
-        return len(self.points)
-
     def test_functions(self, u, J, tangent) -> dict[str, float]:
         return _test_functions(J, tangent)
-
-    def crossing(self, kind: str, ga: dict, gb: dict) -> bool:
-        return floquet_crossing(kind, ga, gb)
 
     def arclength(self, last, tangent, u) -> float:
         m = self.metric(last)

@@ -42,16 +42,14 @@ import numpy as np
 
 from nesjax import checks
 from nesjax.continuation import (
-    Branch,
     Corrected,
     StepRule,
     continue_branch,
-    floquet_crossing,
     floquet_tests,
     locate_events,
     null_tangent,
 )
-from nesjax.forced import linear_start, on_host, output_names, output_rows
+from nesjax.forced import ForcedBranch, linear_start, on_host, output_names, output_rows
 from nesjax.physics import System
 
 __all__ = ["harmonic_curve", "check_harmonics", "AUTO_START", "MAX_HARMONICS"]
@@ -364,7 +362,7 @@ def _pad(u: np.ndarray, n: int, H: int) -> np.ndarray:
     return np.concatenate([full.reshape(-1), u[-1:]])
 
 
-class HBCurve(Branch):
+class HBCurve(ForcedBranch):
     """A forced-response curve by harmonic balance for ``continue_branch``: u =
     (c / scale, omega); a point's ``n_steps`` is its number of harmonics H."""
 
@@ -476,22 +474,9 @@ class HBCurve(Branch):
             print(f"point {len(self.points):4d}: omega {c.u[-1]:.6g}, {c.iterations} iterations, H {n_steps}",
                   file=sys.stderr, flush=True)  # fmt: skip
 
-    def stop(self, u) -> str | None:
-        if u[-1] >= self.hi:
-            return "reached the top omega"
-        if u[-1] < self.lo - 1e-12 * (self.hi - self.lo):
-            return "turned back below the low omega"
-        return None
-
-    def n_points(self) -> int:
-        return len(self.points)
-
     def test_functions(self, u, J, tangent) -> dict[str, float]:
         lam, _ = self.exponents(u, J, (u.size - 1) // self.system.n_dof // 2)
         return floquet_tests(np.exp(lam * 2 * np.pi / u[-1]), tangent[-1])
-
-    def crossing(self, kind: str, ga: dict, gb: dict) -> bool:
-        return floquet_crossing(kind, ga, gb)
 
     def arclength(self, last, tangent, u) -> float:
         H = (u.size - 1) // self.system.n_dof // 2
