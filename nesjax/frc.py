@@ -13,6 +13,11 @@ to ``n_tol``); its Jacobian, the monodromy matrix d phi_T / d x0, comes from
 ``jax.jacfwd`` through the steps, and its eigenvalues are the Floquet multipliers:
 the orbit is stable when all lie inside the unit circle.
 
+**Harmonic balance.** ``method="hb"`` computes the same curve from Fourier series
+(``nesjax.hb``: AFT, Hill's stability, the harmonics chosen by a truncation estimate),
+with the same continuation, Dataset and events; ``peak_map`` maps the peak over a
+band on a parameter grid (``nesjax.peak_map``).
+
 **Events.** Along the branch, a real multiplier crossing +1 is a fold (omega turns
 back), one crossing -1 a period doubling (PD), a complex pair leaving the unit circle
 a Neimark-Sacker (NS) point, where the periodic response loses stability to a
