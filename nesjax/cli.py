@@ -282,6 +282,24 @@ def parse_axis(text: str) -> tuple[str, np.ndarray]:
         raise ValueError(f"--axis: expected NAME=LO:HI:N[:log] or NAME=V1,V2,..., got {text!r}") from None
 
 
+def _axes_from(args) -> dict[str, np.ndarray]:
+    """The grid of the --axis flags (at least one, each name once)."""
+    if not args.axis:
+        raise ValueError("give at least one --axis NAME=LO:HI:N[:log]")
+    axes = dict(parse_axis(a) for a in args.axis)
+    if len(axes) != len(args.axis):
+        raise ValueError("the same --axis name was given twice")
+    return axes
+
+
+def _add_force_flags(p) -> None:
+    """--amplitude and --at: the harmonic force of ``frc`` and ``peak-map``."""
+    p.add_argument("--amplitude", type=float, default=None,
+                   help="force amplitude (default 1, or the --system file's Harmonic load)")
+    p.add_argument("--at", default=None,
+                   help="where the force acts: a point name or a position (default x1, or the file's load)")
+
+
 def _cluster_options(args) -> dict:
     """``client=`` / ``workers=`` from --scheduler and --dask-workers (--workers: the same)."""
     workers = args.dask_workers if args.dask_workers is not None else args.workers
@@ -308,11 +326,7 @@ def _add_cluster_flags(p, what: str) -> None:
 def _cmd_map(args) -> int:
     from nesjax.maps import efficiency_map, points_per_second, save_map, save_mat
 
-    if not args.axis:
-        raise ValueError("give at least one --axis NAME=LO:HI:N[:log]")
-    axes = dict(parse_axis(a) for a in args.axis)
-    if len(axes) != len(args.axis):
-        raise ValueError("the same --axis name was given twice")
+    axes = _axes_from(args)
     params = _model_from(args)
     opts = dict(t_end=args.t_end, n_modes=args.n_modes)
     if args.rtol is not None:
@@ -771,10 +785,7 @@ def _frc_parser(sub) -> None:
     _add_param_flags(p)
     _add_system_flag(p)
     p.add_argument("--omega", required=True, metavar="LO:HI", help="forcing frequency range (angular)")
-    p.add_argument("--amplitude", type=float, default=None,
-                   help="force amplitude (default 1, or the --system file's Harmonic load)")
-    p.add_argument("--at", default=None,
-                   help="where the force acts: a point name or a position (default x1, or the file's load)")
+    _add_force_flags(p)
     p.add_argument("--n-points", type=int, default=100, help="about how many points (default 100)")
     p.add_argument("--method", choices=("shooting", "hb"), default="shooting",
                    help="periodic orbits by shooting (default) or harmonic balance")
@@ -805,9 +816,7 @@ def _peak_map_parser(sub) -> None:
     p.add_argument("--omega", required=True, metavar="LO:HI", help="forcing frequency band (angular)")
     p.add_argument("--axis", action="append", metavar="NAME=LO:HI:N[:log]",
                    help="a grid axis: a leaf path or paper name, LO:HI:N (add :log for geometric) or V1,V2,...")
-    p.add_argument("--amplitude", type=float, default=None,
-                   help="force amplitude (default 1, or the --system file's Harmonic load)")
-    p.add_argument("--at", default=None, help="where the force acts (default x1, or the file's load)")
+    _add_force_flags(p)
     p.add_argument("--harmonics", type=int, default=5, metavar="H", help="harmonics of every point (default 5)")
     p.add_argument("--n-points", type=int, default=100, help="resolution along each branch (default 100)")
     p.add_argument("--n-tol", type=float, default=1e-4,
@@ -827,11 +836,7 @@ def _cmd_peak_map(args) -> int:
     from nesjax.physics import check_range
 
     omega = check_range("omega", _parse_range("--omega", args.omega))
-    if not args.axis:
-        raise ValueError("give at least one --axis NAME=LO:HI:N[:log]")
-    axes = dict(parse_axis(a) for a in args.axis)
-    if len(axes) != len(args.axis):
-        raise ValueError("the same --axis name was given twice")
+    axes = _axes_from(args)
     system = _forced_system(args, omega[0])
     names = frc.output_names(system)
     if args.output is not None and args.output not in names:

@@ -6,6 +6,8 @@ curve, and the bridge that lets a host-side solve sit inside a differentiable fu
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -15,7 +17,7 @@ from nesjax.physics import System
 from nesjax.physics.loads import Harmonic
 from nesjax.physics.system import batch_shape
 
-__all__ = ["ForcedBranch", "check_forced", "harmonic_index", "point_names", "output_names", "output_rows", "linear_start", "on_host"]
+__all__ = ["ForcedBranch", "OrbitPoint", "check_forced", "harmonic_index", "point_names", "output_names", "output_rows", "linear_start", "on_host"]
 
 
 def check_forced(system: System) -> System:
@@ -133,3 +135,19 @@ class ForcedBranch(Branch):
 
     def crossing(self, kind: str, ga: dict, gb: dict) -> bool:
         return floquet_crossing(kind, ga, gb)
+
+
+@dataclasses.dataclass
+class OrbitPoint:
+    """An accepted point of a forced-response branch: u (the method's unknowns, omega
+    last), the Jacobian there, the unit tangent, its Newton iterations and residual,
+    its discretisation ``n_steps`` (steps per period, or harmonics) and that
+    discretisation's error estimate."""
+
+    u: np.ndarray
+    J: np.ndarray
+    tangent: np.ndarray
+    iterations: float
+    residual: float
+    n_steps: int
+    discretization: float

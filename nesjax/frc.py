@@ -39,7 +39,6 @@ a branch moves with its amplitude at fixed omega (d amplitude / d omega = 0 ther
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 import sys
@@ -58,7 +57,7 @@ from nesjax.continuation import (
     locate_events,
 )
 from nesjax.continuation import null_tangent as _tangent
-from nesjax.forced import ForcedBranch, check_forced, output_names, output_rows
+from nesjax.forced import ForcedBranch, OrbitPoint, check_forced, output_names, output_rows
 from nesjax.forced import harmonic_index as _harmonic_index
 from nesjax.forced import linear_start as _linear_start
 from nesjax.forced import on_host as _on_host
@@ -299,17 +298,6 @@ def _test_functions(J, tangent) -> dict[str, float]:
     return floquet_tests(_multipliers(J), tangent[-1], pd=float(np.real(np.linalg.det(J[:, :n2] + 2 * np.eye(n2)))))
 
 
-@dataclasses.dataclass
-class _Point:
-    u: np.ndarray
-    J: np.ndarray
-    tangent: np.ndarray
-    iterations: int
-    residual: float
-    n_steps: int
-    discretization: float
-
-
 def response_curve(
     system: System,
     omega=(0.5, 2.0),
@@ -461,7 +449,7 @@ def _curve(system: System, omega, n_points, max_points, steps_per_period, n_tol,
     return _dataset(xr, system, index, curve.points, scale, found, stop_reason, (lo, hi))
 
 
-def _first_orbit(system, index, x_lin, lo: float, scale: float, n_steps: int, n_tol: float, metric) -> _Point:
+def _first_orbit(system, index, x_lin, lo: float, scale: float, n_steps: int, n_tol: float, metric) -> OrbitPoint:
     """The orbit at the lowest omega, corrected from the linear response, with as many
     steps per period as its discretisation error asks.
 
@@ -477,11 +465,11 @@ def _first_orbit(system, index, x_lin, lo: float, scale: float, n_steps: int, n_
                              f"(residual {res:.2g}); start the range where the response is nearly linear")
         disc = _discretization(system, index, u, scale, n_steps)
         if disc <= n_tol or n_steps >= MAX_STEPS_PER_PERIOD:
-            return _Point(u, J, _unit(_tangent(J), metric(u)), it, res, n_steps, disc)
+            return OrbitPoint(u, J, _unit(_tangent(J), metric(u)), it, res, n_steps, disc)
         n_steps *= 2
 
 
-def _continue(system, index, first: _Point, scale: float, n_tol: float, omega_range, ds0: float, max_points: int,
+def _continue(system, index, first: OrbitPoint, scale: float, n_tol: float, omega_range, ds0: float, max_points: int,
               metric, progress: bool) -> tuple[_Curve, str]:  # fmt: skip
     """Pseudo-arclength continuation (``nesjax.continuation``) from ``first`` until omega
     leaves the range, the corrector fails at the smallest step or ``max_points``:
@@ -499,7 +487,7 @@ class _Curve(ForcedBranch):
 
     max_steps = MAX_STEPS_PER_PERIOD
 
-    def __init__(self, system, index, first: _Point, scale, n_tol, omega_range, metric, progress):
+    def __init__(self, system, index, first: OrbitPoint, scale, n_tol, omega_range, metric, progress):
         self.system, self.index, self.scale, self.n_tol = system, index, scale, n_tol
         self.lo, self.hi = omega_range
         self.metric, self.progress = metric, progress
@@ -528,7 +516,7 @@ class _Curve(ForcedBranch):
         return _unit(_tangent(c.J, previous * m * m), self.metric(c.u))
 
     def record(self, c: Corrected, tangent, n_steps, disc) -> None:
-        self.points.append(_Point(c.u, c.J, tangent, c.iterations, c.residual, n_steps, disc))
+        self.points.append(OrbitPoint(c.u, c.J, tangent, c.iterations, c.residual, n_steps, disc))
         if self.progress:
             print(f"point {len(self.points):4d}: omega {c.u[-1]:.6g}, {c.iterations} iterations, {n_steps} "
                   "steps/period", file=sys.stderr, flush=True)  # fmt: skip

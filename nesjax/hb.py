@@ -32,7 +32,6 @@ amplitude, relative to the amplitude, is each point's ``discretization``;
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import sys
 
@@ -49,7 +48,7 @@ from nesjax.continuation import (
     locate_events,
     null_tangent,
 )
-from nesjax.forced import ForcedBranch, linear_start, on_host, output_names, output_rows
+from nesjax.forced import ForcedBranch, OrbitPoint, linear_start, on_host, output_names, output_rows
 from nesjax.physics import System
 
 __all__ = ["harmonic_curve", "check_harmonics", "AUTO_START", "MAX_HARMONICS"]
@@ -139,7 +138,7 @@ def _eval(c, theta, H: int):
 # -- the residual ------------------------------------------------------------------------------------
 
 
-def _parts(system: System, index: int):
+def forced_parts(system: System, index: int):
     """(M, C, K, b, F, phase at t = 0) of the forced system."""
     M, C, K = system.matrices()
     ld = system.loads[index]
@@ -148,7 +147,7 @@ def _parts(system: System, index: int):
         jnp.asarray(ld.start, jnp.float64)  # fmt: skip
 
 
-_parts_jit = jax.jit(_parts, static_argnames=("index",))
+_parts_jit = jax.jit(forced_parts, static_argnames=("index",))
 
 
 def _forcing(H: int, n: int, b, F, phase, start, omega):
@@ -161,7 +160,7 @@ def _forcing(H: int, n: int, b, F, phase, start, omega):
 def residual(system: System, index: int, c, omega, H: int, N: int):
     """The HB residual (2H + 1, n) of the coefficients c (2H + 1, n) at omega."""
     E, P, D = _basis(H, N)
-    M, C, K, b, F, phase, start = _parts(system, index)
+    M, C, K, b, F, phase, start = forced_parts(system, index)
     lin = omega**2 * (D @ D) @ c @ M.T + omega * D @ c @ C.T + c @ K.T
     fnl = jax.vmap(system.nonlinear_force)(E @ c)
     return lin + P @ fnl - _forcing(H, system.n_dof, b, F, phase, start, omega)
@@ -200,7 +199,7 @@ def _residual_and_jacobian(system, parts, u, scale, kscale, H: int, N: int):
 
 
 @functools.partial(jax.jit, static_argnames=("H", "N", "fixed", "max_iter"))
-def _newton(system, parts, u0, w, u_pred, scale, kscale, *, H: int, N: int, fixed: bool, max_iter: int,
+def newton(system, parts, u0, w, u_pred, scale, kscale, *, H: int, N: int, fixed: bool, max_iter: int,
             tol: float = 1e-12):  # fmt: skip
     """Newton on R(u) = 0 with omega fixed, or with the arclength condition
     w . (u - u_pred) = 0: (u, iterations, residual norm, Jacobian (m, m + 1) at u)."""
@@ -229,7 +228,7 @@ def _newton(system, parts, u0, w, u_pred, scale, kscale, *, H: int, N: int, fixe
     return u, it, res, J
 
 
-def _truncation(system, parts, c, omega, out, *, H: int, H2: int, N2: int):
+def truncation_bound(system, parts, c, omega, out, *, H: int, H2: int, N2: int):
     """The bound on each output's amplitude change that the harmonics H + 1 .. H2 of
     the truncated solution's forces would bring (one linear solve per harmonic; H2 and
     N2 from ``beyond``: where forces of degree p end, and samples that project them
@@ -244,15 +243,8 @@ def _truncation(system, parts, c, omega, out, *, H: int, H2: int, N2: int):
     return jnp.sum(jnp.abs(dz @ out.T), axis=0)
 
 
-@functools.partial(jax.jit, static_argnames=("H", "H2", "N2"))
-def _measures(system, parts, u, scale, out, *, H: int, H2: int, N2: int):
-    """(amplitude per output, the truncation bound per output) of u = (c / scale, omega)."""
-    c = u[:-1].reshape(2 * H + 1, -1) * scale
-    return _amplitudes(c, out, H=H), _truncation(system, parts, c, u[-1], out, H=H, H2=H2, N2=N2)
-
-
 @functools.partial(jax.jit, static_argnames=("H",))
-def _amplitudes(c, out, *, H: int):
+def amplitudes(c, out, *, H: int):
     """max over the period of |out . q| per output: the largest of dense samples, then
     Newton on the series' derivative (the maximum to rounding)."""
     w = c @ out.T  # (2H + 1, n_out)
@@ -263,13 +255,13 @@ def _amplitudes(c, out, *, H: int):
     k = jnp.arange(1, H + 1)
     a, b = w[1::2].T, w[2::2].T  # (n_out, H)
 
-    def newton(th, _):
+    def refine(th, _):
         s, co = jnp.sin(th[:, None] * k), jnp.cos(th[:, None] * k)
         d1 = jnp.sum(k * (b * co - a * s), axis=1)
         d2 = -jnp.sum(k**2 * (a * co + b * s), axis=1)
         return th - jnp.where(d2 != 0, d1 / jnp.where(d2 == 0, 1.0, d2), 0.0), None
 
-    th_n, _ = jax.lax.scan(newton, th, None, length=4)
+    th_n, _ = jax.lax.scan(refine, th, None, length=4)
     at = lambda t: w[0] + jnp.sum(a * jnp.cos(t[:, None] * k) + b * jnp.sin(t[:, None] * k), axis=1)  # noqa: E731
     return jnp.maximum(jnp.abs(at(th_n)), jnp.abs(vals).max(axis=0))
 
@@ -277,18 +269,18 @@ def _amplitudes(c, out, *, H: int):
 @functools.partial(jax.jit, static_argnames=("H", "N", "H2", "N2", "fixed", "max_iter", "hill"))
 def _point(system, parts, u0, w, u_pred, scale, kscale, out, *, H: int, N: int, H2: int, N2: int, fixed: bool,
            max_iter: int, hill: bool):  # fmt: skip
-    """Everything a continuation point needs, in one program: Newton (``_newton``), the
+    """Everything a continuation point needs, in one program: Newton (``newton``), the
     tangent oriented by the arclength row ``w`` (ones when omega is fixed), the
     amplitudes, the truncation bound and, with ``hill``, the Floquet exponents
     (``_hill_at``; small systems, where they cost less than a second dispatch)."""
-    u, it, res, J = _newton(system, parts, u0, w, u_pred, scale, kscale, H=H, N=N, fixed=fixed,
+    u, it, res, J = newton(system, parts, u0, w, u_pred, scale, kscale, H=H, N=N, fixed=fixed,
                             max_iter=max_iter)  # fmt: skip
     m = J.shape[0]
     row = jnp.ones(m + 1) if fixed else w
     t = jnp.linalg.solve(jnp.vstack([J, row[None]]), jnp.zeros(m + 1).at[-1].set(1.0))
     c = u[:-1].reshape(2 * H + 1, -1) * scale
-    amp = _amplitudes(c, out, H=H)
-    bound = _truncation(system, parts, c, u[-1], out, H=H, H2=H2, N2=N2)
+    amp = amplitudes(c, out, H=H)
+    bound = truncation_bound(system, parts, c, u[-1], out, H=H, H2=H2, N2=N2)
     extra = [_hill_at(parts, J, u[-1], kscale, H=H)] if hill else []
     # one flat vector: a single transfer to the host
     return jnp.concatenate([u, jnp.stack([it.astype(u.dtype), res]), J.reshape(-1), t, amp, bound] + extra)
@@ -337,19 +329,14 @@ def hill_exponents(J, M, C, omega: float, H: int) -> np.ndarray:
 # -- the branch --------------------------------------------------------------------------------------
 
 
-@dataclasses.dataclass
-class HBPoint:
-    """An accepted HB point: u = (c / scale, omega), the Jacobian, tangent, its Newton
-    iterations and residual, H (``n_steps``, as the continuation calls a point's
-    discretisation) and the truncation estimate."""
+def arclength_metric(span: float):
+    """The weights of the arclength: coefficients relative to their own size (at least
+    1), omega relative to the band's width."""
 
-    u: np.ndarray
-    J: np.ndarray
-    tangent: np.ndarray
-    iterations: int
-    residual: float
-    n_steps: int
-    discretization: float
+    def metric(u):
+        return np.concatenate([np.full(u.size - 1, 1.0 / max(np.linalg.norm(u[:-1]), 1.0)), [1.0 / span]])
+
+    return metric
 
 
 def _pad(u: np.ndarray, n: int, H: int) -> np.ndarray:
@@ -379,7 +366,7 @@ class HBCurve(ForcedBranch):
         self.work_parts = (np.array([np.asarray(system.nes_direction(j)) for j in range(k)]).reshape(k, system.n_dof),
                            np.array([float(nes.damping) for nes in system.nes]), np.asarray(system.point_row(ld.at)),
                            (float(ld.amplitude), float(ld.phase), float(ld.start)))  # fmt: skip
-        self.points: list[HBPoint] = []
+        self.points: list[OrbitPoint] = []
         self._measures: dict[bytes, tuple] = {}
         self._exponents: dict[bytes, tuple] = {}
         self._tangents: dict[bytes, np.ndarray] = {}
@@ -414,14 +401,9 @@ class HBCurve(ForcedBranch):
 
     def measures(self, u, H: int) -> tuple[np.ndarray, float]:
         """(amplitude per output, relative amplitude change the next harmonics would
-        bring: the largest over the outputs, relative to the largest amplitude)."""
-        key = u.tobytes()
-        if key not in self._measures:
-            H2, N2 = beyond(H, self.p)
-            amp, bound = _measures(self.system, self.parts, u, self.scale, self.out, H=H, H2=H2, N2=N2)
-            amp = np.asarray(amp)
-            self._measures[key] = amp, float(np.asarray(bound).max() / max(amp.max(), 1e-300))
-        return self._measures[key]
+        bring: the largest over the outputs, relative to the largest amplitude) of a
+        point ``solve`` returned."""
+        return self._measures[u.tobytes()]
 
     def exponents(self, u, J, H: int) -> tuple[np.ndarray, bool]:
         """The Floquet exponents (Hill's method) at u, computed once per point, and
@@ -469,7 +451,7 @@ class HBCurve(ForcedBranch):
         return t / np.linalg.norm(t * self.metric(c.u))
 
     def record(self, c: Corrected, tangent, n_steps, disc) -> None:
-        self.points.append(HBPoint(c.u, c.J, tangent, c.iterations, c.residual, n_steps, disc))
+        self.points.append(OrbitPoint(c.u, c.J, tangent, c.iterations, c.residual, n_steps, disc))
         if self.progress:
             print(f"point {len(self.points):4d}: omega {c.u[-1]:.6g}, {c.iterations} iterations, H {n_steps}",
                   file=sys.stderr, flush=True)  # fmt: skip
@@ -499,11 +481,7 @@ def harmonic_curve(system: System, index: int, omega_range, n_points: int, max_p
     kscale = float(max(np.abs(K).max(), 1e-300))
     c_lin = _linear_coefficients(system, index, lo, H)
     scale = float(max(np.linalg.norm(c_lin), 1e-300))
-    span = hi - lo
-
-    def metric(u):
-        return np.concatenate([np.full(u.size - 1, 1.0 / max(np.linalg.norm(u[:-1]), 1.0)), [1.0 / span]])
-
+    metric = arclength_metric(hi - lo)
     curve = HBCurve(system, index, scale, kscale, (lo, hi), metric, n_tol=n_tol if auto else np.inf,
                     max_harmonics=MAX_HARMONICS if auto else H, p=degree(system), progress=progress)  # fmt: skip
     u = np.concatenate([c_lin.reshape(-1) / scale, [lo]])
@@ -654,11 +632,7 @@ def _curve_branch(system: System, index: int, curve, i: int) -> tuple[HBCurve, i
     K = np.asarray(_matrices(system)[2])
     coef = curve["coefficients"].values[:, : 2 * H + 1]
     scale = float(max(np.linalg.norm(coef[i]), 1e-300))
-    span = max(hi - lo, 1e-300)
-
-    def metric(u):
-        return np.concatenate([np.full(u.size - 1, 1.0 / max(np.linalg.norm(u[:-1]), 1.0)), [1.0 / span]])
-
+    metric = arclength_metric(max(hi - lo, 1e-300))
     branch = HBCurve(system, index, scale, float(max(np.abs(K).max(), 1e-300)), (lo, hi), metric, n_tol=np.inf,
                      max_harmonics=H, p=degree(system), progress=False)  # fmt: skip
     return branch, H
@@ -737,11 +711,5 @@ def peak_amplitude(system: System, index: int, curve, j: int):
     r = _scaled(system, index, u_star, scale, kscale, H, samples(H, degree(system)))
     u = u_star - jnp.linalg.solve(A, jnp.concatenate([r, jnp.zeros(1)]))
     c = u[:-1].reshape(2 * H + 1, system.n_dof) * scale
-    return _amplitudes(c, output_rows(system), H=H)[j]
+    return amplitudes(c, output_rows(system), H=H)[j]
 
-
-# -- the building blocks a vectorised study (``nesjax.peak_map``) runs per lane --------------------------
-forced_parts = _parts
-newton = _newton
-amplitudes = _amplitudes
-truncation_bound = _truncation

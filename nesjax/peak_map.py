@@ -107,7 +107,7 @@ def _lane(system: System, index: int, out, lo, hi, *, H: int, N: int, H2: int, N
         past = un[-1] > hi
         # a step past the top lands on it (omega fixed at hi, from the secant's point there)
         frac = (hi - u[-1]) / jnp.where(un[-1] != u[-1], un[-1] - u[-1], 1.0)
-        guess = (u + frac * (un - u)).at[-1].set(hi)
+        guess = jnp.where(past, (u + frac * (un - u)).at[-1].set(hi), un)  # elsewhere: already a solution
         ul, _, res_l, Jl = solve(guess, jnp.zeros(m + 1), guess, True, 12)
         land = good & past & (res_l <= CONVERGED)
         un = jnp.where(land, ul, un)

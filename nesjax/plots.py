@@ -212,10 +212,8 @@ def draw_map(fig, ax, ds, *, paths=None) -> None:
         ax.errorbar(x, e, yerr=err, fmt="-o", ms=3, lw=1.4, capsize=2, label=r"$E_{NES}$ (bars: error estimate)")
         ax.plot(x[inexact], e[inexact], "kx", ms=7, label="error estimate > accuracy")
         ax.plot(x[failed], e[failed], "ro", mfc="none", ms=8, label="failed run")
-        ax.set_xlabel(AXIS_LABELS.get(dims[0], dims[0]))
+        _label_grid(ax, ds, dims)
         ax.set_ylabel(r"$E_{NES}$")
-        if _is_geometric(x):
-            ax.set_xscale("log")
         ax.legend(fontsize=8)
     elif len(dims) == 2:
         x = np.asarray(ds[dims[0]].values)
@@ -236,17 +234,20 @@ def draw_map(fig, ax, ds, *, paths=None) -> None:
             ax.plot(px, py, "-", color="w", lw=1.2)
             ax.plot(px[-1:], py[-1:], "*", color="w", mec="k", ms=11, label="last iterate" if k == 0 else None)
             ax.plot(px[:1], py[:1], "o", color="w", mec="k", ms=4, label="start" if k == 0 else None)
-        ax.set_xlabel(AXIS_LABELS.get(dims[0], dims[0]))
-        ax.set_ylabel(AXIS_LABELS.get(dims[1], dims[1]))
-        if _is_geometric(x):
-            ax.set_xscale("log")
-        if _is_geometric(y):
-            ax.set_yscale("log")
+        _label_grid(ax, ds, dims)
         if inexact.any() or failed.any() or paths:
             ax.legend(loc="upper left", fontsize=8, framealpha=0.8)
     else:
         raise ValueError(f"plot_map draws 1-D and 2-D maps; this one has dimensions {dims}")
 
+
+
+def _label_grid(ax, ds, dims) -> None:
+    """Axis labels of a map's one or two grid axes, log scaled where the axis is geometric."""
+    for d, set_label, set_scale in zip(dims, (ax.set_xlabel, ax.set_ylabel), (ax.set_xscale, ax.set_yscale)):
+        set_label(AXIS_LABELS.get(d, d))
+        if _is_geometric(np.asarray(ds[d].values)):
+            set_scale("log")
 
 
 def _plot_peak_map(ds, path, *, title, ax, output) -> Figure:
@@ -264,10 +265,8 @@ def _plot_peak_map(ds, path, *, title, ax, output) -> Figure:
         x = np.asarray(ds[dims[0]].values)
         ax.plot(x, a, "-o", ms=3, lw=1.4, label="peak amplitude")
         ax.plot(x[flagged], a[flagged], "kx", ms=7, label="flagged (status)")
-        ax.set_xlabel(AXIS_LABELS.get(dims[0], dims[0]))
+        _label_grid(ax, ds, dims)
         ax.set_ylabel(f"peak amplitude at {out}")
-        if _is_geometric(x):
-            ax.set_xscale("log")
         ax.legend(fontsize=8)
     elif len(dims) == 2:
         x, y = (np.asarray(ds[d].values) for d in dims)
@@ -278,12 +277,7 @@ def _plot_peak_map(ds, path, *, title, ax, output) -> Figure:
         if flagged.any():
             ax.plot(X[flagged], Y[flagged], "x", color="w", ms=3, mew=0.7, label="flagged (status)")
             ax.legend(loc="upper left", fontsize=8, framealpha=0.8)
-        ax.set_xlabel(AXIS_LABELS.get(dims[0], dims[0]))
-        ax.set_ylabel(AXIS_LABELS.get(dims[1], dims[1]))
-        if _is_geometric(x):
-            ax.set_xscale("log")
-        if _is_geometric(y):
-            ax.set_yscale("log")
+        _label_grid(ax, ds, dims)
     else:
         raise ValueError(f"plot_map draws 1-D and 2-D maps; this one has dimensions {dims}")
     lo, hi = ds.attrs.get("omega_low"), ds.attrs.get("omega_high")
