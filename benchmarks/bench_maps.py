@@ -29,6 +29,7 @@ import numpy as np  # noqa: E402
 import nesjax  # noqa: E402
 from nesjax import Params, efficiency_map  # noqa: E402
 from nesjax.io import atomic_write_text  # noqa: E402
+from nesjax.maps import LOCKSTEP_BLOCK  # noqa: E402
 
 HERE = pathlib.Path(__file__).parent
 sys.path.insert(0, str(HERE))
@@ -247,11 +248,11 @@ def main() -> None:
     say("## Kernels of the loop bodies (compiled map program, 16 lanes)")
     say()
     lane_body, _ = loop_kernels({})
-    lock_body, lock_inner = loop_kernels({"lockstep": True, "shared_structure": True, "block": 32})
+    lock_body, lock_inner = loop_kernels({"lockstep": True, "shared_structure": True, "block": LOCKSTEP_BLOCK})
     say(f"- per-lane clocks: {lane_body} kernels per loop trip = per step (4 trapezoidal substeps, control, "
         "masks)")
-    say(f"- lockstep, block of 32: {lock_body} kernels per trip (probe step, embedded step, control, "
-        f"propagators) plus {lock_inner} in the loop of the 31 plain steps (one step's body)")
+    say(f"- lockstep, block of {LOCKSTEP_BLOCK}: {lock_body} kernels per trip (probe step, embedded step, control, "
+        f"propagators) plus {lock_inner} in the loop of the {LOCKSTEP_BLOCK - 1} plain steps (one step's body)")
     say()
 
     if GROWTH:

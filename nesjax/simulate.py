@@ -142,7 +142,7 @@ def simulate(
                  lockstep=LOCKSTEP_BLOCK if batched else 0)  # fmt: skip
 
 
-LOCKSTEP_BLOCK = 32  # lockstep batches: free-phase steps per controller decision (as maps)
+LOCKSTEP_BLOCK = 128  # lockstep batches: free-phase steps per controller decision (as maps)
 
 
 def _lockstep_batch(system: System, lockstep, estimate, fixed: bool, saveat: SaveAt, t_end) -> bool:

@@ -76,3 +76,43 @@ def test_solve_lockstep_is_the_kernel_a_map_chunk_runs():
     for bad in (dict(adjoint=Forward(("nes[0].alpha",))), dict(saveat=SaveAt(n=10)), dict(lockstep=-1)):
         with pytest.raises(ValueError, match="lockstep"):
             solve(designs.to_system(), t_end=1.0, **{"lockstep": 32, **bad})
+
+
+def test_sensitive_points_run_their_second_round_beside_the_first():
+    """refine_paired hands round 1 and the sensitive lanes' round 2 to ``run_many``
+    together (a sensitive lane cannot settle in round 1); its decisions are those of
+    the rounds run one after the other. Synthetic runs: a lane's result depends only on
+    the lane and the tolerance, so both orders must give identical outcomes."""
+    from nesjax.engine import make_controller
+    from nesjax.engine.refine import SENSITIVE, refine_paired
+
+    rng = np.random.default_rng(3)
+    n, acc = 40, 1e-3
+    truth = rng.uniform(0.2, 0.8, n)
+    noise = rng.uniform(-1, 1, (n, 4)) * np.array([1e-2, 3e-4, 1e-4, 3e-5])[None]
+    noise[:5, 1] = 4e-3  # five lanes whose round 1 is still off
+    ctl = make_controller(rtol=3e-3)
+    rtols = {float(ctl.coarse(1 / f).rtol): i for i, f in enumerate((4.0, 16.0, 64.0), start=1)}
+
+    def run(lanes, c):
+        k = rtols[float(c.rtol)]
+        e = truth[lanes] + noise[lanes, k]
+        return {"e_nes": e, "e_nes_companion": e + 0.3 * noise[lanes, k], "status": np.zeros(lanes.size, np.int32)}
+
+    first = {"e_nes": truth + noise[:, 0], "e_nes_companion": truth, "status": np.zeros(n, np.int32)}
+    err = np.abs(noise[:, 0])
+    calls = []
+
+    def run_many(jobs):
+        calls.append([(lanes.copy(), rtols[float(c.rtol)]) for lanes, c in jobs])
+        return [run(lanes, c) for lanes, c in jobs]
+
+    ahead = refine_paired(first, err, run, ctl, acc, run_many=run_many)
+    plain = refine_paired(first, err, run, ctl, acc)
+    sensitive = 2 * err > SENSITIVE * acc
+    assert len(calls) == 1 and [k for _, k in calls[0]] == [1, 2]
+    np.testing.assert_array_equal(calls[0][1][0], np.flatnonzero(sensitive & (2 * err > acc)))
+    for a, b in ((ahead.err, plain.err), (ahead.refinements, plain.refinements), (ahead.unsettled, plain.unsettled),
+                 (ahead.results["e_nes"], plain.results["e_nes"])):  # fmt: skip
+        np.testing.assert_array_equal(a, b)
+    assert np.all(ahead.refinements[sensitive & ~ahead.unsettled] >= 2)

@@ -133,7 +133,7 @@ def refine_runs(results: dict, err: np.ndarray, run: Callable, controller, accur
 
 
 def refine_paired(results: dict, err: np.ndarray, run: Callable, controller, accuracy: float,
-                  rounds: int = MAX_REFINE) -> Refined:  # fmt: skip
+                  rounds: int = MAX_REFINE, run_many: Callable | None = None) -> Refined:  # fmt: skip
     """Refinement of runs that carry their own companion (lockstep runs with the same
     run at twice the step, ``e_nes_companion``): rerun the unverified lanes at
     ``controller.coarse(1 / 4**k)``, k = 1 .. rounds.
@@ -152,6 +152,12 @@ def refine_paired(results: dict, err: np.ndarray, run: Callable, controller, acc
     the larger difference. A refined run that fails keeps the previous result,
     unsettled; lanes left after the last round are unsettled and keep their finest run.
 
+    A sensitive point cannot settle in round 1, so its round-2 run does not wait for
+    round 1: the two are handed to ``run_many`` together (run side by side, e.g. on
+    two cores); the rules are those of the rounds run one after the other (a round's
+    lanes may then run in two groups, and lockstep results depend, within their
+    estimates, on the group).
+
     Args:
         results: lanes-first arrays, at least ``e_nes``, ``e_nes_companion`` and ``status``.
         err: the lanes' estimates.
@@ -159,10 +165,13 @@ def refine_paired(results: dict, err: np.ndarray, run: Callable, controller, acc
         controller: the original run's (adaptive) controller.
         accuracy: the wanted E_NES accuracy.
         rounds: most refinement rounds.
+        run_many: ``run_many([(lanes, controller), ...]) -> [dict, ...]``, the runs
+            of several rounds at once (default: one after the other with ``run``).
 
     Returns:
         A ``Refined``.
     """
+    run_many = run_many or (lambda jobs: [run(lanes, ctl) for lanes, ctl in jobs])
     results = {k: np.array(v, copy=True) for k, v in results.items()}
     err = np.array(err, float, copy=True)
     n = err.shape[0]
@@ -173,10 +182,23 @@ def refine_paired(results: dict, err: np.ndarray, run: Callable, controller, acc
     # agreeing refinement is not enough there (the runs of a range of step sizes can
     # all sit on the same wrong branch), two successive ones must agree.
     sensitive = HONESTY * err > SENSITIVE * accuracy
+
+    def ladder(k: int):
+        return controller.coarse(1.0 / PAIRED_LADDER[min(k, len(PAIRED_LADDER)) - 1])
+
+    ahead = None  # (lanes, results) of the next round, run beside this one
     for k in range(1, rounds + 1):
         if not todo.size:
             break
-        res = run(todo, controller.coarse(1.0 / PAIRED_LADDER[min(k, len(PAIRED_LADDER)) - 1]))
+        early = todo[sensitive[todo]] if k == 1 and rounds >= 2 else todo[:0]
+        if ahead is not None:
+            res = _with_ahead(todo, ahead, lambda lanes, k=k: run(lanes, ladder(k)))
+            ahead = None
+        elif early.size:
+            res, res_next = run_many([(todo, ladder(k)), (early, ladder(k + 1))])
+            ahead = (early, res_next)
+        else:
+            res = run(todo, ladder(k))
         good = (np.asarray(res["status"]) & FAILED) == 0
         unsettled[todo[~good]] = True
         keep, res = todo[good], {f: np.asarray(v)[good] for f, v in res.items()}
@@ -191,6 +213,24 @@ def refine_paired(results: dict, err: np.ndarray, run: Callable, controller, acc
         todo = keep[~vouched]
     unsettled[todo] = True
     return Refined(results, err, refinements, unsettled)
+
+
+def _with_ahead(todo: np.ndarray, ahead: tuple, run: Callable) -> dict:
+    """The results of the lanes ``todo``: those run ahead taken from ``ahead`` (lanes,
+    results), the others run now."""
+    lanes, res_ahead = ahead
+    pos = {int(lane): i for i, lane in enumerate(lanes)}
+    have = np.array([int(lane) in pos for lane in todo], bool)
+    rest = run(todo[~have]) if np.any(~have) else None
+    out = {}
+    for f, v in res_ahead.items():
+        v = np.asarray(v)
+        col = np.empty((todo.size, *v.shape[1:]), v.dtype)
+        col[have] = v[[pos[int(lane)] for lane in todo[have]]]
+        if rest is not None:
+            col[~have] = np.asarray(rest[f])
+        out[f] = col
+    return out
 
 
 def final_status(status: np.ndarray, err: np.ndarray, unsettled: np.ndarray, accuracy: float,

@@ -493,9 +493,17 @@ def refine_lanes(sol: Solution, flat: System, controller, opts: Options, static:
         rerun = dataclasses.replace(rerun, refinements=np.zeros(np.shape(rerun.e_nes), np.int32))
         return as_dict(jax.tree_util.tree_leaves(rerun), lanes.size)
 
-    paired = bool(static.companion)
-    done = (refine_paired if paired else refine_runs)(as_dict([v for _, v in paths]), np.asarray(sol.error_estimate),
-                                                      run, controller, accuracy, rounds)  # fmt: skip
+    def run_many(jobs):  # rounds side by side, one thread each (JAX dispatch is thread-safe)
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(len(jobs)) as pool:
+            return list(pool.map(lambda job: run(*job), jobs))
+
+    start, err = as_dict([v for _, v in paths]), np.asarray(sol.error_estimate)
+    if static.companion:
+        done = refine_paired(start, err, run, controller, accuracy, rounds, run_many=run_many)
+    else:
+        done = refine_runs(start, err, run, controller, accuracy, rounds)
     res = {k: done.results[plain.get(k, k)] for k in names}
     res[".status"] = final_status(res[".status"], done.err, done.unsettled, accuracy, res[".e_nes"])
     out = jax.tree_util.tree_unflatten(treedef, [res[k] for k in names])

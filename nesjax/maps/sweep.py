@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -24,25 +25,31 @@ from nesjax.maps.store import RESULT_FIELDS
 from nesjax.physics import System
 
 _RUNNERS: dict[tuple, Callable] = {}
+_RUNNERS_LOCK = threading.Lock()  # refinement rounds run side by side in threads: one jit per key
 
 
 def _runner(static: Static) -> tuple[Callable, Any]:
     """(compiled chunk function, input sharding over the local devices)."""
+    devices = jax.local_devices()
+    key = (static, tuple(d.id for d in devices))
+    with _RUNNERS_LOCK:
+        if key not in _RUNNERS:
+            _RUNNERS[key] = _make_runner(static, devices)
+        return _RUNNERS[key]
+
+
+def _make_runner(static: Static, devices) -> tuple[Callable, Any]:
     from jax.sharding import Mesh, NamedSharding
     from jax.sharding import PartitionSpec as P
 
-    devices = jax.local_devices()
-    key = (static, tuple(d.id for d in devices))
-    if key not in _RUNNERS:
-        mesh = Mesh(np.array(devices), ("lanes",))
-        fn = jax.shard_map(
-            lambda p, c, o: solve_lanes(p, c, o, static),
-            mesh=mesh, in_specs=(P("lanes"), P(), P()), out_specs=P("lanes"), check_vma=False,
-        )  # fmt: skip
-        # XLA's default emitters, not nesjax.engine.jit's: a map's runtime is its product,
-        # and on these chunk programs they ran 8-12 % faster (and compiled 2x slower)
-        _RUNNERS[key] = (jax.jit(fn), NamedSharding(mesh, P("lanes")))
-    return _RUNNERS[key]
+    mesh = Mesh(np.array(devices), ("lanes",))
+    fn = jax.shard_map(
+        lambda p, c, o: solve_lanes(p, c, o, static),
+        mesh=mesh, in_specs=(P("lanes"), P(), P()), out_specs=P("lanes"), check_vma=False,
+    )  # fmt: skip
+    # XLA's default emitters, not nesjax.engine.jit's: a map's runtime is its product,
+    # and on these chunk programs they ran 8-12 % faster (and compiled 2x slower)
+    return jax.jit(fn), NamedSharding(mesh, P("lanes"))
 
 
 def _launch_chunk(points: System, idx: np.ndarray, controller, opts: Options, static: Static, chunk: int):
@@ -174,21 +181,42 @@ def in_point_order(results: dict, order: np.ndarray, n: int) -> dict:
 
 
 def refine_points(fine: dict, err: np.ndarray, sweep, controller, accuracy: float, rounds: int,
-                  paired: bool = False, sort: bool = True):  # fmt: skip
+                  paired: bool = False, sort: bool = True, side_by_side: bool = True):  # fmt: skip
     """``nesjax.engine.refine`` over map points: each round's points in one batched
     sweep, sorted by their wanted steps (``sort``); ``paired``: the runs carry their
-    own companion (``refine_paired``). Returns the refined results, estimates, rounds
-    per point, unsettled points and the seconds spent."""
+    own companion (``refine_paired``; ``side_by_side``: the rounds it can run at once
+    in threads, here, not on a cluster). Returns the refined results, estimates,
+    rounds per point, unsettled points and the seconds spent."""
     seconds = [0.0]
+    names = iter(range(1, 1 << 30))  # refine1, refine2, ...: fixed by the order of the calls (the store's names)
 
-    def run(todo, ctl):
+    def run(todo, ctl, name=None):
+        name = name or f"refine{next(names)}"
         by_cost = np.argsort(fine["n_wanted"][todo], kind="stable") if sort else np.arange(todo.size)
-        res, sec = sweep(f"refine{len(seconds)}", todo[by_cost], ctl)
+        res, sec = sweep(name, todo[by_cost], ctl)
         seconds.append(sec)
         back = np.argsort(by_cost)  # the sweep's results are in its order
         return {f: v[back] for f, v in res.items()}
 
-    done = (refine_paired if paired else refine_runs)(fine, err, run, controller, accuracy, rounds)
+    def run_many(jobs):
+        """Several rounds' sweeps side by side, one thread each (JAX dispatch is
+        thread-safe; each thread waits on its own chunks), so both cores of a small
+        machine work on a few refined points; the wall time counts once."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        labelled = [(lanes, ctl, f"refine{next(names)}") for lanes, ctl in jobs]
+        t0, before = time.perf_counter(), len(seconds)
+        with ThreadPoolExecutor(len(labelled)) as pool:
+            out = list(pool.map(lambda job: run(*job), labelled))
+        del seconds[before:]
+        seconds.append(time.perf_counter() - t0)
+        return out
+
+    if paired:
+        done = refine_paired(fine, err, run, controller, accuracy, rounds,
+                             run_many=run_many if side_by_side else None)  # fmt: skip
+    else:
+        done = refine_runs(fine, err, run, controller, accuracy, rounds)
     return done.results, done.err, done.refinements, done.unsettled, sum(seconds)
 
 
