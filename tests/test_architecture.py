@@ -67,7 +67,7 @@ def test_the_studies_never_import_each_other_or_a_face():
 
 
 def test_nothing_imports_the_cli():
-    bad = [(m, t) for m, t, _ in IMPORTS if _under(t, "nesjax.cli") and m not in ("nesjax.__main__", "nesjax.cli")]
+    bad = [(m, t) for m, t, _ in IMPORTS if _under(t, "nesjax.cli") and m != "nesjax.__main__" and not _under(m, "nesjax.cli")]
     assert not bad
 
 
@@ -107,7 +107,7 @@ def test_only_the_preset_and_the_cli_tell_params_from_a_system():
     nothing else branches on ``Params`` (the CLI reads the paper's flags or a file)."""
     found = list(_branches_on_params())
     assert any(m == "nesjax.params" for m, _ in found)  # the check sees the one that must exist
-    assert [(m, line) for m, line in found if m not in ("nesjax.params", "nesjax.cli")] == []
+    assert [(m, line) for m, line in found if m != "nesjax.params" and not _under(m, "nesjax.cli")] == []
 
 
 def _import_graph() -> dict[str, set[str]]:
