@@ -75,9 +75,10 @@ def simulate(
             carries its own).
         rtol: controller tolerance: each step's local error measure, per unit of the
             run's energy scale, is kept below rtol sqrt(dt). Must be in (0, 1).
-            Default: 1.1e-3 (``DEFAULT_RTOL``) for runs on their own clock, 3e-3
+            Default: 1.1e-3 (``DEFAULT_RTOL``) for runs on their own clock, 6e-3
             (``LOCKSTEP_RTOL``) in lockstep batches, where every design is stepped at
-            least as finely as its own error asks.
+            least as finely as its own error asks and the companion estimate with
+            refinement vouches for the result.
         dt: a fixed step size instead of the adaptive controller.
         dt0: first adaptive step.
         dt_min: smallest adaptive step.

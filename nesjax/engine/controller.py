@@ -17,8 +17,10 @@ from nesjax import checks
 from nesjax.engine.stepper import StepState, StepSystem, msum
 
 DEFAULT_RTOL = 1.1e-3  # tuned on the 64 reference points: E_NES error <= 6.1e-4 there
-# lockstep runs (maps, batches): every lane is stepped at least as finely as its own error asks
-LOCKSTEP_RTOL = 3e-3
+# lockstep runs (maps, batches): every lane is stepped at least as finely as its own error asks;
+# chosen on the cost-against-honesty curve of the 16 x 16 reference grid (benchmarks/pareto_maps.py):
+# the loosest tolerance tried with no point off by more than 1e-3 without a flag
+LOCKSTEP_RTOL = 6e-3
 
 
 class Controller:

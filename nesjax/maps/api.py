@@ -135,7 +135,7 @@ def efficiency_map(
         timeout: with a cluster, seconds without any task finishing before the
             map gives up with a ``TimeoutError`` (no workers, or all stuck).
         n_modes: as for ``simulate`` (``Params`` only).
-        rtol: as for ``simulate`` (default: 3e-3 in lockstep, where every lane is
+        rtol: as for ``simulate`` (default: 6e-3 in lockstep, where every lane is
             stepped at least as finely as its own error asks; 1.1e-3 otherwise).
         dt: as for ``simulate``.
         dt0: as for ``simulate``.
