@@ -215,6 +215,16 @@ def refine_paired(results: dict, err: np.ndarray, run: Callable, controller, acc
     return Refined(results, err, refinements, unsettled)
 
 
+def side_by_side(run: Callable, jobs: list) -> list:
+    """``[run(*job) for job in jobs]``, one thread per job (JAX dispatch is
+    thread-safe and each thread waits on its own results): the ``run_many`` of
+    ``refine_paired`` that keeps both cores of a small machine busy."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(len(jobs)) as pool:
+        return list(pool.map(lambda job: run(*job), jobs))
+
+
 def _with_ahead(todo: np.ndarray, ahead: tuple, run: Callable) -> dict:
     """The results of the lanes ``todo``: those run ahead taken from ``ahead`` (lanes,
     results), the others run now."""

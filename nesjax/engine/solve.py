@@ -41,6 +41,7 @@ from nesjax.engine.refine import (
     flag,
     refine_paired,
     refine_runs,
+    side_by_side,
 )
 from nesjax.engine.saving import (
     SaveAt,
@@ -493,15 +494,10 @@ def refine_lanes(sol: Solution, flat: System, controller, opts: Options, static:
         rerun = dataclasses.replace(rerun, refinements=np.zeros(np.shape(rerun.e_nes), np.int32))
         return as_dict(jax.tree_util.tree_leaves(rerun), lanes.size)
 
-    def run_many(jobs):  # rounds side by side, one thread each (JAX dispatch is thread-safe)
-        from concurrent.futures import ThreadPoolExecutor
-
-        with ThreadPoolExecutor(len(jobs)) as pool:
-            return list(pool.map(lambda job: run(*job), jobs))
-
     start, err = as_dict([v for _, v in paths]), np.asarray(sol.error_estimate)
     if static.companion:
-        done = refine_paired(start, err, run, controller, accuracy, rounds, run_many=run_many)
+        done = refine_paired(start, err, run, controller, accuracy, rounds,
+                             run_many=functools.partial(side_by_side, run))  # fmt: skip
     else:
         done = refine_runs(start, err, run, controller, accuracy, rounds)
     res = {k: done.results[plain.get(k, k)] for k in names}

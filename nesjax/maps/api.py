@@ -202,7 +202,7 @@ def efficiency_map(
 
         run_passes = _paired_passes if paired else _passes
         passes = run_passes(sweep, grid.n, controller, estimate, sort, refine, accuracy, chunk, n_dev,
-                            side_by_side=cluster is None)  # fmt: skip
+                            threads=cluster is None)  # fmt: skip
     attrs = dict(
         t_end=float(opts.t_end), rtol=float(controller.rtol) if controller.adaptive else 0.0,
         n_modes=int(getattr(system.structure, "n_modes", 0)), structure=static.layout.structure,
@@ -285,7 +285,7 @@ def _grid(model, system: System, axes, rule, n_modes: int) -> Grid:
                 base_attrs={f"param_{k}": v for k, v in values.items()})  # fmt: skip
 
 
-def _passes(sweep, n, controller, estimate, sort, refine, accuracy, chunk, n_dev, side_by_side=True) -> Passes:
+def _passes(sweep, n, controller, estimate, sort, refine, accuracy, chunk, n_dev, threads=True) -> Passes:
     """Per-lane clocks (or no estimate): the coarse pass (the estimate and each point's
     cost), the fine pass in cost order, and the refinement rounds."""
     natural = np.arange(n)
@@ -305,7 +305,7 @@ def _passes(sweep, n, controller, estimate, sort, refine, accuracy, chunk, n_dev
     return Passes(fine, coarse, err, refinements, unsettled, efficiency, timings)
 
 
-def _paired_passes(sweep, n, controller, estimate, sort, refine, accuracy, chunk, n_dev, side_by_side=True) -> Passes:
+def _paired_passes(sweep, n, controller, estimate, sort, refine, accuracy, chunk, n_dev, threads=True) -> Passes:
     """Lockstep with a companion: one pass gives each point's E_NES and its estimate
     (the difference from the same run at twice the step, in the same loop); the
     refinement rounds rerun the unverified points, sorted by their wanted steps when
@@ -320,7 +320,7 @@ def _paired_passes(sweep, n, controller, estimate, sort, refine, accuracy, chunk
     refinements, unsettled = np.zeros(n, np.int32), np.zeros(n, bool)
     if refine:
         fine, err, refinements, unsettled, timings["refine_seconds"] = refine_points(
-            fine, err, sweep, controller, accuracy, refine, paired=True, sort=sort, side_by_side=side_by_side)  # fmt: skip
+            fine, err, sweep, controller, accuracy, refine, paired=True, sort=sort, threads=threads)  # fmt: skip
     return Passes(fine, coarse, err, refinements, unsettled, efficiency, timings)
 
 

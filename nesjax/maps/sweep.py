@@ -19,6 +19,7 @@ from nesjax.engine import (
     Static,
     refine_paired,
     refine_runs,
+    side_by_side,
     solve_lanes,
 )
 from nesjax.maps.store import RESULT_FIELDS
@@ -181,11 +182,11 @@ def in_point_order(results: dict, order: np.ndarray, n: int) -> dict:
 
 
 def refine_points(fine: dict, err: np.ndarray, sweep, controller, accuracy: float, rounds: int,
-                  paired: bool = False, sort: bool = True, side_by_side: bool = True):  # fmt: skip
+                  paired: bool = False, sort: bool = True, threads: bool = True):  # fmt: skip
     """``nesjax.engine.refine`` over map points: each round's points in one batched
     sweep, sorted by their wanted steps (``sort``); ``paired``: the runs carry their
-    own companion (``refine_paired``; ``side_by_side``: the rounds it can run at once
-    in threads, here, not on a cluster). Returns the refined results, estimates,
+    own companion (``refine_paired``; ``threads``: the rounds it can run at once run
+    side by side in threads, here, not on a cluster). Returns the refined results, estimates,
     rounds per point, unsettled points and the seconds spent."""
     seconds = [0.0]
     names = iter(range(1, 1 << 30))  # refine1, refine2, ...: fixed by the order of the calls (the store's names)
@@ -199,22 +200,17 @@ def refine_points(fine: dict, err: np.ndarray, sweep, controller, accuracy: floa
         return {f: v[back] for f, v in res.items()}
 
     def run_many(jobs):
-        """Several rounds' sweeps side by side, one thread each (JAX dispatch is
-        thread-safe; each thread waits on its own chunks), so both cores of a small
-        machine work on a few refined points; the wall time counts once."""
-        from concurrent.futures import ThreadPoolExecutor
-
+        """Several rounds' sweeps side by side (``side_by_side``); the wall time counts once."""
         labelled = [(lanes, ctl, f"refine{next(names)}") for lanes, ctl in jobs]
         t0, before = time.perf_counter(), len(seconds)
-        with ThreadPoolExecutor(len(labelled)) as pool:
-            out = list(pool.map(lambda job: run(*job), labelled))
+        out = side_by_side(run, labelled)
         del seconds[before:]
         seconds.append(time.perf_counter() - t0)
         return out
 
     if paired:
         done = refine_paired(fine, err, run, controller, accuracy, rounds,
-                             run_many=run_many if side_by_side else None)  # fmt: skip
+                             run_many=run_many if threads else None)  # fmt: skip
     else:
         done = refine_runs(fine, err, run, controller, accuracy, rounds)
     return done.results, done.err, done.refinements, done.unsettled, sum(seconds)
