@@ -44,7 +44,7 @@ def compiler_options() -> dict[str, Any] | None:
     return dict(CPU_OPTIONS)
 
 
-def _top_level(args) -> bool:
+def top_level(args) -> bool:
     """Whether a call is outside any JAX transformation (only a top-level ``jax.jit``
     takes compiler options; nested, it is part of its caller's program)."""
     try:
@@ -69,7 +69,7 @@ class _Program:
         return self._jitted
 
     def __call__(self, *args, **kwargs):
-        if _top_level((args, kwargs)):
+        if top_level((args, kwargs)):
             return self._get()(*args, **kwargs)
         if self._nested is None:
             self._nested = jax.jit(self._fun, **self._kwargs)

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nesjax import checks
+from nesjax.engine import stored
 from nesjax.engine.adjoint import Adjoint
 from nesjax.engine.controller import Controller, EnesController, check_controller
 from nesjax.engine.layout import Layout, make_layout
@@ -359,6 +360,13 @@ def solve_lanes(flat: System, controller, opts: Options, static: Static) -> Solu
     return finish(out, run, flat, static)
 
 
+def solve_lanes_stored(flat: System, controller, opts: Options, static: Static) -> Solution:
+    """``solve_lanes`` from the host, through a stored program when there is a
+    persistent compilation cache (``nesjax.engine.stored``: a fresh process skips its
+    trace and lowering)."""
+    return stored.call("solve_lanes", functools.partial(solve_lanes, static=static), (flat, controller, opts), static)
+
+
 # -- host side: validation, layout, batching ------------------------------------------
 
 
@@ -490,7 +498,7 @@ def refine_lanes(sol: Solution, flat: System, controller, opts: Options, static:
         if run_lanes is not None:
             rerun = run_lanes(lanes, ctl)
         else:
-            rerun = solve_lanes(_take_lanes(flat, lanes, lane_bucket(lanes.size) - lanes.size), ctl, opts, static)
+            rerun = solve_lanes_stored(_take_lanes(flat, lanes, lane_bucket(lanes.size) - lanes.size), ctl, opts, static)
         rerun = dataclasses.replace(rerun, refinements=np.zeros(np.shape(rerun.e_nes), np.int32))
         return as_dict(jax.tree_util.tree_leaves(rerun), lanes.size)
 
@@ -515,7 +523,7 @@ def _run_chunks(flat: System, lanes: np.ndarray, controller, opts: Options, stat
     pieces = []
     for i in range(0, lanes.size, chunk):
         idx = lanes[i : i + chunk]
-        sol = solve_lanes(_take_lanes(flat, idx, lane_bucket(idx.size) - idx.size), controller, opts, static)
+        sol = solve_lanes_stored(_take_lanes(flat, idx, lane_bucket(idx.size) - idx.size), controller, opts, static)
         pieces.append(jax.tree_util.tree_map(lambda a, k=idx.size: np.asarray(a)[:k], sol))
     return jax.tree_util.tree_map(lambda *a: np.concatenate(a), *pieces)
 
@@ -624,7 +632,7 @@ def solve(
             sol = _run_chunks(flat, np.arange(n), controller, opts, static, BATCH_CHUNK)
         return squeeze_single(unflatten(sol, shape), static.layout)
     traced = _traced(flat)
-    solve_fn = differentiable_solve if traced else solve_lanes
+    solve_fn = differentiable_solve if traced else solve_lanes_stored
     sol = solve_fn(flat, controller, opts, static)
     if estimate:  # same static options: the compiled program is reused
         # the companion carries no tangents: under jax.grad it costs one primal run

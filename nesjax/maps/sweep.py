@@ -21,6 +21,7 @@ from nesjax.engine import (
     refine_runs,
     side_by_side,
     solve_lanes,
+    stored_call,
 )
 from nesjax.maps.store import RESULT_FIELDS
 from nesjax.physics import System
@@ -58,7 +59,7 @@ def _launch_chunk(points: System, idx: np.ndarray, controller, opts: Options, st
     fn, sharding = _runner(static)
     pad = np.concatenate([idx, np.full(chunk - idx.size, idx[-1])])  # repeat the last point
     sub = jax.tree_util.tree_map(lambda v: jax.device_put(jnp.asarray(np.asarray(v)[pad]), sharding), points)
-    return fn(sub, controller, opts)
+    return stored_call("map_chunk", fn, (sub, controller, opts), (static, len(sharding.mesh.devices.flat)))
 
 
 def _collect(sol, idx: np.ndarray) -> dict:
