@@ -36,25 +36,31 @@ def child(n_devices: int, workers: int) -> None:
     run(axes)  # compile every program of the map (its refinement rounds' lane counts included)
     ds, sec = run(axes)
     ok = int(np.sum((ds["status"].values & ~16) == 0))  # bit 16: estimate above accuracy, not a failure
-    print(f"RESULT {ds.e_nes.size / sec:.1f} {sec:.2f} {float(ds.e_nes.mean()):.9f} {ok}/{ds.e_nes.size}", flush=True)
+    print(f"RESULT {ds.e_nes.size / sec:.1f} {sec:.2f} {float(ds.e_nes.mean()):.9f} {ok}/{ds.e_nes.size} "
+          f"{ds.attrs['fine_seconds']:.2f} {ds.attrs.get('refine_seconds', 0.0):.2f}", flush=True)  # fmt: skip
 
 
 def main() -> None:
     results: dict[tuple[int, int], list[float]] = {c: [] for c in CONFIGS}
+    phases: dict[tuple[int, int], list[tuple[float, float]]] = {c: [] for c in CONFIGS}
     means = set()
     for r in range(ROUNDS):
         for n_devices, workers in CONFIGS:
             out = subprocess.run([sys.executable, __file__, "--child", str(n_devices), str(workers)],
                                  capture_output=True, text=True, timeout=900, check=True).stdout  # fmt: skip
-            rate, sec, mean, ok = next(line for line in out.splitlines() if line.startswith("RESULT")).split()[1:]
+            rate, sec, mean, ok, fine, refine = next(ln for ln in out.splitlines() if ln.startswith("RESULT")).split()[1:]
             results[(n_devices, workers)].append(float(rate))
+            phases[(n_devices, workers)].append((float(fine), float(refine)))
             means.add(mean)
             print(f"round {r + 1}: {n_devices} device(s), {workers} process(es): {rate} points/s ({sec} s, "
-                  f"{ok} points ran)", flush=True)  # fmt: skip
+                  f"{ok} points ran; first pass {fine} s, refinement {refine} s)", flush=True)  # fmt: skip
     base = max(results[(1, 1)])
-    print("\n| configuration | points/s (best of 3) | vs 1 process, 1 device |\n|---|---|---|")
+    print("\n| configuration | points/s (best of 3) | vs 1 process, 1 device | first pass, refinement (s, that run) |\n"
+          "|---|---|---|---|")  # fmt: skip
     for (n_devices, workers), rates in results.items():
-        print(f"| {n_devices} CPU device(s), {workers} process(es) | {max(rates):.1f} | {max(rates) / base:.2f}x |")
+        fine, refine = phases[(n_devices, workers)][rates.index(max(rates))]
+        print(f"| {n_devices} CPU device(s), {workers} process(es) | {max(rates):.1f} | {max(rates) / base:.2f}x | "
+              f"{fine:.2f}, {refine:.2f} |")  # fmt: skip
     # Lockstep groups are chunk_size consecutive points per device whatever the number
     # of devices: the maps take the same steps and agree to round-off.
     print(f"\nMean E_NES per run: {sorted(means)}")

@@ -201,8 +201,12 @@ def efficiency_map(
             return run_sweep(name, grid.points, order, ctl, opts, run_static, g, n_dev, st, progress, cluster, timeout)
 
         run_passes = _paired_passes if paired else _passes
+        # refinement rounds side by side in threads only on one device: there they use
+        # the cores the device leaves idle; over several devices each round's chunks
+        # already fill them, and threads on top made the rounds slower (32 x 32 map,
+        # 2 CPU devices: 1.0-1.5 s of refinement without threads, 2.1-2.2 s with)
         passes = run_passes(sweep, grid.n, controller, estimate, sort, refine, accuracy, chunk, n_dev,
-                            threads=cluster is None)  # fmt: skip
+                            threads=cluster is None and n_dev == 1)  # fmt: skip
     attrs = dict(
         t_end=float(opts.t_end), rtol=float(controller.rtol) if controller.adaptive else 0.0,
         n_modes=int(getattr(system.structure, "n_modes", 0)), structure=static.layout.structure,
