@@ -40,24 +40,22 @@ a branch moves with its amplitude at fixed omega (d amplitude / d omega = 0 ther
 from __future__ import annotations
 
 import functools
-import math
 import sys
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nesjax import checks
+from nesjax import checks, shooting
 from nesjax.continuation import (
     Corrected,
     StepRule,
     continue_branch,
-    floquet_tests,
     locate_events,
 )
 from nesjax.continuation import null_tangent as _tangent
-from nesjax.forced import ForcedBranch, OrbitPoint, check_forced, output_names, output_rows
+from nesjax.forced import ForcedBranch, OrbitPoint, check_forced, output_names
 from nesjax.forced import harmonic_index as _harmonic_index
 from nesjax.forced import linear_start as _linear_start
 from nesjax.forced import on_host as _on_host
@@ -75,227 +73,6 @@ MAX_STEPS_PER_PERIOD = 8192
 EVENT_KINDS = ("fold", "PD", "NS")
 MIN_MAX_POINTS = 200  # the default max_points of a coarse curve (small n_points)
 MAX_POINTS = 100_000  # n_points beyond this would take days: refused
-
-
-def _frequencies(name: str, omega) -> np.ndarray:
-    """A 1-D array of positive, finite frequencies (ValueError naming ``name``)."""
-    try:
-        om = np.asarray(omega, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a 1-D array of positive, finite frequencies, got {omega!r}") from None
-    if om.ndim != 1 or om.size < 1 or not np.all(np.isfinite(om)) or np.any(om <= 0):
-        raise ValueError(f"{name} must be a 1-D array of positive, finite frequencies, got {omega!r}")
-    return om
-
-
-# -- the forced system ----------------------------------------------------------------------
-
-
-class Forced(NamedTuple):
-    """The first-order form of a system under its harmonic load (a pytree; every field
-    a JAX array, so a traced system gives traced fields).
-
-    minv_k, minv_c: M^-1 K and M^-1 C. minv_b: M^-1 b (b the load's row).
-    force: (F, phase) of the load. c_nes: (k,) NES dampers; s: (k, n) their directions.
-    out: (n_out, n) output rows (structure points, then each NES's stretch).
-    """
-
-    minv_k: Any
-    minv_c: Any
-    minv_b: Any
-    b: Any
-    force: Any
-    c_nes: Any
-    s: Any
-    out: Any
-
-
-def _forced(system: System, index: int) -> Forced:
-    M, C, K = system.matrices()
-    ld = system.loads[index]
-    b = system.point_row(ld.at)
-    n = system.n_dof
-    k = len(system.nes)
-    s = jnp.stack([system.nes_direction(j) for j in range(k)]) if k else jnp.zeros((0, n))
-    c_nes = jnp.stack([jnp.asarray(nes.damping, jnp.float64) for nes in system.nes]) if k else jnp.zeros(0)
-    out = output_rows(system)
-    # the load starts at ``start``: sin(omega (t - start) + phase) = sin(omega t + phase')
-    phase = jnp.asarray(ld.phase, jnp.float64)
-    return Forced(minv_k=jnp.linalg.solve(M, K), minv_c=jnp.linalg.solve(M, C), minv_b=jnp.linalg.solve(M, b), b=b,
-                  force=(jnp.asarray(ld.amplitude, jnp.float64), phase, jnp.asarray(ld.start, jnp.float64)),
-                  c_nes=c_nes, s=s, out=out)  # fmt: skip
-
-
-def _minv_nl(system: System):
-    M, _, _ = system.matrices()
-    minv = jnp.linalg.inv(M)
-    return lambda q: minv @ system.nonlinear_force(q)
-
-
-def _flow(system: System, f: Forced, x0, omega, n_steps: int, t0=0.0, record: bool = False):
-    """RK4 over one period from the state x0 = (q, v) at t0: the final (q, v), the NES
-    dissipation and input work over the period, and with ``record`` every step's
-    state (n_steps + 1, 2n)."""
-    n = system.n_dof
-    T = 2.0 * jnp.pi / omega
-    h = T / n_steps
-    F, phase, start = f.force
-    minv_nl = _minv_nl(system)
-
-    def rhs(t, y):
-        q, v = y[:n], y[n : 2 * n]
-        load = F * jnp.sin(omega * (t - start) + phase)
-        a = f.minv_b * load - f.minv_k @ q - f.minv_c @ v - minv_nl(q)
-        return jnp.concatenate([v, a, jnp.stack([jnp.sum(f.c_nes * (f.s @ v) ** 2), load * (f.b @ v)])])
-
-    def step(y, i):
-        t = t0 + i * h
-        k1 = rhs(t, y)
-        k2 = rhs(t + 0.5 * h, y + 0.5 * h * k1)
-        k3 = rhs(t + 0.5 * h, y + 0.5 * h * k2)
-        k4 = rhs(t + h, y + h * k3)
-        y = y + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        return y, (y[: 2 * n] if record else None)
-
-    y0 = jnp.concatenate([x0, jnp.zeros(2)])
-    if record:  # a static number of steps (the samples have a shape)
-        y, states = jax.lax.scan(step, y0, jnp.arange(n_steps, dtype=jnp.float64))
-        return y[: 2 * n], y[2 * n], y[2 * n + 1], jnp.concatenate([x0[None], states])
-    # a traced number of steps: one compiled program whatever the steps per period
-    y = jax.lax.fori_loop(0, n_steps, lambda i, y: step(y, i)[0], y0)
-    return y[: 2 * n], y[2 * n], y[2 * n + 1], None
-
-
-# -- shooting -------------------------------------------------------------------------------
-
-
-def _shooting(system, index, u, scale, n_steps):
-    """Residual (phi_T(x0) - x0) / scale of u = (x0 / scale, omega)."""
-    f = _forced(system, index)
-    x0 = u[:-1] * scale
-    x1, _, _, _ = _flow(system, f, x0, u[-1], n_steps)
-    return (x1 - x0) / scale
-
-
-def _residual_and_jacobian_impl(system, index, u, scale, n_steps):
-    fun = lambda u_: _shooting(system, index, u_, scale, n_steps)  # noqa: E731
-    return fun(u), jax.jacfwd(fun)(u)
-
-
-_residual_and_jacobian = jax.jit(_residual_and_jacobian_impl, static_argnames=("index",))
-
-
-def _orbit_impl(system, index, x0, omega, n_steps):
-    f = _forced(system, index)
-    x1, e_d, w_in, states = _flow(system, f, x0, omega, n_steps, record=True)
-    return x1, e_d, w_in, states, f.out
-
-
-_orbit = jax.jit(_orbit_impl, static_argnames=("index", "n_steps"))
-
-
-def _peak(states, out, n_dof: int, omega, n_steps: int) -> np.ndarray:
-    """max over the period of |out_row . q| per output, refined between samples by the
-    cubic Hermite interpolant of (w, w') (4th-order accurate in the step)."""
-    q, v = states[:, :n_dof], states[:, n_dof:]
-    w, dw = q @ out.T, v @ out.T  # (samples, n_out)
-    h = 2 * np.pi / omega / n_steps
-    k = np.argmax(np.abs(w[:-1]), axis=0)
-    best = np.abs(w[k, np.arange(w.shape[1])])
-    s = np.linspace(0.0, 1.0, 33)[:, None]
-    h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
-    m = w.shape[0] - 1
-    for j in range(w.shape[1]):
-        for a in (k[j] - 1, k[j]):
-            a = a % m
-            b = a + 1
-            seg = h00 * w[a, j] + h10 * h * dw[a, j] + h01 * w[b, j] + h11 * h * dw[b, j]
-            best[j] = max(best[j], float(np.abs(seg).max()))
-    return best
-
-
-def _stable_steps(system: System, omega: float) -> int:
-    """Steps per period (a power of two) that keep h |lambda| <= 1 for every eigenvalue
-    of the linear generator: inside RK4's stability region (|h lambda| <= 2.8 on the
-    negative axis) with room for the cubic terms' stiffening."""
-    M, C, K = (np.asarray(a) for a in system.matrices())
-    n = M.shape[0]
-    A = np.block([[np.zeros((n, n)), np.eye(n)], [-np.linalg.solve(M, K), -np.linalg.solve(M, C)]])
-    lam = float(np.abs(np.linalg.eigvals(A)).max())
-    need = 2 * np.pi / omega * lam
-    return int(2 ** math.ceil(math.log2(max(need, 1.0))))
-
-
-def _residual_impl(system, index, u, scale, n_steps):
-    return _shooting(system, index, u, scale, n_steps)
-
-
-_residual = jax.jit(_residual_impl, static_argnames=("index",))
-
-
-def _chord(system, index, u, scale, n_steps, J0, tangent, u_pred, fixed_omega, tol, max_iter=8):
-    """Newton's iteration with a fixed Jacobian J0: residuals only, each a primal flow
-    (a Jacobian costs ~14 of them on the beam). Returns u when the
-    residual and the arclength condition are below tol (and the iterations taken),
-    else None."""
-    A = J0[:, :-1] if fixed_omega else np.vstack([J0, tangent[None]])
-    for k in range(max_iter):
-        r = np.asarray(_residual(system, index, jnp.asarray(u), scale, n_steps))
-        if not np.all(np.isfinite(r)):
-            return None
-        arc = 0.0 if fixed_omega else float(tangent @ (u - u_pred))
-        if np.linalg.norm(r) <= tol and abs(arc) <= tol:
-            return u, k
-        rhs = -r if fixed_omega else -np.concatenate([r, [arc]])
-        du = np.linalg.solve(A, rhs)
-        u = u + (np.concatenate([du, [0.0]]) if fixed_omega else du)
-    return None
-
-
-def _correct(system, index, u, scale, n_steps, *, tangent=None, u_pred=None, fixed_omega=False, max_iter=12,
-             tol=1e-10, chord: bool = False):  # fmt: skip
-    """Gauss-Newton on the shooting equations (+ the arclength condition, or omega
-    fixed). With ``chord``, after the first Newton step the iteration goes on with that
-    step's Jacobian (``_chord``: residuals only) and the next Newton iteration confirms
-    the result with the Jacobian there. Returns (u, iterations, residual norm,
-    Jacobian at u); chord steps count as half iterations."""
-    res = np.inf
-    J = None
-    extra = 0
-    for it in range(1, max_iter + 1):
-        r, J = (np.asarray(a) for a in _residual_and_jacobian(system, index, jnp.asarray(u), scale, n_steps))
-        if not (np.all(np.isfinite(r)) and np.all(np.isfinite(J))):
-            return u, it + extra, np.inf, J
-        arc = 0.0 if fixed_omega else float(tangent @ (u - u_pred))
-        res = float(np.linalg.norm(r))
-        if res <= tol and abs(arc) <= tol:
-            return u, it + extra, res, J
-        if fixed_omega:
-            du = np.concatenate([np.linalg.solve(J[:, :-1], -r), [0.0]])
-        else:
-            du = np.linalg.solve(np.vstack([J, tangent[None]]), -np.concatenate([r, [arc]]))
-        u = u + du
-        if chord and it == 1:
-            done = _chord(system, index, u, scale, n_steps, J, tangent, u_pred, fixed_omega, tol)
-            if done is not None:
-                u, extra = done[0], done[1] // 2
-    return u, max_iter + extra, res, J
-
-
-def _unit(t, m) -> np.ndarray:
-    return t / np.linalg.norm(t * m)
-
-
-def _multipliers(J) -> np.ndarray:
-    n2 = J.shape[0]
-    return np.linalg.eigvals(J[:, :n2] + np.eye(n2))  # d phi / d x0 (the scale cancels)
-
-
-def _test_functions(J, tangent) -> dict[str, float]:
-    """Fold: the tangent's omega component; PD: det(monodromy + I); NS: the largest
-    modulus of a complex pair minus 1 (-1 when there is none)."""
-    n2 = J.shape[0]
-    return floquet_tests(_multipliers(J), tangent[-1], pd=float(np.real(np.linalg.det(J[:, :n2] + 2 * np.eye(n2)))))
 
 
 def response_curve(
@@ -442,7 +219,7 @@ def _curve(system: System, omega, n_points, max_points, steps_per_period, n_tol,
     def metric(u):
         return np.concatenate([np.full(2 * n, 1.0 / max(np.linalg.norm(u[:-1]), 1.0)), [1.0 / span]])
 
-    first = _first_orbit(system, index, x_lin, lo, scale, max(n_steps, _stable_steps(system, lo)), n_tol, metric)
+    first = _first_orbit(system, index, x_lin, lo, scale, max(n_steps, shooting.stable_steps(system, lo)), n_tol, metric)
     curve, stop_reason = _continue(system, index, first, scale, n_tol, (lo, hi), 2.0 / n_points, max_points,
                                    metric, progress)  # fmt: skip
     found = locate_events(curve, curve.points, EVENT_KINDS)
@@ -459,13 +236,13 @@ def _first_orbit(system, index, x_lin, lo: float, scale: float, n_steps: int, n_
     """
     u = np.concatenate([x_lin / scale, [lo]])
     while True:
-        u, it, res, J = _correct(system, index, u, scale, n_steps, fixed_omega=True)
+        u, it, res, J = shooting.correct(system, index, u, scale, n_steps, fixed_omega=True)
         if not np.isfinite(res) or res > 1e-8:
             raise ValueError(f"the first orbit (omega {lo:g}) did not converge from the linear response "
                              f"(residual {res:.2g}); start the range where the response is nearly linear")
         disc = _discretization(system, index, u, scale, n_steps)
         if disc <= n_tol or n_steps >= MAX_STEPS_PER_PERIOD:
-            return OrbitPoint(u, J, _unit(_tangent(J), metric(u)), it, res, n_steps, disc)
+            return OrbitPoint(u, J, shooting.unit(_tangent(J), metric(u)), it, res, n_steps, disc)
         n_steps *= 2
 
 
@@ -495,7 +272,7 @@ class _Curve(ForcedBranch):
 
     def correct(self, start, last, tangent, u_pred, n_steps) -> Corrected:
         m = self.metric(last)
-        return Corrected(*_correct(self.system, self.index, start, self.scale, n_steps, tangent=tangent * m * m,
+        return Corrected(*shooting.correct(self.system, self.index, start, self.scale, n_steps, tangent=tangent * m * m,
                                    u_pred=u_pred, chord=True))  # fmt: skip
 
     def converged(self, c: Corrected) -> bool:
@@ -513,7 +290,7 @@ class _Curve(ForcedBranch):
 
     def tangent(self, c: Corrected, previous, last) -> np.ndarray:
         m = self.metric(last)
-        return _unit(_tangent(c.J, previous * m * m), self.metric(c.u))
+        return shooting.unit(_tangent(c.J, previous * m * m), self.metric(c.u))
 
     def record(self, c: Corrected, tangent, n_steps, disc) -> None:
         self.points.append(OrbitPoint(c.u, c.J, tangent, c.iterations, c.residual, n_steps, disc))
@@ -522,7 +299,7 @@ class _Curve(ForcedBranch):
                   "steps/period", file=sys.stderr, flush=True)  # fmt: skip
 
     def test_functions(self, u, J, tangent) -> dict[str, float]:
-        return _test_functions(J, tangent)
+        return shooting.test_functions(J, tangent)
 
     def arclength(self, last, tangent, u) -> float:
         m = self.metric(last)
@@ -535,12 +312,12 @@ def _land(system, index, u0, u1, omega, scale, n_steps):
     s = (omega - u0[-1]) / (u1[-1] - u0[-1])
     guess = u0 + s * (u1 - u0)
     guess[-1] = omega
-    u, it, res, J = _correct(system, index, guess, scale, n_steps, fixed_omega=True)
+    u, it, res, J = shooting.correct(system, index, guess, scale, n_steps, fixed_omega=True)
     return (u, it, res, J) if np.isfinite(res) and res <= 1e-10 else None
 
 
 def _period_map_impl(system, index, x0, omega, n_steps):
-    return _flow(system, _forced(system, index), x0, omega, n_steps)[0]
+    return shooting.flow(system, shooting.forced(system, index), x0, omega, n_steps)[0]
 
 
 _period_map = jax.jit(_period_map_impl, static_argnames=("index",))
@@ -561,7 +338,7 @@ def _dataset(xr, system, index, points, scale, found, stop_reason, omega_range):
         a, e = _orbit_measures(system, index, p.u, scale, p.n_steps)
         amp.append(a)
         e_nes.append(e)
-        mult.append(_multipliers(p.J))
+        mult.append(shooting.multipliers(p.J))
     mult = np.array(mult)
     stable = np.all(np.abs(mult) < 1.0 + 1e-9, axis=1)
     ev_amp = [_orbit_measures(system, index, ev["u"], scale, ev["n_steps"])[0] for ev in found]
@@ -600,8 +377,8 @@ def _dataset(xr, system, index, points, scale, found, stop_reason, omega_range):
 
 def _orbit_measures(system, index, u, scale, n_steps):
     x0 = u[:-1] * scale
-    _, e_d, w_in, states, out = _orbit(system, index, jnp.asarray(x0), float(u[-1]), n_steps)
-    amp = _peak(np.asarray(states), np.asarray(out), system.n_dof, float(u[-1]), n_steps)
+    _, e_d, w_in, states, out = shooting.orbit(system, index, jnp.asarray(x0), float(u[-1]), n_steps)
+    amp = shooting.orbit_peak(np.asarray(states), np.asarray(out), system.n_dof, float(u[-1]), n_steps)
     w = float(w_in)
     return amp, (float(e_d) / w if w > 0 else np.nan)
 
@@ -657,14 +434,14 @@ def save_curve(curve, path):
 def _sweep_impl(system, index, omegas, x_start, n_transient: int, n_measure: int, n_steps: int):
     """One compiled program for a whole sweep: at each omega, n_transient periods from
     the last state, then n_measure periods sampled at every step."""
-    f = _forced(system, index)
+    f = shooting.forced(system, index)
 
     def one(x, omega):
         def period(x, _):
-            x1, _, _, states = _flow(system, f, x, omega, n_steps, record=True)
+            x1, _, _, states = shooting.flow(system, f, x, omega, n_steps, record=True)
             return x1, states[:-1]
 
-        x, _ = jax.lax.scan(lambda x, _: (_flow(system, f, x, omega, n_steps)[0], None), x, None, length=n_transient)
+        x, _ = jax.lax.scan(lambda x, _: (shooting.flow(system, f, x, omega, n_steps)[0], None), x, None, length=n_transient)
         x, states = jax.lax.scan(period, x, None, length=n_measure)
         states = states.reshape(-1, states.shape[-1])
         n = system.n_dof
@@ -718,7 +495,7 @@ def sweep(
     from nesjax.analysis import hilbert
 
     index = _harmonic_index(system)
-    om = _frequencies("omega", omega)
+    om = shooting.frequencies("omega", omega)
     if om.size > 1 and np.any(np.diff(om) <= 0):
         raise ValueError("omega must be increasing (give direction='down' to sweep downwards)")
     if direction not in ("up", "down"):
@@ -727,7 +504,7 @@ def sweep(
     n_measure = checks.count("n_measure", n_measure, 4)
     # the depth (max - min) / (max + min) of a positive envelope lies in [0, 1]
     modulation_threshold = checks.threshold("modulation_threshold", modulation_threshold, 0.0, 1.0)
-    n_steps = max(checks.count("steps_per_period", steps_per_period, 16), _stable_steps(system, float(om.min())))
+    n_steps = max(checks.count("steps_per_period", steps_per_period, 16), shooting.stable_steps(system, float(om.min())))
     run = om if direction == "up" else om[::-1]
     x_start = _linear_start(system, index, float(run[0]))
     w, dw = (np.asarray(a) for a in _sweep_program(system, index, jnp.asarray(run), jnp.asarray(x_start),
@@ -773,7 +550,7 @@ def _solve_orbit(system, index, omega, x_guess, n_steps):
     """Newton at fixed omega on the host: the periodic x0 (concrete)."""
     scale = float(max(np.linalg.norm(x_guess), 1e-300))
     u = np.concatenate([np.asarray(x_guess) / scale, [omega]])
-    u, it, res, J = _correct(system, index, u, scale, n_steps, fixed_omega=True, max_iter=30)
+    u, it, res, J = shooting.correct(system, index, u, scale, n_steps, fixed_omega=True, max_iter=30)
     if not (np.isfinite(res) and res <= 1e-9):
         raise RuntimeError(f"the periodic orbit at omega {omega:g} did not converge (residual {res:.2g})")
     return u[:-1] * scale, J[:, :-1]  # d(phi - x)/d(x / scale) / scale = d phi / dx - I
@@ -854,11 +631,11 @@ def _peak_of_orbit(system, omega, x_star, A, *, index: int, j: int, n_steps: int
     """The differentiable part of ``amplitude`` (compiled, not dispatched op by op):
     one Newton step from the host's orbit with its Jacobian held fixed (the
     implicit-function derivative), then the refined peak of output j."""
-    f = _forced(system, index)
-    x1, _, _, _ = _flow(system, f, x_star, omega, n_steps)
+    f = shooting.forced(system, index)
+    x1, _, _, _ = shooting.flow(system, f, x_star, omega, n_steps)
     # one Newton step of phi(x) - x = 0 with A = d phi / dx - I held fixed
     x = x_star - jnp.linalg.solve(A, x1 - x_star)
-    _, _, _, states = _flow(system, f, x, omega, n_steps, record=True)
+    _, _, _, states = shooting.flow(system, f, x, omega, n_steps, record=True)
     n = system.n_dof
     w, dw = states[:, :n] @ f.out[j], states[:, n:] @ f.out[j]
     return _refined_peak(w, dw, jnp.argmax(jnp.abs(jax.lax.stop_gradient(w[:-1]))), 2 * jnp.pi / omega / n_steps)
@@ -936,7 +713,7 @@ def peak(system: System, curve, output: str | None = None) -> Peak:
 
     def neg(s):  # the orbit on the hyperplane through u_a + s secant, normal to the secant
         u_pred = u_a + s * secant
-        u, _, res, _ = _correct(system, index, u_pred, scale, n_steps, tangent=secant, u_pred=u_pred)
+        u, _, res, _ = shooting.correct(system, index, u_pred, scale, n_steps, tangent=secant, u_pred=u_pred)
         if not (np.isfinite(res) and res <= 1e-9):
             raise RuntimeError("the corrector did not converge")
         a = float(_orbit_measures(system, index, u, scale, n_steps)[0][j])

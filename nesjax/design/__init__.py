@@ -26,11 +26,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
-import json
 import math
 import os
-import pathlib
 import time
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -40,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from nesjax.atomic import atomic_write_bytes
+from nesjax.design import checkpoints
 from nesjax.engine import (
     DEFAULT_ACCURACY,
     DEFAULT_RTOL,
@@ -448,63 +445,6 @@ def robust_value(e, softmin: float | None):
     return value, w / w.sum(-1, keepdims=True)
 
 
-def _checkpoint_key(params, box, objective, amps, softmin, steps, u0, t_end, simulate_options) -> str:
-    """Fingerprint of everything that decides the iterates (the optimizer excepted)."""
-    record = {
-        "params": params.to_floats(), "names": box.names, "lower": box.lower, "upper": box.upper,
-        "objective": objective, "amplitudes": None if amps is None else np.asarray(amps).tolist(),
-        "softmin": softmin, "steps": steps, "starts": np.asarray(u0).tolist(), "t_end": t_end,
-        "options": {k: repr(v) for k, v in sorted(simulate_options.items())},
-    }  # fmt: skip
-    return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()
-
-
-def _save_checkpoint(path: pathlib.Path, key: str, u, state, rec, elapsed: float) -> None:
-    leaves = jax.tree_util.tree_leaves(state)
-    arrays = {f"state_{i}": np.asarray(v) for i, v in enumerate(leaves)}
-    arrays |= {f"rec_{k}": np.stack(v) for k, v in rec.items()}
-    import io
-
-    buf = io.BytesIO()
-    np.savez(buf, key=np.array(key), u=np.asarray(u), elapsed=np.array(elapsed), **arrays)
-    atomic_write_bytes(path, buf.getvalue())
-
-
-def _check_checkpoint_path(checkpoint) -> pathlib.Path:
-    path = pathlib.Path(checkpoint)
-    if path.is_dir():
-        raise ValueError(f"checkpoint must be a file path (.npz), got the directory {str(path)!r}")
-    if not path.parent.is_dir():
-        raise ValueError(f"checkpoint {str(path)!r}: its folder {str(path.parent)!r} does not exist")
-    return path
-
-
-def _load_checkpoint(path: pathlib.Path, key: str, state_like):
-    import zipfile
-
-    try:
-        return _read_checkpoint(path, key, state_like)
-    except (OSError, EOFError, KeyError, zipfile.BadZipFile) as e:
-        raise ValueError(f"checkpoint {str(path)!r} is not a readable nesjax optimize checkpoint ({e}); remove it "
-                         "or choose another file") from None  # fmt: skip
-    except ValueError as e:
-        if "other settings" in str(e):
-            raise
-        raise ValueError(f"checkpoint {str(path)!r} is not a readable nesjax optimize checkpoint ({e}); remove it "
-                         "or choose another file") from None  # fmt: skip
-
-
-def _read_checkpoint(path: pathlib.Path, key: str, state_like):
-    with np.load(path, allow_pickle=False) as f:
-        if str(f["key"]) != key:
-            raise ValueError(f"checkpoint {str(path)!r} was made with other settings (params, design, bounds, "
-                             "objective, starts, steps or options); remove it or choose another file")  # fmt: skip
-        treedef = jax.tree_util.tree_structure(state_like)
-        state = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(f[f"state_{i}"]) for i in range(treedef.num_leaves)])
-        rec = {k[4:]: list(f[k]) for k in f.files if k.startswith("rec_")}
-        return np.asarray(f["u"]), state, rec, float(f["elapsed"])
-
-
 def optimize(
     params: Params | None = None,
     design: Sequence[str] = DESIGN,
@@ -594,7 +534,7 @@ def optimize(
     if softmin is not None and (amps is None or not (math.isfinite(softmin) and softmin > 0)):
         raise ValueError("softmin must be a positive number, and is used only with objective='robust'")
     if checkpoint is not None:
-        checkpoint = _check_checkpoint_path(checkpoint)
+        checkpoint = checkpoints.check_path(checkpoint)
     u = _starts(box, starts, seed)
     n_starts, k = u.shape
     opt = optax.chain(default_optimizer(steps) if optimizer is None else optimizer, project_unit_box())
@@ -604,10 +544,10 @@ def optimize(
     rec = {key: [] for key in ("u", "x", "e", "obj", "grad", "status")}
     elapsed, save = 0.0, None
     if checkpoint is not None:
-        ckpt_key = _checkpoint_key(params, box, objective, amps, softmin, steps, u, t_end, simulate_options)
+        ckpt_key = checkpoints.key(params, box, objective, amps, softmin, steps, u, t_end, simulate_options)
         if checkpoint.exists():
-            u, state, rec, elapsed = _load_checkpoint(checkpoint, ckpt_key, state)
-        save = functools.partial(_save_checkpoint, checkpoint, ckpt_key)
+            u, state, rec, elapsed = checkpoints.load(checkpoint, ckpt_key, state)
+        save = functools.partial(checkpoints.save, checkpoint, ckpt_key)
 
     if client is not None:
         if checkpoint is not None:
