@@ -45,7 +45,6 @@ from nesjax.engine.solution import DT_MIN, MAX_STEPS, NEWTON_FAILED, NONFINITE, 
 from nesjax.engine.stepper import StepState, initial_state, propagator, substep
 from nesjax.physics.loads import DENSE_SEARCH, next_break
 
-EXPERIMENT: dict = {}
 MAX_BLOCK = 4096  # most steps per controller decision (a block is one unrolled scan of that length)
 REFINE_BLOCK = 128  # lockstep refinement rounds: few lanes and many steps, so a decision costs several steps
 
@@ -155,6 +154,40 @@ def _rest_of_block(run, layout, scheme, state, props, fractions, n: int, pieces=
     return jax.lax.scan(one, (state, jnp.ones(state.t.shape, bool)), None, length=n)[0]
 
 
+def _block_size(static, forced: bool) -> int:
+    """Steps per decision: ``static.block`` in the free phase, 1 in the forced phase; a
+    multiple of p where a companion at (p / q) h takes q steps per p of the block's."""
+    block = 1 if forced else max(int(static.block), 1)
+    if static.companion:
+        p = math.lcm(*(_factor(f)[0] for f in static.companion))
+        block = p if forced else p * max(block // p, 1)
+    return block
+
+
+def _rest_if_accepted(accept, run, static, high, comp, props, h, block: int, pieces):
+    """The block's other ``block - 1`` steps after an accepted probe, and each
+    companion's steps from its own state (``lax.cond``: a rejected probe costs none).
+    Returns (high, comp, ok): ok False where a Newton solve failed or a companion
+    went non-finite."""
+    layout, scheme, fractions = static.layout, static.scheme, static.scheme.adaptive_fractions
+
+    def rest(states):
+        fine, companions = states
+        fine, ok = _rest_of_block(run, layout, scheme, fine, props, fractions, block - 1, pieces)
+        out = []
+        for f, companion in zip(static.companion, companions):  # p/q times the step, from its own state
+            p_f, q_f = _factor(f)
+            props_m = _props(run, layout, (p_f / q_f) * h, fractions)
+            companion, ok_m = _rest_of_block(run, layout, scheme, companion, props_m, fractions,
+                                             block * q_f // p_f, pieces)  # fmt: skip
+            ok = ok & ok_m & jnp.all(jnp.isfinite(companion.y), axis=0)
+            out.append(companion)
+        return (fine, tuple(out)), ok
+
+    (high, comp), ok = jax.lax.cond(accept, rest, lambda st: (st, jnp.ones(st[0].t.shape, bool)), (high, comp))
+    return high, comp, ok
+
+
 def _body(c: LockLoop, run, controller, opts, static, breaks, t_stop, forced: bool) -> LockLoop:
     """One controller decision of the chunk: a probe step with its embedded estimate
     (shared h, per-lane errors, the worst lane decides) and, in the free phase once
@@ -164,10 +197,7 @@ def _body(c: LockLoop, run, controller, opts, static, breaks, t_stop, forced: bo
     schedule whose segments share them); the error changes slowly in the free phase,
     so one decision per block saves the embedded substep and the control work."""
     layout, scheme = static.layout, static.scheme
-    block = 1 if forced else max(int(static.block), 1)
-    if static.companion:  # a companion at (p / q) h takes q steps per p of the block's
-        p = math.lcm(*(_factor(f)[0] for f in static.companion))
-        block = p if forced else p * max(block // p, 1)
+    block = _block_size(static, forced)
     fractions = scheme.adaptive_fractions
     t0 = c.t
     h, hits, t_new = _block_step(c, block, breaks, t_stop, forced)
@@ -191,24 +221,7 @@ def _body(c: LockLoop, run, controller, opts, static, breaks, t_stop, forced: bo
     late = jnp.zeros(live.shape, bool)
     comp = c.comp
     if block > 1:
-        def rest(states):
-            fine, companions = states
-            fine, ok = _rest_of_block(run, layout, scheme, fine, props, fractions, block - 1, pieces)
-            out = []
-            for f, companion in zip(static.companion, companions):  # p/q times the step, from its own state
-                p_f, q_f = _factor(f)
-                props_m = _props(run, layout, (p_f / q_f) * h, fractions)
-                companion, ok_m = _rest_of_block(run, layout, scheme, companion, props_m, fractions,
-                                                 block * q_f // p_f, pieces)  # fmt: skip
-                ok = ok & ok_m & jnp.all(jnp.isfinite(companion.y), axis=0)
-                out.append(companion)
-            return (fine, tuple(out)), ok
-
-        if EXPERIMENT.get("nocond"):
-            (high, comp), rest_ok = rest((high, comp))
-        else:
-            (high, comp), rest_ok = jax.lax.cond(accept, rest, lambda st: (st, jnp.ones(st[0].t.shape, bool)),
-                                                 (high, comp))  # fmt: skip
+        high, comp, rest_ok = _rest_if_accepted(accept, run, static, high, comp, props, h, block, pieces)
         # A Newton failure after the probe rejects the block (the probe said nothing of
         # it); at the floor the failing lanes are flagged instead.
         late = live & ~rest_ok & ~retire
