@@ -523,22 +523,7 @@ def _dataset(curve: HBCurve, found, stop_reason: str, omega_range, auto: bool, n
     n = system.n_dof
     names = output_names(system)
     H_max = max(p.n_steps for p in curve.points)
-    amp, e_nes, mult, expo, coef, x0, resolved = [], [], [], [], [], [], []
-    for p in curve.points:
-        H = p.n_steps
-        c = curve.coefficients(p.u, H)
-        omega = float(p.u[-1])
-        amp.append(curve.measures(p.u, H)[0])
-        e_nes.append(_e_nes(curve, c, omega, H))
-        lam, ok = curve.exponents(p.u, p.J, H)
-        resolved.append(ok)
-        expo.append(lam)
-        mult.append(np.exp(lam * 2 * np.pi / omega))
-        full = np.zeros((2 * H_max + 1, n))
-        full[: 2 * H + 1] = c
-        coef.append(full)
-        x0.append(_state_at_zero(c, omega, H))
-    mult, expo = np.array(mult), np.array(expo)
+    amp, e_nes, mult, expo, coef, x0, resolved = _per_point(curve, H_max)
     stable = np.all(np.abs(mult) < 1.0 + 1e-9, axis=1)
     ev_amp = [curve.measures(ev["u"], ev["n_steps"])[0] for ev in found]
     state_names = [f"q:{d}" for d in system.dof_names] + [f"v:{d}" for d in system.dof_names]
@@ -581,18 +566,45 @@ def _dataset(curve: HBCurve, found, stop_reason: str, omega_range, auto: bool, n
         ds.attrs["note"] = (f"Neimark-Sacker points at omega {', '.join(f'{w:.6g}' for w in ns)}: past them the periodic "
                             "orbit is unstable and the response that a run settles on is quasi-periodic or strongly "
                             "modulated (frc.sweep shows it); HB, like shooting, follows the unstable periodic orbit")  # fmt: skip
-    meta = {"amplitude": "max over the period of |displacement| (structure points) or |stretch| (NES)",
-            "e_nes": "NES damper dissipation / input work over one period",
-            "stable": "all Floquet multipliers (Hill's method) inside the unit circle",
-            "coefficients": "Fourier coefficients of q: a0 + sum a_k cos(k omega t) + b_k sin(k omega t)",
-            "harmonics": "harmonics H of the point's basis",
-            "floquet_resolved": "all 2n Floquet exponents resolved by Hill's method with H harmonics (False: some "
-                                "modes lie beyond H omega, their exponents are not computed and stable reads the "
-                                "resolved ones only)",
-            "discretization": "bound on the relative amplitude change from harmonics H+1..2H"}  # fmt: skip
-    for k, v in meta.items():
+    for k, v in _LONG_NAMES.items():
         ds[k].attrs["long_name"] = v
     return ds
+
+
+_LONG_NAMES = {
+    "amplitude": "max over the period of |displacement| (structure points) or |stretch| (NES)",
+    "e_nes": "NES damper dissipation / input work over one period",
+    "stable": "all Floquet multipliers (Hill's method) inside the unit circle",
+    "coefficients": "Fourier coefficients of q: a0 + sum a_k cos(k omega t) + b_k sin(k omega t)",
+    "harmonics": "harmonics H of the point's basis",
+    "floquet_resolved": "all 2n Floquet exponents resolved by Hill's method with H harmonics (False: some "
+                        "modes lie beyond H omega, their exponents are not computed and stable reads the "
+                        "resolved ones only)",
+    "discretization": "bound on the relative amplitude change from harmonics H+1..2H",
+}  # fmt: skip
+
+
+def _per_point(curve: HBCurve, H_max: int):
+    """Each point's amplitudes, E_NES, Floquet multipliers and exponents, Fourier
+    coefficients (zero-padded to H_max harmonics), state at t = 0 and whether Hill's
+    method resolved all its exponents, as arrays over the points."""
+    n = curve.system.n_dof
+    amp, e_nes, mult, expo, coef, x0, resolved = [], [], [], [], [], [], []
+    for p in curve.points:
+        H = p.n_steps
+        c = curve.coefficients(p.u, H)
+        omega = float(p.u[-1])
+        amp.append(curve.measures(p.u, H)[0])
+        e_nes.append(_e_nes(curve, c, omega, H))
+        lam, ok = curve.exponents(p.u, p.J, H)
+        resolved.append(ok)
+        expo.append(lam)
+        mult.append(np.exp(lam * 2 * np.pi / omega))
+        full = np.zeros((2 * H_max + 1, n))
+        full[: 2 * H + 1] = c
+        coef.append(full)
+        x0.append(_state_at_zero(c, omega, H))
+    return amp, e_nes, np.array(mult), np.array(expo), coef, x0, resolved
 
 
 def _state_at_zero(c, omega: float, H: int) -> np.ndarray:

@@ -57,17 +57,13 @@ def _lane(system: System, index: int, out, lo, hi, *, H: int, N: int, H2: int, N
           max_points: int, rule: StepRule, n_tol: float):  # fmt: skip
     """One design's peak over [lo, hi] (the body ``peak_map`` vmaps)."""
     parts = forced_parts(system, index)
-    M, C, K, b, F, phase, start = parts
+    K = parts[2]
     n = system.n_dof
     m = n * (2 * H + 1)
     span = hi - lo
-    # the linear response at lo, as HB coefficients: q = Im Z cos + Re Z sin
-    Q = jnp.linalg.solve((K - lo**2 * M + 1j * lo * C).astype(jnp.complex128), (b * F).astype(jnp.complex128))
-    z = Q * jnp.exp(1j * (phase - lo * start))
-    c0 = jnp.zeros((2 * H + 1, n)).at[1].set(z.imag).at[2].set(z.real)
+    c0 = _linear_coefficients(parts, lo, H)
     scale = jnp.maximum(jnp.linalg.norm(c0), 1e-300)
     kscale = jnp.maximum(jnp.abs(K).max(), 1e-300)
-    e_last = jnp.zeros(m + 1).at[-1].set(1.0)
 
     def metric(u):
         return jnp.concatenate([jnp.full(m, 1.0 / jnp.maximum(jnp.linalg.norm(u[:-1]), 1.0)), jnp.array([1.0 / span])])
@@ -85,13 +81,11 @@ def _lane(system: System, index: int, out, lo, hi, *, H: int, N: int, H2: int, N
     u0 = jnp.concatenate([c0.reshape(-1) / scale, jnp.array([lo])])
     u, _, res, J = solve(u0, jnp.zeros(m + 1), u0, True, 30)
     ok = res <= CONVERGED
-    t = jnp.linalg.solve(jnp.vstack([J, jnp.ones((1, m + 1))]), e_last)
-    t = t / jnp.linalg.norm(t * metric(u))
+    t = _unit_tangent(J, jnp.ones(m + 1), metric(u))
     t = jnp.where(t[-1] < 0, -t, t)
     a = amps(u)
-    n_out = a.shape[0]
     state = dict(u=u, t=t, ds=jnp.asarray(ds0), a=a, a_prev=a, h_prev=jnp.asarray(0.0), om_prev=lo,
-                 best=a, best_om=jnp.full(n_out, lo), count=jnp.asarray(1), tr=trunc(u, a),
+                 best=a, best_om=jnp.full(a.shape, lo), count=jnp.asarray(1), tr=trunc(u, a),
                  status=jnp.where(ok, 0, FIRST_FAILED), done=~ok)  # fmt: skip
 
     def cond(s):
@@ -104,41 +98,14 @@ def _lane(system: System, index: int, out, lo, hi, *, H: int, N: int, H2: int, N
         u_pred = u + ds * t
         un, it, res, Jn = solve(u_pred, w, u_pred, False, 8)
         good = (res <= CONVERGED) & (un[-1] > 0)
-        past = un[-1] > hi
-        # a step past the top lands on it (omega fixed at hi, from the secant's point there)
-        frac = (hi - u[-1]) / jnp.where(un[-1] != u[-1], un[-1] - u[-1], 1.0)
-        guess = jnp.where(past, (u + frac * (un - u)).at[-1].set(hi), un)  # elsewhere: already a solution
-        ul, _, res_l, Jl = solve(guess, jnp.zeros(m + 1), guess, True, 12)
-        land = good & past & (res_l <= CONVERGED)
-        un = jnp.where(land, ul, un)
-        Jn = jnp.where(land, Jl, Jn)
-        tn = jnp.linalg.solve(jnp.vstack([Jn, w[None]]), e_last)
-        tn = tn / jnp.linalg.norm(tn * metric(un))
+        un, Jn = _land_on_top(solve, u, un, Jn, good, hi)
+        tn = _unit_tangent(Jn, w, metric(un))
         an = amps(un)
         h = jnp.linalg.norm((un - u) * mm)  # the step's arclength
-        # the parabola through (-h_prev, a_prev), (0, a), (h, an) where a is the largest of the three
-        a0, a1, a2, h0 = s["a_prev"], s["a"], an, s["h_prev"]
-        d1, d2 = (a1 - a0) / jnp.maximum(h0, 1e-300), (a2 - a1) / jnp.maximum(h, 1e-300)
-        curv = (d2 - d1) / jnp.maximum(h0 + h, 1e-300)
-        # p(x) = a1 + (d1 + curv h0) x + curv x^2 around x = 0 (Newton form through the three points)
-        slope0 = d1 + curv * h0
-        xs = jnp.where(curv < 0, -slope0 / (2 * jnp.where(curv < 0, curv, -1.0)), 0.0)
-        inside = (h0 > 0) & (a1 >= a0) & (a1 >= a2) & (xs > -h0) & (xs < h)
-        xs = jnp.where(inside, xs, 0.0)
-        a_vertex = jnp.where(inside, a1 + slope0 * xs + curv * xs**2, a1)
-        om1 = u[-1]
-        om_vertex = jnp.where(xs < 0, om1 + xs / jnp.maximum(h0, 1e-300) * (om1 - s["om_prev"]),
-                              om1 + xs / jnp.maximum(h, 1e-300) * (un[-1] - om1))  # fmt: skip
-        cand = jnp.maximum(a_vertex, an)
-        cand_om = jnp.where(a_vertex >= an, om_vertex, un[-1])
+        cand, cand_om = _parabola_peak(s["a_prev"], s["a"], an, s["h_prev"], h, s["om_prev"], u[-1], un[-1])
         better = good & (cand > s["best"])
-        best = jnp.where(better, cand, s["best"])
-        best_om = jnp.where(better, cand_om, s["best_om"])
         accept = good
-        ds_fail = ds * 0.5
-        failed = ~good & (ds_fail < rule.smallest * rule.ds0)
-        factor = jnp.where(it <= rule.easy, rule.grow, jnp.where(it >= rule.hard, rule.shrink, 1.0))
-        ds_next = jnp.where(accept, jnp.minimum(ds * factor, rule.ds_max), ds_fail)
+        failed, ds_next = _next_ds(rule, good, ds, it)
         count = s["count"] + accept.astype(jnp.int32)
         reached = accept & (un[-1] >= hi)
         back = accept & (un[-1] < lo - 1e-12 * span)
@@ -148,7 +115,8 @@ def _lane(system: System, index: int, out, lo, hi, *, H: int, N: int, H2: int, N
             | jnp.where(full & ~reached, MAX_POINTS_REACHED, 0)  # fmt: skip
         keep = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
         return dict(u=keep(un, u), t=keep(tn, t), ds=ds_next, a=keep(an, s["a"]), a_prev=keep(s["a"], s["a_prev"]),
-                    h_prev=keep(h, s["h_prev"]), om_prev=keep(u[-1], s["om_prev"]), best=best, best_om=best_om,
+                    h_prev=keep(h, s["h_prev"]), om_prev=keep(u[-1], s["om_prev"]),
+                    best=jnp.where(better, cand, s["best"]), best_om=jnp.where(better, cand_om, s["best_om"]),
                     count=count, tr=tr, status=status, done=failed | reached | back | full)  # fmt: skip
 
     s = jax.lax.while_loop(cond, body, state)
@@ -157,6 +125,59 @@ def _lane(system: System, index: int, out, lo, hi, *, H: int, N: int, H2: int, N
 
 
 _RUNNERS: dict = {}
+
+
+def _unit_tangent(J, w, metric):
+    """The branch's tangent: J t = 0 with w . t = 1, scaled to unit length in ``metric``."""
+    e_last = jnp.zeros(J.shape[1]).at[-1].set(1.0)
+    t = jnp.linalg.solve(jnp.vstack([J, w[None]]), e_last)
+    return t / jnp.linalg.norm(t * metric)
+
+
+def _next_ds(rule: StepRule, good, ds, iterations):
+    """(failed, next step length): grown after an easy corrector, shrunk after a hard
+    one, halved after a failed one (failed: below the rule's smallest step)."""
+    ds_fail = ds * 0.5
+    failed = ~good & (ds_fail < rule.smallest * rule.ds0)
+    factor = jnp.where(iterations <= rule.easy, rule.grow, jnp.where(iterations >= rule.hard, rule.shrink, 1.0))
+    return failed, jnp.where(good, jnp.minimum(ds * factor, rule.ds_max), ds_fail)
+
+
+def _linear_coefficients(parts, lo, H: int):
+    """The linear response at ``lo`` as HB coefficients (2H + 1, n): q = Im Z cos + Re Z sin."""
+    M, C, K, b, F, phase, start = parts
+    Q = jnp.linalg.solve((K - lo**2 * M + 1j * lo * C).astype(jnp.complex128), (b * F).astype(jnp.complex128))
+    z = Q * jnp.exp(1j * (phase - lo * start))
+    return jnp.zeros((2 * H + 1, M.shape[0])).at[1].set(z.imag).at[2].set(z.real)
+
+
+def _land_on_top(solve, u, un, Jn, good, hi):
+    """A step past the top lands on it: omega fixed at hi, from the secant's point
+    there (elsewhere ``un`` is already a solution). Returns (u, J)."""
+    past = un[-1] > hi
+    frac = (hi - u[-1]) / jnp.where(un[-1] != u[-1], un[-1] - u[-1], 1.0)
+    guess = jnp.where(past, (u + frac * (un - u)).at[-1].set(hi), un)
+    ul, _, res_l, Jl = solve(guess, jnp.zeros(u.shape[0]), guess, True, 12)
+    land = good & past & (res_l <= CONVERGED)
+    return jnp.where(land, ul, un), jnp.where(land, Jl, Jn)
+
+
+def _parabola_peak(a0, a1, a2, h0, h, om0, om1, om2):
+    """The largest amplitude near the middle of three points at arclengths -h0, 0, h
+    (amplitudes a0, a1, a2 per output; frequencies om0, om1, om2): the vertex of the
+    parabola through them where a1 is the largest of the three, else a2. Returns
+    (amplitude, omega) per output."""
+    d1, d2 = (a1 - a0) / jnp.maximum(h0, 1e-300), (a2 - a1) / jnp.maximum(h, 1e-300)
+    curv = (d2 - d1) / jnp.maximum(h0 + h, 1e-300)
+    # p(x) = a1 + (d1 + curv h0) x + curv x^2 around x = 0 (Newton form through the three points)
+    slope0 = d1 + curv * h0
+    xs = jnp.where(curv < 0, -slope0 / (2 * jnp.where(curv < 0, curv, -1.0)), 0.0)
+    inside = (h0 > 0) & (a1 >= a0) & (a1 >= a2) & (xs > -h0) & (xs < h)
+    xs = jnp.where(inside, xs, 0.0)
+    a_vertex = jnp.where(inside, a1 + slope0 * xs + curv * xs**2, a1)
+    om_vertex = jnp.where(xs < 0, om1 + xs / jnp.maximum(h0, 1e-300) * (om1 - om0),
+                          om1 + xs / jnp.maximum(h, 1e-300) * (om2 - om1))  # fmt: skip
+    return jnp.maximum(a_vertex, a2), jnp.where(a_vertex >= a2, om_vertex, om2)
 
 
 def _runner(index: int, lo: float, hi: float, opts: tuple):
@@ -221,28 +242,12 @@ def peak_map(
     Raises:
         ValueError: a system without one Harmonic load, bad axes, band or counts.
     """
-    import xarray as xr
-    from tqdm.auto import tqdm
-
     from nesjax.maps.axes import system_grid
     from nesjax.maps.store import Store, fingerprint
 
-    if not isinstance(system, System):
-        raise TypeError(f"system: expected a nesjax.System, got {type(system).__name__}")
-    index = harmonic_index(system)
-    system.check_stable_rest("frc.peak_map")
-    lo, hi = check_range("omega", omega)
-    if check_harmonics(harmonics) == "auto":
-        raise ValueError("harmonics: a peak map runs one compiled program for the whole grid, so it takes a count "
-                         "(points that need more are flagged TRUNCATED)")  # fmt: skip
-    H = int(harmonics)
-    n_points = checks.count("n_points", n_points, 2, 100_000)
-    max_points = max(6 * n_points, 200) if max_points is None else checks.count("max_points", max_points, 2)
-    n_tol = checks.threshold("n_tol", n_tol, 0.0, 1.0)
-    chunk_size = checks.count("chunk_size", chunk_size, 1, 1 << 20)
-    checks.switch("progress", progress)
-    if store is not None:
-        checks.output_path("store", store, directory=True)
+    index, (lo, hi), H, n_points, max_points, n_tol, chunk_size = _checked(system, omega, harmonics, n_points,
+                                                                           max_points, n_tol, chunk_size, progress,
+                                                                           store)  # fmt: skip
     axes, flat, n = system_grid(system, axes, rule)
     p = degree(system)
     H2, N2 = beyond(H, p)
@@ -251,7 +256,37 @@ def peak_map(
     record = {"omega": [lo, hi], "harmonics": H, "n_points": n_points, "max_points": max_points, "n_tol": n_tol,
               "chunk_size": chunk_size, "axes": {k: [float(x) for x in v] for k, v in axes.items()}}  # fmt: skip
     kept = Store(store, fingerprint(flat, record), record, fields=PEAK_FIELDS) if store is not None else None
-    fn = _runner(index, lo, hi, opts)
+    results = _run_chunks(_runner(index, lo, hi, opts), flat, n, chunk_size, kept, progress)
+    return _peak_dataset(system, axes, results, H, lo, hi, n_points, n_tol)
+
+
+def _checked(system, omega, harmonics, n_points, max_points, n_tol, chunk_size, progress, store):
+    """``peak_map``'s options, checked before any work: (load index, (lo, hi), H,
+    n_points, max_points, n_tol, chunk_size)."""
+    if not isinstance(system, System):
+        raise TypeError(f"system: expected a nesjax.System, got {type(system).__name__}")
+    index = harmonic_index(system)
+    system.check_stable_rest("frc.peak_map")
+    band = check_range("omega", omega)
+    if check_harmonics(harmonics) == "auto":
+        raise ValueError("harmonics: a peak map runs one compiled program for the whole grid, so it takes a count "
+                         "(points that need more are flagged TRUNCATED)")  # fmt: skip
+    n_points = checks.count("n_points", n_points, 2, 100_000)
+    max_points = max(6 * n_points, 200) if max_points is None else checks.count("max_points", max_points, 2)
+    n_tol = checks.threshold("n_tol", n_tol, 0.0, 1.0)
+    chunk_size = checks.count("chunk_size", chunk_size, 1, 1 << 20)
+    checks.switch("progress", progress)
+    if store is not None:
+        checks.output_path("store", store, directory=True)
+    return index, band, int(harmonics), n_points, max_points, n_tol, chunk_size
+
+
+def _run_chunks(fn, flat, n: int, chunk_size: int, kept, progress: bool) -> dict:
+    """Every chunk of the grid not already in the store ``kept``, as many at once as
+    there are devices (chunk i on device i mod their number); each finished chunk
+    goes to the store. Returns {field: [chunk arrays]}."""
+    from tqdm.auto import tqdm
+
     devices = jax.local_devices()
     n_chunks = math.ceil(n / chunk_size)
     out_rows = np.asarray(jax.jit(jax.vmap(output_rows))(jax.tree_util.tree_map(jnp.asarray, flat)))
@@ -288,6 +323,13 @@ def peak_map(
                 bar.update(idx.size)
     finally:
         bar.close()
+    return results
+
+
+def _peak_dataset(system, axes, results: dict, H: int, lo, hi, n_points: int, n_tol: float):
+    """The peak map as an ``xarray.Dataset`` over the axes (and the outputs)."""
+    import xarray as xr
+
     shape = tuple(v.size for v in axes.values())
     dims = tuple(axes)
     names = list(output_names(system))

@@ -525,16 +525,8 @@ def optimize(
     if objective == "peak":
         return _optimize_peak(params, system, box, amplitudes, optimizer, steps, starts, seed, progress, checkpoint,
                               client, omega, output, harmonics, simulate_options)  # fmt: skip
-    if omega is not None or output is not None:
-        raise ValueError('omega and output are used only with objective="peak"')
-    steps = int(steps)
-    if steps < 1:
-        raise ValueError(f"steps must be >= 1, got {steps}")
-    amps = _amplitudes(system, objective, amplitudes)
-    if softmin is not None and (amps is None or not (math.isfinite(softmin) and softmin > 0)):
-        raise ValueError("softmin must be a positive number, and is used only with objective='robust'")
-    if checkpoint is not None:
-        checkpoint = checkpoints.check_path(checkpoint)
+    steps, amps, checkpoint = _check_e_nes_options(system, objective, amplitudes, softmin, steps, omega, output,
+                                                   checkpoint, client)  # fmt: skip
     u = _starts(box, starts, seed)
     n_starts, k = u.shape
     opt = optax.chain(default_optimizer(steps) if optimizer is None else optimizer, project_unit_box())
@@ -543,34 +535,54 @@ def optimize(
     state = jax.vmap(opt.init)(jnp.asarray(u))
     rec = {key: [] for key in ("u", "x", "e", "obj", "grad", "status")}
     elapsed, save = 0.0, None
-    if checkpoint is not None:
+    if checkpoint is not None:  # resume from it, and save every iteration to it
         ckpt_key = checkpoints.key(params, box, objective, amps, softmin, steps, u, t_end, simulate_options)
-        if checkpoint.exists():
-            u, state, rec, elapsed = checkpoints.load(checkpoint, ckpt_key, state)
+        u, state, rec, elapsed = checkpoints.resume(checkpoint, ckpt_key, u, state, rec)
         save = functools.partial(checkpoints.save, checkpoint, ckpt_key)
 
     if client is not None:
-        if checkpoint is not None:
-            raise ValueError("checkpoint: not with client= (each start runs whole on one worker); drop one of them")
         H, wall = _starts_on_cluster(client, system, box, amps, softmin, opt, steps, u, t_end, simulate_options,
                                      progress)  # fmt: skip
     else:
         H, wall = descend(system, box, amps, softmin, opt, steps, u, t_end, simulate_options, progress,
                           state=state, rec=rec, elapsed=elapsed, save=save)  # fmt: skip
+    return _e_nes_result(params, system, H, box, amps, objective, softmin, seed, int((steps + 1) * n_starts * n_amp),
+                         wall, t_end, simulate_options)  # fmt: skip
+
+
+def _e_nes_result(params, system, H, box, amps, objective, softmin, seed, n_simulations, wall, t_end,
+                  simulate_options) -> OptimizeResult:  # fmt: skip
+    """The ``OptimizeResult`` of a descent's history ``H`` (its best iterate rerun)."""
     best_it, best_start, best_system, e_best = _best(H, system, box, amps, t_end, simulate_options)
-    history = _history(H, box, amps, objective, softmin, seed)
     return OptimizeResult(
         params=in_form_of(params, best_system),
         e_nes=e_best,
         objective=float(H["obj"][best_it, best_start]),
-        history=history,
+        history=_history(H, box, amps, objective, softmin, seed),
         best_start=int(best_start),
         best_iteration=int(best_it),
-        n_simulations=int((steps + 1) * n_starts * n_amp),
+        n_simulations=n_simulations,
         wall_seconds=wall,
         design=box.names,
         box=box,
     )
+
+
+def _check_e_nes_options(system: System, objective: str, amplitudes, softmin, steps, omega, output, checkpoint,
+                         client):  # fmt: skip
+    """The E_NES objectives' options, checked: (steps, shock amplitudes or None,
+    checkpoint path or None)."""
+    if client is not None and checkpoint is not None:
+        raise ValueError("checkpoint: not with client= (each start runs whole on one worker); drop one of them")
+    if omega is not None or output is not None:
+        raise ValueError('omega and output are used only with objective="peak"')
+    steps = int(steps)
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    amps = _amplitudes(system, objective, amplitudes)
+    if softmin is not None and (amps is None or not (math.isfinite(softmin) and softmin > 0)):
+        raise ValueError("softmin must be a positive number, and is used only with objective='robust'")
+    return steps, amps, (checkpoints.check_path(checkpoint) if checkpoint is not None else None)
 
 
 def _optimize_peak(params, system, box, amplitudes, optimizer, steps, starts, seed, progress, checkpoint, client,

@@ -69,3 +69,11 @@ def read(path: pathlib.Path, key: str, state_like):
         state = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(f[f"state_{i}"]) for i in range(treedef.num_leaves)])
         rec = {k[4:]: list(f[k]) for k in f.files if k.startswith("rec_")}
         return np.asarray(f["u"]), state, rec, float(f["elapsed"])
+
+
+def resume(path: pathlib.Path, key: str, u, state, rec):
+    """(u, state, rec, elapsed) from the checkpoint at ``path`` when there is one (made
+    with the same ``key``, else ValueError), else the given start and 0 s."""
+    if not path.exists():
+        return u, state, rec, 0.0
+    return load(path, key, state)

@@ -17,6 +17,8 @@ A program whose inputs or options refer to code outside nesjax, JAX and NumPy (a
 user's own structure class) is not stored: its code is not in the key. Stored
 programs are used only with a persistent compilation cache (``nesjax.configure()``)
 and never under a JAX transformation; ``NESJAX_STORED_PROGRAMS=0`` turns them off.
+An edit of nesjax's files changes the key; replacing its functions at run time
+(monkeypatching) does not, so turn stored programs off for that.
 """
 
 from __future__ import annotations

@@ -182,40 +182,64 @@ def efficiency_map(
         # the estimate rides along in lockstep: the same run at twice the step, in the same loop
         paired = bool(estimate and lockstep and controller.adaptive)
         static = static._replace(companion=(COMPANION,) if paired else ())
-        record = {
-            "axes": {k: v.tolist() for k, v in grid.axes.items()}, "rule": getattr(rule, "__name__", rule),
-            **grid.description, "options": {**{k: float(v) for k, v in opts._asdict().items()},
-                                            **{k: float(v) for k, v in named_leaves(controller).items()}},
-            "static": repr(static), "chunk": chunk, "estimate": bool(estimate), "sort": bool(sort),
-            "coarse_factor": COARSE_FACTOR, "refine": int(refine), "accuracy": float(accuracy),
-        }  # fmt: skip
+        record = _record(grid, rule, opts, controller, static, chunk, estimate, sort, refine, accuracy)
         st = Store(store, fingerprint(grid.points, record), record) if store is not None else None
 
-        def sweep(name, order, ctl, companion=True):
-            g = group
-            if name.startswith("refine"):  # a few points: a small program (one per power of two) of as many lanes
-                g = min(group, lane_bucket(order.size))
-            run_static = static if companion else static._replace(companion=())
-            if name.startswith("refine") and static.lockstep:  # few lanes, many steps: fewer decisions pay
-                run_static = run_static._replace(block=REFINE_BLOCK)
-            return run_sweep(name, grid.points, order, ctl, opts, run_static, g, n_dev, st, progress, cluster, timeout)
-
+        sweep = _sweeper(grid.points, static, group, n_dev, opts, st, progress, cluster, timeout)
         run_passes = _paired_passes if paired else _passes
         # refinement rounds side by side in threads only on one device: there they use
         # the cores the device leaves idle; over several devices each round's chunks
         # already fill them, and threads on top made the rounds slower (32 x 32 map,
-        # 2 CPU devices: 1.0-1.5 s of refinement without threads, 2.1-2.2 s with)
+        # 2 CPU devices: 1.0-1.5 s of refinement without threads, 2.1-2.2 s with); on
+        # a cluster of 2 workers they changed nothing (3.10 s against 3.13 s)
         passes = run_passes(sweep, grid.n, controller, estimate, sort, refine, accuracy, chunk, n_dev,
                             threads=cluster is None and n_dev == 1)  # fmt: skip
-    attrs = dict(
+    attrs = _attrs(opts, controller, system, static, scheme_obj, str(record["rule"] or ""), accuracy, estimate,
+                   chunk, n_dev, n_proc, lockstep)  # fmt: skip
+    return _dataset(grid, passes, attrs, accuracy, wall0)
+
+
+def _attrs(opts, controller, system, static, scheme, rule: str, accuracy, estimate, chunk, n_dev, n_proc,
+           lockstep) -> dict:  # fmt: skip
+    """The run settings a map's Dataset carries as attributes."""
+    return dict(
         t_end=float(opts.t_end), rtol=float(controller.rtol) if controller.adaptive else 0.0,
         n_modes=int(getattr(system.structure, "n_modes", 0)), structure=static.layout.structure,
-        scheme=scheme_obj.name, cubic=scheme_obj.cubic,
-        fixed_dt=float(controller.dt) if not controller.adaptive else 0.0, rule=str(record["rule"] or ""),
+        scheme=scheme.name, cubic=scheme.cubic,
+        fixed_dt=float(controller.dt) if not controller.adaptive else 0.0, rule=rule,
         accuracy=float(accuracy), coarse_factor=COARSE_FACTOR if estimate else 0.0, chunk_size=chunk,
         n_devices=n_dev, n_processes=n_proc, lockstep=int(lockstep),
     )  # fmt: skip
-    return _dataset(grid, passes, attrs, accuracy, wall0)
+
+
+def _record(grid, rule, opts, controller, static, chunk: int, estimate, sort, refine, accuracy) -> dict:
+    """Everything that decides a map's numbers: the store's manifest (a store made
+    with another record is refused, not resumed)."""
+    return {
+        "axes": {k: v.tolist() for k, v in grid.axes.items()}, "rule": getattr(rule, "__name__", rule),
+        **grid.description, "options": {**{k: float(v) for k, v in opts._asdict().items()},
+                                        **{k: float(v) for k, v in named_leaves(controller).items()}},
+        "static": repr(static), "chunk": chunk, "estimate": bool(estimate), "sort": bool(sort),
+        "coarse_factor": COARSE_FACTOR, "refine": int(refine), "accuracy": float(accuracy),
+    }  # fmt: skip
+
+
+def _sweeper(points, static, group: int, n_dev: int, opts, store, progress, cluster, timeout):
+    """``sweep(name, order, controller, companion=True) -> (results, seconds)``: a pass
+    over the points ``order`` in calls of ``n_dev`` lockstep groups of ``group``; a
+    refinement round (``refine*``) of few points runs a small program (one per power
+    of two) of as many lanes, with ``REFINE_BLOCK`` steps per decision."""
+
+    def sweep(name, order, ctl, companion=True):
+        g = group
+        if name.startswith("refine"):
+            g = min(group, lane_bucket(order.size))
+        run_static = static if companion else static._replace(companion=())
+        if name.startswith("refine") and static.lockstep:  # few lanes, many steps: fewer decisions pay
+            run_static = run_static._replace(block=REFINE_BLOCK)
+        return run_sweep(name, points, order, ctl, opts, run_static, g, n_dev, store, progress, cluster, timeout)
+
+    return sweep
 
 
 class Grid(NamedTuple):
