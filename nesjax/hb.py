@@ -48,6 +48,7 @@ from nesjax.continuation import (
     locate_events,
     null_tangent,
 )
+from nesjax.engine import jit
 from nesjax.forced import ForcedBranch, OrbitPoint, linear_start, on_host, output_names, output_rows
 from nesjax.physics import System
 
@@ -122,7 +123,7 @@ def _basis(H: int, N: int):
     return E, P, D
 
 
-@jax.jit
+@jit
 def _matrices(system: System):
     """(M, C, K) compiled (eager assembly costs more than the whole solve on small systems)."""
     return system.matrices()
@@ -147,7 +148,7 @@ def forced_parts(system: System, index: int):
         jnp.asarray(ld.start, jnp.float64)  # fmt: skip
 
 
-_parts_jit = jax.jit(forced_parts, static_argnames=("index",))
+_parts_jit = jit(forced_parts, static_argnames=("index",))
 
 
 def _forcing(H: int, n: int, b, F, phase, start, omega):
@@ -198,7 +199,7 @@ def _residual_and_jacobian(system, parts, u, scale, kscale, H: int, N: int):
     return r.reshape(-1) / (scale * kscale), J
 
 
-@functools.partial(jax.jit, static_argnames=("H", "N", "fixed", "max_iter"))
+@functools.partial(jit, static_argnames=("H", "N", "fixed", "max_iter"))
 def newton(system, parts, u0, w, u_pred, scale, kscale, *, H: int, N: int, fixed: bool, max_iter: int,
             tol: float = 1e-12):  # fmt: skip
     """Newton on R(u) = 0 with omega fixed, or with the arclength condition
@@ -243,7 +244,7 @@ def truncation_bound(system, parts, c, omega, out, *, H: int, H2: int, N2: int):
     return jnp.sum(jnp.abs(dz @ out.T), axis=0)
 
 
-@functools.partial(jax.jit, static_argnames=("H",))
+@functools.partial(jit, static_argnames=("H",))
 def amplitudes(c, out, *, H: int):
     """max over the period of |out . q| per output: the largest of dense samples, then
     Newton on the series' derivative (the maximum to rounding)."""
@@ -266,7 +267,7 @@ def amplitudes(c, out, *, H: int):
     return jnp.maximum(jnp.abs(at(th_n)), jnp.abs(vals).max(axis=0))
 
 
-@functools.partial(jax.jit, static_argnames=("H", "N", "H2", "N2", "fixed", "max_iter", "hill"))
+@functools.partial(jit, static_argnames=("H", "N", "H2", "N2", "fixed", "max_iter", "hill"))
 def _point(system, parts, u0, w, u_pred, scale, kscale, out, *, H: int, N: int, H2: int, N2: int, fixed: bool,
            max_iter: int, hill: bool):  # fmt: skip
     """Everything a continuation point needs, in one program: Newton (``newton``), the
@@ -286,7 +287,7 @@ def _point(system, parts, u0, w, u_pred, scale, kscale, out, *, H: int, N: int, 
     return jnp.concatenate([u, jnp.stack([it.astype(u.dtype), res]), J.reshape(-1), t, amp, bound] + extra)
 
 
-@functools.partial(jax.jit, static_argnames=("H",))
+@functools.partial(jit, static_argnames=("H",))
 def _hill_at(parts, J, omega, kscale, *, H: int):
     """The Floquet exponents (``_hill_jax``) of a point from its scaled Jacobian J
     (m, m + 1) and the number of them in the strip |Im| <= omega / 2 (all 2n there:

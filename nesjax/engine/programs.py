@@ -6,7 +6,9 @@ On CPU, XLA's newer fusion emitters compile nesjax's long loop bodies about twic
 slowly as its classic emitters, so the gradient programs (the adjoints) ask for the
 classic ones (``xla_cpu_use_fusion_emitters=False``): there they ran as fast (the
 E_NES gradient of the paper's point: 74 ms either way) and the first gradient's cold
-call halved (15.7 s -> 8.4 s). The shooting programs (FRC, FEP) keep XLA's defaults:
+call halved (15.7 s -> 8.4 s); so do the harmonic-balance programs (``nesjax.hb``: the
+absorber's first curve compiled in 8.7 s instead of 10.6 s, no slower after compile).
+The shooting programs (FRC, FEP) keep XLA's defaults:
 the FRC benchmark's tuned-absorber curve took 11.9 s with the classic emitters, 8.3 s
 without. The integrator's own
 program (``solve_lanes``: ``simulate``, maps, batches) keeps XLA's defaults: its runtime
