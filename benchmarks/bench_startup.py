@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 import os
 import pathlib
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -82,7 +81,6 @@ def main(argv) -> None:
             with tempfile.TemporaryDirectory() as cache:
                 cold.append(first_call(what, cache))
                 warm.append(first_call(what, cache))
-            shutil.rmtree(cache + ".programs", ignore_errors=True)  # the stored programs beside the cache
         best = lambda runs, key: min(r[key] for r in runs)  # noqa: E731
         label = {"simulate": "`simulate()` (the paper's point; estimate and refinement)",
                  "map": "`efficiency_map` of 16 points (estimate and refinement)",

@@ -77,14 +77,14 @@ def _fresh(cache) -> dict:
 
 @pytest.mark.slow
 def test_a_fresh_process_loads_the_program_an_earlier_one_stored(tmp_path):
-    """The first process exports the program and writes it beside its compilation
-    cache; the second loads it (no export: no trace) and gives the same number."""
+    """The first process exports the program and writes it in its compilation
+    cache's directory; the second loads it (no export: no trace) and gives the same number."""
     first, second = _fresh(tmp_path / "cache"), _fresh(tmp_path / "cache")
     assert (first["exported"], first["files"]) == (1, 1)
     assert (second["exported"], second["files"]) == (0, 1)
     assert second["e_nes"] == first["e_nes"]
     # a damaged artifact is made again, not trusted
-    (artifact,) = (tmp_path / "cache.programs").glob("*.bin")
+    (artifact,) = (tmp_path / "cache" / "nesjax-programs").glob("*.bin")
     artifact.write_bytes(b"not a program")
     third = _fresh(tmp_path / "cache")
     assert third["exported"] == 1 and third["e_nes"] == first["e_nes"]

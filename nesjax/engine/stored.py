@@ -3,8 +3,8 @@
 JAX's persistent compilation cache keeps compiled executables, but a fresh process
 still traces and lowers each program before it can look one up: for the default
 ``simulate`` that is about 1.2 s of the first call's 1.7 s on two cores. Here the
-integrator's programs are kept as ``jax.export`` artifacts (serialized StableHLO) next
-to that cache; a later process deserializes one (milliseconds) and calls it, and the
+integrator's programs are kept as ``jax.export`` artifacts (serialized StableHLO) in
+that cache's directory; a later process deserializes one (milliseconds) and calls it, and the
 compilation cache then finds its executable. Every run, the first in a process too,
 goes through the exported program, so its numbers do not depend on whether it was
 stored.
@@ -67,15 +67,16 @@ def source_digest() -> str:
 
 
 def directory() -> pathlib.Path | None:
-    """Where artifacts are kept: beside the persistent compilation cache (which must
-    stay a directory only JAX manages); None when there is no such cache or
-    ``NESJAX_STORED_PROGRAMS=0``."""
+    """Where artifacts are kept: ``nesjax-programs/`` inside the persistent compilation
+    cache's directory (JAX's eviction and size count read only its own ``*-cache``
+    files there), so a cache directory removed takes them along; None when there is
+    no such cache or ``NESJAX_STORED_PROGRAMS=0``."""
     if os.environ.get(ENV, "").strip() in ("0", "false", "no", "off"):
         return None
     cache = jax.config.jax_compilation_cache_dir
     if not cache or jax.config.jax_disable_jit:
         return None
-    return pathlib.Path(f"{str(cache).rstrip(os.sep)}.programs")
+    return pathlib.Path(cache) / "nesjax-programs"
 
 
 def _trusted_pickle(obj) -> bytes | None:
