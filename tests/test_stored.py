@@ -127,3 +127,11 @@ def test_the_least_recently_used_artifacts_go_beyond_the_size_limit(tmp_path, mo
     monkeypatch.setattr(stored, "MAX_BYTES", 250)
     stored._evict(tmp_path)
     assert sorted(p.name for p in tmp_path.glob("*.bin")) == ["p1.bin", "p2.bin"]  # p0, the oldest, went
+
+
+def test_an_unknown_stored_programs_setting_is_named_before_any_run(monkeypatch):
+    monkeypatch.setenv(stored.ENV, "maybe")
+    with pytest.raises(ValueError, match="NESJAX_STORED_PROGRAMS must be unset, 1/on or 0/off, got 'maybe'"):
+        nj.simulate(_lo_nes(), t_end=30.0, estimate=False)
+    monkeypatch.setenv(stored.ENV, "OFF")
+    assert stored.directory() is None

@@ -71,7 +71,10 @@ def directory() -> pathlib.Path | None:
     cache's directory (JAX's eviction and size count read only its own ``*-cache``
     files there), so a cache directory removed takes them along; None when there is
     no such cache or ``NESJAX_STORED_PROGRAMS=0``."""
-    if os.environ.get(ENV, "").strip() in ("0", "false", "no", "off"):
+    choice = os.environ.get(ENV, "").strip().lower()
+    if choice not in ("", "1", "on", "true", "yes", "0", "off", "false", "no"):
+        raise ValueError(f"{ENV} must be unset, 1/on or 0/off, got {choice!r}")
+    if choice in ("0", "off", "false", "no"):
         return None
     cache = jax.config.jax_compilation_cache_dir
     if not cache or jax.config.jax_disable_jit:
