@@ -92,12 +92,12 @@ def test_outside_the_engine_only_its_exports_are_imported():
     assert not bad
 
 
-def _branches_on_params():
-    """(module, line) of every ``isinstance(..., Params ...)`` in the package."""
+def _branches_on(names: set[str]):
+    """(module, line) of every ``isinstance(..., <one of names> ...)`` in the package."""
     for path in sorted(ROOT.rglob("*.py")):
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "isinstance" and len(node.args) == 2:
-                if "Params" in {n.id for n in ast.walk(node.args[1]) if isinstance(n, ast.Name)}:
+                if names & {n.id for n in ast.walk(node.args[1]) if isinstance(n, ast.Name)}:
                     yield _module(path), node.lineno
 
 
@@ -105,7 +105,7 @@ def test_only_the_preset_and_the_cli_tell_params_from_a_system():
     """One model: a face turns the paper's ``Params`` into its ``System``
     (``nesjax.params.as_system``) and answers in the form given (``in_form_of``);
     nothing else branches on ``Params`` (the CLI reads the paper's flags or a file)."""
-    found = list(_branches_on_params())
+    found = list(_branches_on({"Params"}))
     assert any(m == "nesjax.params" for m, _ in found)  # the check sees the one that must exist
     assert [(m, line) for m, line in found if m != "nesjax.params" and not _under(m, "nesjax.cli")] == []
 
@@ -168,6 +168,13 @@ def test_the_engine_names_no_structure_class():
     bad = [(m, names) for m, t, names in IMPORTS if _under(m, "nesjax.engine") and t == "nesjax.physics.structures"
            and set(names or ["*"]) - {"Structure"}]  # fmt: skip
     assert not bad
+
+
+def test_nothing_branches_on_a_scheme_class():
+    """A scheme says how it steps (its substeps, its embedded step, ``advance``): the
+    integrator and both adjoints step any ``Scheme`` through it, and no module asks
+    which scheme it has."""
+    assert not list(_branches_on({"Yoshida4", "Newmark"}))
 
 
 def test_the_version_is_pyprojects():

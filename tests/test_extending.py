@@ -3,6 +3,7 @@ written in one class runs in the engine and in the reference; a load that leaves
 out part of the interface is an error, never skipped; the default modal response
 (quadrature of ``force``) equals the built-in loads' closed forms."""
 
+import dataclasses
 from typing import Any
 
 import jax.numpy as jnp
@@ -250,3 +251,53 @@ def test_the_faces_take_controller_and_scheme_objects_for_their_keywords():
         nj.efficiency_map(p, axes, controller=nj.EnesController(), rtol=1e-3)
     with pytest.raises(TypeError, match="controller must be"):
         nj.e_nes_and_grad(p, controller="adaptive")
+
+
+# A scheme (docs/extending.md): Yoshida's triple jump of the 4th-order composition,
+# declared by its substeps alone; the engine's runs, maps and both adjoints step it
+# without knowing its class.
+TRIPLE_G1 = 1.0 / (2.0 - 2.0 ** (1.0 / 5.0))
+TRIPLE_G0 = 1.0 - 2.0 * TRIPLE_G1
+
+
+@dataclasses.dataclass(frozen=True)
+class Yoshida6(nj.engine.Scheme):
+    """6th order: the 4th-order composition at TRIPLE_G1 h, TRIPLE_G0 h, TRIPLE_G1 h
+    (nine trapezoidal substeps); the plain trapezoidal step over h is its embedded
+    estimate, paired with the first substep (both start from the step's start)."""
+
+    name = "yoshida6"
+    fractions: tuple = tuple(g * f for g in (TRIPLE_G1, TRIPLE_G0, TRIPLE_G1) for f in nj.Yoshida4.fractions)
+    pair_embedded = True
+
+
+def _lo_impulse():
+    return nj.System(nj.Oscillator(), nes=[nj.NES(mass=0.05, alpha=1.0, damping=0.01, at="x")],
+                     loads=[nj.Impulse(impulse=1.0, at="x")])  # fmt: skip
+
+
+def test_a_new_scheme_converges_at_its_order_and_both_adjoints_step_it():
+    system = _lo_impulse()
+    ref = reference_solution(system, t_end=10.0, rtol=1e-13)["e_nes"]
+
+    def error(scheme, dt):
+        sol = nj.simulate(system, t_end=10.0, dt=dt, scheme=scheme, estimate=False)
+        return abs(float(sol.e_nes) - ref)
+
+    # halving the fixed step divides the error by about 2^6 (2^4 for the 4th order;
+    # measured 57 and 15 from dt 0.05, where the composition's substeps resolve the NES)
+    six = error(Yoshida6(), 0.05) / error(Yoshida6(), 0.025)
+    four = error(nj.Yoshida4(), 0.05) / error(nj.Yoshida4(), 0.025)
+    assert 40 < six < 90 and 12 < four < 20, (six, four)
+    # adaptive, with its error estimate: within its accuracy of the reference
+    sol = nj.simulate(system, t_end=10.0, scheme=Yoshida6())
+    assert int(sol.status) == 0 and abs(float(sol.e_nes) - ref) < 1e-4
+    # both adjoints step the new scheme's adaptive steps (its substeps and embedded
+    # step, no branch on the scheme's class): the derivatives of the same discrete
+    # run agree
+    wrt = ("nes[0].alpha", "nes[0].damping")
+    _, fwd = nj.solve_and_grad(system, wrt, t_end=5.0, scheme=Yoshida6(), mode="forward")
+    _, rev = nj.solve_and_grad(system, wrt, t_end=5.0, scheme=Yoshida6(), mode="reverse")
+    for name in wrt:
+        np.testing.assert_allclose(float(fwd[name]), float(rev[name]), rtol=1e-9)
+        assert float(fwd[name]) != 0.0

@@ -38,6 +38,7 @@ class Scheme:
     cubic: str = "discrete_gradient"
     name = "scheme"
     fractions: tuple = ()
+    pair_embedded = False  # the first adaptive substep and the embedded step run as one paired substep
 
     @property
     def adaptive_fractions(self) -> tuple:
@@ -69,6 +70,88 @@ class Scheme:
             ok = ok & conv
         return state, ok
 
+    def advance(self, system, drive, layout, pieces, state: StepState, h, adaptive: bool) -> StepState:
+        """The state after one step of size h as a run takes it (``adaptive``: the
+        substeps of ``adaptive_fractions``), without the embedded estimate: what an
+        adjoint recomputes from its tape."""
+        for f in self.adaptive_fractions if adaptive else self.fractions:
+            state = substep(system, drive, layout, pieces, state, f * h, self.cubic)[0]
+        return state
+
+    def step_and_embedded(self, system, drive, system_pair, drive_pair, layout, pieces, state, h):
+        """One adaptive step and its embedded lower-order result over the same h
+        (``compose_embedded`` with plain substeps).
+
+        Args:
+            system: the run's ``StepSystem`` (eigenbasis, point rows, lanes last).
+            drive: the run's ``StepInputs`` (elements, NES masses, loads).
+            system_pair: ``system`` with a stacked pair axis (``with_pair_axis``).
+            drive_pair: ``drive`` with the same pair axis.
+            layout: the run's ``Layout`` (static row bookkeeping).
+            pieces: the loads' active pieces on this step, or None after the loads.
+            state: the state at the step's start.
+            h: step sizes, one per lane.
+
+        Returns:
+            ``(high, low, converged)``: the step's result, the embedded lower-order
+            result, and whether every Newton solve converged (per lane).
+        """
+        cubic = self.cubic
+
+        def one(st, hh):
+            return substep(system, drive, layout, pieces, st, hh, cubic)
+
+        def pair(st, h_first, hh):
+            return paired_substep(system_pair, drive_pair, layout, pieces, st, h_first, hh, cubic)
+
+        return compose_embedded(self, one, pair, one, state, h)
+
+
+def compose_embedded(scheme: Scheme, one, pair, plain, carry, h):
+    """An adaptive step of ``scheme`` from substep functions, whatever they carry
+    beside the state (an adjoint's tangents): the substeps of
+    ``scheme.adaptive_fractions`` and the embedded plain step over h, the first
+    substep and the embedded one as one paired substep where ``scheme.pair_embedded``
+    (they start from the same state).
+
+    Args:
+        scheme: the scheme.
+        one: ``one(carry, h) -> (carry, converged)``: a substep of size h.
+        pair: ``pair(carry, h_first, h) -> (carry after h_first, embedded StepState,
+            converged)``: the first substep and the embedded step at once.
+        plain: ``plain(carry, h) -> (StepState, converged)``: the embedded step alone.
+        carry: the start (a ``StepState``, or what ``one`` carries).
+        h: step sizes, one per lane.
+
+    Returns:
+        ``(high carry, low StepState, converged)``.
+    """
+    fractions = scheme.adaptive_fractions
+    if scheme.pair_embedded:
+        high, low, ok = pair(carry, fractions[0] * h, h)
+        fractions = fractions[1:]
+    else:
+        high, (low, ok) = carry, plain(carry, h)
+    for f in fractions:
+        high, conv = one(high, f * h)
+        ok = ok & conv
+    return high, low, ok
+
+
+def pair_pieces(pieces):
+    """The loads' pieces with the pair axis of ``paired_substep``."""
+    return None if pieces is None else jax.tree_util.tree_map(lambda p: jnp.expand_dims(p, -2), pieces)
+
+
+def paired_substep(system_pair, drive_pair, layout, pieces, state: StepState, h_first, h, cubic):
+    """Two substeps from the same state, of sizes h_first and h, as one substep on a
+    stacked pair axis (one set of kernels instead of two): (the first's StepState,
+    the second's, both converged)."""
+    y2 = jnp.broadcast_to(state.y[:, None], (state.y.shape[0], 2, *state.y.shape[1:]))
+    both, ok2 = substep(system_pair, drive_pair, layout, pair_pieces(pieces), StepState(y=y2, rows=state.rows),
+                        jnp.stack([h_first, h]), cubic)  # fmt: skip
+    return StepState(y=both.y[:, 0], rows=state.rows), StepState(y=both.y[:, 1], rows=state.rows), ok2[0] & ok2[1]
+
 
 @checks.keywords
 @dataclasses.dataclass(frozen=True)
@@ -87,28 +170,6 @@ class Newmark(Scheme):
     def adaptive_fractions(self) -> tuple:
         return (0.5, 0.5)
 
-    def step_and_embedded(self, system, drive, system_pair, drive_pair, layout, pieces, state, h):
-        """Two half steps and, for the error estimate, one full step.
-
-        Args:
-            system: the run's ``StepSystem`` (eigenbasis, point rows, lanes last).
-            drive: the run's ``StepInputs`` (elements, NES masses, loads).
-            system_pair: ``system`` with a stacked pair axis (``with_pair_axis``).
-            drive_pair: ``drive`` with the same pair axis.
-            layout: the run's ``Layout`` (static row bookkeeping).
-            pieces: the loads' active pieces on this step, or None after the loads.
-            state: the state at the step's start.
-            h: step sizes, one per lane.
-
-        Returns:
-            ``(high, low, converged)``: the step's result, the embedded lower-order
-            result, and whether every Newton solve converged (per lane).
-        """
-        half, ok1 = substep(system, drive, layout, pieces, state, 0.5 * h, self.cubic)
-        high, ok2 = substep(system, drive, layout, pieces, half, 0.5 * h, self.cubic)
-        low, ok3 = substep(system, drive, layout, pieces, state, h, self.cubic)
-        return high, low, ok1 & ok2 & ok3
-
 
 @checks.keywords
 @dataclasses.dataclass(frozen=True)
@@ -122,39 +183,8 @@ class Yoshida4(Scheme):
 
     name = "yoshida4"
     fractions: tuple = (YOSHIDA_G1, YOSHIDA_G0, YOSHIDA_G1)
-
-    def step_and_embedded(self, system, drive, system_pair, drive_pair, layout, pieces, state, h):
-        """The composition's first substep (g1 h) and the embedded step (h) start from
-        the same state, so they run as one substep on a stacked pair axis: one set of
-        kernels instead of two (``system_pair``, ``drive_pair``: ``with_pair_axis`` of the
-        others, made once per run).
-
-        Args:
-            system: the run's ``StepSystem`` (eigenbasis, point rows, lanes last).
-            drive: the run's ``StepInputs`` (elements, NES masses, loads).
-            system_pair: ``system`` with a stacked pair axis (``with_pair_axis``).
-            drive_pair: ``drive`` with the same pair axis.
-            layout: the run's ``Layout`` (static row bookkeeping).
-            pieces: the loads' active pieces on this step, or None after the loads.
-            state: the state at the step's start.
-            h: step sizes, one per lane.
-
-        Returns:
-            ``(high, low, converged)``: the step's result, the embedded lower-order
-            result, and whether every Newton solve converged (per lane).
-        """
-        pair = lambda y: jnp.broadcast_to(y[:, None], (y.shape[0], 2, *y.shape[1:]))  # noqa: E731
-        h2 = jnp.stack([YOSHIDA_G1 * h, h])
-        pieces2 = None if pieces is None else jax.tree_util.tree_map(lambda p: jnp.expand_dims(p, -2), pieces)
-        both, ok2 = substep(system_pair, drive_pair, layout, pieces2, StepState(y=pair(state.y), rows=state.rows), h2,
-                            self.cubic)  # fmt: skip
-        first = StepState(y=both.y[:, 0], rows=state.rows)
-        low = StepState(y=both.y[:, 1], rows=state.rows)
-        high, ok = first, ok2[0] & ok2[1]
-        for f in self.fractions[1:]:
-            high, conv = substep(system, drive, layout, pieces, high, f * h, self.cubic)
-            ok = ok & conv
-        return high, low, ok
+    # the first substep (g1 h) and the embedded step (h) start from the same state
+    pair_embedded = True
 
 
 def with_pair_axis(tree):

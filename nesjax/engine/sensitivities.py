@@ -31,7 +31,7 @@ from nesjax import checks
 from nesjax.engine.adjoint import Adjoint
 from nesjax.engine.modal import ModalSystem, modal_lanes
 from nesjax.engine.programs import jit
-from nesjax.engine.schemes import YOSHIDA_G1, Newmark, Yoshida4
+from nesjax.engine.schemes import compose_embedded, pair_pieces
 from nesjax.engine.solve import (
     Loop,
     Options,
@@ -399,25 +399,26 @@ class TangentHooks:
         static, layout = self.static, self.static.layout
         scheme, cubic = static.scheme, static.scheme.cubic
         tans = self._tans(c)
-        if static.adaptive and isinstance(scheme, Yoshida4):
-            pair = lambda y: jnp.broadcast_to(y[:, None], (y.shape[0], 2, *y.shape[1:]))  # noqa: E731
-            h2 = jnp.stack([YOSHIDA_G1 * h, h])
-            pieces2 = None if pieces is None else jax.tree_util.tree_map(lambda p: jnp.expand_dims(p, -2), pieces)
-            both, ok2, tans = _substep_with_tangents(run.system_pair, run.drive_pair, layout, pieces2,
-                                                     StepState(y=pair(s0.y), rows=s0.rows), h2, cubic, tans, True)  # fmt: skip
-            high = StepState(y=both.y[:, 0], rows=s0.rows)
-            low = StepState(y=both.y[:, 1], rows=s0.rows)
-            ok = ok2[0] & ok2[1]
-            for f in scheme.fractions[1:]:
-                high, conv, tans = _substep_with_tangents(run.system, run.drive, layout, pieces, high, f * h, cubic,
-                                                          tans)  # fmt: skip
-                ok = ok & conv
+        if static.adaptive:  # the scheme's own composition, each substep with its tangents
+            def one(carry, hh):
+                st, tn = carry
+                new, ok, tn = _substep_with_tangents(run.system, run.drive, layout, pieces, st, hh, cubic, tn)
+                return (new, tn), ok
+
+            def pair(carry, h_first, hh):
+                st, tn = carry
+                y2 = jnp.broadcast_to(st.y[:, None], (st.y.shape[0], 2, *st.y.shape[1:]))
+                both, ok2, tn = _substep_with_tangents(run.system_pair, run.drive_pair, layout, pair_pieces(pieces),
+                                                       StepState(y=y2, rows=st.rows), jnp.stack([h_first, hh]),
+                                                       cubic, tn, True)  # fmt: skip
+                first, low = (StepState(y=both.y[:, i], rows=st.rows) for i in (0, 1))
+                return (first, tn), low, ok2[0] & ok2[1]
+
+            def plain(carry, hh):
+                return substep(run.system, run.drive, layout, pieces, carry[0], hh, cubic)
+
+            (high, tans), low, ok = compose_embedded(scheme, one, pair, plain, (s0, tans), h)
             return high, low, ok, tans
-        if static.adaptive and isinstance(scheme, Newmark):
-            half, ok1, th = _substep_with_tangents(run.system, run.drive, layout, pieces, s0, 0.5 * h, cubic, tans)
-            high, ok2, th = _substep_with_tangents(run.system, run.drive, layout, pieces, half, 0.5 * h, cubic, th)
-            low, ok3 = substep(run.system, run.drive, layout, pieces, s0, h, cubic)
-            return high, low, ok1 & ok2 & ok3, th
         high, ok = s0, jnp.array(True)
         for f in scheme.fractions:
             high, conv, tans = _substep_with_tangents(run.system, run.drive, layout, pieces, high, f * h, cubic, tans)
@@ -526,11 +527,7 @@ class TapeHooks:
 
 
 def _advance(static: Static, system, drive, pieces, st, h):
-    scheme, layout = static.scheme, static.layout
-    if static.adaptive and isinstance(scheme, Newmark):  # step doubling, as in the run
-        half = scheme.step(system, drive, layout, pieces, st, 0.5 * h)[0]
-        return scheme.step(system, drive, layout, pieces, half, 0.5 * h)[0]
-    return scheme.step(system, drive, layout, pieces, st, h)[0]
+    return static.scheme.advance(system, drive, static.layout, pieces, st, h, static.adaptive)
 
 
 def _walk_back(tape, rows, t_forced, static: Static, modal, drive, sub0: dict, lam0, n):
