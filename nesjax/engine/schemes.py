@@ -131,10 +131,13 @@ def compose_embedded(scheme: Scheme, one, pair, plain, carry, h):
         high, low, ok = pair(carry, fractions[0] * h, h)
         fractions = fractions[1:]
     else:
-        high, (low, ok) = carry, plain(carry, h)
+        high, low, ok = carry, None, None
     for f in fractions:
         high, conv = one(high, f * h)
-        ok = ok & conv
+        ok = conv if ok is None else ok & conv
+    if low is None:
+        low, conv = plain(carry, h)
+        ok = conv if ok is None else ok & conv
     return high, low, ok
 
 
@@ -147,9 +150,9 @@ def paired_substep(system_pair, drive_pair, layout, pieces, state: StepState, h_
     """Two substeps from the same state, of sizes h_first and h, as one substep on a
     stacked pair axis (one set of kernels instead of two): (the first's StepState,
     the second's, both converged)."""
+    h2, pieces2 = jnp.stack([h_first, h]), pair_pieces(pieces)
     y2 = jnp.broadcast_to(state.y[:, None], (state.y.shape[0], 2, *state.y.shape[1:]))
-    both, ok2 = substep(system_pair, drive_pair, layout, pair_pieces(pieces), StepState(y=y2, rows=state.rows),
-                        jnp.stack([h_first, h]), cubic)  # fmt: skip
+    both, ok2 = substep(system_pair, drive_pair, layout, pieces2, StepState(y=y2, rows=state.rows), h2, cubic)
     return StepState(y=both.y[:, 0], rows=state.rows), StepState(y=both.y[:, 1], rows=state.rows), ok2[0] & ok2[1]
 
 

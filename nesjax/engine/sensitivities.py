@@ -407,10 +407,10 @@ class TangentHooks:
 
             def pair(carry, h_first, hh):
                 st, tn = carry
+                h2, pieces2 = jnp.stack([h_first, hh]), pair_pieces(pieces)
                 y2 = jnp.broadcast_to(st.y[:, None], (st.y.shape[0], 2, *st.y.shape[1:]))
-                both, ok2, tn = _substep_with_tangents(run.system_pair, run.drive_pair, layout, pair_pieces(pieces),
-                                                       StepState(y=y2, rows=st.rows), jnp.stack([h_first, hh]),
-                                                       cubic, tn, True)  # fmt: skip
+                both, ok2, tn = _substep_with_tangents(run.system_pair, run.drive_pair, layout, pieces2,
+                                                       StepState(y=y2, rows=st.rows), h2, cubic, tn, True)  # fmt: skip
                 first, low = (StepState(y=both.y[:, i], rows=st.rows) for i in (0, 1))
                 return (first, tn), low, ok2[0] & ok2[1]
 
