@@ -1,5 +1,8 @@
 """The Newmark-Newton integrator: physics checks against independent references."""
 
+import json
+import pathlib
+
 import numpy as np
 import pytest
 import scipy.linalg
@@ -9,6 +12,8 @@ from nesjax import Params, simulate
 from nesjax.engine import DT_MIN, MAX_STEPS, NONFINITE, OK
 from nesjax.model import assemble
 from nesjax.reference import reference_solution
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.slow
@@ -234,26 +239,31 @@ def test_defaults_through_the_rough_region_of_the_lo_nes_impulse_sweep():
     t_end 300: E_NES is rough in the impulse there (the response changes branch) and
     a run at the default rtol was off by up to 4e-3 with status 0. At the defaults
     (estimate, refinement) every run is within 1e-3 of DOP853 or flagged, and most
-    are within 1e-3. The references are checked against a second tolerance; where
-    the two differ by more than 1e-4 the reference cannot vouch and the point is
-    left out."""
-    impulses = np.linspace(1.9, 2.1, 9)
+    are within 1e-3. The references (``benchmarks/make_reference.py rough``) are at
+    rtol 1e-12 and 1e-11; where the two differ by more than 1e-4 the reference cannot
+    vouch and the point is left out. One of them is recomputed here, so the stored
+    file cannot drift from the model it stands for."""
+    data = sorted(json.loads((ROOT / "benchmarks" / "reference_rough_region.json").read_text()).values(),
+                  key=lambda e: e["impulse"])  # fmt: skip
+    impulses = np.array([e["impulse"] for e in data])
+    np.testing.assert_allclose(impulses, np.linspace(1.9, 2.1, 9), atol=1e-12)
     system = nesjax.System(structure=nesjax.Oscillator(mass=1.0, stiffness=1.0, damping=0.002),
                            nes=[nesjax.NES(mass=0.05, alpha=1.0, damping=0.01, at="x")],
                            loads=[nesjax.Impulse(impulse=impulses, at="x")])  # fmt: skip
+    spot = nesjax.System(structure=system.structure, nes=system.nes, loads=[nesjax.Impulse(impulse=2.0, at="x")])
+    stored = next(e for e in data if e["impulse"] == 2.0)["e_nes"]["1e-11"]
+    assert abs(reference_solution(spot, t_end=300.0, rtol=1e-11)["e_nes"] - stored) <= 1e-8
     sol = simulate(system, t_end=300.0)
     ok, off, flagged = 0, [], 0
-    for i, imp in enumerate(impulses):
-        one = nesjax.System(structure=system.structure, nes=system.nes, loads=[nesjax.Impulse(impulse=float(imp),
-                            at="x")])  # fmt: skip
-        ref = reference_solution(one, t_end=300.0, rtol=1e-12)["e_nes"]
-        if abs(ref - reference_solution(one, t_end=300.0, rtol=1e-11)["e_nes"]) > 1e-4:
+    for i, entry in enumerate(data):
+        ref = entry["e_nes"]["1e-12"]
+        if abs(ref - entry["e_nes"]["1e-11"]) > 1e-4:
             continue
         err = abs(float(sol.e_nes[i]) - ref)
         is_flagged = int(sol.status[i]) != OK
         flagged += is_flagged
         if err > 1e-3 and not is_flagged:
-            off.append((float(imp), err, float(sol.error_estimate[i])))
+            off.append((float(impulses[i]), err, float(sol.error_estimate[i])))
         ok += err <= 1e-3 and not is_flagged
     assert not off, off
     assert ok >= 6, (ok, flagged)
