@@ -4,7 +4,7 @@ with the cache a cold run filled (warm); best of 3 fresh processes each. The imp
 split into JAX's own (``import jax``) and nesjax's on top of it. Optionally the test
 suite's time, run twice with one fresh $HOME (the second run finds what the first left
 in the user's compilation cache, as every later run on a machine, from any clone,
-does).
+does); without ``--suite`` the file keeps the suite figures of the last run with it.
 
     python benchmarks/bench_startup.py [--suite]   # writes results_startup.md
 """
@@ -42,8 +42,10 @@ if what == "simulate":
     jax.block_until_ready(nj.simulate().e_nes)
 elif what == "map":
     nj.efficiency_map(axes={"alpha": np.geomspace(100, 2000, 4), "xs": np.linspace(-0.5, 0.5, 4)}, progress=False)
-else:
+elif what == "gradient":
     nj.e_nes_and_grad(nj.Params())
+else:
+    nj.e_nes_and_grad(nj.Params(), wrt=("k1",))
 t2 = time.perf_counter()
 print("RESULT" + json.dumps({"jax": t0 - t, "import": t1 - t0, "first": t2 - t1}))
 """
@@ -75,7 +77,7 @@ def main(argv) -> None:
              f"best of {REPEATS} fresh processes, the cold ones each with an empty cache", "",
              "| first call | `import jax` | `import nesjax` after it | cold (empty cache) | warm (cache filled) |",
              "|---|---|---|---|---|"]  # fmt: skip
-    for what in ("simulate", "map", "gradient"):
+    for what in ("simulate", "map", "gradient", "gradient_jvp"):
         cold, warm = [], []
         for _ in range(REPEATS):
             with tempfile.TemporaryDirectory() as cache:
@@ -84,7 +86,8 @@ def main(argv) -> None:
         best = lambda runs, key: min(r[key] for r in runs)  # noqa: E731
         label = {"simulate": "`simulate()` (the paper's point; estimate and refinement)",
                  "map": "`efficiency_map` of 16 points (estimate and refinement)",
-                 "gradient": "`e_nes_and_grad(Params())` (4 derivatives)"}[what]  # fmt: skip
+                 "gradient": "`e_nes_and_grad(Params())` (4 derivatives)",
+                 "gradient_jvp": "`e_nes_and_grad(Params(), wrt=(\"k1\",))` (jvp through the loop)"}[what]  # fmt: skip
         lines.append(f"| {label} | {best(cold + warm, 'jax'):.2f} s | {best(cold + warm, 'import'):.2f} s | "
                      f"{best(cold, 'first'):.2f} s | {best(warm, 'first'):.2f} s |")
         print(lines[-1], flush=True)
@@ -96,6 +99,11 @@ def main(argv) -> None:
             second, tail2 = suite(ROOT, home)
         lines.append(f"| `python -m pytest` | {first:.0f} s | {second:.0f} s | {tail} / {tail2} |")
         print(lines[-1], flush=True)
+    elif (HERE / "results_startup.md").exists():  # the last suite figures stay until rerun
+        old = (HERE / "results_startup.md").read_text().splitlines()
+        kept = [ln for ln in old if ln.startswith("| test suite") or ln.startswith("| `python -m pytest`")]
+        if len(kept) == 2:
+            lines += ["", kept[0], "|---|---|---|---|", kept[1]]
     text = "\n".join(lines) + "\n"
     print(text)
     atomic_write_text(HERE / "results_startup.md", text)

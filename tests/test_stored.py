@@ -53,6 +53,23 @@ def test_a_lockstep_batch_through_stored_programs_matches_the_plain_one(monkeypa
     _assert_same(with_store, nj.simulate(system, t_end=30.0, lockstep=True))
 
 
+@pytest.mark.parametrize("wrt", [("nes[0].alpha", "nes[0].damping"), ("structure.stiffness", "nes[0].alpha")],
+                         ids=["written-out", "jvp"])  # fmt: skip
+def test_gradient_programs_are_stored_and_give_the_plain_programs_numbers(wrt, monkeypatch):
+    """Both forward modes (the written-out NES tangents, jvp through the loop for any
+    other leaf) run through a stored program, compiled with the same options: the
+    run and every derivative identical to the plain jit's, bit for bit."""
+    system = _lo_nes()
+    sol, grads = nj.e_nes_and_grad(system, wrt=wrt, t_end=30.0)
+    name = "written_out_gradients" if wrt[0].startswith("nes") else "jvp_gradients"
+    assert list(stored.directory().glob(f"{name}-*.bin"))
+    monkeypatch.setenv(stored.ENV, "0")
+    plain, plain_grads = nj.e_nes_and_grad(system, wrt=wrt, t_end=30.0)
+    np.testing.assert_array_equal(np.asarray(sol), np.asarray(plain))
+    for leaf in wrt:
+        np.testing.assert_array_equal(np.asarray(grads[leaf]), np.asarray(plain_grads[leaf]), err_msg=leaf)
+
+
 _FRESH = """
 import json, sys
 import nesjax as nj

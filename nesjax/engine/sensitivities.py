@@ -28,9 +28,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from nesjax import checks
+from nesjax.engine import stored
 from nesjax.engine.adjoint import Adjoint
 from nesjax.engine.modal import ModalSystem, modal_lanes
-from nesjax.engine.programs import jit
+from nesjax.engine.programs import compiler_options, jit
 from nesjax.engine.schemes import compose_embedded, pair_pieces
 from nesjax.engine.solve import (
     Loop,
@@ -122,11 +123,16 @@ def gradients(adjoint: Forward | Reverse, flat: System, controller, opts: Option
         out = reverse(flat, wrt, controller, opts, static, adjoint.max_tape_bytes)
     if out is None:  # forward mode (or reverse under jit/vmap, or a tape that would not fit)
         group = adjoint.group_size if isinstance(adjoint, Forward) else 0
+        # from the host through a stored program (``nesjax.engine.stored``): a fresh
+        # process skips the trace, which for jvp through the loop takes seconds
+        args, options = (flat, controller, opts), compiler_options()
         if fast_path_applies(static.layout, wrt, numeric_at):
             order = tuple(p for p in FAST if p in wrt)  # the written-out tangents' own order
-            out = written_out_gradients(flat, order, controller, opts, static, int(group))
+            fun = lambda f, c, o: written_out_gradients(f, order, c, o, static, int(group))  # noqa: E731
+            out = stored.call("written_out_gradients", fun, args, (order, static, int(group)), options)
         else:
-            out = jvp_gradients(flat, wrt, controller, opts, static)
+            fun = lambda f, c, o: jvp_gradients(f, wrt, c, o, static)  # noqa: E731
+            out = stored.call("jvp_gradients", fun, args, (wrt, static), options)
     return out
 
 

@@ -2,8 +2,9 @@
 
 JAX's persistent compilation cache keeps compiled executables, but a fresh process
 still traces and lowers each program before it can look one up: for the default
-``simulate`` that is about 1.2 s of the first call's 1.7 s on two cores. Here the
-integrator's programs are kept as ``jax.export`` artifacts (serialized StableHLO) in
+``simulate`` that is about 1.2 s of the first call's 1.7 s on two cores, and for
+jvp through the loop (a gradient for any leaf) 10-20 s. Here the integrator's
+programs and the forward-mode gradient programs are kept as ``jax.export`` artifacts (serialized StableHLO) in
 that cache's directory; a later process deserializes one (milliseconds) and calls it, and the
 compilation cache then finds its executable. Every run, the first in a process too,
 goes through the exported program, so its numbers do not depend on whether it was
@@ -114,11 +115,12 @@ def _weak(x) -> bool:
     return bool(getattr(x, "weak_type", False)) or isinstance(x, int | float | complex)
 
 
-def call(name: str, fun: Callable, args: tuple, static) -> Any:
+def call(name: str, fun: Callable, args: tuple, static, compiler_options: dict | None = None) -> Any:
     """``fun(*args)`` through a stored program when it can be one (see module):
     ``fun`` a ``jax.jit``-ed function of ``args`` (pytrees of arrays) whose code
     depends on nothing but nesjax's sources and ``static`` (hashable options it
-    closes over; part of the key)."""
+    closes over; part of the key); ``compiler_options`` those ``fun`` is compiled
+    with (``nesjax.engine.programs``), so the stored program compiles the same way."""
     folder = directory()
     if folder is None or not top_level(args):
         return fun(*args)
@@ -130,7 +132,8 @@ def call(name: str, fun: Callable, args: tuple, static) -> Any:
     if entry is None:
         with _LOCK:  # one thread loads or exports a program; the others wait for it
             path = folder / f"{name}-{key[:40]}.bin"
-            entry = _MEMO.get(key) or _load(path) or _export(fun, leaves, treedef, path)
+            entry = (_MEMO.get(key) or _load(path, compiler_options)
+                     or _export(fun, leaves, treedef, path, compiler_options))  # fmt: skip
             if entry is None:
                 _UNSTORABLE.add(key)
                 return fun(*args)
@@ -139,7 +142,7 @@ def call(name: str, fun: Callable, args: tuple, static) -> Any:
     return jax.tree_util.tree_unflatten(out_tree, program(*leaves))
 
 
-def _load(path: pathlib.Path):
+def _load(path: pathlib.Path, compiler_options: dict | None):
     try:
         blob, out_tree = pickle.loads(path.read_bytes())
         exported = jax.export.deserialize(bytearray(blob))
@@ -152,10 +155,10 @@ def _load(path: pathlib.Path):
         os.utime(path)  # recently used: kept by the eviction
     except OSError:
         pass
-    return jax.jit(exported.call), out_tree
+    return jax.jit(exported.call, compiler_options=compiler_options), out_tree
 
 
-def _export(fun: Callable, leaves, treedef, path: pathlib.Path):
+def _export(fun: Callable, leaves, treedef, path: pathlib.Path, compiler_options: dict | None):
     box = []
 
     def flat(*xs):
@@ -173,7 +176,7 @@ def _export(fun: Callable, leaves, treedef, path: pathlib.Path):
         _evict(path.parent)
     except OSError:  # a read-only or full disk: this process still runs it
         pass
-    return jax.jit(exported.call), box[0]
+    return jax.jit(exported.call, compiler_options=compiler_options), box[0]
 
 
 def _evict(folder: pathlib.Path) -> None:
