@@ -8,7 +8,9 @@ side with the fixed-schedule anchor in one process (interleaved rounds, medians)
 
 Columns: seconds (and x the anchor's time), points off by more than 1e-3 without a
 flag, flagged, refined, worst unflagged error, the estimate's honesty (true <= 2 x
-estimate) and tightness (median and 90th percentile of true / estimate).
+estimate) and tightness (median and 90th percentile of true / estimate). A second
+table varies the rule's honesty factor (``nesjax.Refinement(honesty=...)``, the
+error bound as a multiple of the estimate) at a few tolerances.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ import make_grid_reference  # noqa: E402
 from points import machine  # noqa: E402
 
 RTOLS = (1.5e-3, 2e-3, 3e-3, 4.5e-3, 6e-3)
+HONESTY_ROWS = ((6e-3, 1.0), (6e-3, 1.5), (1e-2, 1.0), (1e-2, 2.0))  # (rtol, honesty) beside the default 2
 ROUNDS = 3
 AXES = {"alpha": np.geomspace(100, 2000, 16), "xs": np.linspace(-0.5, 0.5, 16)}
 
@@ -46,6 +49,9 @@ def main() -> None:
     for rtol in RTOLS:
         runs[("map", rtol)] = lambda r=rtol: nesjax.efficiency_map(axes=AXES, rtol=r, progress=False)
         runs[("pass", rtol)] = lambda r=rtol: nesjax.efficiency_map(axes=AXES, rtol=r, estimate=False, progress=False)
+    for rtol, h in HONESTY_ROWS:
+        runs[("rule", rtol, h)] = lambda r=rtol, h=h: nesjax.efficiency_map(
+            axes=AXES, rtol=r, refine=nesjax.Refinement(honesty=h), progress=False)
     out = {k: fn() for k, fn in runs.items()}  # compile
     times = {k: [] for k in runs}
     for _ in range(ROUNDS):
@@ -75,6 +81,16 @@ def main() -> None:
             f"{int(np.sum((err > 1e-3) & (st == 0)))} | {int(np.sum(st != 0))} | {ds.attrs['n_refined']} | "
             f"{err[st == 0].max():.1e} | {100 * np.mean(err <= 2 * est):.0f} % | "
             f"{np.median(ratio):.2f}, {np.percentile(ratio, 90):.2f} | {int(np.sum(e1 > 1e-3))}, {e1.max():.1e} |")
+    lines += ["", "The rule's honesty factor (`refine=nesjax.Refinement(honesty=h)`: a point is vouched for when h "
+              "x its estimate is within the accuracy; the default is 2):", "",
+              "| rtol | honesty | map s (x anchor) | unflagged > 1e-3 | flagged | refined | worst unflagged |",
+              "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for rtol, h in HONESTY_ROWS:
+        ds = out[("rule", rtol, h)]
+        e, st = ds.e_nes.values.ravel(), ds.status.values.ravel()
+        err, t = np.abs(e - ref), med[("rule", rtol, h)]
+        lines.append(f"| {rtol:g} | {h:g} | {t:.2f} ({t / anchor:.1f}) | {int(np.sum((err > 1e-3) & (st == 0)))} | "
+                     f"{int(np.sum(st != 0))} | {ds.attrs['n_refined']} | {err[st == 0].max():.1e} |")
     text = "\n".join(lines) + "\n"
     print(text)
     atomic_write_text(HERE / "results_pareto.md", text)

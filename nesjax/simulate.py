@@ -13,6 +13,7 @@ from nesjax.engine import (
     LOCKSTEP_RTOL,
     MAX_REFINE,
     Controller,
+    Refinement,
     SaveAt,
     Scheme,
     Solution,
@@ -55,7 +56,7 @@ def simulate(
     cubic: str | None = None,
     estimate: bool = True,
     accuracy: float = DEFAULT_ACCURACY,
-    refine: int = MAX_REFINE,
+    refine: int | Refinement = MAX_REFINE,
     lockstep: bool | None = None,
     controller: Controller | None = None,
 ) -> Solution:
@@ -108,7 +109,9 @@ def simulate(
             accuracy / 2); the finest run is returned and ``refinements`` counts the
             rounds. 0: flag only. Adaptive
             runs outside JAX transformations only (under ``jit``/``grad`` the
-            decision needs concrete values; fixed steps are the caller's choice).
+            decision needs concrete values; fixed steps are the caller's choice). Or
+            the whole rule, ``nj.Refinement(accuracy=..., rounds=..., honesty=...,
+            ladder=...)``, which then carries the accuracy.
         lockstep: how a batch runs. None (default): a batch of two or more designs
             with an estimate and no time series runs as a map does (lockstep chunks
             of ``BATCH_CHUNK`` designs, each with its companion at twice the step in

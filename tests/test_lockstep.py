@@ -116,3 +116,40 @@ def test_sensitive_points_run_their_second_round_beside_the_first():
                  (ahead.results["e_nes"], plain.results["e_nes"])):  # fmt: skip
         np.testing.assert_array_equal(a, b)
     assert np.all(ahead.refinements[sensitive & ~ahead.unsettled] >= 2)
+
+
+def test_a_refinement_rule_decides_what_is_rerun_and_at_which_tolerances():
+    """``Refinement`` carries the rule: with honesty 1 a lane is rerun when its
+    estimate (not twice it) exceeds the accuracy; the rounds run at rtol divided by
+    the rule's ladder (paired runs) or by powers of its coarse factor (runs on their
+    own clocks); a first bound above ``sensitive`` accuracies needs two rounds.
+    Synthetic runs: a lane's result depends only on the lane and the tolerance."""
+    from nesjax.engine import Refinement, make_controller
+    from nesjax.engine.refine import refine_paired, refine_runs
+
+    rng = np.random.default_rng(5)
+    n, acc = 30, 1e-3
+    truth = rng.uniform(0.2, 0.8, n)
+    err0 = np.geomspace(1e-5, 2e-2, n)  # first estimates from far inside to far beyond the accuracy
+    ctl = make_controller(rtol=3e-3)
+    asked = []
+
+    def run(lanes, c):
+        asked.append((lanes.copy(), float(ctl.rtol / c.rtol)))
+        e = truth[lanes] + 1e-6
+        return {"e_nes": e, "e_nes_companion": e + 1e-6, "status": np.zeros(lanes.size, np.int32)}
+
+    # the first runs' true errors a tenth of their estimates (as measured on the grid)
+    first = {"e_nes": truth + 0.1 * err0, "e_nes_companion": truth - 0.9 * err0, "status": np.zeros(n, np.int32)}
+    rule = Refinement(accuracy=acc, rounds=3, honesty=1.0, sensitive=4.0, ladder=(2.0, 8.0))
+    done = refine_paired(first, err0, run, ctl, rule)
+    np.testing.assert_array_equal(asked[0][0], np.flatnonzero(err0 > acc))  # honesty 1: the estimate itself
+    assert [f for _, f in asked] == pytest.approx([2.0, 8.0])  # the ladder
+    sensitive = err0 > 4.0 * acc
+    np.testing.assert_array_equal(asked[1][0], np.flatnonzero(sensitive))  # only sensitive lanes need round 2
+    assert np.all(done.refinements[sensitive] == 2) and np.all(done.refinements[(err0 > acc) & ~sensitive] == 1)
+    default = refine_paired(first, err0, run, ctl, acc, rounds=3)
+    assert np.count_nonzero(default.refinements) > np.count_nonzero(done.refinements)  # honesty 2 refines more
+    asked.clear()
+    refine_runs(first, err0, run, ctl, Refinement(accuracy=acc, rounds=2, coarse_factor=3.0))
+    assert [f for _, f in asked] == pytest.approx([3.0, 9.0])

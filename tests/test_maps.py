@@ -272,6 +272,14 @@ def test_refinement_settles_loose_maps_and_says_what_it_refined():
     bad = refined & (err > 1e-3)
     assert np.all((ds.status.values[bad] & INACCURATE) != 0)
     assert np.max(err[refined & (ds.status.values == 0)], initial=0.0) <= 1e-3
+    # the rule as an object: Refinement() is the keywords' rule; with honesty 1 a point
+    # is rerun when its estimate itself, not twice it, exceeds the accuracy
+    same = efficiency_map(params, progress=False, chunk_size=64, rtol=1e-2, refine=nesjax.Refinement())
+    np.testing.assert_array_equal(same.e_nes.values, ds.e_nes.values)
+    one = efficiency_map(params, progress=False, chunk_size=64, rtol=1e-2, refine=nesjax.Refinement(honesty=1.0))
+    asked_one = (raw.error_estimate.values > 1e-3) & ((raw.status.values & ~INACCURATE) == 0)
+    np.testing.assert_array_equal(one.refinements.values > 0, asked_one)
+    assert 0 < asked_one.sum() < asked.sum() and one.attrs["honesty"] == 1.0
 
 
 def test_list_of_designs_and_writers(tmp_path):

@@ -15,11 +15,13 @@ rerun chunks of points through their store; both call ``refine_runs``.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
 
+from nesjax import checks
 from nesjax.engine.solution import FAILED, INACCURATE
 
 COARSE_FACTOR = 4.0  # an estimate's companion run: rtol x 4 (adaptive) or dt x 2 (fixed)
@@ -31,30 +33,129 @@ PAIRED_LADDER = (4.0, 16.0, 64.0)  # refine_paired: round k runs at rtol / PAIRE
 SENSITIVE = 5.0  # a first error bound above this many accuracies marks a sensitive point (refine_paired)
 
 
-def unverified(err, status, accuracy: float, e_nes=None):
+@checks.keywords
+@dataclasses.dataclass(frozen=True)
+class Refinement:
+    """The estimate-and-refine rule: when a run's E_NES is vouched for, and what is
+    rerun when it is not. ``solve``, ``simulate`` and ``efficiency_map`` take one as
+    ``refine=`` (their ``accuracy`` and integer ``refine`` keywords are its shortcut:
+    ``Refinement(accuracy=a, rounds=r)``).
+
+    Attributes:
+        accuracy: the E_NES accuracy wanted.
+        rounds: most refinement rounds of a run that cannot be vouched for (0: flag only).
+        honesty: a run's error bound is ``honesty`` x its estimate (measured: the
+            true error is within 2 x the estimate at 98 % of the 16 x 16 reference
+            grid's points); the bound must be within ``accuracy``.
+        sensitive: a first bound above this many accuracies marks a sensitive point,
+            which needs two agreeing rounds (runs with their own companion).
+        ladder: runs with their own companion: round k at rtol / ``ladder[k - 1]``
+            (the last entry repeats).
+        coarse_factor: runs on their own clocks: the companion at rtol x
+            ``coarse_factor`` (dt x 2 for fixed steps), round k at rtol /
+            ``coarse_factor**k``.
+    """
+
+    accuracy: float = DEFAULT_ACCURACY
+    rounds: int = MAX_REFINE
+    honesty: float = HONESTY
+    sensitive: float = SENSITIVE
+    ladder: tuple[float, ...] = PAIRED_LADDER
+    coarse_factor: float = COARSE_FACTOR
+
+    def __post_init__(self):
+        def put(name, value):  # frozen: the checked values replace the given ones
+            object.__setattr__(self, name, value)
+
+        put("accuracy", checks.positive("Refinement.accuracy", self.accuracy))
+        put("rounds", checks.count("Refinement.rounds", self.rounds, 0, 8))
+        put("honesty", checks.threshold("Refinement.honesty", self.honesty, 0.0, np.inf))
+        put("sensitive", checks.threshold("Refinement.sensitive", self.sensitive, 0.0, np.inf))
+        put("coarse_factor", checks.threshold("Refinement.coarse_factor", self.coarse_factor, 1.0, np.inf))
+        try:
+            ladder = tuple(float(x) for x in self.ladder)
+        except (TypeError, ValueError):
+            ladder = ()
+        rising = all(b > a for a, b in zip(ladder, ladder[1:]))
+        if not ladder or not np.all(np.isfinite(ladder)) or ladder[0] <= 1 or not rising:
+            raise ValueError(f"Refinement.ladder must be increasing finite factors > 1, got {self.ladder!r}")
+        put("ladder", ladder)
+
+    def unverified(self, err, status, e_nes=None):
+        """Where this rule's error bound cannot vouch for E_NES (``unverified``).
+
+        Args:
+            err: error estimates.
+            status: the runs' status words.
+            e_nes: the runs' E_NES (an exactly zero estimate of a nonzero E_NES
+                vouches for nothing).
+
+        Returns:
+            A boolean array of err's shape.
+        """
+        return unverified(err, status, self, e_nes)
+
+    def flag(self, err, status, e_nes=None):
+        """``status`` with INACCURATE where ``unverified`` under this rule.
+
+        Args:
+            err: error estimates.
+            status: the runs' status words.
+            e_nes: the runs' E_NES.
+
+        Returns:
+            The status words.
+        """
+        return flag(err, status, self, e_nes)
+
+
+def as_rule(accuracy, rounds: int | None = None) -> Refinement:
+    """A ``Refinement`` from one (its rounds replaced by ``rounds`` when given), or
+    from an accuracy (with ``rounds``, default ``MAX_REFINE``)."""
+    if isinstance(accuracy, Refinement):
+        return accuracy if rounds is None else dataclasses.replace(accuracy, rounds=rounds)
+    return Refinement(accuracy=accuracy, rounds=MAX_REFINE if rounds is None else rounds)
+
+
+def rule_from(refine, accuracy, default_rounds: int) -> Refinement:
+    """The rule of a face's ``refine`` (rounds or a ``Refinement``) and ``accuracy``
+    keywords: a ``Refinement`` carries its own accuracy, so ``accuracy`` must then be
+    left at its default or equal it."""
+    if isinstance(refine, Refinement):
+        if accuracy is not None and float(accuracy) not in (DEFAULT_ACCURACY, refine.accuracy):
+            raise ValueError(f"accuracy={accuracy!r} beside refine=Refinement(accuracy={refine.accuracy!r}): give the "
+                             "accuracy in the Refinement")  # fmt: skip
+        return refine
+    rounds = default_rounds if refine is None else checks.count("refine", refine, 0, 8)
+    return Refinement(accuracy=checks.positive("accuracy", DEFAULT_ACCURACY if accuracy is None else accuracy),
+                      rounds=rounds)  # fmt: skip
+
+
+def unverified(err, status, accuracy: float | Refinement, e_nes=None):
     """Where the estimate cannot vouch for E_NES within ``accuracy``: the error bound
-    ``HONESTY * err`` above it, no finite estimate, or (with ``e_nes``) an estimate
-    that is exactly zero for a nonzero E_NES (the two runs took the very same steps,
-    as when every step is pinned to a load's sample times: their agreement vouches
-    for nothing); failed runs say so already.
+    ``honesty * err`` (``HONESTY`` by default) above it, no finite estimate, or (with
+    ``e_nes``) an estimate that is exactly zero for a nonzero E_NES (the two runs took
+    the very same steps, as when every step is pinned to a load's sample times: their
+    agreement vouches for nothing); failed runs say so already.
 
     Args:
         err: error estimates (NaN where not computed counts as unverified).
         status: the runs' status words.
-        accuracy: the wanted E_NES accuracy.
+        accuracy: the wanted E_NES accuracy, or a ``Refinement``.
         e_nes: the runs' E_NES, for the exact-zero rule.
 
     Returns:
         A boolean array of err's shape.
     """
     xp = _xp(err, status)
-    bad = (HONESTY * err > accuracy) | ~xp.isfinite(err)
+    rule = as_rule(accuracy)
+    bad = (rule.honesty * err > rule.accuracy) | ~xp.isfinite(err)
     if e_nes is not None:
         bad = bad | ((err == 0) & (xp.asarray(e_nes) != 0))
     return bad & ((status & FAILED) == 0)
 
 
-def flag(err, status, accuracy: float, e_nes=None):
+def flag(err, status, accuracy: float | Refinement, e_nes=None):
     """``status`` with INACCURATE where ``unverified``."""
     xp = _xp(err, status)
     return status | xp.where(unverified(err, status, accuracy, e_nes), INACCURATE, 0).astype(status.dtype)
@@ -83,9 +184,10 @@ class Refined(NamedTuple):
     unsettled: np.ndarray
 
 
-def refine_runs(results: dict, err: np.ndarray, run: Callable, controller, accuracy: float,
-           rounds: int = MAX_REFINE) -> Refined:  # fmt: skip
-    """Rerun the unverified lanes at ``controller.coarse(1 / 4**k)``, k = 1 .. rounds.
+def refine_runs(results: dict, err: np.ndarray, run: Callable, controller, accuracy: float | Refinement,
+           rounds: int | None = None) -> Refined:  # fmt: skip
+    """Rerun the unverified lanes at ``controller.coarse(1 / 4**k)``, k = 1 .. rounds
+    (the rule's ``coarse_factor``, 4 by default, for the 4).
 
     A lane is settled when two successive refinements (k >= 2) agree within
     ``accuracy / HONESTY``. A refined run that fails keeps the lane's previous result,
@@ -97,12 +199,13 @@ def refine_runs(results: dict, err: np.ndarray, run: Callable, controller, accur
         err: the lanes' estimates.
         run: ``run(lanes, controller) -> dict`` of the same arrays for those lanes.
         controller: the original run's (adaptive) controller.
-        accuracy: the wanted E_NES accuracy.
-        rounds: most refinement rounds.
+        accuracy: the wanted E_NES accuracy, or a ``Refinement`` (the rule).
+        rounds: most refinement rounds (default: the rule's).
 
     Returns:
         A ``Refined``.
     """
+    rule = as_rule(accuracy, rounds)
     results = {k: np.array(v, copy=True) for k, v in results.items()}
     err = np.array(err, float, copy=True)
     n = err.shape[0]
@@ -112,12 +215,12 @@ def refine_runs(results: dict, err: np.ndarray, run: Callable, controller, accur
     # the companion took the very same steps): a finer tolerance pins them again, so
     # such lanes are flagged without rerunning
     pinned = (err == 0) & (np.asarray(results["e_nes"]) != 0)
-    todo = np.flatnonzero(unverified(err, results["status"], accuracy, results["e_nes"]) & ~pinned)
+    todo = np.flatnonzero(unverified(err, results["status"], rule, results["e_nes"]) & ~pinned)
     unsettled[pinned] = True
-    for k in range(1, rounds + 1):
+    for k in range(1, rule.rounds + 1):
         if not todo.size:
             break
-        res = run(todo, controller.coarse(COARSE_FACTOR**-k))
+        res = run(todo, controller.coarse(rule.coarse_factor**-k))
         good = (np.asarray(res["status"]) & FAILED) == 0
         unsettled[todo[~good]] = True
         keep, res = todo[good], {f: np.asarray(v)[good] for f, v in res.items()}
@@ -126,17 +229,18 @@ def refine_runs(results: dict, err: np.ndarray, run: Callable, controller, accur
         for f, v in res.items():
             results[f][keep] = v
         refinements[keep] = k
-        settled = (k >= 2) & (HONESTY * diff <= accuracy) & ~((diff == 0) & (res["e_nes"] != 0))
+        settled = (k >= 2) & (rule.honesty * diff <= rule.accuracy) & ~((diff == 0) & (res["e_nes"] != 0))
         todo = keep[~settled]
     unsettled[todo] = True
     return Refined(results, err, refinements, unsettled)
 
 
-def refine_paired(results: dict, err: np.ndarray, run: Callable, controller, accuracy: float,
-                  rounds: int = MAX_REFINE, run_many: Callable | None = None) -> Refined:  # fmt: skip
+def refine_paired(results: dict, err: np.ndarray, run: Callable, controller, accuracy: float | Refinement,
+                  rounds: int | None = None, run_many: Callable | None = None) -> Refined:  # fmt: skip
     """Refinement of runs that carry their own companion (lockstep runs with the same
     run at twice the step, ``e_nes_companion``): rerun the unverified lanes at
-    ``controller.coarse(1 / 4**k)``, k = 1 .. rounds.
+    ``controller.coarse(1 / ladder[k - 1])``, k = 1 .. rounds (the rule's ``ladder``:
+    4, 16, 64 by default).
 
     A lane settles at round k when two independent checks vouch for it: the new run's
     own estimate (its difference from its companion) and its agreement with the
@@ -163,28 +267,31 @@ def refine_paired(results: dict, err: np.ndarray, run: Callable, controller, acc
         err: the lanes' estimates.
         run: ``run(lanes, controller) -> dict`` of the same arrays for those lanes.
         controller: the original run's (adaptive) controller.
-        accuracy: the wanted E_NES accuracy.
-        rounds: most refinement rounds.
+        accuracy: the wanted E_NES accuracy, or a ``Refinement`` (the rule: its
+            ``honesty``, ``sensitive`` and ``ladder``).
+        rounds: most refinement rounds (default: the rule's).
         run_many: ``run_many([(lanes, controller), ...]) -> [dict, ...]``, the runs
             of several rounds at once (default: one after the other with ``run``).
 
     Returns:
         A ``Refined``.
     """
+    rule = as_rule(accuracy, rounds)
+    rounds, ladder_ = rule.rounds, rule.ladder
     run_many = run_many or (lambda jobs: [run(lanes, ctl) for lanes, ctl in jobs])
     results = {k: np.array(v, copy=True) for k, v in results.items()}
     err = np.array(err, float, copy=True)
     n = err.shape[0]
     refinements = np.zeros(n, np.int32)
     unsettled = np.zeros(n, bool)
-    todo = np.flatnonzero(unverified(err, results["status"], accuracy, results["e_nes"]))
+    todo = np.flatnonzero(unverified(err, results["status"], rule, results["e_nes"]))
     # A first disagreement far beyond the accuracy marks a sensitive point: one
     # agreeing refinement is not enough there (the runs of a range of step sizes can
     # all sit on the same wrong branch), two successive ones must agree.
-    sensitive = HONESTY * err > SENSITIVE * accuracy
+    sensitive = rule.honesty * err > rule.sensitive * rule.accuracy
 
     def ladder(k: int):
-        return controller.coarse(1.0 / PAIRED_LADDER[min(k, len(PAIRED_LADDER)) - 1])
+        return controller.coarse(1.0 / ladder_[min(k, len(ladder_)) - 1])
 
     ahead = None  # (lanes, results) of the next round, run beside this one
     for k in range(1, rounds + 1):
@@ -209,7 +316,7 @@ def refine_paired(results: dict, err: np.ndarray, run: Callable, controller, acc
         for f, v in res.items():
             results[f][keep] = v
         refinements[keep] = k
-        vouched = (HONESTY * err[keep] <= accuracy) & ~degenerate & ((k >= 2) | ~sensitive[keep])
+        vouched = (rule.honesty * err[keep] <= rule.accuracy) & ~degenerate & ((k >= 2) | ~sensitive[keep])
         todo = keep[~vouched]
     unsettled[todo] = True
     return Refined(results, err, refinements, unsettled)
@@ -243,7 +350,7 @@ def _with_ahead(todo: np.ndarray, ahead: tuple, run: Callable) -> dict:
     return out
 
 
-def final_status(status: np.ndarray, err: np.ndarray, unsettled: np.ndarray, accuracy: float,
+def final_status(status: np.ndarray, err: np.ndarray, unsettled: np.ndarray, accuracy: float | Refinement,
                  e_nes=None) -> np.ndarray:  # fmt: skip
     """Status words after refinement: INACCURATE where unverified or unsettled."""
     status = np.asarray(status) & ~INACCURATE

@@ -36,12 +36,12 @@ from nesjax.engine.lockstep import MAX_BLOCK, REFINE_BLOCK, run_lockstep, struct
 from nesjax.engine.modal import ModalSystem, analyse_structures, modal_lanes
 from nesjax.engine.programs import jit
 from nesjax.engine.refine import (
-    COARSE_FACTOR,
-    DEFAULT_ACCURACY,
+    Refinement,
     final_status,
     flag,
     refine_paired,
     refine_runs,
+    rule_from,
     side_by_side,
 )
 from nesjax.engine.saving import (
@@ -462,14 +462,14 @@ def squeeze_single(sol: Solution, layout: Layout) -> Solution:
                                                                  delta=s.delta[..., 0]))  # fmt: skip
 
 
-def with_estimate(fine: Solution, coarse: Solution, accuracy: float) -> Solution:
+def with_estimate(fine: Solution, coarse: Solution, rule: float | Refinement) -> Solution:
     """``fine`` with its error estimate |E_NES(fine) - E_NES(coarse)| and INACCURATE
-    where that cannot vouch for ``accuracy`` (``refine.unverified``)."""
+    where that cannot vouch for the rule's accuracy (``refine.unverified``)."""
     leaves = (fine.e_nes, coarse.e_nes, fine.status)
     xp = jnp if any(isinstance(a, jax.core.Tracer) for a in leaves) else np  # no eager device ops
     e_fine, e_coarse, status = (xp.asarray(a) for a in leaves)
     err = xp.abs(e_fine - e_coarse)
-    return dataclasses.replace(fine, error_estimate=err, status=flag(err, status, accuracy, e_fine),
+    return dataclasses.replace(fine, error_estimate=err, status=flag(err, status, rule, e_fine),
                                refinements=xp.zeros(err.shape, xp.int32))  # fmt: skip
 
 
@@ -479,8 +479,8 @@ def _take_lanes(tree, lanes: np.ndarray, n_pad: int):
     return jax.tree_util.tree_map(lambda a: np.asarray(a)[idx], tree)
 
 
-def refine_lanes(sol: Solution, flat: System, controller, opts: Options, static: Static, accuracy: float,
-                 rounds: int, run_lanes=None) -> Solution:  # fmt: skip
+def refine_lanes(sol: Solution, flat: System, controller, opts: Options, static: Static, rule: Refinement,
+                 run_lanes=None) -> Solution:  # fmt: skip
     """Refinement over the lanes of a flat run: the unverified lanes rerun together
     (padded to a ``lane_bucket``, so a few refined lanes compile a small program);
     ``refine_paired`` when the runs carry a companion (``static.companion``), else
@@ -504,12 +504,11 @@ def refine_lanes(sol: Solution, flat: System, controller, opts: Options, static:
 
     start, err = as_dict([v for _, v in paths]), np.asarray(sol.error_estimate)
     if static.companion:
-        done = refine_paired(start, err, run, controller, accuracy, rounds,
-                             run_many=functools.partial(side_by_side, run))  # fmt: skip
+        done = refine_paired(start, err, run, controller, rule, run_many=functools.partial(side_by_side, run))
     else:
-        done = refine_runs(start, err, run, controller, accuracy, rounds)
+        done = refine_runs(start, err, run, controller, rule)
     res = {k: done.results[plain.get(k, k)] for k in names}
-    res[".status"] = final_status(res[".status"], done.err, done.unsettled, accuracy, res[".e_nes"])
+    res[".status"] = final_status(res[".status"], done.err, done.unsettled, rule, res[".e_nes"])
     out = jax.tree_util.tree_unflatten(treedef, [res[k] for k in names])
     return dataclasses.replace(out, error_estimate=done.err, refinements=done.refinements)
 
@@ -528,16 +527,16 @@ def _run_chunks(flat: System, lanes: np.ndarray, controller, opts: Options, stat
     return jax.tree_util.tree_map(lambda *a: np.concatenate(a), *pieces)
 
 
-def _paired_batch(flat: System, n: int, controller, opts: Options, static: Static, accuracy: float, rounds: int,
+def _paired_batch(flat: System, n: int, controller, opts: Options, static: Static, rule: Refinement,
                   chunk: int = BATCH_CHUNK) -> Solution:  # fmt: skip
     """A batch in lockstep chunks, each lane with its companion at twice the step (the
     estimate) and the unverified lanes refined in chunks of similar cost: what a map
     does with a list of designs."""
     sol = _run_chunks(flat, np.arange(n), controller, opts, static, chunk)
     err = np.abs(sol.e_nes - sol.e_nes_companion)
-    sol = dataclasses.replace(sol, error_estimate=err, status=flag(err, sol.status, accuracy, sol.e_nes),
+    sol = dataclasses.replace(sol, error_estimate=err, status=flag(err, sol.status, rule, sol.e_nes),
                               refinements=np.zeros(n, np.int32))  # fmt: skip
-    if not rounds:
+    if not rule.rounds:
         return sol
     wanted = np.asarray(sol.n_wanted)
 
@@ -549,7 +548,7 @@ def _paired_batch(flat: System, n: int, controller, opts: Options, static: Stati
         back = np.argsort(by_cost)
         return jax.tree_util.tree_map(lambda a: a[back], out)
 
-    return refine_lanes(sol, flat, controller, opts, static, accuracy, rounds, run_lanes)
+    return refine_lanes(sol, flat, controller, opts, static, rule, run_lanes)
 
 
 def solve(
@@ -561,8 +560,8 @@ def solve(
     saveat: SaveAt | None = None,
     max_steps: int | None = None,
     estimate: bool = False,
-    accuracy: float = DEFAULT_ACCURACY,
-    refine: int = 0,
+    accuracy: float | None = None,
+    refine: int | Refinement = 0,
     adjoint=None,
     lockstep: int = 0,
 ) -> Solution:
@@ -582,11 +581,14 @@ def solve(
         max_steps: limit on accepted + rejected steps.
         estimate: also run a coarser companion and report ``error_estimate``.
         accuracy: with ``estimate``, runs whose error bound (``HONESTY`` x the
-            estimate) exceeds it are refined or get INACCURATE.
+            estimate) exceeds it are refined or get INACCURATE (default
+            ``DEFAULT_ACCURACY``).
         refine: with ``estimate`` and an adaptive controller, at most this many
-            refinement rounds for unverified lanes (``nesjax.engine.refine``); not
-            under a JAX transformation (the decision needs concrete values: such
-            lanes keep INACCURATE).
+            refinement rounds for unverified lanes (``nesjax.engine.refine``), or the
+            whole rule as a ``Refinement`` (its accuracy, rounds, honesty factor,
+            tolerance ladder; ``accuracy`` then left out); not under a JAX
+            transformation (the decision needs concrete values: such lanes keep
+            INACCURATE).
         adjoint: ``Forward(wrt)`` or ``Reverse(wrt)`` (``nesjax.engine``): also the
             derivatives of E_NES along the leaf paths ``wrt``, in
             ``Solution.gradients`` (no estimate then).
@@ -608,10 +610,9 @@ def solve(
     scheme = Yoshida4() if scheme is None else scheme
     controller = EnesController() if controller is None else controller
     saveat = SaveAt() if saveat is None else saveat
-    accuracy = checks.positive("accuracy", accuracy)
+    rule = rule_from(refine, accuracy, 0)
     if not isinstance(estimate, bool | np.bool_):
         raise ValueError(f"estimate must be True or False, got {estimate!r}")
-    rounds = checks.count("refine", refine, 0, 8)
     block = checks.count("lockstep", lockstep, 0, MAX_BLOCK)
     if block and (adjoint is not None or saveat.count(t_end) or _traced(system)):
         raise ValueError("solve: a lockstep run keeps no time series and carries no derivatives (adjoint, "
@@ -627,7 +628,7 @@ def solve(
     if block:  # lockstep chunks; with an estimate each lane carries its companion at twice the step
         n = int(np.prod(shape))
         if estimate:
-            sol = _paired_batch(flat, n, controller, opts, static._replace(companion=(2,)), accuracy, rounds)
+            sol = _paired_batch(flat, n, controller, opts, static._replace(companion=(2,)), rule)
         else:
             sol = _run_chunks(flat, np.arange(n), controller, opts, static, BATCH_CHUNK)
         return squeeze_single(unflatten(sol, shape), static.layout)
@@ -637,9 +638,9 @@ def solve(
     if estimate:  # same static options: the compiled program is reused
         # the companion carries no tangents: under jax.grad it costs one primal run
         companion = jax.lax.stop_gradient(flat) if traced else flat
-        sol = with_estimate(sol, solve_fn(companion, controller.coarse(COARSE_FACTOR), opts, static), accuracy)
-        if rounds and controller.adaptive and not traced:
-            sol = refine_lanes(sol, flat, controller, opts, static, accuracy, rounds)
+        sol = with_estimate(sol, solve_fn(companion, controller.coarse(rule.coarse_factor), opts, static), rule)
+        if rule.rounds and controller.adaptive and not traced:
+            sol = refine_lanes(sol, flat, controller, opts, static, rule)
     return squeeze_single(unflatten(sol, shape), static.layout)
 
 

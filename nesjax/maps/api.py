@@ -20,6 +20,7 @@ from nesjax.engine import (
     MAX_REFINE,
     REFINE_BLOCK,
     Controller,
+    Refinement,
     Scheme,
     final_status,
     lane_bucket,
@@ -27,6 +28,7 @@ from nesjax.engine import (
     make_options,
     make_scheme,
     make_static,
+    rule_from,
 )
 from nesjax.maps.axes import system_grid
 from nesjax.maps.dataset import annotate
@@ -76,7 +78,7 @@ def efficiency_map(
     scheme: str | Scheme = "yoshida4",
     cubic: str | None = None,
     lockstep: bool = True,
-    refine: int = MAX_REFINE,
+    refine: int | Refinement = MAX_REFINE,
     controller: Controller | None = None,
 ):
     """E_NES over a grid of parameters (or a list of designs), as an ``xarray.Dataset``.
@@ -120,7 +122,8 @@ def efficiency_map(
             first bound exceeded ``SENSITIVE`` accuracies), with per-lane clocks when
             two successive refinements agree; the finest run is kept, ``refinements``
             counts the rounds, and a point that does not settle keeps INACCURATE.
-            0: none.
+            0: none. Or the whole rule, ``nj.Refinement(accuracy=..., rounds=...,
+            honesty=..., ladder=...)``, which then carries the accuracy.
         workers: > 1: run on a Dask cluster of that many worker processes on this
             machine (``nesjax.cluster.local_cluster``; needs ``nesjax[dask]``). On
             CPU, in-process devices (``nesjax.configure(cpu_devices=...)``) cost
@@ -161,8 +164,9 @@ def efficiency_map(
     # as given: what worker processes are started with
     params = Params() if params is None else params
     system = as_system(params, n_modes)  # the model given, as the System the map runs
-    _check_options(chunk_size, accuracy, workers, client, share, store, lockstep, refine, estimate, sort, progress,
-                   timeout)  # fmt: skip
+    refinement = rule_from(refine, accuracy, MAX_REFINE)
+    _check_options(chunk_size, refinement.accuracy, workers, client, share, store, lockstep, refinement.rounds, estimate, sort,
+                   progress, timeout)  # fmt: skip
     if rtol is None and controller is None:
         rtol = LOCKSTEP_RTOL if lockstep else DEFAULT_RTOL
     controller = make_controller(rtol=rtol, dt=dt, dt0=dt0, dt_min=dt_min, dt_max=dt_max, controller=controller)
@@ -182,7 +186,7 @@ def efficiency_map(
         # the estimate rides along in lockstep: the same run at twice the step, in the same loop
         paired = bool(estimate and lockstep and controller.adaptive)
         static = static._replace(companion=(COMPANION,) if paired else ())
-        record = _record(grid, rule, opts, controller, static, chunk, estimate, sort, refine, accuracy)
+        record = _record(grid, rule, opts, controller, static, chunk, estimate, sort, refinement)
         st = Store(store, fingerprint(grid.points, record), record) if store is not None else None
 
         sweep = _sweeper(grid.points, static, group, n_dev, opts, st, progress, cluster, timeout)
@@ -192,35 +196,40 @@ def efficiency_map(
         # already fill them, and threads on top made the rounds slower (32 x 32 map,
         # 2 CPU devices: 1.0-1.5 s of refinement without threads, 2.1-2.2 s with); on
         # a cluster of 2 workers they changed nothing (3.10 s against 3.13 s)
-        passes = run_passes(sweep, grid.n, controller, estimate, sort, refine, accuracy, chunk, n_dev,
+        passes = run_passes(sweep, grid.n, controller, estimate, sort, refinement, chunk, n_dev,
                             threads=cluster is None and n_dev == 1)  # fmt: skip
-    attrs = _attrs(opts, controller, system, static, scheme_obj, str(record["rule"] or ""), accuracy, estimate,
+    attrs = _attrs(opts, controller, system, static, scheme_obj, str(record["rule"] or ""), refinement, estimate,
                    chunk, n_dev, n_proc, lockstep)  # fmt: skip
-    return _dataset(grid, passes, attrs, accuracy, wall0)
+    return _dataset(grid, passes, attrs, refinement, wall0)
 
 
-def _attrs(opts, controller, system, static, scheme, rule: str, accuracy, estimate, chunk, n_dev, n_proc,
-           lockstep) -> dict:  # fmt: skip
+def _attrs(opts, controller, system, static, scheme, rule: str, refinement: Refinement, estimate, chunk, n_dev,
+           n_proc, lockstep) -> dict:  # fmt: skip
     """The run settings a map's Dataset carries as attributes."""
     return dict(
         t_end=float(opts.t_end), rtol=float(controller.rtol) if controller.adaptive else 0.0,
         n_modes=int(getattr(system.structure, "n_modes", 0)), structure=static.layout.structure,
         scheme=scheme.name, cubic=scheme.cubic,
         fixed_dt=float(controller.dt) if not controller.adaptive else 0.0, rule=rule,
-        accuracy=float(accuracy), coarse_factor=COARSE_FACTOR if estimate else 0.0, chunk_size=chunk,
-        n_devices=n_dev, n_processes=n_proc, lockstep=int(lockstep),
+        accuracy=float(refinement.accuracy), coarse_factor=refinement.coarse_factor if estimate else 0.0,
+        chunk_size=chunk, n_devices=n_dev, n_processes=n_proc, lockstep=int(lockstep),
+        refine=int(refinement.rounds), honesty=float(refinement.honesty),
     )  # fmt: skip
 
 
-def _record(grid, rule, opts, controller, static, chunk: int, estimate, sort, refine, accuracy) -> dict:
+def _record(grid, rule, opts, controller, static, chunk: int, estimate, sort, refinement: Refinement) -> dict:
     """Everything that decides a map's numbers: the store's manifest (a store made
-    with another record is refused, not resumed)."""
-    return {
+    with another record is refused, not resumed). A rule with other than the default
+    honesty, sensitivity, ladder or companion factor is recorded too (the default's
+    record is the one stores were always made with)."""
+    other = {f: getattr(refinement, f) for f in ("honesty", "sensitive", "ladder", "coarse_factor")
+             if getattr(refinement, f) != getattr(Refinement(), f)}  # fmt: skip
+    return ({"refinement": {k: list(v) if isinstance(v, tuple) else v for k, v in other.items()}} if other else {}) | {
         "axes": {k: v.tolist() for k, v in grid.axes.items()}, "rule": getattr(rule, "__name__", rule),
         **grid.description, "options": {**{k: float(v) for k, v in opts._asdict().items()},
                                         **{k: float(v) for k, v in named_leaves(controller).items()}},
         "static": repr(static), "chunk": chunk, "estimate": bool(estimate), "sort": bool(sort),
-        "coarse_factor": COARSE_FACTOR, "refine": int(refine), "accuracy": float(accuracy),
+        "coarse_factor": COARSE_FACTOR, "refine": int(refinement.rounds), "accuracy": float(refinement.accuracy),
     }  # fmt: skip
 
 
@@ -313,13 +322,13 @@ def _grid(model, system: System, axes, rule, n_modes: int) -> Grid:
                 base_attrs={f"param_{k}": v for k, v in values.items()})  # fmt: skip
 
 
-def _passes(sweep, n, controller, estimate, sort, refine, accuracy, chunk, n_dev, threads=True) -> Passes:
+def _passes(sweep, n, controller, estimate, sort, refinement: Refinement, chunk, n_dev, threads=True) -> Passes:
     """Per-lane clocks (or no estimate): the coarse pass (the estimate and each point's
     cost), the fine pass in cost order, and the refinement rounds."""
     natural = np.arange(n)
     timings, coarse = {}, None
     if estimate:
-        res, timings["coarse_seconds"] = sweep("coarse", natural, controller.coarse(COARSE_FACTOR))
+        res, timings["coarse_seconds"] = sweep("coarse", natural, controller.coarse(refinement.coarse_factor))
         coarse = in_point_order(res, natural, n)
     order = np.argsort(coarse["n_wanted"], kind="stable") if coarse is not None and sort else natural
     res, timings["fine_seconds"] = sweep("fine", order, controller)
@@ -327,13 +336,14 @@ def _passes(sweep, n, controller, estimate, sort, refine, accuracy, chunk, n_dev
     efficiency = lane_efficiency(res["n_wanted"], res["n_steps"], chunk, n_dev)
     err = np.abs(fine["e_nes"] - coarse["e_nes"]) if coarse is not None else np.full(n, np.nan)
     refinements, unsettled = np.zeros(n, np.int32), np.zeros(n, bool)
-    if coarse is not None and controller.adaptive and refine:
+    if coarse is not None and controller.adaptive and refinement.rounds:
         fine, err, refinements, unsettled, timings["refine_seconds"] = refine_points(fine, err, sweep, controller,
-                                                                               accuracy, refine)  # fmt: skip
+                                                                               refinement)  # fmt: skip
     return Passes(fine, coarse, err, refinements, unsettled, efficiency, timings)
 
 
-def _paired_passes(sweep, n, controller, estimate, sort, refine, accuracy, chunk, n_dev, threads=True) -> Passes:
+def _paired_passes(sweep, n, controller, estimate, sort, refinement: Refinement, chunk, n_dev,
+                   threads=True) -> Passes:  # fmt: skip
     """Lockstep with a companion: one pass gives each point's E_NES and its estimate
     (the difference from the same run at twice the step, in the same loop); the
     refinement rounds rerun the unverified points, sorted by their wanted steps when
@@ -346,20 +356,20 @@ def _paired_passes(sweep, n, controller, estimate, sort, refine, accuracy, chunk
     err = np.abs(fine["e_nes"] - fine["e_nes_companion"])
     coarse = {"e_nes": fine["e_nes_companion"].copy()}
     refinements, unsettled = np.zeros(n, np.int32), np.zeros(n, bool)
-    if refine:
+    if refinement.rounds:
         fine, err, refinements, unsettled, timings["refine_seconds"] = refine_points(
-            fine, err, sweep, controller, accuracy, refine, paired=True, sort=sort, threads=threads)  # fmt: skip
+            fine, err, sweep, controller, refinement, paired=True, sort=sort, threads=threads)  # fmt: skip
     return Passes(fine, coarse, err, refinements, unsettled, efficiency, timings)
 
 
-def _dataset(grid: Grid, passes: Passes, attrs: dict, accuracy: float, wall0: float):
+def _dataset(grid: Grid, passes: Passes, attrs: dict, refinement: Refinement, wall0: float):
     """The map as an ``xarray.Dataset`` (one dimension per axis)."""
     import xarray as xr
 
     shape = tuple(v.size for v in grid.axes.values())
     dims = tuple(grid.axes)
     fine, coarse = passes.fine, passes.coarse
-    status = final_status(fine["status"], passes.err, passes.unsettled, accuracy, fine["e_nes"]) \
+    status = final_status(fine["status"], passes.err, passes.unsettled, refinement, fine["e_nes"]) \
         if coarse is not None else fine["status"]  # fmt: skip
     data = {name: (dims, fine[name].reshape(shape)) for name in RESULT_FIELDS if name != "e_nes_companion"}
     data["status"] = (dims, status.reshape(shape))

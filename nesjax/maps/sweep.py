@@ -182,9 +182,9 @@ def in_point_order(results: dict, order: np.ndarray, n: int) -> dict:
     return out
 
 
-def refine_points(fine: dict, err: np.ndarray, sweep, controller, accuracy: float, rounds: int,
-                  paired: bool = False, sort: bool = True, threads: bool = True):  # fmt: skip
-    """``nesjax.engine.refine`` over map points: each round's points in one batched
+def refine_points(fine: dict, err: np.ndarray, sweep, controller, rule, paired: bool = False, sort: bool = True,
+                  threads: bool = True):  # fmt: skip
+    """``nesjax.engine.refine`` over map points under ``rule`` (a ``Refinement``): each round's points in one batched
     sweep, sorted by their wanted steps (``sort``); ``paired``: the runs carry their
     own companion (``refine_paired``; ``threads``: the rounds it can run at once run
     side by side in threads, here, not on a cluster). Returns the refined results, estimates,
@@ -210,10 +210,9 @@ def refine_points(fine: dict, err: np.ndarray, sweep, controller, accuracy: floa
         return out
 
     if paired:
-        done = refine_paired(fine, err, run, controller, accuracy, rounds,
-                             run_many=run_many if threads else None)  # fmt: skip
+        done = refine_paired(fine, err, run, controller, rule, run_many=run_many if threads else None)
     else:
-        done = refine_runs(fine, err, run, controller, accuracy, rounds)
+        done = refine_runs(fine, err, run, controller, rule)
     return done.results, done.err, done.refinements, done.unsettled, sum(seconds)
 
 
