@@ -26,7 +26,6 @@ from nesjax.engine import (  # noqa: E402  # noqa: E402
 from nesjax.linear import mode_shapes, natural_frequencies  # noqa: E402
 from nesjax.maps import efficiency_map, fig5_rule, save_map, save_mat  # noqa: E402
 from nesjax.model import Model, assemble  # noqa: E402
-from nesjax.modes import ddphi, dphi, free_free_roots, phi  # noqa: E402
 from nesjax.params import PARAM_NAMES, Params  # noqa: E402
 from nesjax.physics import (  # noqa: E402
     NES,
@@ -47,6 +46,7 @@ from nesjax.physics import (  # noqa: E402
     Sampled,
     System,
 )
+from nesjax.physics.modes import ddphi, dphi, free_free_roots, phi  # noqa: E402
 from nesjax.physics.serialize import load_system, save_system  # noqa: E402
 from nesjax.simulate import simulate  # noqa: E402
 

@@ -44,6 +44,7 @@ class Model:
         b2: b(x) at the right edge x = +1/2 (where F2 acts).
         bs: b(x) at the attachment point xs.
         s: the NES direction (s @ q = NES displacement minus the beam's at xs).
+        nes: the NES element of ``params.to_system`` (its law gives the energy).
     """
 
     params: Params
@@ -54,6 +55,7 @@ class Model:
     b2: Any
     bs: Any
     s: Any
+    nes: Any = None
 
     @property
     def n_dof(self) -> int:
@@ -88,7 +90,7 @@ class Model:
         Returns:
             The force, shaped like ``delta``.
         """
-        return _nes(self.params).force(delta) + self.params.cs * ddelta
+        return self.nes.force(delta) + self.params.cs * ddelta
 
     def energies(self, q, v):
         """Kinetic, linear elastic (beam + supports) and NES spring energies.
@@ -102,13 +104,7 @@ class Model:
         """
         kinetic = 0.5 * v @ self.M @ v
         elastic = 0.5 * q @ self.K @ q
-        return kinetic, elastic, _nes(self.params).potential(self.s @ q)
-
-
-def _nes(params: Params):
-    from nesjax.physics import NES
-
-    return NES(mass=params.ms, alpha=params.alpha, damping=params.cs, at=params.xs)
+        return kinetic, elastic, self.nes.potential(self.s @ q)
 
 
 def assemble(params: Params, n_modes: int = 7) -> Model:
@@ -139,4 +135,4 @@ def assemble(params: Params, n_modes: int = 7) -> Model:
     pick = lambda a: a[jnp.ix_(order, order)]  # noqa: E731
     row = lambda at: system.point_row(at)[order]  # noqa: E731
     return Model(params=params, M=pick(M), C=pick(C), K=pick(K), b1=row("x1"), b2=row("x2"), bs=row(params.xs),
-                 s=system.nes_direction(0)[order])  # fmt: skip
+                 s=system.nes_direction(0)[order], nes=system.nes[0])  # fmt: skip

@@ -80,6 +80,13 @@ def check_params(values: dict[str, Any]) -> None:
     except ValueError:
         batched = {n: s for n, s in shapes.items() if s}
         raise ValueError(f"the batch shapes of the parameters do not broadcast together: {batched}") from None
+    loads = [values.get(n) for n in ("A1", "A2")]
+    if all(v is not None and not isinstance(v, jax.core.Tracer) for v in loads):
+        both = (np.asarray(loads[0], float) == 0) & (np.asarray(loads[1], float) == 0)
+        if np.any(both):
+            where = "" if both.ndim == 0 else f" at {int(np.count_nonzero(both))} of {both.size} design(s)"
+            raise ValueError(f"parameters 'A1' and 'A2' are both 0{where}: no load, no input energy, so "
+                             "E_NES = E_d / W_in is undefined; give at least one non-zero shock amplitude")  # fmt: skip
 
 
 @jax.tree_util.register_pytree_node_class

@@ -6,8 +6,6 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from nesjax.physics.loads import HalfSine
-from nesjax.physics.structures import FreeFreeBeam
 from nesjax.physics.system import System, batch_shape
 
 
@@ -47,13 +45,5 @@ def check_input(system: System) -> None:
     if np.any(none):
         where = "" if none.ndim == 0 else f" at {int(np.count_nonzero(none))} of {none.size} design(s)"
         why = f" ({'; '.join(still)})" if still else ""
-        if _is_paper(system) and not still:
-            raise ValueError(f"parameters 'A1' and 'A2' are both 0{where}: no load, no input energy, so "
-                             "E_NES = E_d / W_in is undefined; give at least one non-zero shock amplitude")
         raise ValueError(f"the loads put no energy in{where}{why}: every force is zero or acts where the "
                          "structure cannot move, and no initial condition: E_NES = E_d / W_in is undefined")
-
-
-def _is_paper(system: System) -> bool:
-    return (isinstance(system.structure, FreeFreeBeam) and len(system.loads) == 2
-            and all(isinstance(ld, HalfSine) for ld in system.loads))  # fmt: skip

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nesjax.modes import (
+from nesjax.physics.modes import (
     cantilever_phi,
     cantilever_roots,
     free_free_roots,
