@@ -164,6 +164,20 @@ def cluster_options(args) -> dict:
     return {"workers": 1 if workers is None else workers}  # 1: in-process devices share the cores
 
 
+def add_output_flags(p: argparse.ArgumentParser, *, out: str | None = None, save: str | None = None,
+                     plot: str | None = None, json: str | None = None, quiet: str | None = None) -> None:
+    """The flags by which a command hands its results over, each given with its help
+    (None: the command has no such flag): files (``--out``, ``--save``, ``--plot``;
+    each command checks their paths and formats before any work) and the terminal
+    (``--json``: the JSON is all that goes to stdout; ``--quiet``: no progress)."""
+    for flag, text in (("--out", out), ("--save", save), ("--plot", plot)):
+        if text is not None:
+            p.add_argument(flag, metavar="FILE", help=text)
+    for flag, text in (("--json", json), ("--quiet", quiet)):
+        if text is not None:
+            p.add_argument(flag, action="store_true", help=text)
+
+
 def add_cluster_flags(p, what: str) -> None:
     p.add_argument("--scheduler", metavar="ADDRESS", default=None,
                    help=f"run {what} on an existing Dask cluster (tcp://host:8786); needs nesjax[dask]")

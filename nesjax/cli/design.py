@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from nesjax.cli.common import (
+    add_output_flags,
     add_param_flags,
     add_run_flags,
     add_system_flag,
@@ -124,11 +125,11 @@ def optimize_parser(sub) -> None:
     p.add_argument("--softmin", type=float, default=None, metavar="TAU",
                    help="with --robust: a soft minimum over the amplitudes instead of the mean")
     add_run_flags(p)
-    p.add_argument("--out", metavar="FILE", help="write the history (.nc, or .csv: a row per iteration and start)")
     p.add_argument("--checkpoint", metavar="FILE", help="save after every iteration (.npz); rerun to resume")
-    p.add_argument("--plot", metavar="FILE", help="paths over the (alpha, xs) map and E_NES per iteration")
     p.add_argument("--map-grid", default="24:17", metavar="NA:NX",
                    help="resolution of the background map of --plot (default 24:17)")
-    p.add_argument("--json", action="store_true", help="print the optimum and the history as JSON")
-    p.add_argument("--quiet", action="store_true", help="no progress bar (results are still printed)")
+    add_output_flags(p, out="write the history (.nc, or .csv: a row per iteration and start)",
+                     plot="paths over the (alpha, xs) map and E_NES per iteration",
+                     json="print the optimum and the history as JSON",
+                     quiet="no progress bar (results are still printed)")  # fmt: skip
     p.set_defaults(func=cmd_optimize)

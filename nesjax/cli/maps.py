@@ -9,6 +9,7 @@ from nesjax import checks
 from nesjax.cli.common import (
     add_cluster_flags,
     add_force_flags,
+    add_output_flags,
     add_param_flags,
     add_run_flags,
     add_system_flag,
@@ -87,11 +88,10 @@ def map_parser(sub) -> None:
                         "nesjax.efficiency_map)")  # fmt: skip
     p.add_argument("--store", metavar="DIR", help="keep finished chunks here; rerun to resume")
     add_cluster_flags(p, "the map's chunks")
-    p.add_argument("--out", metavar="FILE", help="write the map (.nc NetCDF, .zarr, or .csv: a row per point)")
-    p.add_argument("--plot", metavar="FILE", help="contour plot (paper Fig. 4/5 style)")
     p.add_argument("--mat", metavar="FILE", help="MATLAB export (.mat)")
-    p.add_argument("--json", action="store_true", help="print a summary as JSON")
-    p.add_argument("--quiet", action="store_true", help="no progress bar (results are still printed)")
+    add_output_flags(p, out="write the map (.nc NetCDF, .zarr, or .csv: a row per point)",
+                     plot="contour plot (paper Fig. 4/5 style)", json="print a summary as JSON",
+                     quiet="no progress bar (results are still printed)")  # fmt: skip
     p.set_defaults(func=cmd_map)
 
 
@@ -117,10 +117,8 @@ def peak_map_parser(sub) -> None:
     p.add_argument("--n-modes", type=int, default=7, help="number of elastic modes N (default 7)")
     p.add_argument("--output", default=None, help="the output plotted and summarised (default: the first point)")
     p.add_argument("--store", metavar="DIR", help="keep finished chunks here; rerun to resume")
-    p.add_argument("--plot", metavar="FILE", help="the map (PNG/PDF/SVG)")
-    p.add_argument("--out", metavar="FILE", help="the map (.nc, or .csv: a row per point and output)")
-    p.add_argument("--json", action="store_true", help="print the summary as JSON")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_output_flags(p, out="the map (.nc, or .csv: a row per point and output)", plot="the map (PNG/PDF/SVG)",
+                     json="print the summary as JSON", quiet="no progress bar")  # fmt: skip
     p.set_defaults(func=cmd_peak_map)
 
 

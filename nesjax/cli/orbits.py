@@ -9,6 +9,7 @@ import numpy as np
 
 from nesjax.cli.common import (
     add_force_flags,
+    add_output_flags,
     add_param_flags,
     add_system_flag,
     describe,
@@ -155,10 +156,9 @@ def fep_parser(sub) -> None:
     p.add_argument("--n-modes", type=int, default=7, help="number of elastic modes N (default 7)")
     p.add_argument("--overlay", action="store_true", help="draw the WT ridge of the damped response on the plot")
     p.add_argument("--t-end", type=float, default=20.0, help="duration of the damped run of --overlay (default 20)")
-    p.add_argument("--plot", metavar="FILE", help="the frequency-energy plot (PNG/PDF/SVG)")
-    p.add_argument("--out", metavar="FILE", help="the branches (.nc, or .csv: a row per point)")
-    p.add_argument("--json", action="store_true", help="print the branches as JSON")
-    p.add_argument("--quiet", action="store_true", help="no progress lines (results are still printed)")
+    add_output_flags(p, out="the branches (.nc, or .csv: a row per point)", plot="the frequency-energy plot "
+                     "(PNG/PDF/SVG)", json="print the branches as JSON",
+                     quiet="no progress lines (results are still printed)")  # fmt: skip
     p.set_defaults(func=cmd_fep)
 
 
@@ -184,8 +184,6 @@ def frc_parser(sub) -> None:
     p.add_argument("--n-modes", type=int, default=7, help="number of elastic modes N (default 7)")
     p.add_argument("--output", default=None, help="the output plotted and summarised (default: the first point)")
     p.add_argument("--sweep", type=int, default=None, metavar="N", help="also sweep N frequencies up and down")
-    p.add_argument("--plot", metavar="FILE", help="the FRC plot (PNG/PDF/SVG)")
-    p.add_argument("--out", metavar="FILE", help="the curve (.nc, or .csv: a row per point)")
-    p.add_argument("--json", action="store_true", help="print the summary as JSON")
-    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    add_output_flags(p, out="the curve (.nc, or .csv: a row per point)", plot="the FRC plot (PNG/PDF/SVG)",
+                     json="print the summary as JSON", quiet="no progress lines")  # fmt: skip
     p.set_defaults(func=cmd_frc)

@@ -9,6 +9,7 @@ import numpy as np
 
 from nesjax.cli.common import (
     add_cluster_flags,
+    add_output_flags,
     add_param_flags,
     add_run_flags,
     add_system_flag,
@@ -184,8 +185,7 @@ def modes_parser(sub) -> None:
     add_system_flag(p)
     p.add_argument("--n-modes", type=int, default=7, help="number of elastic modes N (default 7)")
     p.add_argument("--with-nes", action="store_true", help="damped frequencies with the linearised NES")
-    p.add_argument("--json", action="store_true", help='print {"omega": [...], "params": {...}}')
-    p.add_argument("--plot", metavar="FILE", help="draw the first six mode shapes to a PNG/PDF")
+    add_output_flags(p, plot="draw the first six mode shapes to a PNG/PDF", json='print {"omega": [...], "params": {...}}')
     p.set_defaults(func=cmd_modes)
 
 
@@ -210,9 +210,8 @@ def simulate_parser(sub) -> None:
                    help="refine, then flag the result (status 16, exit 1), when twice its error estimate exceeds this "
                         "(default 1e-3)")
     p.add_argument("--n-samples", type=int, default=20001, help="time-series samples for --plot/--save")
-    p.add_argument("--json", action="store_true", help="print the results as JSON")
-    p.add_argument("--plot", metavar="FILE", help="draw paper Fig. 6 (response with/without NES, D(t))")
-    p.add_argument("--save", metavar="FILE", help="write the time series (.nc NetCDF, .npz, or .csv: a row per sample)")
+    add_output_flags(p, save="write the time series (.nc NetCDF, .npz, or .csv: a row per sample)",
+                     plot="draw paper Fig. 6 (response with/without NES, D(t))", json="print the results as JSON")
     p.set_defaults(func=cmd_simulate)
 
 
