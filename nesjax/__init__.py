@@ -6,6 +6,8 @@ the only process-wide setting an import makes; ``nesjax.configure()`` opts in to
 others (a persistent compilation cache, in-process CPU devices for maps).
 """
 
+import sys as _sys
+
 import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
@@ -46,9 +48,13 @@ from nesjax.physics import (  # noqa: E402
     Sampled,
     System,
 )
+from nesjax.physics import modes as modes  # noqa: E402
 from nesjax.physics.modes import ddphi, dphi, free_free_roots, phi  # noqa: E402
 from nesjax.physics.serialize import load_system, save_system  # noqa: E402
 from nesjax.simulate import simulate  # noqa: E402
+
+# the beams' eigenfunctions live with the beams; ``nesjax.modes`` (attribute and import path) as before
+_sys.modules.setdefault("nesjax.modes", modes)
 
 __all__ = [
     "configure",
