@@ -81,33 +81,6 @@ class Refinement:
             raise ValueError(f"Refinement.ladder must be increasing finite factors > 1, got {self.ladder!r}")
         put("ladder", ladder)
 
-    def unverified(self, err, status, e_nes=None):
-        """Where this rule's error bound cannot vouch for E_NES (``unverified``).
-
-        Args:
-            err: error estimates.
-            status: the runs' status words.
-            e_nes: the runs' E_NES (an exactly zero estimate of a nonzero E_NES
-                vouches for nothing).
-
-        Returns:
-            A boolean array of err's shape.
-        """
-        return unverified(err, status, self, e_nes)
-
-    def flag(self, err, status, e_nes=None):
-        """``status`` with INACCURATE where ``unverified`` under this rule.
-
-        Args:
-            err: error estimates.
-            status: the runs' status words.
-            e_nes: the runs' E_NES.
-
-        Returns:
-            The status words.
-        """
-        return flag(err, status, self, e_nes)
-
 
 def as_rule(accuracy, rounds: int | None = None) -> Refinement:
     """A ``Refinement`` from one (its rounds replaced by ``rounds`` when given), or
@@ -119,16 +92,15 @@ def as_rule(accuracy, rounds: int | None = None) -> Refinement:
 
 def rule_from(refine, accuracy, default_rounds: int) -> Refinement:
     """The rule of a face's ``refine`` (rounds or a ``Refinement``) and ``accuracy``
-    keywords: a ``Refinement`` carries its own accuracy, so ``accuracy`` must then be
-    left at its default or equal it."""
+    keywords (None: the default); a ``Refinement`` carries its own accuracy, so
+    ``accuracy`` must then be left at its default or equal it."""
+    accuracy = DEFAULT_ACCURACY if accuracy is None else checks.positive("accuracy", accuracy)
     if isinstance(refine, Refinement):
-        if accuracy is not None and float(accuracy) not in (DEFAULT_ACCURACY, refine.accuracy):
+        if accuracy not in (DEFAULT_ACCURACY, refine.accuracy):
             raise ValueError(f"accuracy={accuracy!r} beside refine=Refinement(accuracy={refine.accuracy!r}): give the "
                              "accuracy in the Refinement")  # fmt: skip
         return refine
-    rounds = default_rounds if refine is None else checks.count("refine", refine, 0, 8)
-    return Refinement(accuracy=checks.positive("accuracy", DEFAULT_ACCURACY if accuracy is None else accuracy),
-                      rounds=rounds)  # fmt: skip
+    return as_rule(accuracy, default_rounds if refine is None else checks.count("refine", refine, 0, 8))
 
 
 def unverified(err, status, accuracy: float | Refinement, e_nes=None):

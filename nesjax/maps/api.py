@@ -222,15 +222,19 @@ def _record(grid, rule, opts, controller, static, chunk: int, estimate, sort, re
     with another record is refused, not resumed). A rule with other than the default
     honesty, sensitivity, ladder or companion factor is recorded too (the default's
     record is the one stores were always made with)."""
-    other = {f: getattr(refinement, f) for f in ("honesty", "sensitive", "ladder", "coarse_factor")
-             if getattr(refinement, f) != getattr(Refinement(), f)}  # fmt: skip
-    return ({"refinement": {k: list(v) if isinstance(v, tuple) else v for k, v in other.items()}} if other else {}) | {
+    record = {
         "axes": {k: v.tolist() for k, v in grid.axes.items()}, "rule": getattr(rule, "__name__", rule),
         **grid.description, "options": {**{k: float(v) for k, v in opts._asdict().items()},
                                         **{k: float(v) for k, v in named_leaves(controller).items()}},
         "static": repr(static), "chunk": chunk, "estimate": bool(estimate), "sort": bool(sort),
         "coarse_factor": COARSE_FACTOR, "refine": int(refinement.rounds), "accuracy": float(refinement.accuracy),
     }  # fmt: skip
+    default = Refinement()
+    other = {f: getattr(refinement, f) for f in ("honesty", "sensitive", "ladder", "coarse_factor")
+             if getattr(refinement, f) != getattr(default, f)}  # fmt: skip
+    if other:
+        record["refinement"] = {k: list(v) if isinstance(v, tuple) else v for k, v in other.items()}
+    return record
 
 
 def _sweeper(points, static, group: int, n_dev: int, opts, store, progress, cluster, timeout):
