@@ -74,6 +74,34 @@ def test_a_worker_killed_mid_map_costs_only_its_chunks(reference, cluster, tmp_p
 
 
 @pytest.mark.slow
+def test_refinement_rounds_side_by_side_on_a_cluster_give_the_numbers_of_one_process(cluster, tmp_path, monkeypatch):
+    """At accuracy 2e-4 this map refines 18 points, three of them sensitive: their
+    round 2 goes to the cluster in one task list with round 1 (after its chunks), and
+    the rest of round 2 starts when round 1 is done, not when the run ahead is. The
+    numbers are those of the map in this process, and of the same map resumed from
+    its store."""
+    import nesjax.maps.api as api
+
+    seen = []
+    real = api.run_sweeps
+
+    def spy(sweeps, *args, **kw):
+        seen.append([sw.name for sw in sweeps])
+        return real(sweeps, *args, **kw)
+
+    here = _map(accuracy=2e-4)
+    monkeypatch.setattr(api, "run_sweeps", spy)
+    there = _map(accuracy=2e-4, client=cluster, store=tmp_path / "store")
+    assert seen == [["fine"], ["refine1", "refine2"], ["refine3"]]
+    assert int(np.count_nonzero(there["refinements"].values == 2)) >= 3
+    _same(there, here)
+    kept = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "store").glob("*.npz")}
+    assert {n.split("-")[0] for n in kept} == {"fine", "refine1", "refine2", "refine3"}
+    _same(_map(accuracy=2e-4, client=cluster, store=tmp_path / "store"), here)
+    assert {p.name: p.stat().st_mtime_ns for p in (tmp_path / "store").glob("*.npz")} == kept  # nothing rerun
+
+
+@pytest.mark.slow
 def test_a_stopped_cluster_map_resumes_from_its_store(reference, tmp_path):
     store = tmp_path / "store"
     with local_cluster(1) as client:  # one worker is enough to stop and start again

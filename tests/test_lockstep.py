@@ -118,6 +118,55 @@ def test_sensitive_points_run_their_second_round_beside_the_first():
     assert np.all(ahead.refinements[sensitive & ~ahead.unsettled] >= 2)
 
 
+def test_the_run_ahead_is_waited_for_only_after_the_next_round_starts():
+    """``run_many`` may return the runs after the first as futures: ``refine_paired``
+    starts the rest of round 2 before it waits for the run ahead (so the two run side
+    by side), and its decisions are those of plain results; ``side_by_side`` returns
+    when the first job is done."""
+    import threading
+
+    from nesjax.engine import make_controller
+    from nesjax.engine.refine import refine_paired, side_by_side
+
+    n, acc = 12, 1e-3
+    truth = np.linspace(0.2, 0.8, n)
+    err = np.r_[np.full(4, 0.1), np.full(4, 2e-3), np.full(4, 1e-4)]  # sensitive, refined, settled
+    ctl = make_controller(rtol=3e-3)
+    round_of = {float(ctl.coarse(1 / f).rtol): k for k, f in enumerate((4.0, 16.0, 64.0), start=1)}
+    events = []
+
+    def run(lanes, c):
+        k = round_of[float(c.rtol)]
+        events.append(("run", k, lanes.size))
+        off = np.where((k == 1) & np.isin(lanes, [4, 5]), 3e-3, 0.0)  # lanes 4, 5: round 1 still off
+        e = truth[lanes] + off + 1e-5 * (lanes % 3 == 0)
+        return {"e_nes": e, "e_nes_companion": e - 1e-6, "status": np.zeros(lanes.size, np.int32)}
+
+    class Later:
+        def __init__(self, job):
+            self.job = job
+
+        def result(self):
+            events.append(("wait",))
+            return run(*self.job)
+
+    first = {"e_nes": truth, "e_nes_companion": truth + err, "status": np.zeros(n, np.int32)}
+    lazy = refine_paired(first, err, run, ctl, acc, 3, run_many=lambda jobs: [run(*jobs[0]), *map(Later, jobs[1:])])
+    assert events == [("run", 1, 8), ("run", 2, 2), ("wait",), ("run", 2, 4), ("run", 3, 2)]
+    plain = refine_paired(first, err, run, ctl, acc, 3)
+    for a, b in ((lazy.err, plain.err), (lazy.refinements, plain.refinements), (lazy.unsettled, plain.unsettled),
+                 (lazy.results["e_nes"], plain.results["e_nes"])):  # fmt: skip
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(lazy.refinements, [2] * 4 + [3] * 2 + [1] * 2 + [0] * 4)
+    assert not lazy.unsettled.any()
+
+    gate = threading.Event()
+    out = side_by_side(lambda x: x if x == 1 else (gate.wait(30), x)[1], [(1,), (2,)])
+    assert out[0] == 1 and not out[1].done()  # the first is back while the second still runs
+    gate.set()
+    assert out[1].result() == 2
+
+
 def test_a_refinement_rule_decides_what_is_rerun_and_at_which_tolerances():
     """``Refinement`` carries the rule: with honesty 1 a lane is rerun when its
     estimate (not twice it) exceeds the accuracy; the rounds run at rtol divided by

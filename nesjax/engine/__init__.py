@@ -31,6 +31,7 @@ from nesjax.engine.refine import (
     final_status,
     refine_paired,
     refine_runs,
+    resolved,
     rule_from,
     side_by_side,
 )
@@ -71,6 +72,6 @@ __all__ = [
     "DEFAULT_RTOL", "Controller", "EnesController", "FixedStep", "make_controller", "SaveAt", "Newmark", "Scheme", "Yoshida4", "BAD_BASIS",
     "DT_MIN", "FAILED", "INACCURATE", "MAX_STEPS", "NEWTON_FAILED", "NO_INPUT", "NONFINITE", "OK",
     "STATUS_NAMES", "Samples", "Solution", "describe_status", "COARSE_FACTOR", "LOCKSTEP_RTOL", "BATCH_CHUNK", "REFINE_BLOCK", "DEFAULT_ACCURACY", "HONESTY",
-    "MAX_REFINE", "SENSITIVE", "jit", "compiler_options", "final_status", "Refinement", "rule_from", "refine_paired", "refine_runs", "side_by_side", "solve", "FlowMap", "flow_map", "Adjoint", "Forward", "Reverse", "make_scheme", "plan", "SAMPLE_META", "unit_of", "Options", "Static", "lane_bucket", "make_options",
+    "MAX_REFINE", "SENSITIVE", "jit", "compiler_options", "final_status", "Refinement", "rule_from", "refine_paired", "refine_runs", "side_by_side", "resolved", "solve", "FlowMap", "flow_map", "Adjoint", "Forward", "Reverse", "make_scheme", "plan", "SAMPLE_META", "unit_of", "Options", "Static", "lane_bucket", "make_options",
     "make_static", "solve_lanes", "stored_call",
 ]  # fmt: skip

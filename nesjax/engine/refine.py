@@ -243,7 +243,9 @@ def refine_paired(results: dict, err: np.ndarray, run: Callable, controller, acc
             ``honesty``, ``sensitive`` and ``ladder``).
         rounds: most refinement rounds (default: the rule's).
         run_many: ``run_many([(lanes, controller), ...]) -> [dict, ...]``, the runs
-            of several rounds at once (default: one after the other with ``run``).
+            of several rounds at once (default: one after the other with ``run``);
+            all but the first may be futures (``.result()``), waited for only when
+            their round comes.
 
     Returns:
         A ``Refined``.
@@ -290,6 +292,8 @@ def refine_paired(results: dict, err: np.ndarray, run: Callable, controller, acc
         refinements[keep] = k
         vouched = (rule.honesty * err[keep] <= rule.accuracy) & ~degenerate & ((k >= 2) | ~sensitive[keep])
         todo = keep[~vouched]
+    if ahead is not None:  # its lanes failed the round before: nothing waits on it, but it ends here
+        resolved(ahead[1])
     unsettled[todo] = True
     return Refined(results, err, refinements, unsettled)
 
@@ -297,11 +301,20 @@ def refine_paired(results: dict, err: np.ndarray, run: Callable, controller, acc
 def side_by_side(run: Callable, jobs: list) -> list:
     """``[run(*job) for job in jobs]``, one thread per job (JAX dispatch is
     thread-safe and each thread waits on its own results): the ``run_many`` of
-    ``refine_paired`` that keeps both cores of a small machine busy."""
+    ``refine_paired`` that keeps both cores of a small machine busy. Returns when
+    the first job is done: the others as ``concurrent.futures.Future``s, so the
+    round that waits on the first starts beside them."""
     from concurrent.futures import ThreadPoolExecutor
 
-    with ThreadPoolExecutor(len(jobs)) as pool:
-        return list(pool.map(lambda job: run(*job), jobs))
+    pool = ThreadPoolExecutor(len(jobs))
+    futures = [pool.submit(run, *job) for job in jobs]
+    pool.shutdown(wait=False)
+    return [futures[0].result(), *futures[1:]]
+
+
+def resolved(value):
+    """A run's results, waited for where they are a future (``.result()``)."""
+    return value.result() if hasattr(value, "result") and callable(value.result) else value
 
 
 def _with_ahead(todo: np.ndarray, ahead: tuple, run: Callable) -> dict:
@@ -310,7 +323,8 @@ def _with_ahead(todo: np.ndarray, ahead: tuple, run: Callable) -> dict:
     lanes, res_ahead = ahead
     pos = {int(lane): i for i, lane in enumerate(lanes)}
     have = np.array([int(lane) in pos for lane in todo], bool)
-    rest = run(todo[~have]) if np.any(~have) else None
+    rest = run(todo[~have]) if np.any(~have) else None  # beside the run ahead, if it is still going
+    res_ahead = resolved(res_ahead)
     out = {}
     for f, v in res_ahead.items():
         v = np.asarray(v)

@@ -33,7 +33,14 @@ from nesjax.engine import (
 from nesjax.maps.axes import system_grid
 from nesjax.maps.dataset import annotate
 from nesjax.maps.store import RESULT_FIELDS, Store, fingerprint
-from nesjax.maps.sweep import in_point_order, lane_efficiency, refine_points, run_sweep, template
+from nesjax.maps.sweep import (
+    Sweep,
+    in_point_order,
+    lane_efficiency,
+    refine_points,
+    run_sweeps,
+    template,
+)
 from nesjax.params import Params, as_system, in_form_of, system_function
 from nesjax.physics import System
 from nesjax.physics.inputs import check_input
@@ -189,15 +196,15 @@ def efficiency_map(
         record = _record(grid, rule, opts, controller, static, chunk, estimate, sort, refinement)
         st = Store(store, fingerprint(grid.points, record), record) if store is not None else None
 
-        sweep = _sweeper(grid.points, static, group, n_dev, opts, st, progress, cluster, timeout)
+        sweep_many = _sweeper(grid.points, static, group, n_dev, opts, st, progress, cluster, timeout)
         run_passes = _paired_passes if paired else _passes
-        # refinement rounds side by side in threads only on one device: there they use
-        # the cores the device leaves idle; over several devices each round's chunks
-        # already fill them, and threads on top made the rounds slower (32 x 32 map,
-        # 2 CPU devices: 1.0-1.5 s of refinement without threads, 2.1-2.2 s with); on
-        # a cluster of 2 workers they changed nothing (3.10 s against 3.13 s)
-        passes = run_passes(sweep, grid.n, controller, estimate, sort, refinement, chunk, n_dev,
-                            threads=cluster is None and n_dev == 1)  # fmt: skip
+        # refinement rounds side by side where one task is one device's: in this
+        # process they use the cores the device leaves idle, on a cluster the workers
+        # a round of one or two tasks leaves idle; over several devices each round's
+        # chunks already fill them, and threads on top made the rounds slower (32 x 32
+        # map, 2 CPU devices: 1.0-1.5 s of refinement without threads, 2.1-2.2 s with)
+        passes = run_passes(sweep_many, grid.n, controller, estimate, sort, refinement, chunk, n_dev,
+                            side=n_dev == 1)  # fmt: skip
     attrs = _attrs(opts, controller, system, static, scheme_obj, str(record["rule"] or ""), refinement, estimate,
                    chunk, n_dev, n_proc, lockstep)  # fmt: skip
     return _dataset(grid, passes, attrs, refinement, wall0)
@@ -238,21 +245,22 @@ def _record(grid, rule, opts, controller, static, chunk: int, estimate, sort, re
 
 
 def _sweeper(points, static, group: int, n_dev: int, opts, store, progress, cluster, timeout):
-    """``sweep(name, order, controller, companion=True) -> (results, seconds)``: a pass
-    over the points ``order`` in calls of ``n_dev`` lockstep groups of ``group``; a
-    refinement round (``refine*``) of few points runs a small program (one per power
-    of two) of as many lanes, with ``REFINE_BLOCK`` steps per decision."""
+    """``sweep_many([(name, order, controller), ...]) -> [(results, seconds), ...]``:
+    passes over the points ``order`` in calls of ``n_dev`` lockstep groups of
+    ``group``, several at once side by side (``run_sweeps``); a refinement round
+    (``refine*``) of few points runs a small program (one per power of two) of as
+    many lanes, with ``REFINE_BLOCK`` steps per decision."""
 
-    def sweep(name, order, ctl, companion=True):
-        g = group
-        if name.startswith("refine"):
-            g = min(group, lane_bucket(order.size))
-        run_static = static if companion else static._replace(companion=())
-        if name.startswith("refine") and static.lockstep:  # few lanes, many steps: fewer decisions pay
-            run_static = run_static._replace(block=REFINE_BLOCK)
-        return run_sweep(name, points, order, ctl, opts, run_static, g, n_dev, store, progress, cluster, timeout)
+    def one(name, order, ctl) -> Sweep:
+        if not name.startswith("refine"):
+            return Sweep(name, order, ctl, static, group)
+        run_static = static._replace(block=REFINE_BLOCK) if static.lockstep else static  # few lanes, many steps
+        return Sweep(name, order, ctl, run_static, min(group, lane_bucket(order.size)))
 
-    return sweep
+    def sweep_many(jobs):
+        return run_sweeps([one(*job) for job in jobs], points, opts, n_dev, store, progress, cluster, timeout)
+
+    return sweep_many
 
 
 class Grid(NamedTuple):
@@ -326,35 +334,35 @@ def _grid(model, system: System, axes, rule, n_modes: int) -> Grid:
                 base_attrs={f"param_{k}": v for k, v in values.items()})  # fmt: skip
 
 
-def _passes(sweep, n, controller, estimate, sort, refinement: Refinement, chunk, n_dev, threads=True) -> Passes:
+def _passes(sweep_many, n, controller, estimate, sort, refinement: Refinement, chunk, n_dev, side=True) -> Passes:
     """Per-lane clocks (or no estimate): the coarse pass (the estimate and each point's
     cost), the fine pass in cost order, and the refinement rounds."""
     natural = np.arange(n)
     timings, coarse = {}, None
     if estimate:
-        res, timings["coarse_seconds"] = sweep("coarse", natural, controller.coarse(refinement.coarse_factor))
+        res, timings["coarse_seconds"] = sweep_many([("coarse", natural, controller.coarse(refinement.coarse_factor))])[0]
         coarse = in_point_order(res, natural, n)
     order = np.argsort(coarse["n_wanted"], kind="stable") if coarse is not None and sort else natural
-    res, timings["fine_seconds"] = sweep("fine", order, controller)
+    res, timings["fine_seconds"] = sweep_many([("fine", order, controller)])[0]
     fine = in_point_order(res, order, n)
     efficiency = lane_efficiency(res["n_wanted"], res["n_steps"], chunk, n_dev)
     err = np.abs(fine["e_nes"] - coarse["e_nes"]) if coarse is not None else np.full(n, np.nan)
     refinements, unsettled = np.zeros(n, np.int32), np.zeros(n, bool)
     if coarse is not None and controller.adaptive and refinement.rounds:
-        fine, err, refinements, unsettled, timings["refine_seconds"] = refine_points(fine, err, sweep, controller,
-                                                                               refinement)  # fmt: skip
+        fine, err, refinements, unsettled, timings["refine_seconds"] = refine_points(fine, err, sweep_many,
+                                                                               controller, refinement)  # fmt: skip
     return Passes(fine, coarse, err, refinements, unsettled, efficiency, timings)
 
 
-def _paired_passes(sweep, n, controller, estimate, sort, refinement: Refinement, chunk, n_dev,
-                   threads=True) -> Passes:  # fmt: skip
+def _paired_passes(sweep_many, n, controller, estimate, sort, refinement: Refinement, chunk, n_dev,
+                   side=True) -> Passes:  # fmt: skip
     """Lockstep with a companion: one pass gives each point's E_NES and its estimate
     (the difference from the same run at twice the step, in the same loop); the
     refinement rounds rerun the unverified points, sorted by their wanted steps when
     ``sort``, each with its own companion (``nesjax.engine.refine_paired``)."""
     natural = np.arange(n)
     timings = {}
-    res, timings["fine_seconds"] = sweep("fine", natural, controller)
+    res, timings["fine_seconds"] = sweep_many([("fine", natural, controller)])[0]
     fine = in_point_order(res, natural, n)
     efficiency = lane_efficiency(res["n_wanted"], res["n_steps"], chunk, n_dev)
     err = np.abs(fine["e_nes"] - fine["e_nes_companion"])
@@ -362,7 +370,7 @@ def _paired_passes(sweep, n, controller, estimate, sort, refinement: Refinement,
     refinements, unsettled = np.zeros(n, np.int32), np.zeros(n, bool)
     if refinement.rounds:
         fine, err, refinements, unsettled, timings["refine_seconds"] = refine_points(
-            fine, err, sweep, controller, refinement, paired=True, sort=sort, threads=threads)  # fmt: skip
+            fine, err, sweep_many, controller, refinement, paired=True, sort=sort, side=side)  # fmt: skip
     return Passes(fine, coarse, err, refinements, unsettled, efficiency, timings)
 
 

@@ -8,7 +8,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -19,6 +19,7 @@ from nesjax.engine import (
     Static,
     refine_paired,
     refine_runs,
+    resolved,
     side_by_side,
     solve_lanes,
     stored_call,
@@ -92,57 +93,178 @@ def chunk_task(sub: System, controller, opts: Options, static: Static, group: in
     return {f: np.concatenate([p[f] for p in pieces]) for f in RESULT_FIELDS}
 
 
-def run_sweep(name, points, order, controller, opts, static, group: int, per_call: int, store, progress,
-              client=None, timeout: float = 3600.0) -> tuple[dict, float]:  # fmt: skip
-    """Run the points ``order`` (indices into ``points``) in chunks of ``per_call``
-    lockstep groups of ``group`` points, here or (``client``) as tasks on a Dask
-    cluster; each finished chunk goes to the store as it arrives. Returns the results
-    aligned with ``order`` and the wall time spent computing."""
-    chunk = per_call * group
-    n = order.size
-    n_chunks = math.ceil(n / chunk)
-    pieces = [None] * n_chunks
-    todo = []
-    for i in range(n_chunks):
-        loaded = store.load(name, i, order[i * chunk : (i + 1) * chunk]) if store is not None else None
-        if loaded is not None:
-            pieces[i] = loaded
-        else:
-            todo.append(i)
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
+class Sweep(NamedTuple):
+    """One pass over the points ``order`` (indices into the map's points) at
+    ``controller``, in lockstep groups of ``group`` points under ``static``; the
+    store keeps its chunks under ``name``."""
 
-        done = sum(p["index"].size for p in pieces if p is not None)
-        label = f"{name} pass" + (f" ({len(client.nthreads())} workers)" if client is not None else "")
-        bar = tqdm(total=n, initial=done, desc=label, unit="pt", smoothing=0.3)
+    name: str
+    order: np.ndarray
+    controller: Any
+    static: Static
+    group: int
 
-    def finished(i: int, piece: dict) -> None:
-        pieces[i] = piece
-        if store is not None:
-            store.save(name, i, piece)
-        if bar is not None:
-            bar.update(piece["index"].size)
 
+class _Chunks:
+    """A sweep's chunks: those the store has, those left to run, and a finished chunk
+    into the store and the progress bar as it arrives."""
+
+    def __init__(self, sweep: Sweep, per_call: int, store, progress: bool, label: str):
+        self.sweep, self.store, self.chunk = sweep, store, per_call * sweep.group
+        order = sweep.order
+        n_chunks = math.ceil(order.size / self.chunk)
+        self.pieces: list = [None] * n_chunks
+        self.todo = []
+        for i in range(n_chunks):
+            loaded = store.load(sweep.name, i, self.indices(i)) if store is not None else None
+            if loaded is not None:
+                self.pieces[i] = loaded
+            else:
+                self.todo.append(i)
+        self.bar = None
+        if progress:
+            from tqdm.auto import tqdm
+
+            done = sum(p["index"].size for p in self.pieces if p is not None)
+            self.bar = tqdm(total=order.size, initial=done, desc=f"{sweep.name} pass{label}", unit="pt",
+                            smoothing=0.3)  # fmt: skip
+
+    def indices(self, i: int) -> np.ndarray:
+        return self.sweep.order[i * self.chunk : (i + 1) * self.chunk]
+
+    def finished(self, i: int, piece: dict) -> None:
+        self.pieces[i] = piece
+        if self.store is not None:
+            self.store.save(self.sweep.name, i, piece)
+        if self.bar is not None:
+            self.bar.update(piece["index"].size)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+    def complete(self) -> bool:
+        return all(p is not None for p in self.pieces)
+
+    def results(self) -> dict:
+        return {f: np.concatenate([p[f] for p in self.pieces]) for f in RESULT_FIELDS}
+
+
+def run_sweeps(sweeps: list[Sweep], points, opts, per_call: int, store, progress, client=None,
+               timeout: float = 3600.0) -> list:  # fmt: skip
+    """Run each sweep in chunks of ``per_call`` lockstep groups, here or (``client``)
+    as tasks on a Dask cluster; each finished chunk goes to the store as it arrives.
+    Returns ``(results, seconds)`` for each sweep: its results aligned with its
+    ``order`` and the wall time spent computing.
+
+    Several sweeps run side by side: here in threads (a small chunk leaves cores
+    idle), on a cluster as one list of tasks in the order given, so the first sweep's
+    chunks (the one the next round waits on) go out first and the others fill the
+    workers it leaves idle. The call returns when the first is done; the others'
+    pairs are then futures (``.result()``, see ``nesjax.engine.resolved``)."""
+    if client is None:
+        if len(sweeps) > 1:
+            return side_by_side(lambda sw: _sweeps_here([sw], points, opts, per_call, store, progress)[0],
+                                [(sw,) for sw in sweeps])  # fmt: skip
+        return _sweeps_here(sweeps, points, opts, per_call, store, progress)
+    label = f" ({len(client.nthreads())} workers)"
+    parts = [_Chunks(sw, per_call, store, progress, label) for sw in sweeps]
+    if len(parts) == 1:
+        t0 = time.perf_counter()
+        try:
+            _on_cluster(parts, points, opts, client, timeout)
+        finally:
+            parts[0].close()
+        return [(parts[0].results(), time.perf_counter() - t0 if parts[0].todo else 0.0)]
+    return _first_of(parts, points, opts, client, timeout)
+
+
+def _sweeps_here(sweeps, points, opts, per_call, store, progress) -> list:
+    """One sweep on this process's devices."""
+    (sw,) = sweeps
+    part = _Chunks(sw, per_call, store, progress, "")
     t0 = time.perf_counter()
     try:
-        if client is None:
-            _sweep_here(points, order, todo, chunk, controller, opts, static, finished)
-        else:
-            from nesjax.cluster import run_tasks
-
-            def with_index(j: int, res: dict) -> None:
-                i = todo[j]
-                finished(i, {**res, "index": order[i * chunk : (i + 1) * chunk]})
-
-            argsets = ((_subset(points, order[i * chunk : (i + 1) * chunk]), controller, opts, static, group)
-                       for i in todo)  # fmt: skip
-            run_tasks(client, chunk_task, argsets, name=f"map-{name}", timeout=timeout, on_result=with_index)
+        _sweep_here(points, sw.order, part.todo, part.chunk, sw.controller, opts, sw.static, part.finished)
     finally:
-        if bar is not None:
-            bar.close()
-    seconds = time.perf_counter() - t0 if todo else 0.0
-    return {f: np.concatenate([p[f] for p in pieces]) for f in RESULT_FIELDS}, seconds
+        part.close()
+    return [(part.results(), time.perf_counter() - t0 if part.todo else 0.0)]
+
+
+def _on_cluster(parts: list[_Chunks], points, opts, client, timeout: float, first_done=None) -> None:
+    """Every part's chunks as one list of tasks on the cluster, in the parts' order;
+    ``first_done()`` when the first part has all its chunks."""
+    from nesjax.cluster import run_tasks
+
+    jobs = [(part, i) for part in parts for i in part.todo]
+    left = len(parts[0].todo)
+    if first_done is not None and not left:
+        first_done()
+
+    def with_index(j: int, res: dict) -> None:
+        nonlocal left
+        part, i = jobs[j]
+        part.finished(i, {**res, "index": part.indices(i)})
+        if part is parts[0]:
+            left -= 1
+            if not left and first_done is not None:
+                first_done()
+
+    argsets = ((_subset(points, part.indices(i)), part.sweep.controller, opts, part.sweep.static, part.sweep.group)
+               for part, i in jobs)  # fmt: skip
+    name = "-".join(part.sweep.name for part in parts)
+    run_tasks(client, chunk_task, argsets, name=f"map-{name}", timeout=timeout, on_result=with_index)
+
+
+def _first_of(parts: list[_Chunks], points, opts, client, timeout: float) -> list:
+    """Several parts on the cluster, from a thread: the first's ``(results, seconds)``
+    once it is done, the others' as ``_Later``s."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    t0 = time.perf_counter()
+    first = threading.Event()
+
+    def first_done() -> None:
+        parts[0].close()
+        first.set()
+
+    def run() -> float:
+        try:
+            _on_cluster(parts, points, opts, client, timeout, first_done=first_done)
+        finally:
+            first.set()  # an error wakes the caller too
+            for part in parts:
+                part.close()
+        return time.perf_counter() - t0
+
+    pool = ThreadPoolExecutor(1)
+    whole = pool.submit(run)
+    pool.shutdown(wait=False)
+    first.wait()
+    if not parts[0].complete():
+        whole.result()  # the error that stopped it
+    return [(parts[0].results(), time.perf_counter() - t0 if parts[0].todo else 0.0),
+            *(_Later(part, whole) for part in parts[1:])]  # fmt: skip
+
+
+class _Later:
+    """A part still running on the cluster: ``result()`` waits for it, ``(results,
+    seconds)``."""
+
+    def __init__(self, part: _Chunks, whole):
+        self.part, self.whole = part, whole
+
+    def result(self) -> tuple[dict, float]:
+        seconds = self.whole.result()
+        return self.part.results(), seconds if self.part.todo else 0.0
+
+
+def run_sweep(name, points, order, controller, opts, static, group: int, per_call: int, store, progress,
+              client=None, timeout: float = 3600.0) -> tuple[dict, float]:  # fmt: skip
+    """One sweep (``run_sweeps``): its results aligned with ``order``, and the seconds."""
+    return run_sweeps([Sweep(name, order, controller, static, group)], points, opts, per_call, store, progress,
+                      client, timeout)[0]  # fmt: skip
 
 
 def _sweep_here(points, order, todo, chunk, controller, opts, static, finished) -> None:
@@ -182,38 +304,49 @@ def in_point_order(results: dict, order: np.ndarray, n: int) -> dict:
     return out
 
 
-def refine_points(fine: dict, err: np.ndarray, sweep, controller, rule, paired: bool = False, sort: bool = True,
-                  threads: bool = True):  # fmt: skip
-    """``nesjax.engine.refine`` over map points under ``rule`` (a ``Refinement``): each round's points in one batched
-    sweep, sorted by their wanted steps (``sort``); ``paired``: the runs carry their
-    own companion (``refine_paired``; ``threads``: the rounds it can run at once run
-    side by side in threads, here, not on a cluster). Returns the refined results, estimates,
-    rounds per point, unsettled points and the seconds spent."""
-    seconds = [0.0]
+def refine_points(fine: dict, err: np.ndarray, sweep_many, controller, rule, paired: bool = False,
+                  sort: bool = True, side: bool = True):  # fmt: skip
+    """``nesjax.engine.refine`` over map points under ``rule`` (a ``Refinement``): each
+    round's points in one batched sweep, sorted by their wanted steps (``sort``),
+    through ``sweep_many([(name, order, controller), ...])`` (``run_sweeps``);
+    ``paired``: the runs carry their own companion (``refine_paired``; ``side``: the
+    rounds it can run at once go to ``sweep_many`` together, which runs them side by
+    side). Returns the refined results, estimates, rounds per point, unsettled
+    points and the wall seconds spent (0 when every run came from the store)."""
     names = iter(range(1, 1 << 30))  # refine1, refine2, ...: fixed by the order of the calls (the store's names)
-
-    def run(todo, ctl, name=None):
-        name = name or f"refine{next(names)}"
-        by_cost = np.argsort(fine["n_wanted"][todo], kind="stable") if sort else np.arange(todo.size)
-        res, sec = sweep(name, todo[by_cost], ctl)
-        seconds.append(sec)
-        back = np.argsort(by_cost)  # the sweep's results are in its order
-        return {f: v[back] for f, v in res.items()}
+    computed = []
 
     def run_many(jobs):
-        """Several rounds' sweeps side by side (``side_by_side``); the wall time counts once."""
-        labelled = [(lanes, ctl, f"refine{next(names)}") for lanes, ctl in jobs]
-        t0, before = time.perf_counter(), len(seconds)
-        out = side_by_side(run, labelled)
-        del seconds[before:]
-        seconds.append(time.perf_counter() - t0)
-        return out
+        costs = [np.argsort(fine["n_wanted"][todo], kind="stable") if sort else np.arange(todo.size)
+                 for todo, _ in jobs]  # fmt: skip
+        out = sweep_many([(f"refine{next(names)}", todo[by_cost], ctl) for (todo, ctl), by_cost in zip(jobs, costs)])
+        later = [_InOrder(pair, np.argsort(by_cost), computed) for pair, by_cost in zip(out, costs)]  # lanes' order
+        return [later[0].result(), *later[1:]]  # the first is done; the others may be running still
 
+    def run(todo, ctl):
+        return run_many([(todo, ctl)])[0]
+
+    t0 = time.perf_counter()
     if paired:
-        done = refine_paired(fine, err, run, controller, rule, run_many=run_many if threads else None)
+        done = refine_paired(fine, err, run, controller, rule, run_many=run_many if side else None)
     else:
         done = refine_runs(fine, err, run, controller, rule)
-    return done.results, done.err, done.refinements, done.unsettled, sum(seconds)
+    seconds = time.perf_counter() - t0 if any(computed) else 0.0
+    return done.results, done.err, done.refinements, done.unsettled, seconds
+
+
+class _InOrder:
+    """A sweep's ``(results, seconds)`` (or a future of them), its results put back in
+    the order of the lanes asked for: ``result()``; whether it computed anything is
+    appended to ``computed``."""
+
+    def __init__(self, pair, back: np.ndarray, computed: list):
+        self.pair, self.back, self.computed = pair, back, computed
+
+    def result(self) -> dict:
+        res, seconds = resolved(self.pair)
+        self.computed.append(seconds > 0)
+        return {f: v[self.back] for f, v in res.items()}
 
 
 def template(flat: System) -> System:
