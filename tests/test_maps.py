@@ -81,13 +81,17 @@ def test_one_and_two_cpu_devices_give_identical_maps(tmp_path):
         import jax
         jax.config.update("jax_num_cpu_devices", 2)
         import numpy as np, nesjax
+        import nesjax.maps.sweep as sweep
         assert len(jax.local_devices()) == 2
         axes = {{"alpha": np.array([200.0, 900.0, 1800.0]), "xs": np.array([-0.5, -0.2, 0.1, 0.4])}}
         ds = nesjax.efficiency_map(axes=axes, t_end={T_END}, chunk_size=8, progress=False, lockstep=False)
         assert ds.attrs["n_devices"] == 2
         nesjax.save_map(ds, {str(out)!r})
+        pooled, real = [], sweep._on_devices  # a refinement round's groups: each to the next free device
+        sweep._on_devices = lambda parts, *a: (pooled.append([p.sweep.name for p in parts]), real(parts, *a))
         nesjax.save_map(nesjax.efficiency_map(axes=axes, t_end={T_END}, chunk_size=8, progress=False, rtol=1e-2),
                         {str(out_lock)!r})
+        assert pooled and all(name.startswith("refine") for names in pooled for name in names), pooled
     """)
     assert r.returncode == 0, r.stderr[-2000:]
     # lockstep: the groups are chunk_size consecutive points per device whatever the

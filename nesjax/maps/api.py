@@ -198,13 +198,7 @@ def efficiency_map(
 
         sweep_many = _sweeper(grid.points, static, group, n_dev, opts, st, progress, cluster, timeout)
         run_passes = _paired_passes if paired else _passes
-        # refinement rounds side by side where one task is one device's: in this
-        # process they use the cores the device leaves idle, on a cluster the workers
-        # a round of one or two tasks leaves idle; over several devices each round's
-        # chunks already fill them, and threads on top made the rounds slower (32 x 32
-        # map, 2 CPU devices: 1.0-1.5 s of refinement without threads, 2.1-2.2 s with)
-        passes = run_passes(sweep_many, grid.n, controller, estimate, sort, refinement, chunk, n_dev,
-                            side=n_dev == 1)  # fmt: skip
+        passes = run_passes(sweep_many, grid.n, controller, estimate, sort, refinement, chunk, n_dev)
     attrs = _attrs(opts, controller, system, static, scheme_obj, str(record["rule"] or ""), refinement, estimate,
                    chunk, n_dev, n_proc, lockstep)  # fmt: skip
     return _dataset(grid, passes, attrs, refinement, wall0)
@@ -258,7 +252,13 @@ def _sweeper(points, static, group: int, n_dev: int, opts, store, progress, clus
         return Sweep(name, order, ctl, run_static, min(group, lane_bucket(order.size)))
 
     def sweep_many(jobs):
-        return run_sweeps([one(*job) for job in jobs], points, opts, n_dev, store, progress, cluster, timeout)
+        # a refinement round is a few groups: over several devices here, each group goes
+        # to the next free device (the first pass fills them all as it is); rounds that
+        # can overlap do so in threads on one device, on a cluster's workers, or on the
+        # devices (32 x 32 map, 2 CPU devices: refinement 0.88-1.33 s, 1.39-1.74 s before)
+        pool = cluster is None and n_dev > 1 and jobs[0][0].startswith("refine")
+        return run_sweeps([one(*job) for job in jobs], points, opts, n_dev, store, progress, cluster, timeout,
+                          pool)  # fmt: skip
 
     return sweep_many
 
@@ -334,7 +334,7 @@ def _grid(model, system: System, axes, rule, n_modes: int) -> Grid:
                 base_attrs={f"param_{k}": v for k, v in values.items()})  # fmt: skip
 
 
-def _passes(sweep_many, n, controller, estimate, sort, refinement: Refinement, chunk, n_dev, side=True) -> Passes:
+def _passes(sweep_many, n, controller, estimate, sort, refinement: Refinement, chunk, n_dev) -> Passes:
     """Per-lane clocks (or no estimate): the coarse pass (the estimate and each point's
     cost), the fine pass in cost order, and the refinement rounds."""
     natural = np.arange(n)
@@ -354,8 +354,7 @@ def _passes(sweep_many, n, controller, estimate, sort, refinement: Refinement, c
     return Passes(fine, coarse, err, refinements, unsettled, efficiency, timings)
 
 
-def _paired_passes(sweep_many, n, controller, estimate, sort, refinement: Refinement, chunk, n_dev,
-                   side=True) -> Passes:  # fmt: skip
+def _paired_passes(sweep_many, n, controller, estimate, sort, refinement: Refinement, chunk, n_dev) -> Passes:
     """Lockstep with a companion: one pass gives each point's E_NES and its estimate
     (the difference from the same run at twice the step, in the same loop); the
     refinement rounds rerun the unverified points, sorted by their wanted steps when
@@ -370,7 +369,7 @@ def _paired_passes(sweep_many, n, controller, estimate, sort, refinement: Refine
     refinements, unsettled = np.zeros(n, np.int32), np.zeros(n, bool)
     if refinement.rounds:
         fine, err, refinements, unsettled, timings["refine_seconds"] = refine_points(
-            fine, err, sweep_many, controller, refinement, paired=True, sort=sort, side=side)  # fmt: skip
+            fine, err, sweep_many, controller, refinement, paired=True, sort=sort)  # fmt: skip
     return Passes(fine, coarse, err, refinements, unsettled, efficiency, timings)
 
 

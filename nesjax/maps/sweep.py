@@ -31,9 +31,9 @@ _RUNNERS: dict[tuple, Callable] = {}
 _RUNNERS_LOCK = threading.Lock()  # refinement rounds run side by side in threads: one jit per key
 
 
-def _runner(static: Static) -> tuple[Callable, Any]:
-    """(compiled chunk function, input sharding over the local devices)."""
-    devices = jax.local_devices()
+def _runner(static: Static, devices=None) -> tuple[Callable, Any]:
+    """(compiled chunk function, input sharding over ``devices``, default the local ones)."""
+    devices = jax.local_devices() if devices is None else list(devices)
     key = (static, tuple(d.id for d in devices))
     with _RUNNERS_LOCK:
         if key not in _RUNNERS:
@@ -55,9 +55,11 @@ def _make_runner(static: Static, devices) -> tuple[Callable, Any]:
     return jax.jit(fn), NamedSharding(mesh, P("lanes"))
 
 
-def _launch_chunk(points: System, idx: np.ndarray, controller, opts: Options, static: Static, chunk: int):
-    """Start a chunk on the devices (JAX dispatches asynchronously): its result handle."""
-    fn, sharding = _runner(static)
+def _launch_chunk(points: System, idx: np.ndarray, controller, opts: Options, static: Static, chunk: int,
+                  devices=None):  # fmt: skip
+    """Start a chunk on ``devices`` (default: the local ones; JAX dispatches
+    asynchronously): its result handle."""
+    fn, sharding = _runner(static, devices)
     pad = np.concatenate([idx, np.full(chunk - idx.size, idx[-1])])  # repeat the last point
     sub = jax.tree_util.tree_map(lambda v: jax.device_put(jnp.asarray(np.asarray(v)[pad]), sharding), points)
     return stored_call("map_chunk", fn, (sub, controller, opts), (static, len(sharding.mesh.devices.flat)))
@@ -152,32 +154,44 @@ class _Chunks:
 
 
 def run_sweeps(sweeps: list[Sweep], points, opts, per_call: int, store, progress, client=None,
-               timeout: float = 3600.0) -> list:  # fmt: skip
+               timeout: float = 3600.0, pool: bool = False) -> list:  # fmt: skip
     """Run each sweep in chunks of ``per_call`` lockstep groups, here or (``client``)
-    as tasks on a Dask cluster; each finished chunk goes to the store as it arrives.
-    Returns ``(results, seconds)`` for each sweep: its results aligned with its
-    ``order`` and the wall time spent computing.
+    as tasks on a Dask cluster, or (``pool``) one group at a time on the next of this
+    process's devices that frees up; each finished chunk goes to the store as it
+    arrives. Returns ``(results, seconds)`` for each sweep: its results aligned with
+    its ``order`` and the wall time spent computing.
 
     Several sweeps run side by side: here in threads (a small chunk leaves cores
-    idle), on a cluster as one list of tasks in the order given, so the first sweep's
-    chunks (the one the next round waits on) go out first and the others fill the
-    workers it leaves idle. The call returns when the first is done; the others'
-    pairs are then futures (``.result()``, see ``nesjax.engine.resolved``)."""
-    if client is None:
+    idle), on a cluster or a pool as one list of tasks in the order given, so the
+    first sweep's chunks (the one the next round waits on) go out first and the
+    others fill the workers or devices it leaves idle. The call returns when the
+    first is done; the others' pairs are then futures (``.result()``, see
+    ``nesjax.engine.resolved``). The groups, so the numbers, are the same every way."""
+    if client is None and not pool:
         if len(sweeps) > 1:
             return side_by_side(lambda sw: _sweeps_here([sw], points, opts, per_call, store, progress)[0],
                                 [(sw,) for sw in sweeps])  # fmt: skip
         return _sweeps_here(sweeps, points, opts, per_call, store, progress)
-    label = f" ({len(client.nthreads())} workers)"
+    if client is None:
+        label, per_call = f" ({len(jax.local_devices())} devices)", 1
+
+        def execute(parts, first_done=None):
+            _on_devices(parts, points, opts, first_done)
+    else:
+        label = f" ({len(client.nthreads())} workers)"
+
+        def execute(parts, first_done=None):
+            _on_cluster(parts, points, opts, client, timeout, first_done)
+
     parts = [_Chunks(sw, per_call, store, progress, label) for sw in sweeps]
     if len(parts) == 1:
         t0 = time.perf_counter()
         try:
-            _on_cluster(parts, points, opts, client, timeout)
+            execute(parts)
         finally:
             parts[0].close()
         return [(parts[0].results(), time.perf_counter() - t0 if parts[0].todo else 0.0)]
-    return _first_of(parts, points, opts, client, timeout)
+    return _first_of(parts, execute)
 
 
 def _sweeps_here(sweeps, points, opts, per_call, store, progress) -> list:
@@ -192,24 +206,33 @@ def _sweeps_here(sweeps, points, opts, per_call, store, progress) -> list:
     return [(part.results(), time.perf_counter() - t0 if part.todo else 0.0)]
 
 
+class _FirstPart:
+    """Counts the first part's chunks in; ``first_done()`` when all are."""
+
+    def __init__(self, parts: list, first_done):
+        self.first, self.left, self.first_done = parts[0], len(parts[0].todo), first_done
+        if first_done is not None and not self.left:
+            first_done()
+
+    def arrived(self, part) -> None:
+        if part is self.first:
+            self.left -= 1
+            if not self.left and self.first_done is not None:
+                self.first_done()
+
+
 def _on_cluster(parts: list[_Chunks], points, opts, client, timeout: float, first_done=None) -> None:
     """Every part's chunks as one list of tasks on the cluster, in the parts' order;
     ``first_done()`` when the first part has all its chunks."""
     from nesjax.cluster import run_tasks
 
     jobs = [(part, i) for part in parts for i in part.todo]
-    left = len(parts[0].todo)
-    if first_done is not None and not left:
-        first_done()
+    first = _FirstPart(parts, first_done)
 
     def with_index(j: int, res: dict) -> None:
-        nonlocal left
         part, i = jobs[j]
         part.finished(i, {**res, "index": part.indices(i)})
-        if part is parts[0]:
-            left -= 1
-            if not left and first_done is not None:
-                first_done()
+        first.arrived(part)
 
     argsets = ((_subset(points, part.indices(i)), part.sweep.controller, opts, part.sweep.static, part.sweep.group)
                for part, i in jobs)  # fmt: skip
@@ -217,9 +240,42 @@ def _on_cluster(parts: list[_Chunks], points, opts, client, timeout: float, firs
     run_tasks(client, chunk_task, argsets, name=f"map-{name}", timeout=timeout, on_result=with_index)
 
 
-def _first_of(parts: list[_Chunks], points, opts, client, timeout: float) -> list:
-    """Several parts on the cluster, from a thread: the first's ``(results, seconds)``
-    once it is done, the others' as ``_Later``s."""
+def _on_devices(parts: list[_Chunks], points, opts, first_done=None) -> None:
+    """Every part's groups, in the parts' order, each on the next of this process's
+    devices that frees up (a thread per device); ``first_done()`` when the first part
+    has all its groups. A group alone on one device runs the program of one group per
+    device, so its numbers are those of the group beside others."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    jobs = iter([(part, i) for part in parts for i in part.todo])
+    lock, failed = threading.Lock(), threading.Event()
+    first = _FirstPart(parts, first_done)
+
+    def serve(device) -> None:
+        while not failed.is_set():
+            with lock:
+                job = next(jobs, None)
+            if job is None:
+                return
+            part, i = job
+            sw, idx = part.sweep, part.indices(i)
+            try:
+                piece = _collect(_launch_chunk(points, idx, sw.controller, opts, sw.static, part.chunk, (device,)), idx)
+            except BaseException:
+                failed.set()
+                raise
+            with lock:
+                part.finished(i, piece)
+                first.arrived(part)
+
+    with ThreadPoolExecutor(len(jax.local_devices())) as threads:
+        for done in [threads.submit(serve, d) for d in jax.local_devices()]:
+            done.result()
+
+
+def _first_of(parts: list[_Chunks], execute) -> list:
+    """Several parts through ``execute(parts, first_done)`` in a thread: the first's
+    ``(results, seconds)`` once it is done, the others' as ``_Later``s."""
     from concurrent.futures import ThreadPoolExecutor
 
     t0 = time.perf_counter()
@@ -231,7 +287,7 @@ def _first_of(parts: list[_Chunks], points, opts, client, timeout: float) -> lis
 
     def run() -> float:
         try:
-            _on_cluster(parts, points, opts, client, timeout, first_done=first_done)
+            execute(parts, first_done)
         finally:
             first.set()  # an error wakes the caller too
             for part in parts:
