@@ -19,6 +19,8 @@ from __future__ import annotations
 import contextlib
 import itertools
 import os
+import threading
+import time
 import uuid
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
@@ -166,7 +168,8 @@ def worker_pids(client) -> dict[str, int]:
 
 
 def run_tasks(client, fn: Callable, argsets: Iterable[tuple], *, name: str = "task", timeout: float = 3600.0,
-              on_result: Callable[[int, Any], None] | None = None, window: int | None = None) -> list:  # fmt: skip
+              on_result: Callable[[int, Any], None] | None = None, window: int | None = None,
+              stop: threading.Event | None = None) -> list:  # fmt: skip
     """``[fn(*args) for args in argsets]``, each call a task on the cluster of ``client``.
 
     ``fn`` must be importable by the workers (a module-level function of an installed
@@ -176,6 +179,8 @@ def run_tasks(client, fn: Callable, argsets: Iterable[tuple], *, name: str = "ta
     consumed lazily in order. ``on_result(i, value)`` is called in the caller as
     each task finishes (in finishing order). A task whose worker dies is rerun by
     Dask elsewhere; one that raises cancels the rest and its error is raised here.
+    ``stop`` set (by a caller that gave up, from another thread) cancels the tasks out
+    and raises ``InterruptedError`` within half a second.
 
     Raises:
         TimeoutError: no task finished for ``timeout`` seconds (no workers, or all
@@ -204,12 +209,20 @@ def run_tasks(client, fn: Callable, argsets: Iterable[tuple], *, name: str = "ta
 
     try:
         submit(size())
+        last = time.monotonic()
         while flying:
             try:
-                done, _ = distributed.wait(list(flying), timeout=timeout, return_when="FIRST_COMPLETED")
+                done, _ = distributed.wait(list(flying), timeout=0.5 if stop is not None else timeout,
+                                           return_when="FIRST_COMPLETED")  # fmt: skip
             except TimeoutError:
                 done = ()
-            if not done:
+            if stop is not None and stop.is_set():
+                raise InterruptedError(f"{name}: stopped by the caller")
+            if done:
+                last = time.monotonic()
+            elif time.monotonic() - last < timeout:
+                continue
+            else:
                 raise TimeoutError(f"{name}: no task finished in {timeout:.0f} s on the cluster at "
                                    f"{client.scheduler.address} ({len(client.nthreads())} workers)")  # fmt: skip
             for fut in done:

@@ -164,6 +164,12 @@ def test_run_tasks_raises_a_task_error_and_times_out_without_workers():
         assert sorted(seen) == [(0, 1), (1, 4)]
         with pytest.raises(ValueError, match="task 1 failed"):
             run_tasks(client, _fails, [(1,)])
+        stop = threading.Event()
+        threading.Timer(0.3, stop.set).start()
+        t0 = time.monotonic()
+        with pytest.raises(InterruptedError, match="stopped by the caller"):  # a caller that gave up
+            run_tasks(client, time.sleep, [(3.0,), (3.0,)], stop=stop)
+        assert time.monotonic() - t0 < 2.5
     with distributed.LocalCluster(n_workers=0, processes=False, dashboard_address=None) as cluster, \
             distributed.Client(cluster) as client:  # fmt: skip
         with pytest.raises(TimeoutError, match="no task finished in 1 s"):

@@ -175,13 +175,13 @@ def run_sweeps(sweeps: list[Sweep], points, opts, per_call: int, store, progress
     if client is None:
         label, per_call = f" ({len(jax.local_devices())} devices)", 1
 
-        def execute(parts, first_done=None):
-            _on_devices(parts, points, opts, first_done)
+        def execute(parts, first_done=None, stop=None):
+            _on_devices(parts, points, opts, first_done, stop)
     else:
         label = f" ({len(client.nthreads())} workers)"
 
-        def execute(parts, first_done=None):
-            _on_cluster(parts, points, opts, client, timeout, first_done)
+        def execute(parts, first_done=None, stop=None):
+            _on_cluster(parts, points, opts, client, timeout, first_done, stop)
 
     parts = [_Chunks(sw, per_call, store, progress, label) for sw in sweeps]
     if len(parts) == 1:
@@ -221,9 +221,9 @@ class _FirstPart:
                 self.first_done()
 
 
-def _on_cluster(parts: list[_Chunks], points, opts, client, timeout: float, first_done=None) -> None:
+def _on_cluster(parts: list[_Chunks], points, opts, client, timeout: float, first_done=None, stop=None) -> None:
     """Every part's chunks as one list of tasks on the cluster, in the parts' order;
-    ``first_done()`` when the first part has all its chunks."""
+    ``first_done()`` when the first part has all its chunks; ``stop`` set: stop."""
     from nesjax.cluster import run_tasks
 
     jobs = [(part, i) for part in parts for i in part.todo]
@@ -237,18 +237,18 @@ def _on_cluster(parts: list[_Chunks], points, opts, client, timeout: float, firs
     argsets = ((_subset(points, part.indices(i)), part.sweep.controller, opts, part.sweep.static, part.sweep.group)
                for part, i in jobs)  # fmt: skip
     name = "-".join(part.sweep.name for part in parts)
-    run_tasks(client, chunk_task, argsets, name=f"map-{name}", timeout=timeout, on_result=with_index)
+    run_tasks(client, chunk_task, argsets, name=f"map-{name}", timeout=timeout, on_result=with_index, stop=stop)
 
 
-def _on_devices(parts: list[_Chunks], points, opts, first_done=None) -> None:
+def _on_devices(parts: list[_Chunks], points, opts, first_done=None, stop=None) -> None:
     """Every part's groups, in the parts' order, each on the next of this process's
     devices that frees up (a thread per device); ``first_done()`` when the first part
-    has all its groups. A group alone on one device runs the program of one group per
+    has all its groups; ``stop`` set: no group more. A group alone on one device runs the program of one group per
     device, so its numbers are those of the group beside others."""
     from concurrent.futures import ThreadPoolExecutor
 
     jobs = iter([(part, i) for part in parts for i in part.todo])
-    lock, failed = threading.Lock(), threading.Event()
+    lock, failed = threading.Lock(), stop or threading.Event()
     first = _FirstPart(parts, first_done)
 
     def serve(device) -> None:
@@ -274,12 +274,13 @@ def _on_devices(parts: list[_Chunks], points, opts, first_done=None) -> None:
 
 
 def _first_of(parts: list[_Chunks], execute) -> list:
-    """Several parts through ``execute(parts, first_done)`` in a thread: the first's
-    ``(results, seconds)`` once it is done, the others' as ``_Later``s."""
+    """Several parts through ``execute(parts, first_done, stop)`` in a thread: the
+    first's ``(results, seconds)`` once it is done, the others' as ``_Later``s (a
+    caller that gives up while it waits, or ``cancel``s them, stops the thread)."""
     from concurrent.futures import ThreadPoolExecutor
 
     t0 = time.perf_counter()
-    first = threading.Event()
+    first, stop = threading.Event(), threading.Event()
 
     def first_done() -> None:
         parts[0].close()
@@ -287,7 +288,7 @@ def _first_of(parts: list[_Chunks], execute) -> list:
 
     def run() -> float:
         try:
-            execute(parts, first_done)
+            execute(parts, first_done, stop)
         finally:
             first.set()  # an error wakes the caller too
             for part in parts:
@@ -297,23 +298,34 @@ def _first_of(parts: list[_Chunks], execute) -> list:
     pool = ThreadPoolExecutor(1)
     whole = pool.submit(run)
     pool.shutdown(wait=False)
-    first.wait()
+    try:
+        first.wait()
+    except BaseException:  # interrupted: the thread stops too
+        stop.set()
+        raise
     if not parts[0].complete():
         whole.result()  # the error that stopped it
     return [(parts[0].results(), time.perf_counter() - t0 if parts[0].todo else 0.0),
-            *(_Later(part, whole) for part in parts[1:])]  # fmt: skip
+            *(_Later(part, whole, stop) for part in parts[1:])]  # fmt: skip
 
 
 class _Later:
     """A part still running on the cluster: ``result()`` waits for it, ``(results,
     seconds)``."""
 
-    def __init__(self, part: _Chunks, whole):
-        self.part, self.whole = part, whole
+    def __init__(self, part: _Chunks, whole, stop: threading.Event):
+        self.part, self.whole, self.stop = part, whole, stop
 
     def result(self) -> tuple[dict, float]:
-        seconds = self.whole.result()
+        try:
+            seconds = self.whole.result()
+        except BaseException:
+            self.stop.set()
+            raise
         return self.part.results(), seconds if self.part.todo else 0.0
+
+    def cancel(self) -> None:
+        self.stop.set()
 
 
 def run_sweep(name, points, order, controller, opts, static, group: int, per_call: int, store, progress,
@@ -370,23 +382,29 @@ def refine_points(fine: dict, err: np.ndarray, sweep_many, controller, rule, pai
     side). Returns the refined results, estimates, rounds per point, unsettled
     points and the wall seconds spent (0 when every run came from the store)."""
     names = iter(range(1, 1 << 30))  # refine1, refine2, ...: fixed by the order of the calls (the store's names)
-    computed = []
+    computed, running = [], []
 
     def run_many(jobs):
         costs = [np.argsort(fine["n_wanted"][todo], kind="stable") if sort else np.arange(todo.size)
                  for todo, _ in jobs]  # fmt: skip
         out = sweep_many([(f"refine{next(names)}", todo[by_cost], ctl) for (todo, ctl), by_cost in zip(jobs, costs)])
         later = [_InOrder(pair, np.argsort(by_cost), computed) for pair, by_cost in zip(out, costs)]  # lanes' order
+        running.extend(later[1:])
         return [later[0].result(), *later[1:]]  # the first is done; the others may be running still
 
     def run(todo, ctl):
         return run_many([(todo, ctl)])[0]
 
     t0 = time.perf_counter()
-    if paired:
-        done = refine_paired(fine, err, run, controller, rule, run_many=run_many if side else None)
-    else:
-        done = refine_runs(fine, err, run, controller, rule)
+    try:
+        if paired:
+            done = refine_paired(fine, err, run, controller, rule, run_many=run_many if side else None)
+        else:
+            done = refine_runs(fine, err, run, controller, rule)
+    except BaseException:  # interrupted or failed: what still runs ahead stops too
+        for later in running:
+            later.cancel()
+        raise
     seconds = time.perf_counter() - t0 if any(computed) else 0.0
     return done.results, done.err, done.refinements, done.unsettled, seconds
 
@@ -403,6 +421,10 @@ class _InOrder:
         res, seconds = resolved(self.pair)
         self.computed.append(seconds > 0)
         return {f: v[self.back] for f, v in res.items()}
+
+    def cancel(self) -> None:
+        if hasattr(self.pair, "cancel"):
+            self.pair.cancel()  # a future not yet running, or a cluster's or devices' thread
 
 
 def template(flat: System) -> System:
