@@ -309,3 +309,55 @@ def test_plot_map_2d(tmp_path):
     ds = efficiency_map(axes=SMALL, t_end=T_END, progress=False)
     plot_map(ds, tmp_path / "map.png")
     assert (tmp_path / "map.png").stat().st_size > 10_000
+
+
+def test_sweeps_side_by_side_hand_back_the_first_and_raise_the_others_errors():
+    """``run_sweeps``' several-sweep path (``_first_of``): the first sweep's results come
+    back as soon as it is in while the others still run; an error of a later sweep is
+    raised where its results are asked for, one that stops the first before it is in
+    is raised at once, and a caller that gives up stops the thread."""
+    import threading
+
+    from nesjax.maps.store import RESULT_FIELDS
+    from nesjax.maps.sweep import Sweep, _Chunks, _first_of
+
+    def parts():
+        return [_Chunks(Sweep(f"refine{k}", np.arange(4), None, None, 2), 1, None, False, "") for k in (1, 2)]
+
+    def piece(part, i):
+        idx = part.indices(i)
+        return {**{f: np.full(idx.size, float(i)) for f in RESULT_FIELDS}, "index": idx}
+
+    gate = threading.Event()
+
+    def later_fails(ps, first_done, stop):
+        for i in ps[0].todo:
+            ps[0].finished(i, piece(ps[0], i))
+        first_done()
+        gate.wait(30)  # the caller has the first back before this goes on
+        raise RuntimeError("the run ahead failed")
+
+    first, later = _first_of(parts(), later_fails)
+    assert first[0]["e_nes"].tolist() == [0.0, 0.0, 1.0, 1.0] and first[1] > 0
+    gate.set()
+    with pytest.raises(RuntimeError, match="the run ahead failed"):
+        later.result()
+
+    def first_fails(ps, first_done, stop):
+        raise ValueError("no chunk came back")
+
+    with pytest.raises(ValueError, match="no chunk came back"):
+        _first_of(parts(), first_fails)
+
+    stopped = threading.Event()
+
+    def runs_on(ps, first_done, stop):
+        for i in ps[0].todo:
+            ps[0].finished(i, piece(ps[0], i))
+        first_done()
+        if stop.wait(30):
+            stopped.set()
+
+    _, later = _first_of(parts(), runs_on)
+    later.cancel()
+    assert stopped.wait(5), "cancel did not reach the thread"
