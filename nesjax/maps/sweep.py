@@ -243,8 +243,9 @@ def _on_cluster(parts: list[_Chunks], points, opts, client, timeout: float, firs
 def _on_devices(parts: list[_Chunks], points, opts, first_done=None, stop=None) -> None:
     """Every part's groups, in the parts' order, each on the next of this process's
     devices that frees up (a thread per device); ``first_done()`` when the first part
-    has all its groups; ``stop`` set: no group more. A group alone on one device runs the program of one group per
-    device, so its numbers are those of the group beside others."""
+    has all its groups; ``stop`` set: no group more (``InterruptedError``). A group
+    alone on one device runs the program of one group per device, so its numbers are
+    those of the group beside others."""
     from concurrent.futures import ThreadPoolExecutor
 
     jobs = iter([(part, i) for part in parts for i in part.todo])
@@ -271,6 +272,8 @@ def _on_devices(parts: list[_Chunks], points, opts, first_done=None, stop=None) 
     with ThreadPoolExecutor(len(jax.local_devices())) as threads:
         for done in [threads.submit(serve, d) for d in jax.local_devices()]:
             done.result()
+    if not all(part.complete() for part in parts):
+        raise InterruptedError("the sweep was stopped by its caller")
 
 
 def _first_of(parts: list[_Chunks], execute) -> list:
@@ -310,8 +313,8 @@ def _first_of(parts: list[_Chunks], execute) -> list:
 
 
 class _Later:
-    """A part still running on the cluster: ``result()`` waits for it, ``(results,
-    seconds)``."""
+    """A part still running (on a cluster or the devices): ``result()`` waits for it,
+    ``(results, seconds)``; ``cancel()`` stops it."""
 
     def __init__(self, part: _Chunks, whole, stop: threading.Event):
         self.part, self.whole, self.stop = part, whole, stop
