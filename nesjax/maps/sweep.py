@@ -221,12 +221,20 @@ class _FirstPart:
                 self.first_done()
 
 
+def _in_task_order(parts: list[_Chunks]) -> list[tuple[_Chunks, int]]:
+    """(part, chunk) in the order they go out: the parts in order, each one's chunks
+    last first. A refinement round's chunks are sorted by cost, cheapest first, so its
+    costliest starts first rather than last, when the others are done (longest task
+    first); a first pass is in point order, where the order does not matter."""
+    return [(part, i) for part in parts for i in reversed(part.todo)]
+
+
 def _on_cluster(parts: list[_Chunks], points, opts, client, timeout: float, first_done=None, stop=None) -> None:
     """Every part's chunks as one list of tasks on the cluster, in the parts' order;
     ``first_done()`` when the first part has all its chunks; ``stop`` set: stop."""
     from nesjax.cluster import run_tasks
 
-    jobs = [(part, i) for part in parts for i in part.todo]
+    jobs = _in_task_order(parts)
     first = _FirstPart(parts, first_done)
 
     def with_index(j: int, res: dict) -> None:
@@ -248,7 +256,7 @@ def _on_devices(parts: list[_Chunks], points, opts, first_done=None, stop=None) 
     those of the group beside others."""
     from concurrent.futures import ThreadPoolExecutor
 
-    jobs = iter([(part, i) for part in parts for i in part.todo])
+    jobs = iter(_in_task_order(parts))
     lock, failed = threading.Lock(), stop or threading.Event()
     first = _FirstPart(parts, first_done)
 
