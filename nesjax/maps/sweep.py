@@ -169,9 +169,9 @@ def run_sweeps(sweeps: list[Sweep], points, opts, per_call: int, store, progress
     ``nesjax.engine.resolved``). The groups, so the numbers, are the same every way."""
     if client is None and not pool:
         if len(sweeps) > 1:
-            return side_by_side(lambda sw: _sweeps_here([sw], points, opts, per_call, store, progress)[0],
+            return side_by_side(lambda sw: _sweep_in_process(sw, points, opts, per_call, store, progress),
                                 [(sw,) for sw in sweeps])  # fmt: skip
-        return _sweeps_here(sweeps, points, opts, per_call, store, progress)
+        return [_sweep_in_process(sweeps[0], points, opts, per_call, store, progress)]
     if client is None:
         label, per_call = f" ({len(jax.local_devices())} devices)", 1
 
@@ -194,16 +194,15 @@ def run_sweeps(sweeps: list[Sweep], points, opts, per_call: int, store, progress
     return _first_of(parts, execute)
 
 
-def _sweeps_here(sweeps, points, opts, per_call, store, progress) -> list:
-    """One sweep on this process's devices."""
-    (sw,) = sweeps
+def _sweep_in_process(sw: Sweep, points, opts, per_call, store, progress) -> tuple[dict, float]:
+    """One sweep on this process's devices: ``(results, seconds)``."""
     part = _Chunks(sw, per_call, store, progress, "")
     t0 = time.perf_counter()
     try:
         _sweep_here(points, sw.order, part.todo, part.chunk, sw.controller, opts, sw.static, part.finished)
     finally:
         part.close()
-    return [(part.results(), time.perf_counter() - t0 if part.todo else 0.0)]
+    return part.results(), time.perf_counter() - t0 if part.todo else 0.0
 
 
 class _FirstPart:
@@ -339,13 +338,6 @@ class _Later:
         self.stop.set()
 
 
-def run_sweep(name, points, order, controller, opts, static, group: int, per_call: int, store, progress,
-              client=None, timeout: float = 3600.0) -> tuple[dict, float]:  # fmt: skip
-    """One sweep (``run_sweeps``): its results aligned with ``order``, and the seconds."""
-    return run_sweeps([Sweep(name, order, controller, static, group)], points, opts, per_call, store, progress,
-                      client, timeout)[0]  # fmt: skip
-
-
 def _sweep_here(points, order, todo, chunk, controller, opts, static, finished) -> None:
     """The chunks ``todo`` on this process's devices: one chunk in flight ahead of the
     one being collected, so a device that finishes its group early starts on the next
@@ -384,13 +376,12 @@ def in_point_order(results: dict, order: np.ndarray, n: int) -> dict:
 
 
 def refine_points(fine: dict, err: np.ndarray, sweep_many, controller, rule, paired: bool = False,
-                  sort: bool = True, side: bool = True):  # fmt: skip
+                  sort: bool = True):  # fmt: skip
     """``nesjax.engine.refine`` over map points under ``rule`` (a ``Refinement``): each
     round's points in one batched sweep, sorted by their wanted steps (``sort``),
     through ``sweep_many([(name, order, controller), ...])`` (``run_sweeps``);
-    ``paired``: the runs carry their own companion (``refine_paired``; ``side``: the
-    rounds it can run at once go to ``sweep_many`` together, which runs them side by
-    side). Returns the refined results, estimates, rounds per point, unsettled
+    ``paired``: the runs carry their own companion (``refine_paired``: the rounds it
+    can run at once go to ``sweep_many`` together, which runs them side by side). Returns the refined results, estimates, rounds per point, unsettled
     points and the wall seconds spent (0 when every run came from the store)."""
     names = iter(range(1, 1 << 30))  # refine1, refine2, ...: fixed by the order of the calls (the store's names)
     computed, running = [], []
@@ -409,7 +400,7 @@ def refine_points(fine: dict, err: np.ndarray, sweep_many, controller, rule, pai
     t0 = time.perf_counter()
     try:
         if paired:
-            done = refine_paired(fine, err, run, controller, rule, run_many=run_many if side else None)
+            done = refine_paired(fine, err, run, controller, rule, run_many=run_many)
         else:
             done = refine_runs(fine, err, run, controller, rule)
     except BaseException:  # interrupted or failed: what still runs ahead stops too
