@@ -190,6 +190,8 @@ def run_tasks(client, fn: Callable, argsets: Iterable[tuple], *, name: str = "ta
     import cloudpickle
     import jax
 
+    if stop is not None and not callable(getattr(stop, "is_set", None)):
+        raise TypeError(f"stop must be a threading.Event (or None), got {type(stop).__name__}")
     cache_dir = jax.config.jax_compilation_cache_dir or None
     token = uuid.uuid4().hex[:8]
     pending = iter(enumerate(argsets))

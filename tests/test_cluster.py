@@ -170,6 +170,8 @@ def test_run_tasks_raises_a_task_error_and_times_out_without_workers():
         with pytest.raises(InterruptedError, match="stopped by the caller"):  # a caller that gave up
             run_tasks(client, time.sleep, [(3.0,), (3.0,)], stop=stop)
         assert time.monotonic() - t0 < 2.5
+        with pytest.raises(TypeError, match="stop must be a threading.Event"):
+            run_tasks(client, abs, [(1,)], stop="soon")
     with distributed.LocalCluster(n_workers=0, processes=False, dashboard_address=None) as cluster, \
             distributed.Client(cluster) as client:  # fmt: skip
         with pytest.raises(TimeoutError, match="no task finished in 1 s"):
