@@ -32,8 +32,11 @@ amplitude, relative to the amplitude, is each point's ``discretization``;
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import os
 import sys
+from concurrent.futures import Future, ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -57,7 +60,9 @@ __all__ = ["harmonic_curve", "check_harmonics", "AUTO_START", "MAX_HARMONICS"]
 AUTO_START = 3  # the harmonics ``harmonics="auto"`` starts from
 MAX_HARMONICS = 64
 EVENT_KINDS = ("fold", "PD", "NS")
-HILL_FUSED = 128  # Hill matrices up to this size are solved with every point (beyond: once per accepted point)
+HILL_FUSED = 128  # Hill matrices up to this size are solved with every point (beyond: once per accepted point,
+# in threads beside the continuation: a 240 x 240 ``eigvals`` is ~25 ms, the point's Newton ~2 ms)
+HILL_THREADS = max(1, min(4, (os.cpu_count() or 1)))
 AMPLITUDE_SAMPLES = 16  # samples per basis function where the amplitude's maximum is sought
 
 
@@ -371,6 +376,8 @@ class HBCurve(ForcedBranch):
         self._measures: dict[bytes, tuple] = {}
         self._exponents: dict[bytes, tuple] = {}
         self._tangents: dict[bytes, np.ndarray] = {}
+        self._pending: dict[bytes, Future] = {}
+        self._pool: ThreadPoolExecutor | None = None
 
     # -- numerics -------------------------------------------------------------------
     def solve(self, start, H: int, *, w=None, u_pred=None, max_iter: int = 12) -> Corrected:
@@ -412,9 +419,29 @@ class HBCurve(ForcedBranch):
         key = u.tobytes()
         if key not in self._exponents:
             n = self.system.n_dof
-            flat = np.asarray(_hill_at(self.parts, J, float(u[-1]), self.kscale, H=H))
+            pending = self._pending.pop(key, None)
+            flat = pending.result() if pending is not None else self._hill(J, float(u[-1]), H)
             self._exponents[key] = flat[: 2 * n] + 1j * flat[2 * n: 4 * n], bool(flat[-1] >= 2 * n)
         return self._exponents[key]
+
+    def _hill(self, J, omega: float, H: int) -> np.ndarray:
+        return np.asarray(_hill_at(self.parts, J, omega, self.kscale, H=H))
+
+    @contextlib.contextmanager
+    def hill_beside(self):
+        """While it lasts, ``record`` hands each accepted point's large Hill matrix to
+        threads (``HILL_THREADS``) and ``exponents`` waits for it; BLAS and LAPACK run
+        on one thread each meanwhile (process-wide, by ``threadpoolctl``): two 240 x 240
+        ``eigvals`` side by side then take the time of one, while on two BLAS threads
+        each they took longer than one after the other."""
+        self._pool = ThreadPoolExecutor(HILL_THREADS, thread_name_prefix="nesjax-hill")
+        try:
+            with _blas().limit(limits=1, user_api="blas"):
+                yield self
+        finally:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+            self._pending.clear()
 
     # -- Branch ------------------------------------------------------------------------
     def correct(self, start, last, tangent, u_pred, n_steps) -> Corrected:
@@ -453,6 +480,10 @@ class HBCurve(ForcedBranch):
 
     def record(self, c: Corrected, tangent, n_steps, disc) -> None:
         self.points.append(OrbitPoint(c.u, c.J, tangent, c.iterations, c.residual, n_steps, disc))
+        key = c.u.tobytes()
+        if self._pool is not None and key not in self._exponents and key not in self._pending:
+            # a large Hill matrix: its eigenvalues start now, in a thread, while the branch goes on
+            self._pending[key] = self._pool.submit(self._hill, np.asarray(c.J), float(c.u[-1]), n_steps)
         if self.progress:
             print(f"point {len(self.points):4d}: omega {c.u[-1]:.6g}, {c.iterations} iterations, H {n_steps}",
                   file=sys.stderr, flush=True)  # fmt: skip
@@ -499,11 +530,20 @@ def harmonic_curve(system: System, index: int, omega_range, n_points: int, max_p
         u = first.u
     t0 = null_tangent(first.J)
     t0 = t0 / np.linalg.norm(t0 * metric(first.u))
-    curve.record(first, t0, H, disc)
     ds0 = 2.0 / n_points
-    why = continue_branch(curve, first.u, t0, H, StepRule(ds0=ds0, ds_max=8 * ds0), max_points)
-    found = locate_events(curve, curve.points, EVENT_KINDS, iterations=30, illinois=True)
-    return _dataset(curve, found, why, (lo, hi), auto, n_tol)
+    with curve.hill_beside():
+        curve.record(first, t0, H, disc)
+        why = continue_branch(curve, first.u, t0, H, StepRule(ds0=ds0, ds_max=8 * ds0), max_points)
+        found = locate_events(curve, curve.points, EVENT_KINDS, iterations=30, illinois=True)
+        return _dataset(curve, found, why, (lo, hi), auto, n_tol)
+
+
+@functools.cache
+def _blas():
+    # made once (finding the loaded BLAS libraries takes milliseconds; a limit then ~20 us)
+    from threadpoolctl import ThreadpoolController
+
+    return ThreadpoolController()
 
 
 def _linear_coefficients(system: System, index: int, omega: float, H: int) -> np.ndarray:

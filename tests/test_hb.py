@@ -126,6 +126,31 @@ def test_hill_multipliers_match_the_monodromy_of_one_shooting_period(nltva_curve
         assert bool(c["stable"].values[i]) == bool(np.all(np.abs(mon) < 1))
 
 
+def test_large_hill_matrices_in_threads_give_the_exponents_of_the_fused_program(monkeypatch):
+    # a curve whose Hill matrices are all "large" (HILL_FUSED 0): each accepted point's
+    # eigenvalues run in the nesjax-hill threads beside the continuation; the curve, its
+    # stability and its events are those of the one-program path
+    import threading
+
+    kw = dict(omega=(1.05, 1.25), n_points=40, method="hb", harmonics=5)
+    fused = frc.response_curve(nltva(), **kw)
+    threads = set()
+    hill = hb.HBCurve._hill
+    monkeypatch.setattr(hb.HBCurve, "_hill", lambda self, *a: (threads.add(threading.current_thread().name),
+                                                                hill(self, *a))[1])  # fmt: skip
+    monkeypatch.setattr(hb, "HILL_FUSED", 0)
+    beside = frc.response_curve(nltva(), **kw)
+    assert any(t.startswith("nesjax-hill") for t in threads), threads
+    assert not [t for t in threading.enumerate() if t.name.startswith("nesjax-hill")]  # none left running
+    np.testing.assert_allclose(beside["omega"].values, fused["omega"].values, rtol=1e-12)
+    for part in ("multiplier_re", "multiplier_im"):
+        np.testing.assert_allclose(beside[part].values, fused[part].values, atol=1e-10)
+    assert (beside["stable"].values == fused["stable"].values).all() and not beside["stable"].values.all()
+    assert list(beside["event_kind"].values) == list(fused["event_kind"].values)
+    assert {"NS", "fold"} <= set(fused["event_kind"].values)
+    np.testing.assert_allclose(beside["event_omega"].values, fused["event_omega"].values, atol=1e-9)
+
+
 def test_a_phase_shifts_the_orbit_not_the_curve():
     a = frc.response_curve(nltva(), omega=(0.8, 1.0), n_points=20, method="hb", harmonics=3)
     b = frc.response_curve(nltva(phase=0.7), omega=(0.8, 1.0), n_points=20, method="hb", harmonics=3)
