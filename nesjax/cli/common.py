@@ -58,7 +58,22 @@ def add_run_flags(p: argparse.ArgumentParser) -> None:
     """Integration flags shared by ``simulate`` and ``map``."""
     p.add_argument("--t-end", type=float, default=20.0, help="final time (default 20)")
     p.add_argument("--rtol", type=float, default=None, help="controller tolerance (default: nesjax's)")
+    add_modes_flag(p)
+
+
+def add_modes_flag(p: argparse.ArgumentParser) -> None:
+    """``--n-modes``: the paper's beam with N elastic modes (every command on the paper's model)."""
     p.add_argument("--n-modes", type=int, default=7, help="number of elastic modes N (default 7)")
+
+
+def add_output_choice(p: argparse.ArgumentParser) -> None:
+    """``--output``: which output of a forced curve or peak map is plotted and summarised."""
+    p.add_argument("--output", default=None, help="the output plotted and summarised (default: the first point)")
+
+
+def add_store_flag(p: argparse.ArgumentParser) -> None:
+    """``--store``: a map's directory of finished chunks (resumable)."""
+    p.add_argument("--store", metavar="DIR", help="keep finished chunks here; rerun to resume")
 
 
 def params_from(args: argparse.Namespace) -> Params:

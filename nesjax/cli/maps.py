@@ -9,9 +9,12 @@ from nesjax import checks
 from nesjax.cli.common import (
     add_cluster_flags,
     add_force_flags,
+    add_modes_flag,
+    add_output_choice,
     add_output_flags,
     add_param_flags,
     add_run_flags,
+    add_store_flag,
     add_system_flag,
     axes_from,
     cluster_options,
@@ -86,7 +89,7 @@ def map_parser(sub) -> None:
     p.add_argument("--chunk-size", type=int, default=DEFAULT_CHUNK,
                    help=f"points per device per compiled call: one lockstep group (default {DEFAULT_CHUNK}, as "
                         "nesjax.efficiency_map)")  # fmt: skip
-    p.add_argument("--store", metavar="DIR", help="keep finished chunks here; rerun to resume")
+    add_store_flag(p)
     add_cluster_flags(p, "the map's chunks")
     p.add_argument("--mat", metavar="FILE", help="MATLAB export (.mat)")
     add_output_flags(p, out="write the map (.nc NetCDF, .zarr, or .csv: a row per point)",
@@ -114,9 +117,9 @@ def peak_map_parser(sub) -> None:
     p.add_argument("--n-points", type=int, default=100, help="resolution along each branch (default 100)")
     p.add_argument("--n-tol", type=float, default=1e-4,
                    help="truncation estimate above which a point is flagged (default 1e-4)")
-    p.add_argument("--n-modes", type=int, default=7, help="number of elastic modes N (default 7)")
-    p.add_argument("--output", default=None, help="the output plotted and summarised (default: the first point)")
-    p.add_argument("--store", metavar="DIR", help="keep finished chunks here; rerun to resume")
+    add_modes_flag(p)
+    add_output_choice(p)
+    add_store_flag(p)
     add_output_flags(p, out="the map (.nc, or .csv: a row per point and output)", plot="the map (PNG/PDF/SVG)",
                      json="print the summary as JSON", quiet="no progress bar")  # fmt: skip
     p.set_defaults(func=cmd_peak_map)

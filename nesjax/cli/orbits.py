@@ -9,6 +9,8 @@ import numpy as np
 
 from nesjax.cli.common import (
     add_force_flags,
+    add_modes_flag,
+    add_output_choice,
     add_output_flags,
     add_param_flags,
     add_system_flag,
@@ -153,7 +155,7 @@ def fep_parser(sub) -> None:
     p.add_argument("--modes", default="1,2,3,4", help="linear modes to continue (default 1,2,3,4)")
     p.add_argument("--energy", default="1e-6:1e2", metavar="LO:HI", help="energy range (default 1e-6:1e2)")
     p.add_argument("--n-points", type=int, default=60, help="about how many points per branch (default 60)")
-    p.add_argument("--n-modes", type=int, default=7, help="number of elastic modes N (default 7)")
+    add_modes_flag(p)
     p.add_argument("--overlay", action="store_true", help="draw the WT ridge of the damped response on the plot")
     p.add_argument("--t-end", type=float, default=20.0, help="duration of the damped run of --overlay (default 20)")
     add_output_flags(p, out="the branches (.nc, or .csv: a row per point)", plot="the frequency-energy plot "
@@ -181,8 +183,8 @@ def frc_parser(sub) -> None:
     p.add_argument("--harmonics", default="auto", metavar="H",
                    help="harmonic balance: the number of harmonics, or auto (default: raised until the amplitude "
                         "changes by less than 1e-6)")
-    p.add_argument("--n-modes", type=int, default=7, help="number of elastic modes N (default 7)")
-    p.add_argument("--output", default=None, help="the output plotted and summarised (default: the first point)")
+    add_modes_flag(p)
+    add_output_choice(p)
     p.add_argument("--sweep", type=int, default=None, metavar="N", help="also sweep N frequencies up and down")
     add_output_flags(p, out="the curve (.nc, or .csv: a row per point)", plot="the FRC plot (PNG/PDF/SVG)",
                      json="print the summary as JSON", quiet="no progress lines")  # fmt: skip

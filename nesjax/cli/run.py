@@ -9,6 +9,7 @@ import numpy as np
 
 from nesjax.cli.common import (
     add_cluster_flags,
+    add_modes_flag,
     add_output_flags,
     add_param_flags,
     add_run_flags,
@@ -183,7 +184,7 @@ def modes_parser(sub) -> None:
                                    "the linearised NES (--with-nes, Table 2); --plot draws Fig. 3.")
     add_param_flags(p)
     add_system_flag(p)
-    p.add_argument("--n-modes", type=int, default=7, help="number of elastic modes N (default 7)")
+    add_modes_flag(p)
     p.add_argument("--with-nes", action="store_true", help="damped frequencies with the linearised NES")
     add_output_flags(p, plot="draw the first six mode shapes to a PNG/PDF", json='print {"omega": [...], "params": {...}}')
     p.set_defaults(func=cmd_modes)
