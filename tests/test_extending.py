@@ -227,6 +227,39 @@ def test_an_adjoint_of_ones_own_runs_through_solve_and_matches_forward_mode():
         nj.engine.solve(system, t_end=1.0, controller=object())
 
 
+def test_a_schemes_form_is_its_cubic_keyword_for_every_scheme_and_replace():
+    """``form`` (the elements' mean-force form) and ``cubic=`` (the faces' name for it)
+    are one setting: equal, hashed alike, read back either way, on a user's scheme too;
+    ``dataclasses.replace`` changes it either way; both given and different, or an
+    unknown form, is an error naming it. The run is the one ``cubic=`` gives."""
+    import dataclasses
+
+    a, b = nj.Yoshida4(cubic="textbook"), nj.Yoshida4(form="textbook")
+    assert a == b and hash(a) == hash(b) and a.form == a.cubic == "textbook"
+    assert nj.Newmark().form == nj.Newmark().cubic == "discrete_gradient"
+    back = dataclasses.replace(a, form="discrete_gradient")
+    assert back.form == "discrete_gradient" and back == nj.Yoshida4()
+
+    @dataclasses.dataclass(frozen=True)
+    class Mine(nj.engine.Scheme):
+        name = "mine"
+        fractions: tuple = (1.0,)
+
+    assert Mine(cubic="textbook").form == "textbook" and Mine().cubic == "discrete_gradient"
+    with pytest.raises(ValueError, match="form or cubic"):
+        nj.Yoshida4(form="textbook", cubic="discrete_gradient")
+    with pytest.raises(ValueError, match="cubic must be one of"):
+        Mine(cubic="quartic")
+    with pytest.raises(ValueError, match="form must be one of"):
+        nj.Newmark(form="quartic")
+    p = nj.Params(alpha=700.0, xs=0.2)
+    run = dict(t_end=0.5, controller=nj.FixedStep(dt=1e-3), estimate=False)
+    by_form = nj.simulate(p, scheme=nj.Newmark(form="textbook"), **run)
+    by_cubic = nj.simulate(p, scheme="newmark", cubic="textbook", **run)
+    default = nj.simulate(p, scheme="newmark", **run)
+    assert float(by_form.e_nes) == float(by_cubic.e_nes) != float(default.e_nes)
+
+
 @pytest.mark.slow
 def test_the_faces_take_controller_and_scheme_objects_for_their_keywords():
     """``controller=`` / ``scheme=`` objects give the runs their keywords give (the

@@ -117,7 +117,7 @@ def _step(run, layout, scheme, pieces, state, props, fractions):
     """One step made of substeps with ``fractions`` of h, from stored propagators."""
     ok = jnp.ones(state.t.shape, bool)
     for f in fractions:
-        state, conv = substep(run.system, run.drive, layout, pieces, state, None, scheme.cubic, prop=props[f])
+        state, conv = substep(run.system, run.drive, layout, pieces, state, None, scheme.form, prop=props[f])
         ok = ok & conv
     return state, ok
 

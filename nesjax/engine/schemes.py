@@ -3,7 +3,7 @@
 The trapezoidal step is symmetric (its adjoint is itself), so the composition of
 substeps g1 h, g0 h, g1 h with g1 = 1/(2 - 2^(1/3)), g0 = 1 - 2 g1 is 4th order
 (Yoshida 1990) and keeps the exact discrete energy identity of the discrete-gradient
-cubic. A scheme's ``step`` returns the new state and whether every Newton solve
+mean force (``form``). A scheme's ``step`` returns the new state and whether every Newton solve
 converged; ``step_and_embedded`` also returns a lower-order result over the same h,
 whose difference is the controller's local error estimate.
 """
@@ -16,29 +16,53 @@ import jax
 import jax.numpy as jnp
 
 from nesjax import checks
-from nesjax.engine.stepper import CUBIC_FORMS, StepState, substep
+from nesjax.engine.stepper import StepState, substep
+from nesjax.physics.elements import DISCRETE_GRADIENT, MEAN_FORMS
 
 _CBRT2 = 2.0 ** (1.0 / 3.0)
 YOSHIDA_G1 = 1.0 / (2.0 - _CBRT2)
 YOSHIDA_G0 = 1.0 - 2.0 * YOSHIDA_G1
 
 
+class _FormAlias(type):
+    """Takes ``cubic=`` (the faces' name of the mean-force form) for ``form=`` in the
+    constructor of every scheme, a user's subclass too (a metaclass: a dataclass writes
+    its own ``__init__``)."""
+
+    def __call__(cls, *args, cubic: str | None = None, **kwargs):
+        if cubic is not None:
+            if cubic not in MEAN_FORMS:
+                raise ValueError(f"cubic must be one of {MEAN_FORMS}, got {cubic!r}")
+            if kwargs.get("form", cubic) != cubic:
+                raise ValueError(f"{cls.__name__}: give form or cubic, not both ({kwargs['form']!r}, {cubic!r})")
+            kwargs["form"] = cubic
+        return super().__call__(*args, **kwargs)
+
+
 @dataclasses.dataclass(frozen=True)
-class Scheme:
+class Scheme(metaclass=_FormAlias):
     """Base of the schemes: ``fractions`` of h of the trapezoidal substeps.
 
     Args:
-        cubic: the cubic force's average over a substep, ``"discrete_gradient"`` (exact
-            energy balance) or ``"textbook"`` (the mean of the end-point forces).
+        form: the elements' mean force over a substep (``Element.mean_force``),
+            ``"discrete_gradient"`` (exact energy balance) or ``"textbook"`` (the mean of
+            the end-point forces).
+        cubic: the same, by the name the faces' ``cubic=`` keyword gives it (read back
+            as ``scheme.cubic``); give one of the two.
 
     Raises:
-        ValueError: for an unknown ``cubic``.
+        ValueError: for an unknown form, or ``form`` and ``cubic`` that differ.
     """
 
-    cubic: str = "discrete_gradient"
+    form: str = DISCRETE_GRADIENT
     name = "scheme"
     fractions: tuple = ()
     pair_embedded = False  # the first adaptive substep and the embedded step run as one paired substep
+
+    @property
+    def cubic(self) -> str:
+        """The mean-force form (``form``) by the faces' name for it."""
+        return self.form
 
     @property
     def adaptive_fractions(self) -> tuple:
@@ -47,8 +71,8 @@ class Scheme:
         return self.fractions
 
     def __post_init__(self):
-        if self.cubic not in CUBIC_FORMS:
-            raise ValueError(f"cubic must be one of {CUBIC_FORMS}, got {self.cubic!r}")
+        if self.form not in MEAN_FORMS:
+            raise ValueError(f"form must be one of {MEAN_FORMS}, got {self.form!r}")
 
     def step(self, system, drive, layout, pieces, state: StepState, h):
         """One step of size h (no embedded estimate: fixed-step runs).
@@ -66,7 +90,7 @@ class Scheme:
         """
         ok = jnp.array(True)
         for f in self.fractions:
-            state, conv = substep(system, drive, layout, pieces, state, f * h, self.cubic)
+            state, conv = substep(system, drive, layout, pieces, state, f * h, self.form)
             ok = ok & conv
         return state, ok
 
@@ -75,7 +99,7 @@ class Scheme:
         substeps of ``adaptive_fractions``), without the embedded estimate: what an
         adjoint recomputes from its tape."""
         for f in self.adaptive_fractions if adaptive else self.fractions:
-            state = substep(system, drive, layout, pieces, state, f * h, self.cubic)[0]
+            state = substep(system, drive, layout, pieces, state, f * h, self.form)[0]
         return state
 
     def step_and_embedded(self, system, drive, system_pair, drive_pair, layout, pieces, state, h):
@@ -96,13 +120,13 @@ class Scheme:
             ``(high, low, converged)``: the step's result, the embedded lower-order
             result, and whether every Newton solve converged (per lane).
         """
-        cubic = self.cubic
+        form = self.form
 
         def one(st, hh):
-            return substep(system, drive, layout, pieces, st, hh, cubic)
+            return substep(system, drive, layout, pieces, st, hh, form)
 
         def pair(st, h_first, hh):
-            return paired_substep(system_pair, drive_pair, layout, pieces, st, h_first, hh, cubic)
+            return paired_substep(system_pair, drive_pair, layout, pieces, st, h_first, hh, form)
 
         return compose_embedded(self, one, pair, one, state, h)
 
@@ -146,13 +170,13 @@ def pair_pieces(pieces):
     return None if pieces is None else jax.tree_util.tree_map(lambda p: jnp.expand_dims(p, -2), pieces)
 
 
-def paired_substep(system_pair, drive_pair, layout, pieces, state: StepState, h_first, h, cubic):
+def paired_substep(system_pair, drive_pair, layout, pieces, state: StepState, h_first, h, form):
     """Two substeps from the same state, of sizes h_first and h, as one substep on a
     stacked pair axis (one set of kernels instead of two): (the first's StepState,
     the second's, both converged)."""
     h2, pieces2 = jnp.stack([h_first, h]), pair_pieces(pieces)
     y2 = jnp.broadcast_to(state.y[:, None], (state.y.shape[0], 2, *state.y.shape[1:]))
-    both, ok2 = substep(system_pair, drive_pair, layout, pieces2, StepState(y=y2, rows=state.rows), h2, cubic)
+    both, ok2 = substep(system_pair, drive_pair, layout, pieces2, StepState(y=y2, rows=state.rows), h2, form)
     return StepState(y=both.y[:, 0], rows=state.rows), StepState(y=both.y[:, 1], rows=state.rows), ok2[0] & ok2[1]
 
 
@@ -163,7 +187,7 @@ class Newmark(Scheme):
     runs estimate the error by step doubling (two half steps against one).
 
     Args:
-        cubic: ``"discrete_gradient"`` (default) or ``"textbook"``.
+        form: ``"discrete_gradient"`` (default) or ``"textbook"`` (``cubic=``: the same).
     """
 
     name = "newmark"
@@ -181,7 +205,7 @@ class Yoshida4(Scheme):
     plain trapezoidal step over the same h as its embedded 2nd-order estimate.
 
     Args:
-        cubic: ``"discrete_gradient"`` (default) or ``"textbook"``.
+        form: ``"discrete_gradient"`` (default) or ``"textbook"`` (``cubic=``: the same).
     """
 
     name = "yoshida4"
@@ -200,15 +224,18 @@ SCHEMES = {"yoshida4": Yoshida4, "newmark": Newmark}
 
 
 def make_scheme(scheme, cubic: str | None = None) -> Scheme:
-    """A ``Scheme`` from an instance or a name ("yoshida4", "newmark").
+    """A ``Scheme`` from an instance or a name ("yoshida4", "newmark"), with the
+    faces' ``cubic`` keyword (the elements' mean-force ``form``) when given.
 
     Raises:
-        ValueError: an unknown name or cubic form.
+        ValueError: an unknown name or form (naming ``cubic``).
     """
+    if cubic is not None and cubic not in MEAN_FORMS:
+        raise ValueError(f"cubic must be one of {MEAN_FORMS}, got {cubic!r}")
     if isinstance(scheme, Scheme):
-        if cubic is not None and cubic != scheme.cubic:
-            return dataclasses.replace(scheme, cubic=cubic)
+        if cubic is not None and cubic != scheme.form:
+            return dataclasses.replace(scheme, form=cubic)
         return scheme
     if scheme not in SCHEMES:
         raise ValueError(f"scheme must be one of {tuple(SCHEMES)} or a Scheme, got {scheme!r}")
-    return SCHEMES[scheme](cubic=cubic or "discrete_gradient")
+    return SCHEMES[scheme](form=cubic or DISCRETE_GRADIENT)

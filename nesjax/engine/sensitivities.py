@@ -249,15 +249,15 @@ def _seed(values: tuple):
     return values[0] if len(set(values)) == 1 else np.asarray(values, np.float64)
 
 
-def _newton_partials(k, drive, layout, cubic: str):
+def _newton_partials(k, drive, layout, form: str):
     """At the root: the unit cubic term's average P = d fbar / d alpha and dP/d(delta0),
     dP/d(delta1); the partials G_d1 > 0, G_d0 of the scalar NES equation
     G(delta1; delta0, ...) = 0; and the element's d fbar / d(delta1), d(delta0)
     (``Element.mean_force``)."""
     nes = drive.elements[0]
-    units = {n: u for n, _, *u in nes.unit_means(k.d0, k.d1, cubic)}
+    units = {n: u for n, _, *u in nes.unit_means(k.d0, k.d1, form)}
     p, p1, p0 = units[3]  # the cubic term's: d fbar / d alpha and its derivatives
-    _, f1, f0 = nes.mean_force(k.d0, k.d1, cubic)
+    _, f1, f0 = nes.mean_force(k.d0, k.d1, form)
     g_d1 = 1.0 + k.c * (f1 + nes.damping / k.h)
     g_d0 = k.c * (f0 - nes.damping / k.h)
     return p, p0, p1, g_d1, g_d0, f1, f0
@@ -375,16 +375,16 @@ def to_nes_coordinates(tan: Tangent, state: StepState) -> Tangent:
     return tan._replace(y=tan.y.at[:nz2].set(d_zeta))
 
 
-def _substep_with_tangents(system, drive, layout, pieces, state, h, cubic, tans, pair: bool = False):
+def _substep_with_tangents(system, drive, layout, pieces, state, h, form, tans, pair: bool = False):
     """A substep and its tangents; with ``pair`` the state has a pair axis and the
     tangents follow its first entry (the composition's substep)."""
-    new, ok, inter = substep(system, drive, layout, pieces, state, h, cubic, keep=True)
+    new, ok, inter = substep(system, drive, layout, pieces, state, h, form, keep=True)
     fbar = inter.fbar
     s, dr = system, drive
     if pair:
         take = lambda x: x if x is None or not jnp.ndim(x) else x[..., 0, :]  # noqa: E731
         s, dr, fbar, inter = jax.tree_util.tree_map(take, (s, dr, fbar, inter))
-    partials = _newton_partials(inter, dr, layout, cubic)  # shared by all tangents
+    partials = _newton_partials(inter, dr, layout, form)  # shared by all tangents
     return new, ok, tuple(tangent_step(t, s, dr, layout, fbar, inter, partials, state.rows) for t in tans)
 
 
@@ -403,12 +403,12 @@ class TangentHooks:
 
     def step(self, c: Loop, run: Run, pieces, s0: StepState, h, forced: bool):
         static, layout = self.static, self.static.layout
-        scheme, cubic = static.scheme, static.scheme.cubic
+        scheme, form = static.scheme, static.scheme.form
         tans = self._tans(c)
         if static.adaptive:  # the scheme's own composition, each substep with its tangents
             def one(carry, hh):
                 st, tn = carry
-                new, ok, tn = _substep_with_tangents(run.system, run.drive, layout, pieces, st, hh, cubic, tn)
+                new, ok, tn = _substep_with_tangents(run.system, run.drive, layout, pieces, st, hh, form, tn)
                 return (new, tn), ok
 
             def pair(carry, h_first, hh):
@@ -416,18 +416,18 @@ class TangentHooks:
                 h2, pieces2 = jnp.stack([h_first, hh]), pair_pieces(pieces)
                 y2 = jnp.broadcast_to(st.y[:, None], (st.y.shape[0], 2, *st.y.shape[1:]))
                 both, ok2, tn = _substep_with_tangents(run.system_pair, run.drive_pair, layout, pieces2,
-                                                       StepState(y=y2, rows=st.rows), h2, cubic, tn, True)  # fmt: skip
+                                                       StepState(y=y2, rows=st.rows), h2, form, tn, True)  # fmt: skip
                 first, low = (StepState(y=both.y[:, i], rows=st.rows) for i in (0, 1))
                 return (first, tn), low, ok2[0] & ok2[1]
 
             def plain(carry, hh):
-                return substep(run.system, run.drive, layout, pieces, carry[0], hh, cubic)
+                return substep(run.system, run.drive, layout, pieces, carry[0], hh, form)
 
             (high, tans), low, ok = compose_embedded(scheme, one, pair, plain, (s0, tans), h)
             return high, low, ok, tans
         high, ok = s0, jnp.array(True)
         for f in scheme.fractions:
-            high, conv, tans = _substep_with_tangents(run.system, run.drive, layout, pieces, high, f * h, cubic, tans)
+            high, conv, tans = _substep_with_tangents(run.system, run.drive, layout, pieces, high, f * h, form, tans)
             ok = ok & conv
         return high, None, ok, tans
 

@@ -14,7 +14,8 @@ positive definite) compliance of the stretches to those forces. One element (the
 usual single NES) is a scalar equation: G is strictly increasing, Newton converges
 to its unique root; several are a small k x k Newton solve, unrolled.
 
-Two forms of the cubic average P (``cubic``):
+Two forms of the cubic average P (``form``, the elements' mean-force form; the faces'
+``cubic=`` keyword):
 
 * ``"discrete_gradient"`` (default): P = (d0^3 + d0^2 d1 + d0 d1^2 + d1^3) / 4, the
   discrete gradient of delta^4 / 4: the step satisfies the energy identity exactly
@@ -41,9 +42,7 @@ import jax.numpy as jnp
 
 from nesjax.engine.layout import Layout
 from nesjax.engine.modal import ModalSystem
-from nesjax.physics.elements import MEAN_FORMS
 
-CUBIC_FORMS = MEAN_FORMS
 N_NEWTON = 3
 
 
@@ -350,7 +349,7 @@ def propagator(system: StepSystem, drive: StepInputs, layout: Layout, h, store: 
     return Propagator(h, Rr, Ri, Dr, Di, dz_n, chi_n, Cm)
 
 
-def substep(system: StepSystem, drive: StepInputs, layout: Layout, pieces, state: StepState, h, cubic: str,
+def substep(system: StepSystem, drive: StepInputs, layout: Layout, pieces, state: StepState, h, form: str,
             keep: bool = False, prop: Propagator | None = None):  # fmt: skip
     """One trapezoidal step of size h (may be negative inside a composition).
 
@@ -373,7 +372,7 @@ def substep(system: StepSystem, drive: StepInputs, layout: Layout, pieces, state
         prop = propagator(system, drive, layout, h, store=jnp.shape(system.mr)[-1] < state.y.shape[-1])
     lin = _linear_step(system, drive, layout, pieces, state, prop)
     h = prop.h
-    el = _element_step(system, drive, layout, prop, state, lin, cubic)
+    el = _element_step(system, drive, layout, prop, state, lin, form)
     new, d_delta, dchi = _new_state(drive, layout, state, lin, el, h)
     if not keep:
         return new, el.converged
@@ -439,7 +438,7 @@ class ElementStep(NamedTuple):
 
 
 def _element_step(s: StepSystem, drive: StepInputs, layout: Layout, prop: Propagator, state: StepState, lin: LinearStep,
-                  cubic: str) -> ElementStep:  # fmt: skip
+                  form: str) -> ElementStep:  # fmt: skip
     """The elements' forces by Newton (``_newton``), added to the linear step along
     their unit-force responses."""
     h = prop.h
@@ -451,7 +450,7 @@ def _element_step(s: StepSystem, drive: StepInputs, layout: Layout, prop: Propag
     if not k_el:
         return ElementStep(d0, None, None, lin.z, lin.chi, lin.a, lin.va, jnp.ones(h.shape, bool))
     a = [lin.chi[row] - ((ws[j] + h * vs[j]) if j < k_nes else 0.0) for j, row in enumerate(el_rows)]
-    n_bar, d1, step_size = _newton(d0, a, prop.Cm, drive, layout, h, cubic)
+    n_bar, d1, step_size = _newton(d0, a, prop.Cm, drive, layout, h, form)
     n_bar = [materialize(nb, drive.one) for nb in n_bar]
     converged = functools.reduce(operator.and_, [
         jnp.abs(st) <= 1e-10 * (jnp.abs(x1) + jnp.abs(x0) + jnp.abs(aa) + 1e-300)
@@ -496,7 +495,7 @@ def _new_state(drive: StepInputs, layout: Layout, state: StepState, lin: LinearS
     return StepState(y=jnp.concatenate(parts), rows=rows), d_delta, dchi
 
 
-def _newton(d0, a, Cm, drive: StepInputs, layout: Layout, h, cubic: str):
+def _newton(d0, a, Cm, drive: StepInputs, layout: Layout, h, form: str):
     """Newton on G(d1) = d1 - a + C Nbar(d0, d1) = 0 for the elements' stretches
     (lists of per-element (lanes,) arrays; C a list of lists).
 
@@ -509,7 +508,7 @@ def _newton(d0, a, Cm, drive: StepInputs, layout: Layout, h, cubic: str):
     elements = drive.elements
 
     def force(j, d1):
-        n_bar, dn, _ = elements[j].mean_force(d0[j], d1, cubic)
+        n_bar, dn, _ = elements[j].mean_force(d0[j], d1, form)
         cs = elements[j].viscous
         if cs is not None:
             n_bar, dn = n_bar + cs * (d1 - d0[j]) / h, dn + cs / h

@@ -210,7 +210,7 @@ def _attrs(opts, controller, system, static, scheme, rule: str, refinement: Refi
     return dict(
         t_end=float(opts.t_end), rtol=float(controller.rtol) if controller.adaptive else 0.0,
         n_modes=int(getattr(system.structure, "n_modes", 0)), structure=static.layout.structure,
-        scheme=scheme.name, cubic=scheme.cubic,
+        scheme=scheme.name, cubic=scheme.form,
         fixed_dt=float(controller.dt) if not controller.adaptive else 0.0, rule=rule,
         accuracy=float(refinement.accuracy), coarse_factor=refinement.coarse_factor if estimate else 0.0,
         chunk_size=chunk, n_devices=n_dev, n_processes=n_proc, lockstep=int(lockstep),
