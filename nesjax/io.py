@@ -142,8 +142,7 @@ def samples_dataset(solution, model=None):
     import xarray as xr
 
     from nesjax.engine import SAMPLE_META, unit_of
-    from nesjax.params import as_system
-    from nesjax.physics.system import paper_values
+    from nesjax.params import as_system, paper_values
 
     s = solution.samples
     if s is None:

@@ -27,8 +27,50 @@ import jax
 import numpy as np
 
 from nesjax import checks
-from nesjax.physics.system import PAPER_PATHS, SHORTHANDS
-from nesjax.physics.tree import check_real
+from nesjax.physics.system import register_aliases
+from nesjax.physics.tree import check_real, named_leaves
+
+# The one table of the paper's names: each ``Params`` field as its path in
+# ``Params.to_system()``, and the shorthands that set both edges; registered as aliases
+# (``nesjax.physics.ALIASES``), so map axes, design variables and gradients take them on
+# any system with those leaves.
+PAPER_PATHS: dict[str, str] = {
+    "k1": "structure.k1", "k2": "structure.k2", "c1": "structure.c1", "c2": "structure.c2",
+    "cs": "nes[0].damping", "alpha": "nes[0].alpha", "ms": "nes[0].mass", "xs": "nes[0].at",
+    "A1": "loads[0].amplitude", "A2": "loads[1].amplitude", "T1": "loads[0].period", "T2": "loads[1].period",
+}  # fmt: skip
+SHORTHANDS: dict[str, tuple[str, str]] = {"k": ("k1", "k2"), "c": ("c1", "c2"), "A": ("A1", "A2"), "T": ("T1", "T2")}
+register_aliases({**{name: (path,) for name, path in PAPER_PATHS.items()},
+                  **{s: tuple(PAPER_PATHS[f] for f in fields) for s, fields in SHORTHANDS.items()}})  # fmt: skip
+
+
+def paper_labels(system) -> dict[str, str]:
+    """How results name a leaf the paper has a name for.
+
+    Args:
+        system: any ``System``.
+
+    Returns:
+        ``{leaf path: the paper's name}`` for the paths of ``PAPER_PATHS`` it has.
+    """
+    leaves = named_leaves(system)
+    return {path: name for name, path in PAPER_PATHS.items() if path in leaves}
+
+
+def paper_values(system) -> dict[str, float] | None:
+    """The paper's parameters of a design, the attributes results carry.
+
+    Args:
+        system: any ``System``.
+
+    Returns:
+        ``{name: float}`` (as ``Params.to_floats``) for a single design that has every
+        path of ``PAPER_PATHS``, else None.
+    """
+    leaves = named_leaves(system)
+    if not all(p in leaves and np.ndim(leaves[p]) == 0 for p in PAPER_PATHS.values()):
+        return None
+    return {name: float(np.asarray(leaves[path])) for name, path in PAPER_PATHS.items()}
 
 PARAM_NAMES: tuple[str, ...] = (
     "k1", "k2", "c1", "c2", "cs", "alpha", "ms", "xs", "A1", "A2", "T1", "T2",

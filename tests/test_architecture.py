@@ -184,3 +184,32 @@ def test_the_version_is_pyprojects():
 
     project = tomllib.loads((ROOT.parent / "pyproject.toml").read_text())["project"]
     assert nesjax.__version__ == __version__ == project["version"]
+
+
+def test_physics_holds_no_presets_names():
+    """The paper's name table lives with its preset (``nesjax.params``) and reaches
+    physics through ``register_aliases``; physics itself names no paper parameter."""
+    source = "\n".join(p.read_text() for p in sorted((ROOT / "physics").rglob("*.py")))
+    for needle in ("PAPER_PATHS", "SHORTHANDS", '"A1"', '"alpha": "nes[0].alpha"', '"k1": "structure.k1"'):
+        assert needle not in source, needle
+    from nesjax.params import PAPER_PATHS
+    from nesjax.physics import ALIASES
+
+    assert all(ALIASES[name] == (path,) for name, path in PAPER_PATHS.items())
+
+
+def test_a_registered_alias_resolves_on_every_system_with_its_leaves():
+    import pytest
+
+    from nesjax.physics.system import register_aliases, resolve
+
+    register_aliases({"test_absorber_mass": ("nes[0].mass",)})
+    register_aliases({"test_absorber_mass": ("nes[0].mass",)})  # the same again: fine
+    lo = nesjax.System(structure=nesjax.Oscillator(mass=1.0, stiffness=1.0),
+                       nes=[nesjax.NES(mass=0.05, alpha=1.0, damping=0.01, at="x")])  # fmt: skip
+    assert resolve(lo, "test_absorber_mass") == ("nes[0].mass",)
+    assert float(lo.replace(test_absorber_mass=0.1).nes[0].mass) == 0.1
+    with pytest.raises(ValueError, match="already stands for"):
+        register_aliases({"test_absorber_mass": ("nes[0].alpha",)})
+    with pytest.raises(ValueError, match="unknown leaf 'test_absorber_mass'"):
+        resolve(nesjax.System(structure=nesjax.Oscillator(mass=1.0, stiffness=1.0)), "test_absorber_mass")

@@ -11,8 +11,7 @@ from typing import Any
 import numpy as np
 
 from nesjax import checks
-from nesjax.params import PARAM_HELP, PARAM_NAMES, Params, as_system, expand_shorthands
-from nesjax.physics.system import SHORTHANDS
+from nesjax.params import PARAM_HELP, PARAM_NAMES, SHORTHANDS, Params, as_system, expand_shorthands
 
 
 class Parser(argparse.ArgumentParser):

@@ -54,10 +54,10 @@ from nesjax.engine import (
     plan,
     solve,
 )
-from nesjax.params import PARAM_NAMES, Params, as_system, in_form_of
+from nesjax.params import PARAM_NAMES, Params, as_system, in_form_of, paper_labels, paper_values
 from nesjax.physics import System
 from nesjax.physics.inputs import check_input
-from nesjax.physics.system import paper_labels, paper_values, resolve
+from nesjax.physics.system import resolve
 
 DESIGN = ("ms", "alpha", "cs", "xs")
 SYSTEM_DESIGN = ("nes[0].mass", "nes[0].alpha", "nes[0].damping", "nes[0].at")

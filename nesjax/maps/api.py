@@ -41,10 +41,10 @@ from nesjax.maps.sweep import (
     run_sweeps,
     template,
 )
-from nesjax.params import Params, as_system, in_form_of, system_function
+from nesjax.params import Params, as_system, in_form_of, paper_labels, paper_values, system_function
 from nesjax.physics import System
 from nesjax.physics.inputs import check_input
-from nesjax.physics.system import paper_labels, paper_values, resolve
+from nesjax.physics.system import resolve
 from nesjax.physics.tree import named_leaves
 from nesjax.version import __version__
 

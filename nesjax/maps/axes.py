@@ -9,9 +9,17 @@ from typing import Any
 import jax
 import numpy as np
 
-from nesjax.params import Params, as_system, expand_shorthands, in_form_of, system_function
+from nesjax.params import (
+    PAPER_PATHS,
+    SHORTHANDS,
+    Params,
+    as_system,
+    expand_shorthands,
+    in_form_of,
+    system_function,
+)
 from nesjax.physics import System
-from nesjax.physics.system import ALIASES, SHORTHANDS, flatten_batch, resolve, with_leaves
+from nesjax.physics.system import flatten_batch, resolve, with_leaves
 from nesjax.physics.tree import named_leaves
 
 AXIS_ALIASES = tuple(SHORTHANDS)  # k, c, A, T: both edges
@@ -24,7 +32,7 @@ def fig5_rule(model):
     Args:
         model: a batch of points, as ``Params`` (``k1 == k2``) or as a ``System`` with
             the paper's supports and two shocks (the leaves ``k``, ``A``, ``T`` stand
-            for: ``nesjax.physics.ALIASES``).
+            for: ``nesjax.params.PAPER_PATHS``).
 
     Returns:
         The points with k, A and T set by the rule, in the form given.
@@ -45,9 +53,9 @@ def _fig5(system: System) -> System:
         raise ValueError("rule 'fig5' needs the paper's two supports and two shocks (k1, k2, A1, A2, T1, T2); "
                          "for another system give a function System -> System") from None  # fmt: skip
     leaves = named_leaves(system)
-    k1 = np.asarray(leaves[ALIASES["k1"][0]], float)
-    if not np.array_equal(np.broadcast_to(k1, np.shape(leaves[ALIASES["k2"][0]])),
-                          np.asarray(leaves[ALIASES["k2"][0]], float)):  # fmt: skip
+    k1 = np.asarray(leaves[PAPER_PATHS["k1"]], float)
+    if not np.array_equal(np.broadcast_to(k1, np.shape(leaves[PAPER_PATHS["k2"]])),
+                          np.asarray(leaves[PAPER_PATHS["k2"]], float)):  # fmt: skip
         raise ValueError("rule 'fig5' needs k1 == k2 (use the axis 'k')")
     ks, inverse = np.unique(np.ravel(k1), return_inverse=True)
     base = jax.tree_util.tree_map(lambda v: np.ravel(np.asarray(v, float))[0], system)  # omega_1 needs one design

@@ -4,8 +4,8 @@ Coordinates of a system: the structure's own (``structure.dof_names``), then one
 displacement per NES (``"w_s1"``, ...). Every leaf can be batched (leading axes,
 broadcast together), mapped (``efficiency_map`` axes) and differentiated
 (``e_nes_and_grad``), and is named by its path: ``structure.k1``, ``nes[0].alpha``,
-``loads[1].amplitude``. The paper's parameter names are aliases of paths for
-systems made by ``Params.to_system()`` (``ALIASES``).
+``loads[1].amplitude``. A preset's names (the paper's ``k1``, ``alpha``, ...: see
+``nesjax.params``) are aliases of paths, registered in ``ALIASES``.
 """
 
 from __future__ import annotations
@@ -23,46 +23,24 @@ from nesjax.physics.loads import Impulse, InitialConditions, Load
 from nesjax.physics.structures import Structure
 from nesjax.physics.tree import leaf_core_ndims, named_leaves, path_name, physics_dataclass, static
 
-# The one table of the paper's names: each ``Params`` field as its path in
-# ``Params.to_system()``, and the shorthands that set both edges. ``ALIASES`` (name ->
-# paths) is what ``resolve`` reads; ``nesjax.params`` and the map axes use the same.
-PAPER_PATHS: dict[str, str] = {
-    "k1": "structure.k1", "k2": "structure.k2", "c1": "structure.c1", "c2": "structure.c2",
-    "cs": "nes[0].damping", "alpha": "nes[0].alpha", "ms": "nes[0].mass", "xs": "nes[0].at",
-    "A1": "loads[0].amplitude", "A2": "loads[1].amplitude", "T1": "loads[0].period", "T2": "loads[1].period",
-}  # fmt: skip
-SHORTHANDS: dict[str, tuple[str, str]] = {"k": ("k1", "k2"), "c": ("c1", "c2"), "A": ("A1", "A2"), "T": ("T1", "T2")}
-ALIASES: dict[str, tuple[str, ...]] = {**{name: (path,) for name, path in PAPER_PATHS.items()},
-                                       **{s: tuple(PAPER_PATHS[f] for f in fields) for s, fields in SHORTHANDS.items()}}
+# Names that stand for leaf paths (name -> paths), filled by the presets that own them
+# (``register_aliases``: the paper's ``nesjax.params`` at import); ``resolve`` reads it.
+# Physics itself knows no preset.
+ALIASES: dict[str, tuple[str, ...]] = {}
 
 
-def paper_labels(system) -> dict[str, str]:
-    """How results name a leaf the paper has a name for.
+def register_aliases(table: Mapping[str, Sequence[str]]) -> None:
+    """Let ``resolve`` (map axes, design variables, gradients, ``replace``) take each
+    name of ``table`` for its leaf paths, on any system that has all of them.
 
-    Args:
-        system: any ``System``.
-
-    Returns:
-        ``{leaf path: the paper's name}`` for the paths of ``PAPER_PATHS`` it has.
+    Raises:
+        ValueError: a name already registered for other paths.
     """
-    leaves = named_leaves(system)
-    return {path: name for name, path in PAPER_PATHS.items() if path in leaves}
-
-
-def paper_values(system) -> dict[str, float] | None:
-    """The paper's parameters of a design, the attributes results carry.
-
-    Args:
-        system: any ``System``.
-
-    Returns:
-        ``{name: float}`` (as ``Params.to_floats``) for a single design that has every
-        path of ``PAPER_PATHS``, else None.
-    """
-    leaves = named_leaves(system)
-    if not all(p in leaves and np.ndim(leaves[p]) == 0 for p in PAPER_PATHS.values()):
-        return None
-    return {name: float(np.asarray(leaves[path])) for name, path in PAPER_PATHS.items()}
+    for name, paths in table.items():
+        paths = tuple(paths)
+        if ALIASES.get(name, paths) != paths:
+            raise ValueError(f"alias {name!r} already stands for {ALIASES[name]}, not {paths}")
+        ALIASES[name] = paths
 
 
 @physics_dataclass
