@@ -378,6 +378,7 @@ class HBCurve(ForcedBranch):
         self._tangents: dict[bytes, np.ndarray] = {}
         self._pending: dict[bytes, Future] = {}
         self._pool: ThreadPoolExecutor | None = None
+        self._hill_programs: set[int] = set()  # the H whose Hill program this curve has run
 
     # -- numerics -------------------------------------------------------------------
     def solve(self, start, H: int, *, w=None, u_pred=None, max_iter: int = 12) -> Corrected:
@@ -482,8 +483,13 @@ class HBCurve(ForcedBranch):
         self.points.append(OrbitPoint(c.u, c.J, tangent, c.iterations, c.residual, n_steps, disc))
         key = c.u.tobytes()
         if self._pool is not None and key not in self._exponents and key not in self._pending:
-            # a large Hill matrix: its eigenvalues start now, in a thread, while the branch goes on
-            self._pending[key] = self._pool.submit(self._hill, np.asarray(c.J), float(c.u[-1]), n_steps)
+            # a large Hill matrix: its eigenvalues start now, in a thread, while the branch goes on; the
+            # first of each H here, so its program is compiled (or read from the cache) in this thread only
+            if n_steps in self._hill_programs:
+                self._pending[key] = self._pool.submit(self._hill, np.asarray(c.J), float(c.u[-1]), n_steps)
+            else:
+                self.exponents(c.u, c.J, n_steps)
+                self._hill_programs.add(n_steps)
         if self.progress:
             print(f"point {len(self.points):4d}: omega {c.u[-1]:.6g}, {c.iterations} iterations, H {n_steps}",
                   file=sys.stderr, flush=True)  # fmt: skip
