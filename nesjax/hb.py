@@ -61,7 +61,7 @@ AUTO_START = 3  # the harmonics ``harmonics="auto"`` starts from
 MAX_HARMONICS = 64
 EVENT_KINDS = ("fold", "PD", "NS")
 HILL_FUSED = 128  # Hill matrices up to this size are solved with every point (beyond: once per accepted point,
-# in threads beside the continuation: a 240 x 240 ``eigvals`` is ~25 ms, the point's Newton ~2 ms)
+# in threads beside the continuation: the beam's 270 x 270 ``eigvals`` is ~27 ms, its point's Newton ~2 ms)
 HILL_THREADS = max(1, min(4, (os.cpu_count() or 1)))
 AMPLITUDE_SAMPLES = 16  # samples per basis function where the amplitude's maximum is sought
 
@@ -432,7 +432,7 @@ class HBCurve(ForcedBranch):
     def hill_beside(self):
         """While it lasts, ``record`` hands each accepted point's large Hill matrix to
         threads (``HILL_THREADS``) and ``exponents`` waits for it; BLAS and LAPACK run
-        on one thread each meanwhile (process-wide, by ``threadpoolctl``): two 240 x 240
+        on one thread each meanwhile (process-wide, by ``threadpoolctl``): two 270 x 270
         ``eigvals`` side by side then take the time of one, while on two BLAS threads
         each they took longer than one after the other."""
         self._pool = ThreadPoolExecutor(HILL_THREADS, thread_name_prefix="nesjax-hill")

@@ -72,6 +72,7 @@ def paper_values(system) -> dict[str, float] | None:
         return None
     return {name: float(np.asarray(leaves[path])) for name, path in PAPER_PATHS.items()}
 
+
 PARAM_NAMES: tuple[str, ...] = (
     "k1", "k2", "c1", "c2", "cs", "alpha", "ms", "xs", "A1", "A2", "T1", "T2",
 )  # fmt: skip

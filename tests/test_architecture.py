@@ -211,5 +211,14 @@ def test_a_registered_alias_resolves_on_every_system_with_its_leaves():
     assert float(lo.replace(test_absorber_mass=0.1).nes[0].mass) == 0.1
     with pytest.raises(ValueError, match="already stands for"):
         register_aliases({"test_absorber_mass": ("nes[0].alpha",)})
+    register_aliases({"test_absorber_damping": "nes[0].damping"})  # one path as a string
+    assert resolve(lo, "test_absorber_damping") == ("nes[0].damping",)
+    for bad in ({"": "nes[0].mass"}, {"x": ()}, {"x": [1.0]}, {3: "nes[0].mass"}, {"x": ("nes[0].mass", "")},
+                {"x": None}, None):
+        with pytest.raises(ValueError, match="register_aliases"):
+            register_aliases(bad)
+    with pytest.raises(ValueError, match="already stands for"):  # nothing of a refused table is kept
+        register_aliases({"test_fresh_name": "nes[0].mass", "test_absorber_mass": "nes[0].alpha"})
+    assert "test_fresh_name" not in nesjax.physics.ALIASES
     with pytest.raises(ValueError, match="unknown leaf 'test_absorber_mass'"):
         resolve(nesjax.System(structure=nesjax.Oscillator(mass=1.0, stiffness=1.0)), "test_absorber_mass")

@@ -29,18 +29,29 @@ from nesjax.physics.tree import leaf_core_ndims, named_leaves, path_name, physic
 ALIASES: dict[str, tuple[str, ...]] = {}
 
 
-def register_aliases(table: Mapping[str, Sequence[str]]) -> None:
+def register_aliases(table: Mapping[str, str | Sequence[str]]) -> None:
     """Let ``resolve`` (map axes, design variables, gradients, ``replace``) take each
     name of ``table`` for its leaf paths, on any system that has all of them.
 
+    Args:
+        table: ``{name: leaf path, or a sequence of them}``.
+
     Raises:
-        ValueError: a name already registered for other paths.
+        ValueError: a name or path that is not a non-empty string, no paths, or a
+            name already registered for other paths (nothing is registered then).
     """
+    if not isinstance(table, Mapping):
+        raise ValueError(f"register_aliases: table must be a mapping of names to leaf paths, got {table!r}")
+    checked = {}
     for name, paths in table.items():
-        paths = tuple(paths)
+        paths = (paths,) if isinstance(paths, str) else tuple(paths) if isinstance(paths, Sequence) else ()
+        if not isinstance(name, str) or not name or not paths \
+                or not all(isinstance(p, str) and p for p in paths):  # fmt: skip
+            raise ValueError(f"register_aliases: {name!r} must be a name for one or more leaf paths, got {paths!r}")
         if ALIASES.get(name, paths) != paths:
             raise ValueError(f"alias {name!r} already stands for {ALIASES[name]}, not {paths}")
-        ALIASES[name] = paths
+        checked[name] = paths
+    ALIASES.update(checked)
 
 
 @physics_dataclass
